@@ -1,0 +1,244 @@
+//! Imaging geometry: the single-plane fluoroscope as a pinhole camera, and its files.
+//!
+//! Conventions are JointTrack's (see `../shared/data/jtml-kneel1/README.md` and the JointTrack
+//! calibration notes), so lab files work unchanged:
+//!
+//! * the X-ray focus is the origin of the camera frame and objects lie at negative z;
+//! * the image plane is `z = -principal_distance_mm`; a camera point `X` projects to image-plane
+//!   millimetres `x = -PD·X/Z`, `y = -PD·Y/Z` (x right, y up), relative to the principal point;
+//! * the principal point sits at `offset_x_mm, offset_y_mm` from the image centre (x right,
+//!   y up, in mm), as in `JT_INTCALIB`;
+//! * pixel column `i` covers `u ∈ [i, i+1)` with its centre at `u = i + 0.5`; rows grow
+//!   downwards, so `u = W/2 + (x + offset_x)/pitch` and `v = H/2 - (y + offset_y)/pitch`.
+
+pub mod jointtrack;
+
+use nalgebra::{Point2, Point3, Unit, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Intrinsic geometry of a fluoroscope (after distortion correction).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Fluoroscope {
+    /// Distance from the X-ray focus to the image plane along the principal ray (mm).
+    pub principal_distance_mm: f64,
+    /// Principal point relative to the image centre, x to the right (mm).
+    #[serde(default)]
+    pub principal_offset_x_mm: f64,
+    /// Principal point relative to the image centre, y upwards (mm).
+    #[serde(default)]
+    pub principal_offset_y_mm: f64,
+    /// Pixel pitch on the image plane (mm), square pixels.
+    pub pixel_pitch_mm: f64,
+    /// Image width (pixels).
+    #[serde(default = "default_size_px")]
+    pub width_px: u32,
+    /// Image height (pixels).
+    #[serde(default = "default_size_px")]
+    pub height_px: u32,
+}
+
+fn default_size_px() -> u32 {
+    1024
+}
+
+/// A fluoroscope description that cannot be used.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum GeometryError {
+    /// A parameter is out of its physical range.
+    #[error("{name} = {value} is not valid: {why}")]
+    OutOfRange {
+        /// Parameter name.
+        name: &'static str,
+        /// The offending value.
+        value: f64,
+        /// What the value must satisfy.
+        why: &'static str,
+    },
+}
+
+impl Fluoroscope {
+    /// The simulation geometry of the paper's computer tests (Sec. III-B1): 1024² pixels of
+    /// 0.3 mm, principal distance 1050 mm, principal point at the image centre.
+    pub fn paper_simulation() -> Self {
+        Self {
+            principal_distance_mm: 1050.0,
+            principal_offset_x_mm: 0.0,
+            principal_offset_y_mm: 0.0,
+            pixel_pitch_mm: 0.3,
+            width_px: 1024,
+            height_px: 1024,
+        }
+    }
+
+    /// Checks that every parameter is finite and physically meaningful.
+    pub fn validate(&self) -> Result<(), GeometryError> {
+        let check = |name: &'static str, value: f64, ok: bool, why: &'static str| {
+            if ok && value.is_finite() {
+                Ok(())
+            } else {
+                Err(GeometryError::OutOfRange { name, value, why })
+            }
+        };
+        check(
+            "principal_distance_mm",
+            self.principal_distance_mm,
+            self.principal_distance_mm > 10.0 && self.principal_distance_mm < 10_000.0,
+            "must lie between 10 and 10000 mm",
+        )?;
+        check(
+            "pixel_pitch_mm",
+            self.pixel_pitch_mm,
+            self.pixel_pitch_mm > 1e-3 && self.pixel_pitch_mm < 10.0,
+            "must lie between 0.001 and 10 mm",
+        )?;
+        let half_w = 0.5 * self.width_px as f64 * self.pixel_pitch_mm;
+        let half_h = 0.5 * self.height_px as f64 * self.pixel_pitch_mm;
+        check(
+            "principal_offset_x_mm",
+            self.principal_offset_x_mm,
+            self.principal_offset_x_mm.abs() <= half_w,
+            "the principal point must lie on the image",
+        )?;
+        check(
+            "principal_offset_y_mm",
+            self.principal_offset_y_mm,
+            self.principal_offset_y_mm.abs() <= half_h,
+            "the principal point must lie on the image",
+        )?;
+        check(
+            "width_px",
+            self.width_px as f64,
+            self.width_px >= 16 && self.width_px <= 16384,
+            "must lie between 16 and 16384",
+        )?;
+        check(
+            "height_px",
+            self.height_px as f64,
+            self.height_px >= 16 && self.height_px <= 16384,
+            "must lie between 16 and 16384",
+        )
+    }
+
+    /// Image-plane position (mm, relative to the principal point, y up) of a continuous pixel
+    /// position `(u, v)` (pixel centres at `i + 0.5`).
+    pub fn pixel_to_image_mm(&self, pixel: &Point2<f64>) -> Point2<f64> {
+        let p = self.pixel_pitch_mm;
+        Point2::new(
+            (pixel.x - 0.5 * self.width_px as f64) * p - self.principal_offset_x_mm,
+            (0.5 * self.height_px as f64 - pixel.y) * p - self.principal_offset_y_mm,
+        )
+    }
+
+    /// Continuous pixel position of an image-plane point (inverse of [`Self::pixel_to_image_mm`]).
+    pub fn image_mm_to_pixel(&self, image_mm: &Point2<f64>) -> Point2<f64> {
+        let p = self.pixel_pitch_mm;
+        Point2::new(
+            0.5 * self.width_px as f64 + (image_mm.x + self.principal_offset_x_mm) / p,
+            0.5 * self.height_px as f64 - (image_mm.y + self.principal_offset_y_mm) / p,
+        )
+    }
+
+    /// Image-plane projection (mm) of a camera-frame point, `None` unless it lies in front of
+    /// the focus (z < 0).
+    pub fn project_to_image_mm(&self, point_in_camera: &Point3<f64>) -> Option<Point2<f64>> {
+        if point_in_camera.z >= -1e-9 {
+            return None;
+        }
+        let s = -self.principal_distance_mm / point_in_camera.z;
+        Some(Point2::new(point_in_camera.x * s, point_in_camera.y * s))
+    }
+
+    /// Continuous pixel position of a camera-frame point.
+    pub fn project_to_pixel(&self, point_in_camera: &Point3<f64>) -> Option<Point2<f64>> {
+        self.project_to_image_mm(point_in_camera)
+            .map(|q| self.image_mm_to_pixel(&q))
+    }
+
+    /// Unit direction (camera frame) of the ray from the focus through an image-plane point.
+    pub fn ray_direction(&self, image_mm: &Point2<f64>) -> Unit<Vector3<f64>> {
+        Unit::new_normalize(Vector3::new(
+            image_mm.x,
+            image_mm.y,
+            -self.principal_distance_mm,
+        ))
+    }
+
+    /// Image-plane size in mm (width, height).
+    pub fn image_size_mm(&self) -> Vector2<f64> {
+        Vector2::new(
+            self.width_px as f64 * self.pixel_pitch_mm,
+            self.height_px as f64 * self.pixel_pitch_mm,
+        )
+    }
+}
+
+/// The TOML form of a fluoroscope calibration (`configs/*.toml`, table `[fluoroscope]`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationToml {
+    /// The calibrated geometry.
+    pub fluoroscope: Fluoroscope,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scope() -> Fluoroscope {
+        Fluoroscope {
+            principal_distance_mm: 1198.0,
+            principal_offset_x_mm: 1.5,
+            principal_offset_y_mm: -2.0,
+            pixel_pitch_mm: 0.373,
+            width_px: 1024,
+            height_px: 1024,
+        }
+    }
+
+    #[test]
+    fn centre_of_image_is_between_middle_pixels() {
+        let mut f = scope();
+        f.principal_offset_x_mm = 0.0;
+        f.principal_offset_y_mm = 0.0;
+        let q = f.pixel_to_image_mm(&Point2::new(512.0, 512.0));
+        assert!(q.coords.norm() < 1e-12);
+        // Pixel centre (0.5, 0.5) is up and to the left.
+        let q = f.pixel_to_image_mm(&Point2::new(0.5, 0.5));
+        assert!(q.x < 0.0 && q.y > 0.0);
+    }
+
+    #[test]
+    fn projection_matches_jointtrack_formula_and_inverts() {
+        let f = scope();
+        let x = Point3::new(18.5, 19.7, -1027.7);
+        let px = f.project_to_pixel(&x).unwrap();
+        let u = 512.0 + (-1198.0 * x.x / x.z + 1.5) / 0.373;
+        let v = 512.0 - (-1198.0 * x.y / x.z - 2.0) / 0.373;
+        assert!((px.x - u).abs() < 1e-9 && (px.y - v).abs() < 1e-9);
+        // The back-projected ray through that pixel passes through the point.
+        let d = f.ray_direction(&f.pixel_to_image_mm(&px));
+        let along = x.coords.dot(&d);
+        assert!((x.coords - d.into_inner() * along).norm() < 1e-9);
+        assert!(f.project_to_pixel(&Point3::new(0.0, 0.0, 5.0)).is_none());
+    }
+
+    #[test]
+    fn validation_rejects_nonsense() {
+        let mut f = scope();
+        assert!(f.validate().is_ok());
+        f.principal_distance_mm = -1000.0;
+        assert!(f.validate().is_err());
+        let mut f = scope();
+        f.pixel_pitch_mm = f64::NAN;
+        assert!(f.validate().is_err());
+    }
+
+    #[test]
+    fn toml_round_trip() {
+        let c = CalibrationToml { fluoroscope: scope() };
+        let s = toml::to_string(&c).unwrap();
+        let back: CalibrationToml = toml::from_str(&s).unwrap();
+        assert_eq!(back.fluoroscope, c.fluoroscope);
+    }
+}

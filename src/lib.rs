@@ -1,0 +1,20 @@
+//! # fluorotrack
+//!
+//! 6-DOF pose of knee-implant components from single-plane X-ray fluoroscopy, after
+//! Yamazaki et al., "Improvement of depth position in 2-D/3-D registration of knee implants
+//! using single-plane fluoroscopy", IEEE TMI 23(5), 2004.
+//!
+//! The modules follow the method:
+//! * [`imaging`] — the fluoroscope geometry and its calibration files (Sec. II-B);
+//! * [`model`] — implant meshes (STL, checks, built-in parametric components);
+//! * [`contours`] — silhouette edge points (Sec. II-C);
+//! * [`registration`] — distance map, ray-to-surface cost, Levenberg–Marquardt (Sec. II-D1);
+//! * [`depth`] — depth refinement along the focus→centroid line (Sec. II-D2, III-A3);
+//! * [`synthetic`] — exact synthetic silhouettes and contours (Sec. III-B1);
+//! * [`experiment`] — the paper's simulation test and evaluation curves.
+
+pub mod contours;
+pub mod imaging;
+pub mod model;
+pub mod pose;
+pub mod rng;

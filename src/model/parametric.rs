@@ -1,0 +1,1 @@
+//! Built-in parametric implant models (to be written).
