@@ -22,7 +22,12 @@ pub struct ContourPoint {
 
 impl ContourPoint {
     /// A point at a pixel position, with its image-plane position from `scope`.
-    pub fn from_pixel(scope: &Fluoroscope, pixel: Point2<f64>, normal_px: Vector2<f64>, strength: f64) -> Self {
+    pub fn from_pixel(
+        scope: &Fluoroscope,
+        pixel: Point2<f64>,
+        normal_px: Vector2<f64>,
+        strength: f64,
+    ) -> Self {
         Self {
             pixel,
             image_mm: scope.pixel_to_image_mm(&pixel),
@@ -34,5 +39,8 @@ impl ContourPoint {
 
 /// The back-projected ray directions (camera frame, unit) of a set of contour points.
 pub fn ray_directions(scope: &Fluoroscope, points: &[ContourPoint]) -> Vec<Unit<Vector3<f64>>> {
-    points.iter().map(|p| scope.ray_direction(&p.image_mm)).collect()
+    points
+        .iter()
+        .map(|p| scope.ray_direction(&p.image_mm))
+        .collect()
 }

@@ -36,7 +36,12 @@ pub fn euler312_from_rotation(r: &Rotation3<f64>) -> (f64, f64, f64) {
 }
 
 /// Builds a pose from a JointTrack row: translation in mm, angles `(z, x, y)` in radians.
-pub fn pose_from_euler312(translation_mm: Vector3<f64>, z_rad: f64, x_rad: f64, y_rad: f64) -> Pose {
+pub fn pose_from_euler312(
+    translation_mm: Vector3<f64>,
+    z_rad: f64,
+    x_rad: f64,
+    y_rad: f64,
+) -> Pose {
     let r = rotation_from_euler312(z_rad, x_rad, y_rad);
     Isometry3::from_parts(
         Translation3::from(translation_mm),
@@ -148,9 +153,22 @@ mod tests {
         let pose = pose_from_euler312(Vector3::new(10.0, 5.0, -850.0), 0.2, 0.1, -0.3);
         let c_model = Point3::new(3.0, -2.0, 7.0);
         let c_cam = pose * c_model;
-        let p = apply_camera_increment(&pose, &c_cam, &Vector3::new(0.01, -0.02, 0.03), &Vector3::zeros());
-        assert!(((p * c_model) - c_cam).norm() < 1e-9, "centre must stay fixed");
-        let p = apply_camera_increment(&pose, &c_cam, &Vector3::zeros(), &Vector3::new(1.0, 2.0, 3.0));
+        let p = apply_camera_increment(
+            &pose,
+            &c_cam,
+            &Vector3::new(0.01, -0.02, 0.03),
+            &Vector3::zeros(),
+        );
+        assert!(
+            ((p * c_model) - c_cam).norm() < 1e-9,
+            "centre must stay fixed"
+        );
+        let p = apply_camera_increment(
+            &pose,
+            &c_cam,
+            &Vector3::zeros(),
+            &Vector3::new(1.0, 2.0, 3.0),
+        );
         assert!(((p * c_model) - c_cam - Vector3::new(1.0, 2.0, 3.0)).norm() < 1e-9);
     }
 

@@ -108,9 +108,9 @@ pub fn parse_intcalib(
     let mut values = [0.0f64; 4];
     let mut last_line = 1;
     for (k, name) in NAMES.iter().enumerate() {
-        let (n, l) = lines.next().ok_or_else(|| {
-            parse_err(path, last_line + 1, format!("missing line: {name}"))
-        })?;
+        let (n, l) = lines
+            .next()
+            .ok_or_else(|| parse_err(path, last_line + 1, format!("missing line: {name}")))?;
         last_line = n;
         values[k] = l
             .parse::<f64>()
@@ -143,7 +143,10 @@ pub fn format_intcalib(f: &Fluoroscope) -> String {
 
 /// Reads a calibration file in either form: `JT_INTCALIB` text or the TOML form with a
 /// `[fluoroscope]` table. JointTrack files carry no image size, so `default_size_px` is used.
-pub fn read_calibration(path: &Path, default_size_px: (u32, u32)) -> Result<Fluoroscope, JointTrackError> {
+pub fn read_calibration(
+    path: &Path,
+    default_size_px: (u32, u32),
+) -> Result<Fluoroscope, JointTrackError> {
     let text = read_text(path)?;
     if text.trim_start().starts_with("JT_INTCALIB") {
         return parse_intcalib(&text, path, default_size_px.0, default_size_px.1);
@@ -156,7 +159,10 @@ pub fn read_calibration(path: &Path, default_size_px: (u32, u32)) -> Result<Fluo
         parse_err(
             path,
             line,
-            format!("neither JT_INTCALIB nor a TOML [fluoroscope] table: {}", e.message()),
+            format!(
+                "neither JT_INTCALIB nor a TOML [fluoroscope] table: {}",
+                e.message()
+            ),
         )
     })?;
     parsed
@@ -221,7 +227,9 @@ pub fn parse_euler312(text: &str, path: &Path) -> Result<Vec<Pose>, JointTrackEr
                 .parse::<f64>()
                 .ok()
                 .filter(|x| x.is_finite())
-                .ok_or_else(|| parse_err(path, n, format!("column {}: {f:?} is not a number", k + 1)))?;
+                .ok_or_else(|| {
+                    parse_err(path, n, format!("column {}: {f:?} is not a number", k + 1))
+                })?;
         }
         poses.push(pose_from_euler312(
             Vector3::new(v[0], v[1], v[2]),
@@ -277,7 +285,9 @@ mod tests {
     fn reads_lab_pose_files_including_tabs_and_trailing_blank_lines() {
         let p = parse_euler312(FEM, Path::new("fem.jts")).unwrap();
         assert_eq!(p.len(), 2);
-        assert!((p[0].translation.vector - Vector3::new(18.52191, 19.69514, -1027.713)).norm() < 1e-9);
+        assert!(
+            (p[0].translation.vector - Vector3::new(18.52191, 19.69514, -1027.713)).norm() < 1e-9
+        );
         let (_, z, x, y) = euler312_from_pose(&p[0]);
         assert!((z.to_degrees() + 26.69708).abs() < 1e-9);
         assert!((x.to_degrees() + 7.419319).abs() < 1e-9);
@@ -297,14 +307,22 @@ mod tests {
     #[test]
     fn wrong_column_count_names_the_line() {
         let text = "JT_EULER_312\nx_tran, y_tran, z_tran, z_rot, x_rot, y_rot\n1, 2, 3, 4, 5\n";
-        let e = parse_euler312(text, Path::new("bad.jts")).unwrap_err().to_string();
+        let e = parse_euler312(text, Path::new("bad.jts"))
+            .unwrap_err()
+            .to_string();
         assert!(e.starts_with("bad.jts:3:"), "{e}");
         assert!(e.contains("6 comma-separated columns"), "{e}");
     }
 
     #[test]
     fn calibration_reads_and_rejects_bad_files() {
-        let f = parse_intcalib("JT_INTCALIB\n1198\n0\n0\n0.373\n", Path::new("c.txt"), 1024, 1024).unwrap();
+        let f = parse_intcalib(
+            "JT_INTCALIB\n1198\n0\n0\n0.373\n",
+            Path::new("c.txt"),
+            1024,
+            1024,
+        )
+        .unwrap();
         assert_eq!(f.principal_distance_mm, 1198.0);
         assert_eq!(f.pixel_pitch_mm, 0.373);
         let back = parse_intcalib(&format_intcalib(&f), Path::new("c.txt"), 1024, 1024).unwrap();
@@ -313,14 +331,30 @@ mod tests {
         let e = parse_intcalib("JT_INTCALIB\n1198\n0\n", Path::new("short.txt"), 1024, 1024)
             .unwrap_err()
             .to_string();
-        assert!(e.contains("short.txt:4") && e.contains("missing line"), "{e}");
-        let e = parse_intcalib("JT_INTCALIB\n-1198\n0\n0\n0.373\n", Path::new("neg.txt"), 1024, 1024)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("neg.txt") && e.contains("principal_distance_mm"), "{e}");
-        let e = parse_intcalib("JT_INTCALIB\n1198\nabc\n0\n0.373\n", Path::new("nan.txt"), 1024, 1024)
-            .unwrap_err()
-            .to_string();
+        assert!(
+            e.contains("short.txt:4") && e.contains("missing line"),
+            "{e}"
+        );
+        let e = parse_intcalib(
+            "JT_INTCALIB\n-1198\n0\n0\n0.373\n",
+            Path::new("neg.txt"),
+            1024,
+            1024,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("neg.txt") && e.contains("principal_distance_mm"),
+            "{e}"
+        );
+        let e = parse_intcalib(
+            "JT_INTCALIB\n1198\nabc\n0\n0.373\n",
+            Path::new("nan.txt"),
+            1024,
+            1024,
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("nan.txt:3"), "{e}");
     }
 

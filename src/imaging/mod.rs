@@ -236,7 +236,9 @@ mod tests {
 
     #[test]
     fn toml_round_trip() {
-        let c = CalibrationToml { fluoroscope: scope() };
+        let c = CalibrationToml {
+            fluoroscope: scope(),
+        };
         let s = toml::to_string(&c).unwrap();
         let back: CalibrationToml = toml::from_str(&s).unwrap();
         assert_eq!(back.fluoroscope, c.fluoroscope);

@@ -229,7 +229,9 @@ impl TriMesh {
             .enumerate()
             .find(|(_, v)| !(v.x.is_finite() && v.y.is_finite() && v.z.is_finite()))
         {
-            return Err(invalid(format!("vertex {i} has a non-finite coordinate ({v:?})")));
+            return Err(invalid(format!(
+                "vertex {i} has a non-finite coordinate ({v:?})"
+            )));
         }
         for (i, t) in self.triangles.iter().enumerate() {
             if t.iter().any(|&k| k as usize >= self.vertices.len()) {

@@ -69,7 +69,10 @@ fn parse_binary(bytes: &[u8], n: usize, path: &Path) -> Result<TriMesh, MeshErro
             Point3::new(f(3), f(4), f(5)),
             Point3::new(f(6), f(7), f(8)),
         ];
-        if tri.iter().any(|p| !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite())) {
+        if tri
+            .iter()
+            .any(|p| !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite()))
+        {
             return Err(MeshError::Format {
                 path: path.to_path_buf(),
                 message: format!("triangle {i} has a non-finite vertex coordinate"),
@@ -236,7 +239,11 @@ mod tests {
     fn ascii_and_binary_read_the_same_mesh_whatever_the_name() {
         let m = cuboid(Vector3::new(20.0, 15.0, 10.0));
         let a = parse_stl(ascii(&m).as_bytes(), Path::new("model.bin")).unwrap();
-        let b = parse_stl(&encode_binary(&m, "solid but binary"), Path::new("model.txt")).unwrap();
+        let b = parse_stl(
+            &encode_binary(&m, "solid but binary"),
+            Path::new("model.txt"),
+        )
+        .unwrap();
         assert_eq!(a.triangles.len(), 12);
         assert_eq!(a.vertices.len(), 8);
         assert_eq!(a, b);
@@ -247,19 +254,27 @@ mod tests {
     fn truncated_and_malformed_files_name_the_fault() {
         let m = cuboid(Vector3::new(20.0, 15.0, 10.0));
         let bin = encode_binary(&m, "x");
-        let e = parse_stl(&bin[..bin.len() - 7], Path::new("cut.stl")).unwrap_err().to_string();
+        let e = parse_stl(&bin[..bin.len() - 7], Path::new("cut.stl"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("cut.stl") && e.contains("truncated"), "{e}");
 
         let text = ascii(&m);
         let cut = &text[..text.len() / 2];
-        let e = parse_stl(cut.as_bytes(), Path::new("half.stl")).unwrap_err().to_string();
+        let e = parse_stl(cut.as_bytes(), Path::new("half.stl"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("half.stl") && e.contains("line"), "{e}");
 
         let bad = text.replacen("vertex ", "vertex nan ", 1);
-        let e = parse_stl(bad.as_bytes(), Path::new("nan.stl")).unwrap_err().to_string();
+        let e = parse_stl(bad.as_bytes(), Path::new("nan.stl"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("nan.stl: line 4"), "{e}");
 
-        let e = parse_stl(b"\x00\x01garbage", Path::new("g.stl")).unwrap_err().to_string();
+        let e = parse_stl(b"\x00\x01garbage", Path::new("g.stl"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("not an STL"), "{e}");
     }
 }

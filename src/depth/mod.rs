@@ -1,0 +1,221 @@
+//! Depth refinement (Sec. II-D2, III-A3): the poorly observed depth is optimised alone.
+//!
+//! After the 6-DOF fit, the model is moved along the line from the X-ray focus F to its
+//! centroid G; RMSD is sampled at evenly spaced positions (10 at 1 mm in the paper), the
+//! samples are fitted with the 4th-order polynomial of Eq. (4), the extrema are the real roots
+//! of its derivative (found with Durand–Kerner), and the lowest minimum inside the window is the
+//! new depth. Where no minimum lies inside the window the best sample is taken.
+//!
+//! [`DepthStrategy::Published`] does exactly that. [`DepthStrategy::Bracketed`] goes further:
+//! while the best sample sits at an end of the window — the minimum is outside it — the window
+//! is moved to that end and widened, until the minimum is bracketed, so that starts 10–30 mm
+//! off in depth (typical of real initial guesses) still converge.
+
+pub mod polynomial;
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::pose::Pose;
+use crate::registration::cost::{Hints, RayCost};
+
+/// How the depth window is handled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum DepthStrategy {
+    /// One window centred on the current depth, as published.
+    Published,
+    /// Move and widen the window until the minimum is bracketed.
+    #[default]
+    Bracketed,
+}
+
+/// Depth refinement settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DepthParams {
+    /// RMSD samples per window (the paper: 10).
+    pub samples: usize,
+    /// Spacing of the samples along the F→G line (mm; the paper: 1 mm).
+    pub step_mm: f64,
+    /// Polynomial order (the paper: 4, Sec. III-A3).
+    pub order: usize,
+    /// Window handling.
+    pub strategy: DepthStrategy,
+    /// Most windows tried by the bracketed strategy.
+    pub max_windows: usize,
+    /// Step growth per moved window.
+    pub widen_factor: f64,
+    /// Largest total move along the line (mm).
+    pub max_offset_mm: f64,
+}
+
+impl Default for DepthParams {
+    fn default() -> Self {
+        Self {
+            samples: 10,
+            step_mm: 1.0,
+            order: 4,
+            strategy: DepthStrategy::Bracketed,
+            max_windows: 6,
+            widen_factor: 1.5,
+            max_offset_mm: 60.0,
+        }
+    }
+}
+
+/// Why a window's result was chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DepthChoice {
+    /// The lowest minimum of the fitted polynomial inside the window.
+    PolynomialMinimum,
+    /// No polynomial minimum inside the window: the best sample.
+    BestSample,
+}
+
+/// One sampled window of the depth evaluation curve.
+#[derive(Debug, Clone, Serialize)]
+pub struct DepthWindow {
+    /// Offsets along F→G (mm, positive = away from the focus) and RMSD there (mm).
+    pub samples: Vec<(f64, f64)>,
+    /// Polynomial coefficients in the window's normalised coordinate `x ∈ [-1, 1]`.
+    pub coefficients: Vec<f64>,
+    /// The offset this window chose (mm).
+    pub chosen_offset_mm: f64,
+    /// How it was chosen.
+    pub choice: DepthChoice,
+    /// Whether the best sample lies strictly inside the window.
+    pub bracketed: bool,
+}
+
+/// Result of a depth refinement.
+#[derive(Debug, Clone, Serialize)]
+pub struct DepthOutcome {
+    /// Pose moved to the refined depth (other DOF untouched).
+    #[serde(skip)]
+    pub pose: Pose,
+    /// Total move along F→G (mm).
+    pub offset_mm: f64,
+    /// Unit direction of the F→G line, camera frame.
+    #[serde(skip)]
+    pub direction: Vector3<f64>,
+    /// Windows sampled, in order.
+    pub windows: Vec<DepthWindow>,
+    /// RMSD evaluations made.
+    pub evaluations: usize,
+}
+
+/// The pose translated by `offset_mm` along the unit vector `u`.
+fn moved(pose: &Pose, u: &Vector3<f64>, offset_mm: f64) -> Pose {
+    Pose::from_parts(
+        (pose.translation.vector + u * offset_mm).into(),
+        pose.rotation,
+    )
+}
+
+/// Refines the depth of `pose` along the focus→centroid line. `lambdas` are the ray minimisers
+/// at `pose` (from the LM outcome), used to warm-start each sample's ray searches.
+pub fn refine_depth(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    lambdas: &[f64],
+    params: &DepthParams,
+) -> DepthOutcome {
+    let g = cost.centroid_camera(pose).coords;
+    let u = if g.norm() > 0.0 {
+        g / g.norm()
+    } else {
+        -Vector3::z()
+    };
+    let n = params.samples.max(params.order + 1);
+    let mut step = params.step_mm;
+    let mut centre = 0.0;
+    let mut windows = Vec::new();
+    let mut evaluations = 0;
+    let mut chosen = 0.0;
+    let max_windows = match params.strategy {
+        DepthStrategy::Published => 1,
+        DepthStrategy::Bracketed => params.max_windows.max(1),
+    };
+    for _ in 0..max_windows {
+        let half_span = 0.5 * (n - 1) as f64 * step;
+        let offsets: Vec<f64> = (0..n)
+            .map(|k| centre - half_span + k as f64 * step)
+            .collect();
+        let rmsd: Vec<f64> = offsets
+            .iter()
+            .map(|&o| {
+                evaluations += 1;
+                cost.evaluate(&moved(pose, &u, o), Hints::Shifted(lambdas, u * o), false)
+                    .rmsd_mm()
+            })
+            .collect();
+        let xs: Vec<f64> = offsets.iter().map(|o| (o - centre) / half_span).collect();
+        let best_k = (0..n)
+            .min_by(|&a, &b| rmsd[a].total_cmp(&rmsd[b]))
+            .unwrap_or(0);
+        let bracketed = best_k > 0 && best_k + 1 < n;
+        let coefficients = polynomial::fit(&xs, &rmsd, params.order).unwrap_or_default();
+        let (choice, x) = match polynomial_minimum(&coefficients) {
+            Some(x) => (DepthChoice::PolynomialMinimum, x),
+            None => (DepthChoice::BestSample, xs[best_k]),
+        };
+        chosen = centre + x * half_span;
+        windows.push(DepthWindow {
+            samples: offsets.iter().copied().zip(rmsd.iter().copied()).collect(),
+            coefficients,
+            chosen_offset_mm: chosen,
+            choice,
+            bracketed,
+        });
+        if bracketed || params.strategy == DepthStrategy::Published {
+            break;
+        }
+        // The minimum lies beyond the best end: move the window there and widen it.
+        let next_centre = offsets[best_k];
+        if next_centre.abs() > params.max_offset_mm {
+            chosen = next_centre.clamp(-params.max_offset_mm, params.max_offset_mm);
+            break;
+        }
+        centre = next_centre;
+        step *= params.widen_factor;
+        chosen = centre;
+    }
+    DepthOutcome {
+        pose: moved(pose, &u, chosen),
+        offset_mm: chosen,
+        direction: u,
+        windows,
+        evaluations,
+    }
+}
+
+/// The lowest local minimum of a polynomial on [-1, 1]: a real root of the derivative with a
+/// positive second derivative (Durand–Kerner on the derivative, Sec. II-D2).
+pub fn polynomial_minimum(c: &[f64]) -> Option<f64> {
+    if c.len() < 3 {
+        return None;
+    }
+    let d1 = polynomial::derivative(c);
+    let d2 = polynomial::derivative(&d1);
+    polynomial::real_roots(&d1, 1e-8)
+        .into_iter()
+        .filter(|x| (-1.0..=1.0).contains(x) && polynomial::eval(&d2, *x) > 0.0)
+        .min_by(|a, b| polynomial::eval(c, *a).total_cmp(&polynomial::eval(c, *b)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn polynomial_minimum_picks_the_lower_interior_minimum() {
+        // f(x) = (x² - 0.25)² + 0.1x: minima near ±0.5, the one at -0.5 lower.
+        let c = [0.0625, 0.1, -0.5, 0.0, 1.0];
+        let x = polynomial_minimum(&c).unwrap();
+        assert!((x + 0.52).abs() < 0.05, "{x}");
+        // Monotonic on the window: no interior minimum.
+        assert!(polynomial_minimum(&[0.0, 1.0, 0.1, 0.0, 0.0]).is_none());
+    }
+}

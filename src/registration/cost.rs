@@ -1,0 +1,294 @@
+//! The registration cost of Eq. (1)–(3): `E = Σ d_i²`, `RMSD = sqrt(E/N)`, with `d_i` the
+//! signed minimum distance between the ray through contour point `i` and the model surface.
+//!
+//! Jacobian by the envelope theorem (notes §1): at an interior minimiser `λ*` the derivative of
+//! `φ` along the ray vanishes, so `λ*` may be held fixed and `∂d/∂θ = ∇φ(X*)·∂X*/∂θ`. For the
+//! camera-frame increment used by the optimisers (rotate by `ω` about the model centroid `c`,
+//! then translate by `v`, see [`crate::pose::apply_camera_increment`]) and `g = R∇φ`:
+//! `∂d/∂ω = g × (x* − c)` and `∂d/∂v = −g`.
+
+use nalgebra::{Point3, Vector3};
+
+use super::distance_map::{DistanceMap, MapView};
+use super::ray_search::{FieldSource, SearchScratch};
+use crate::contours::ContourPoint;
+use crate::imaging::Fluoroscope;
+use crate::pose::Pose;
+
+/// Where each ray's minimum search starts.
+#[derive(Debug, Clone, Copy)]
+pub enum Hints<'a> {
+    /// Global search on every ray.
+    Global,
+    /// Fine descent from these minimisers (ray parameters, mm; NaN means no hint).
+    From(&'a [f64]),
+    /// As `From`, for a model translated by this camera-frame vector since the hints were
+    /// found: each minimiser moves by about `shift·d_i` along its ray.
+    Shifted(&'a [f64], Vector3<f64>),
+}
+
+/// Residuals, Jacobian and minimisers of one cost evaluation.
+#[derive(Debug, Clone, Default)]
+pub struct Evaluation {
+    /// Signed distances `d_i` (mm).
+    pub residuals: Vec<f64>,
+    /// `∂d_i/∂(ω, v)` for the centroid increment (rad, mm); empty unless requested.
+    pub jacobian: Vec<[f64; 6]>,
+    /// Ray parameters of the minimisers (mm), usable as hints for the next evaluation.
+    pub lambdas: Vec<f64>,
+    /// Rays whose minimum came from the fine band field.
+    pub fine_rays: usize,
+    /// Rays whose minimum came from the coarse field.
+    pub coarse_rays: usize,
+    /// Rays that missed the map's box.
+    pub outside_rays: usize,
+}
+
+impl Evaluation {
+    /// `E = Σ d_i²` (Eq. 1).
+    pub fn sum_squares(&self) -> f64 {
+        self.residuals.iter().map(|d| d * d).sum()
+    }
+
+    /// `RMSD = sqrt(E/N)` (Eq. 3), mm.
+    pub fn rmsd_mm(&self) -> f64 {
+        if self.residuals.is_empty() {
+            return f64::INFINITY;
+        }
+        (self.sum_squares() / self.residuals.len() as f64).sqrt()
+    }
+}
+
+/// The cost of one component against one contour set.
+pub struct RayCost<'m> {
+    map: &'m DistanceMap,
+    view: MapView<'m>,
+    centroid_model: Point3<f64>,
+    directions_camera: Vec<Vector3<f64>>,
+    scratch: SearchScratch,
+}
+
+impl<'m> RayCost<'m> {
+    /// Rays through `points` (image-plane mm) of a fluoroscope, against `map`.
+    pub fn new(map: &'m DistanceMap, scope: &Fluoroscope, points: &[ContourPoint]) -> Self {
+        let dirs = points
+            .iter()
+            .map(|p| scope.ray_direction(&p.image_mm).into_inner())
+            .collect();
+        Self::from_directions(map, dirs)
+    }
+
+    /// Rays with the given unit directions (camera frame) from the focus.
+    pub fn from_directions(map: &'m DistanceMap, directions_camera: Vec<Vector3<f64>>) -> Self {
+        Self {
+            map,
+            view: map.view(),
+            centroid_model: map.centroid_model(),
+            directions_camera,
+            scratch: SearchScratch::default(),
+        }
+    }
+
+    /// The distance map.
+    pub fn map(&self) -> &'m DistanceMap {
+        self.map
+    }
+
+    /// Number of rays (contour points).
+    pub fn len(&self) -> usize {
+        self.directions_camera.len()
+    }
+
+    /// Whether there are no rays.
+    pub fn is_empty(&self) -> bool {
+        self.directions_camera.is_empty()
+    }
+
+    /// Ray directions (camera frame).
+    pub fn directions(&self) -> &[Vector3<f64>] {
+        &self.directions_camera
+    }
+
+    /// Model centroid in the camera frame at `pose`: the centre of the optimisers' rotations
+    /// and the G of the depth line (Sec. II-D2).
+    pub fn centroid_camera(&self, pose: &Pose) -> Point3<f64> {
+        pose * self.centroid_model
+    }
+
+    /// Evaluates all rays at `pose` into `out` (buffers reused).
+    pub fn evaluate_into(
+        &mut self,
+        pose: &Pose,
+        hints: Hints<'_>,
+        jacobian: bool,
+        out: &mut Evaluation,
+    ) {
+        let n = self.directions_camera.len();
+        out.residuals.clear();
+        out.jacobian.clear();
+        out.lambdas.clear();
+        out.fine_rays = 0;
+        out.coarse_rays = 0;
+        out.outside_rays = 0;
+        let rot = pose.rotation.to_rotation_matrix();
+        let rot_t = rot.transpose();
+        // The focus (camera origin) in model coordinates.
+        let origin_model = Point3::from(-(rot_t * pose.translation.vector));
+        let c_cam = self.centroid_camera(pose);
+        for i in 0..n {
+            let d = self.directions_camera[i];
+            let e = rot_t * d;
+            let hint = match hints {
+                Hints::Global => None,
+                Hints::From(h) => h.get(i).copied().filter(|t| t.is_finite()),
+                Hints::Shifted(h, s) => h
+                    .get(i)
+                    .copied()
+                    .filter(|t| t.is_finite())
+                    .map(|t| t + s.dot(&d)),
+            };
+            let m = self
+                .view
+                .ray_minimum(&origin_model, &e, hint, &mut self.scratch);
+            match m.source {
+                FieldSource::Fine => out.fine_rays += 1,
+                FieldSource::Coarse => out.coarse_rays += 1,
+                FieldSource::Outside => out.outside_rays += 1,
+            }
+            out.residuals.push(m.distance_mm);
+            out.lambdas.push(m.lambda_mm);
+            if jacobian {
+                let g = rot * m.gradient_model;
+                let x = Point3::from(d * m.lambda_mm);
+                let w = g.cross(&(x - c_cam));
+                out.jacobian.push([w.x, w.y, w.z, -g.x, -g.y, -g.z]);
+            }
+        }
+    }
+
+    /// Evaluates all rays at `pose`.
+    pub fn evaluate(&mut self, pose: &Pose, hints: Hints<'_>, jacobian: bool) -> Evaluation {
+        let mut out = Evaluation::default();
+        self.evaluate_into(pose, hints, jacobian, &mut out);
+        out
+    }
+
+    /// RMSD at `pose` with a global search on every ray (Eq. 3).
+    pub fn rmsd_mm(&mut self, pose: &Pose) -> f64 {
+        self.evaluate(pose, Hints::Global, false).rmsd_mm()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::test_meshes::cuboid;
+    use crate::pose::{apply_camera_increment, pose_from_euler312};
+    use crate::registration::distance_map::DistanceMapParams;
+    use nalgebra::Point2;
+
+    /// Rays through points just outside/inside the silhouette of a rotated box.
+    fn setup() -> (
+        crate::model::TriMesh,
+        DistanceMap,
+        Fluoroscope,
+        Pose,
+        Vec<ContourPoint>,
+    ) {
+        // A box turned off the grid lattice, so its edges cut cells generically; sharp edges are
+        // the hard case for the envelope Jacobian (every grazing ray meets a kink).
+        let mut mesh = cuboid(Vector3::new(20.0, 14.0, 9.0));
+        let tilt = nalgebra::Rotation3::from_euler_angles(0.11, -0.07, 0.19);
+        for v in &mut mesh.vertices {
+            *v = tilt * *v + Vector3::new(0.13, 0.07, -0.11);
+        }
+        let map = DistanceMap::build(&mesh, &DistanceMapParams::default()).unwrap();
+        let scope = Fluoroscope::paper_simulation();
+        let pose = pose_from_euler312(Vector3::new(12.0, -7.0, -850.0), 0.4, 0.3, -0.5);
+        // Sample image points on a ring around the projected centre; keep the ones whose ray
+        // passes within a millimetre of the surface (both sides).
+        let mut pts = Vec::new();
+        let c = scope.project_to_pixel(&(pose * Point3::origin())).unwrap();
+        for k in 0..720 {
+            let a = k as f64 * std::f64::consts::TAU / 720.0;
+            for r in (40..140).map(|r| r as f64) {
+                let px = Point2::new(c.x + r * a.cos(), c.y + r * a.sin());
+                pts.push(ContourPoint::from_pixel(
+                    &scope,
+                    px,
+                    nalgebra::Vector2::zeros(),
+                    1.0,
+                ));
+            }
+        }
+        let mut cost = RayCost::new(&map, &scope, &pts);
+        let ev = cost.evaluate(&pose, Hints::Global, false);
+        let keep: Vec<ContourPoint> = pts
+            .iter()
+            .zip(&ev.residuals)
+            .filter(|(_, d)| d.abs() < 1.0 && d.abs() > 0.05)
+            .map(|(p, _)| *p)
+            .step_by(7)
+            .collect();
+        (mesh, map, scope, pose, keep)
+    }
+
+    #[test]
+    fn jacobian_matches_finite_differences() {
+        let (_, map, scope, pose, pts) = setup();
+        assert!(pts.len() > 50, "{} points", pts.len());
+        let mut cost = RayCost::new(&map, &scope, &pts);
+        let ev = cost.evaluate(&pose, Hints::Global, true);
+        let c = cost.centroid_camera(&pose);
+        let h = 1e-4;
+        let mut errors = Vec::new();
+        for k in 0..6 {
+            let mut delta = [0.0; 6];
+            delta[k] = h;
+            let step = |s: f64| {
+                let w = Vector3::new(delta[0], delta[1], delta[2]) * s;
+                let v = Vector3::new(delta[3], delta[4], delta[5]) * s;
+                apply_camera_increment(&pose, &c, &w, &v)
+            };
+            let plus = cost.evaluate(&step(1.0), Hints::Global, false);
+            let minus = cost.evaluate(&step(-1.0), Hints::Global, false);
+            for i in 0..pts.len() {
+                let fd = (plus.residuals[i] - minus.residuals[i]) / (2.0 * h);
+                let an = ev.jacobian[i][k];
+                // Rotations are in rad about a centre tens of mm away: scale to mm.
+                let scale = if k < 3 { 30.0 } else { 1.0 };
+                errors.push((fd - an).abs() / scale);
+            }
+        }
+        assert!(errors.len() > 300);
+        errors.sort_by(f64::total_cmp);
+        let median = errors[errors.len() / 2];
+        let p99 = errors[errors.len() * 99 / 100];
+        assert!(median < 1e-3, "median error {median}");
+        assert!(p99 < 0.02, "99th percentile error {p99}");
+    }
+
+    #[test]
+    fn residual_signs_follow_the_paper() {
+        let (_, map, scope, pose, pts) = setup();
+        let mut cost = RayCost::new(&map, &scope, &pts);
+        let c = pose * Point3::origin();
+        // A ray through the projected centre crosses the box: negative.
+        let centre_ray = vec![c.coords.normalize()];
+        let mut through = RayCost::from_directions(&map, centre_ray);
+        assert!(through.evaluate(&pose, Hints::Global, false).residuals[0] < -5.0);
+        // At the true pose the kept rays are within 1 mm; moving the model 20 mm away in x
+        // makes most of them miss by more.
+        let far = Pose::from_parts(
+            (pose.translation.vector + Vector3::new(20.0, 0.0, 0.0)).into(),
+            pose.rotation,
+        );
+        assert!(cost.rmsd_mm(&far) > 3.0 * cost.rmsd_mm(&pose));
+        // Warm hints reproduce the global result at the same pose.
+        let g = cost.evaluate(&pose, Hints::Global, false);
+        let w = cost.evaluate(&pose, Hints::From(&g.lambdas), false);
+        for (a, b) in g.residuals.iter().zip(&w.residuals) {
+            assert!((a - b).abs() < 1e-6);
+        }
+    }
+}

@@ -1,0 +1,364 @@
+//! Levenberg–Marquardt over the 6 DOF (Sec. II-D1), with optional robust reweighting.
+//!
+//! Steps are local SE(3) increments `(ω, v)` about the model centroid in camera axes (see
+//! [`crate::pose::apply_camera_increment`]); the damping uses Marquardt's diagonal scaling
+//! `D = diag(JᵀWJ)`, which puts the weakly observed depth on the same footing as the rest
+//! without a hand-tuned weight, and the gain-ratio update of Madsen, Nielsen & Tingleff.
+//! The paper's plain least squares is `Robust::None`; `Robust::HuberThenTukey` runs IRLS with
+//! Huber weights to convergence and then a few Tukey steps, for outliers and occlusion.
+
+use nalgebra::{Matrix6, Vector3, Vector6};
+use serde::{Deserialize, Serialize};
+
+use super::cost::{Evaluation, Hints, RayCost};
+use crate::pose::{Pose, apply_camera_increment};
+
+/// Robust loss used by the solver.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Robust {
+    /// Plain least squares (the paper).
+    #[default]
+    None,
+    /// Huber (k = 1.345 σ̂) to convergence, then Tukey (c = 4.685 σ̂).
+    HuberThenTukey,
+}
+
+/// Solver settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LmParams {
+    /// Maximum accepted-or-rejected iterations.
+    pub max_iterations: usize,
+    /// Stop when the relative decrease of E in an accepted step falls below this.
+    pub relative_decrease_tol: f64,
+    /// Stop when the step is below this translation (mm)…
+    pub step_tol_mm: f64,
+    /// …and this rotation (rad).
+    pub step_tol_rad: f64,
+    /// Robust reweighting.
+    pub robust: Robust,
+    /// Tukey reweighting rounds (each run to convergence) after Huber converges.
+    pub tukey_iterations: usize,
+    /// Floor of the robust scale estimate (mm), so a perfect fit does not zero every weight.
+    pub min_sigma_mm: f64,
+    /// Absolute residual cap (mm) applied before weighting; `None` for none.
+    pub residual_cap_mm: Option<f64>,
+    /// Steps larger than this (mm or rad·100 mm) trigger a global ray search next time.
+    pub global_search_step_mm: f64,
+}
+
+impl Default for LmParams {
+    fn default() -> Self {
+        Self {
+            max_iterations: 100,
+            relative_decrease_tol: 1e-9,
+            step_tol_mm: 1e-5,
+            step_tol_rad: 1e-7,
+            robust: Robust::None,
+            tukey_iterations: 1,
+            min_sigma_mm: 0.02,
+            residual_cap_mm: None,
+            global_search_step_mm: 0.5,
+        }
+    }
+}
+
+/// Why the solver stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Termination {
+    /// The step became negligible.
+    SmallStep,
+    /// The cost stopped decreasing.
+    SmallDecrease,
+    /// The iteration limit was reached first.
+    MaxIterations,
+    /// The normal equations were singular (contours do not constrain all 6 DOF).
+    Singular,
+}
+
+/// Result of one LM solve.
+#[derive(Debug, Clone)]
+pub struct LmOutcome {
+    /// Final pose.
+    pub pose: Pose,
+    /// Plain (unweighted) RMSD at the final pose (mm).
+    pub rmsd_mm: f64,
+    /// Iterations (steps tried).
+    pub iterations: usize,
+    /// Cost evaluations with Jacobian.
+    pub evaluations: usize,
+    /// Why it stopped.
+    pub termination: Termination,
+    /// Final evaluation (residuals, minimisers) for warm starts and diagnostics.
+    pub evaluation: Evaluation,
+    /// Final robust weights (all 1 for plain least squares).
+    pub weights: Vec<f64>,
+}
+
+impl LmOutcome {
+    /// Whether the solve ended at a stationary point rather than at a limit.
+    pub fn converged(&self) -> bool {
+        matches!(
+            self.termination,
+            Termination::SmallStep | Termination::SmallDecrease
+        )
+    }
+}
+
+/// Robust scale: 1.4826 × median absolute deviation from the median.
+fn robust_sigma(r: &[f64], floor: f64) -> f64 {
+    if r.is_empty() {
+        return floor;
+    }
+    let mut v: Vec<f64> = r.to_vec();
+    v.sort_by(f64::total_cmp);
+    let med = v[v.len() / 2];
+    let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
+    dev.sort_by(f64::total_cmp);
+    (1.4826 * dev[dev.len() / 2]).max(floor)
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Phase {
+    Plain,
+    Huber,
+    Tukey(usize),
+}
+
+fn weights_for(phase: Phase, r: &[f64], floor: f64, out: &mut Vec<f64>) {
+    out.clear();
+    match phase {
+        Phase::Plain => out.resize(r.len(), 1.0),
+        Phase::Huber => {
+            let k = 1.345 * robust_sigma(r, floor);
+            out.extend(
+                r.iter()
+                    .map(|x| if x.abs() <= k { 1.0 } else { k / x.abs() }),
+            );
+        }
+        Phase::Tukey(_) => {
+            let c = 4.685 * robust_sigma(r, floor);
+            out.extend(r.iter().map(|x| {
+                let u = x / c;
+                if u.abs() < 1.0 {
+                    (1.0 - u * u).powi(2)
+                } else {
+                    0.0
+                }
+            }));
+        }
+    }
+}
+
+/// Normal equations `A = JᵀWJ`, `b = JᵀWr` and the weighted half-cost `F = ½ Σ w r²`.
+fn normal_equations(
+    ev: &Evaluation,
+    w: &[f64],
+    cap: Option<f64>,
+) -> (Matrix6<f64>, Vector6<f64>, f64) {
+    let mut a = Matrix6::zeros();
+    let mut b = Vector6::zeros();
+    let mut f = 0.0;
+    for (i, (&r, j)) in ev.residuals.iter().zip(&ev.jacobian).enumerate() {
+        let wi = w.get(i).copied().unwrap_or(1.0);
+        if wi == 0.0 {
+            continue;
+        }
+        let r = capped(r, cap);
+        let jv = Vector6::from_row_slice(j);
+        a += wi * jv * jv.transpose();
+        b += wi * r * jv;
+        f += 0.5 * wi * r * r;
+    }
+    (a, b, f)
+}
+
+#[inline]
+fn capped(r: f64, cap: Option<f64>) -> f64 {
+    match cap {
+        Some(c) => r.clamp(-c, c),
+        None => r,
+    }
+}
+
+fn half_cost(ev: &Evaluation, w: &[f64], cap: Option<f64>) -> f64 {
+    ev.residuals
+        .iter()
+        .enumerate()
+        .map(|(i, &r)| 0.5 * w.get(i).copied().unwrap_or(1.0) * capped(r, cap).powi(2))
+        .sum()
+}
+
+/// Minimises `E` from `start`. `hints` seeds the first evaluation's ray searches (use
+/// `Hints::Global` for a cold start).
+pub fn solve(
+    cost: &mut RayCost<'_>,
+    start: &Pose,
+    hints: Hints<'_>,
+    params: &LmParams,
+) -> LmOutcome {
+    let mut pose = *start;
+    let mut ev = cost.evaluate(&pose, hints, true);
+    let mut evaluations = 1;
+    let mut phase = match params.robust {
+        Robust::None => Phase::Plain,
+        Robust::HuberThenTukey => Phase::Huber,
+    };
+    let mut w = Vec::new();
+    weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
+    let (mut a, mut b, mut f) = normal_equations(&ev, &w, params.residual_cap_mm);
+    let max_diag = (0..6).map(|k| a[(k, k)]).fold(0.0f64, f64::max);
+    let mut mu = 1e-3 * max_diag.max(1e-12);
+    let mut nu = 2.0;
+    let mut termination = Termination::MaxIterations;
+    let mut iterations = 0;
+    let mut trial = Evaluation::default();
+    let mut needs_global = false;
+    while iterations < params.max_iterations {
+        iterations += 1;
+        let max_diag = (0..6).map(|k| a[(k, k)]).fold(0.0f64, f64::max);
+        if !(max_diag > 0.0 && max_diag.is_finite()) {
+            termination = Termination::Singular;
+            break;
+        }
+        let mut damped = a;
+        for k in 0..6 {
+            damped[(k, k)] += mu * a[(k, k)].max(1e-9 * max_diag);
+        }
+        let Some(chol) = damped.cholesky() else {
+            mu *= nu;
+            nu *= 2.0;
+            continue;
+        };
+        let delta = chol.solve(&(-b));
+        let omega = Vector3::new(delta[0], delta[1], delta[2]);
+        let v = Vector3::new(delta[3], delta[4], delta[5]);
+        if v.norm() < params.step_tol_mm && omega.norm() < params.step_tol_rad {
+            if advance_phase(&mut phase, params) {
+                weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
+                (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
+                continue;
+            }
+            termination = Termination::SmallStep;
+            break;
+        }
+        let c = cost.centroid_camera(&pose);
+        let candidate = apply_camera_increment(&pose, &c, &omega, &v);
+        // Large steps can move a ray's minimum to another part of the model: search globally.
+        let big = v.norm().max(omega.norm() * 100.0) > params.global_search_step_mm;
+        let hints = if big || needs_global {
+            Hints::Global
+        } else {
+            Hints::From(&ev.lambdas)
+        };
+        cost.evaluate_into(&candidate, hints, true, &mut trial);
+        evaluations += 1;
+        let f_new = half_cost(&trial, &w, params.residual_cap_mm);
+        // Predicted decrease of the linear model: ½ δᵀ(μDδ − b).
+        let mut mu_d_delta = Vector6::zeros();
+        for k in 0..6 {
+            mu_d_delta[k] = mu * a[(k, k)].max(1e-9 * max_diag) * delta[k];
+        }
+        let predicted = 0.5 * delta.dot(&(mu_d_delta - b));
+        let rho = if predicted > 0.0 {
+            (f - f_new) / predicted
+        } else {
+            -1.0
+        };
+        if rho > 0.0 && f_new.is_finite() {
+            let decrease = (f - f_new) / f.max(1e-300);
+            pose = candidate;
+            std::mem::swap(&mut ev, &mut trial);
+            needs_global = false;
+            mu *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
+            nu = 2.0;
+            weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
+            (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
+            if decrease < params.relative_decrease_tol {
+                if advance_phase(&mut phase, params) {
+                    weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
+                    (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
+                    continue;
+                }
+                termination = Termination::SmallDecrease;
+                break;
+            }
+        } else {
+            mu *= nu;
+            nu *= 2.0;
+            if big {
+                needs_global = true;
+            }
+        }
+    }
+    // Confirm the last warm evaluation with a global search: a ray whose true minimum moved
+    // to another part of the model would otherwise go unnoticed.
+    let check = cost.evaluate(&pose, Hints::Global, true);
+    evaluations += 1;
+    let improved = check
+        .residuals
+        .iter()
+        .zip(&ev.residuals)
+        .any(|(g, l)| g < &(l - 1e-3));
+    if improved {
+        ev = check;
+        if iterations < params.max_iterations {
+            let rest = LmParams {
+                max_iterations: params.max_iterations - iterations,
+                ..*params
+            };
+            let lambdas = ev.lambdas.clone();
+            let mut again = solve(cost, &pose, Hints::From(&lambdas), &rest);
+            again.iterations += iterations;
+            again.evaluations += evaluations;
+            return again;
+        }
+    }
+    let rmsd_mm = ev.rmsd_mm();
+    LmOutcome {
+        pose,
+        rmsd_mm,
+        iterations,
+        evaluations,
+        termination,
+        evaluation: ev,
+        weights: w,
+    }
+}
+
+/// Moves Huber → Tukey → done; returns whether another phase follows.
+fn advance_phase(phase: &mut Phase, params: &LmParams) -> bool {
+    match *phase {
+        Phase::Plain => false,
+        Phase::Huber if params.tukey_iterations > 0 => {
+            *phase = Phase::Tukey(params.tukey_iterations);
+            true
+        }
+        Phase::Huber => false,
+        Phase::Tukey(n) if n > 1 => {
+            *phase = Phase::Tukey(n - 1);
+            true
+        }
+        Phase::Tukey(_) => false,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn robust_sigma_is_mad_based() {
+        let r = [0.0, 0.1, -0.1, 0.05, -0.05, 10.0];
+        let s = robust_sigma(&r, 0.0);
+        assert!(s > 0.05 && s < 0.2, "{s}");
+        let mut w = Vec::new();
+        weights_for(Phase::Tukey(1), &r, 0.0, &mut w);
+        assert_eq!(w[5], 0.0);
+        assert!(w[0] > 0.99);
+        weights_for(Phase::Huber, &r, 0.0, &mut w);
+        assert!(w[5] < 0.1 && w[5] > 0.0);
+    }
+}
