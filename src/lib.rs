@@ -14,7 +14,9 @@
 //! * [`experiment`] — the paper's simulation test and evaluation curves.
 
 pub mod contours;
+pub mod experiment;
 pub mod imaging;
 pub mod model;
 pub mod pose;
 pub mod rng;
+pub mod synthetic;

@@ -1,0 +1,3 @@
+//! Experiments: the paper's simulation test, evaluation curves, and checks on real data.
+
+pub mod jtml;
