@@ -15,8 +15,10 @@
 
 pub mod contours;
 pub mod depth;
+pub mod experiment;
 pub mod imaging;
 pub mod model;
 pub mod pose;
 pub mod registration;
 pub mod rng;
+pub mod synthetic;
