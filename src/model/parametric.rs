@@ -1,1 +1,0 @@
-//! Built-in parametric implant models (to be written).
