@@ -1,1 +1,378 @@
-fn main() {}
+//! The `fluorotrack` command line.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use fluorotrack::depth::DepthStrategy;
+use fluorotrack::experiment::paper_sim::{self, ComponentInput, PaperSimSettings};
+use fluorotrack::model::{self, Component, LengthUnit, TriMesh, Winding};
+use fluorotrack::registration::Method;
+use fluorotrack::registration::distance_map::{DistanceMap, DistanceMapParams};
+use fluorotrack::registration::lm::Robust;
+use fluorotrack::synthetic::silhouette::ContourPrecision;
+
+#[derive(Parser)]
+#[command(
+    name = "fluorotrack",
+    version,
+    about = "6-DOF knee-implant tracking from single-plane fluoroscopy (Yamazaki et al. 2004)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Reproduce the paper's experiments.
+    #[command(subcommand)]
+    Experiment(ExperimentCommand),
+    /// Built-in implant models.
+    #[command(subcommand)]
+    Implants(ImplantsCommand),
+    /// Check an implant STL file: closed, oriented, plausible size; print its figures.
+    CheckModel {
+        /// STL file (ASCII or binary).
+        stl: PathBuf,
+        /// Units the file is written in.
+        #[arg(long, value_enum, default_value_t = LengthUnit::Mm)]
+        units: LengthUnit,
+        /// Triangle winding of the file.
+        #[arg(long, value_enum, default_value_t = Winding::Outward)]
+        winding: Winding,
+    },
+}
+
+#[derive(Subcommand)]
+enum ExperimentCommand {
+    /// The computer-simulation test of Sec. III-B1: Tables I and II.
+    PaperSim(PaperSimArgs),
+    /// Render the real JTML models at their reference poses and compare with the label masks.
+    JtmlSilhouettes {
+        /// The jtml-kneel1 data directory.
+        #[arg(long, default_value = "../shared/data/jtml-kneel1")]
+        data: PathBuf,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum ImplantsCommand {
+    /// Write the built-in femoral and tibial models as binary STL.
+    Export {
+        /// Output directory.
+        #[arg(long, default_value = "configs/implants")]
+        dir: PathBuf,
+    },
+}
+
+#[derive(Args)]
+struct ModelArgs {
+    /// Femoral component STL (default: the built-in parametric model).
+    #[arg(long)]
+    femoral: Option<PathBuf>,
+    /// Tibial component STL (default: the built-in parametric model).
+    #[arg(long)]
+    tibial: Option<PathBuf>,
+    /// Units of the STL files.
+    #[arg(long, value_enum, default_value_t = LengthUnit::Mm)]
+    units: LengthUnit,
+    /// Triangle winding of the STL files.
+    #[arg(long, value_enum, default_value_t = Winding::Outward)]
+    winding: Winding,
+    /// Distance-map cache directory (default: $FLUOROTRACK_CACHE_DIR, else ~/.cache/fluorotrack).
+    #[arg(long)]
+    cache_dir: Option<PathBuf>,
+    /// Build distance maps afresh and do not cache them.
+    #[arg(long)]
+    no_cache: bool,
+    /// Fine distance-map spacing (mm).
+    #[arg(long, default_value_t = 0.25)]
+    map_spacing_mm: f64,
+}
+
+#[derive(Args)]
+struct PaperSimArgs {
+    #[command(flatten)]
+    models: ModelArgs,
+    /// Views per component.
+    #[arg(long, default_value_t = 10)]
+    views: usize,
+    /// Random starts per view (views × trials registrations per component and method).
+    #[arg(long, default_value_t = 10)]
+    trials: usize,
+    /// Seed of the random starts.
+    #[arg(long, default_value_t = 2004)]
+    seed: u64,
+    /// Worker threads (each registration runs on one).
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Methods to compare.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Method::Conventional, Method::Proposed, Method::SimplexSa])]
+    methods: Vec<Method>,
+    /// Contour precisions.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Precision::Pixel, Precision::Subpixel])]
+    contours: Vec<Precision>,
+    /// Components.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Component::Femoral, Component::Tibial])]
+    components: Vec<Component>,
+    /// Depth-refinement window handling of the proposed method.
+    #[arg(long, value_enum, default_value_t = DepthStrategy::Bracketed)]
+    depth_strategy: DepthStrategy,
+    /// Robust weights in LM.
+    #[arg(long, value_enum, default_value_t = Robust::None)]
+    robust: Robust,
+    /// Focus-to-model distance (mm).
+    #[arg(long, default_value_t = 850.0)]
+    distance_mm: f64,
+    /// Half-range of the start error per translation axis (mm).
+    #[arg(long, default_value_t = 10.0)]
+    start_translation_mm: f64,
+    /// Half-range of the start error per rotation axis (deg).
+    #[arg(long, default_value_t = 10.0)]
+    start_rotation_deg: f64,
+    /// Print one JSON object (the tables' numbers) on stdout.
+    #[arg(long)]
+    json: bool,
+    /// Also write every registration as CSV.
+    #[arg(long)]
+    records_csv: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Precision {
+    Pixel,
+    Subpixel,
+}
+
+impl From<Precision> for ContourPrecision {
+    fn from(p: Precision) -> Self {
+        match p {
+            Precision::Pixel => ContourPrecision::Pixel,
+            Precision::Subpixel => ContourPrecision::Subpixel,
+        }
+    }
+}
+
+fn main() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Experiment(ExperimentCommand::PaperSim(args)) => paper_sim_cmd(args),
+        Command::Experiment(ExperimentCommand::JtmlSilhouettes { data, json }) => {
+            jtml_cmd(&data, json)
+        }
+        Command::Implants(ImplantsCommand::Export { dir }) => export_cmd(&dir),
+        Command::CheckModel {
+            stl,
+            units,
+            winding,
+        } => {
+            let (mesh, report) = model::load_implant(&stl, units, winding)?;
+            let c = mesh.volume_centroid();
+            println!("{}: valid implant model", stl.display());
+            println!(
+                "  triangles {}  vertices {}",
+                report.triangles, report.vertices
+            );
+            println!(
+                "  extent {:.1} × {:.1} × {:.1} mm  volume {:.0} mm³  area {:.0} mm²",
+                report.extent_mm[0],
+                report.extent_mm[1],
+                report.extent_mm[2],
+                report.volume_mm3,
+                report.area_mm2
+            );
+            println!("  centroid ({:.2}, {:.2}, {:.2}) mm", c.x, c.y, c.z);
+            Ok(())
+        }
+    }
+}
+
+/// The distance-map cache directory, if caching is on.
+fn cache_dir(args: &ModelArgs) -> Option<PathBuf> {
+    if args.no_cache {
+        return None;
+    }
+    args.cache_dir
+        .clone()
+        .or_else(|| std::env::var_os("FLUOROTRACK_CACHE_DIR").map(PathBuf::from))
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/fluorotrack")))
+}
+
+/// The mesh of a component: the given STL or the built-in model.
+fn component_mesh(component: Component, args: &ModelArgs) -> Result<(TriMesh, String)> {
+    let path = match component {
+        Component::Femoral => &args.femoral,
+        Component::Tibial => &args.tibial,
+    };
+    match path {
+        Some(p) => {
+            let (mesh, _) = model::load_implant(p, args.units, args.winding)
+                .with_context(|| format!("loading the {} model", component.name()))?;
+            Ok((mesh, p.display().to_string()))
+        }
+        None => {
+            let mesh = match component {
+                Component::Femoral => model::parametric::femoral_component(Default::default()),
+                Component::Tibial => model::parametric::tibial_component(Default::default()),
+            };
+            mesh.validate(&format!("built-in {} model", component.name()))?;
+            Ok((mesh, format!("built-in {}", component.name())))
+        }
+    }
+}
+
+fn load_map(mesh: &TriMesh, name: &str, args: &ModelArgs) -> Result<DistanceMap> {
+    let params = DistanceMapParams {
+        fine_spacing_mm: args.map_spacing_mm,
+        ..DistanceMapParams::default()
+    };
+    let started = Instant::now();
+    let dir = cache_dir(args);
+    let (map, outcome) = DistanceMap::load_or_build(mesh, &params, dir.as_deref())
+        .with_context(|| format!("distance map of the {name} model"))?;
+    tracing::info!(
+        model = name,
+        ?outcome,
+        ms = started.elapsed().as_secs_f64() * 1e3,
+        "distance map ready"
+    );
+    Ok(map)
+}
+
+fn paper_sim_cmd(args: PaperSimArgs) -> Result<()> {
+    if args.views == 0 || args.trials == 0 {
+        bail!("--views and --trials must be at least 1");
+    }
+    let mut models = Vec::new();
+    for &c in &args.components {
+        let (mesh, name) = component_mesh(c, &args.models)?;
+        let map = load_map(&mesh, &name, &args.models)?;
+        models.push((c, mesh, map));
+    }
+    let inputs: Vec<ComponentInput<'_>> = models
+        .iter()
+        .map(|(c, mesh, map)| ComponentInput {
+            component: *c,
+            mesh,
+            map,
+        })
+        .collect();
+    let mut settings = PaperSimSettings {
+        views: args.views,
+        trials: args.trials,
+        seed: args.seed,
+        threads: args.threads.max(1),
+        methods: args.methods.clone(),
+        precisions: args.contours.iter().map(|&p| p.into()).collect(),
+        distance_mm: args.distance_mm,
+        start_translation_mm: args.start_translation_mm,
+        start_rotation_deg: args.start_rotation_deg,
+        ..PaperSimSettings::default()
+    };
+    settings.registration.depth.strategy = args.depth_strategy;
+    settings.registration.lm.robust = args.robust;
+    let total = inputs.len()
+        * args.views
+        * args.trials
+        * settings.methods.len()
+        * settings.precisions.len();
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} paper-sim [{elapsed_precise}] {bar:40} {pos}/{len} registrations (eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let report = paper_sim::run(&inputs, &settings, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    if let Some(path) = &args.records_csv {
+        write_records_csv(path, &report.records)?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("{}", report.tables());
+    }
+    Ok(())
+}
+
+fn write_records_csv(path: &Path, records: &[paper_sim::TrialRecord]) -> Result<()> {
+    use std::fmt::Write as _;
+    let mut s = String::from(
+        "component,view,trial,method,contours,tx_mm,ty_mm,tz_mm,rx_deg,ry_deg,rz_deg,start_tx_mm,start_ty_mm,start_tz_mm,start_rx_deg,start_ry_deg,start_rz_deg,rmsd_mm,iterations,time_ms,converged,failed,contour_points\n",
+    );
+    for r in records {
+        let _ = write!(
+            s,
+            "{},{},{},{},{}",
+            r.component.name(),
+            r.view,
+            r.trial,
+            r.method.name(),
+            paper_sim::precision_name(r.precision)
+        );
+        for v in r.error.iter().chain(&r.start_error) {
+            let _ = write!(s, ",{v:.6}");
+        }
+        let _ = writeln!(
+            s,
+            ",{:.6},{},{:.3},{},{},{}",
+            r.rmsd_mm, r.iterations, r.time_ms, r.converged, r.failed, r.contour_points
+        );
+    }
+    std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
+}
+
+fn jtml_cmd(data: &Path, json: bool) -> Result<()> {
+    let report = fluorotrack::experiment::jtml::check_silhouettes(data)
+        .with_context(|| format!("JTML silhouette check in {}", data.display()))?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    Ok(())
+}
+
+fn export_cmd(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    for c in Component::BOTH {
+        let mesh = match c {
+            Component::Femoral => model::parametric::femoral_component(Default::default()),
+            Component::Tibial => model::parametric::tibial_component(Default::default()),
+        };
+        let report = mesh.validate(&format!("built-in {} model", c.name()))?;
+        let path = dir.join(format!("{}.stl", c.name()));
+        model::stl::write_binary(
+            &path,
+            &mesh,
+            &format!("fluorotrack built-in {} component", c.name()),
+        )?;
+        println!(
+            "{}: {} triangles, {:.1} × {:.1} × {:.1} mm",
+            path.display(),
+            report.triangles,
+            report.extent_mm[0],
+            report.extent_mm[1],
+            report.extent_mm[2]
+        );
+    }
+    Ok(())
+}

@@ -226,13 +226,9 @@ pub fn check_silhouettes(data_dir: &Path) -> Result<JtmlSilhouetteReport, JtmlEr
 /// The silhouette does not depend on orientation, but distance maps and `validate` do, so the
 /// model is fixed here rather than rejected; the report records it.
 fn load_model(path: &Path) -> Result<(TriMesh, bool), MeshError> {
-    let mut mesh = crate::model::stl::read_stl(path)?;
+    let mesh = crate::model::stl::read_stl(path)?;
     let flipped = mesh.signed_volume() < 0.0;
-    if flipped {
-        for t in &mut mesh.triangles {
-            t.swap(1, 2);
-        }
-    }
+    let mesh = if flipped { mesh.reversed() } else { mesh };
     mesh.validate(&path.display().to_string())?;
     Ok((mesh, flipped))
 }

@@ -47,6 +47,56 @@ impl LengthUnit {
     }
 }
 
+/// The two metal components of a total knee replacement that are tracked.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Component {
+    /// The femoral component (CoCr).
+    Femoral,
+    /// The tibial tray (titanium; the polyethylene insert is radiolucent).
+    Tibial,
+}
+
+impl Component {
+    /// Both components, femoral first.
+    pub const BOTH: [Component; 2] = [Component::Femoral, Component::Tibial];
+
+    /// Lower-case name used in files, tables and JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            Component::Femoral => "femoral",
+            Component::Tibial => "tibial",
+        }
+    }
+}
+
+/// Triangle winding of a model file.
+///
+/// STL requires counter-clockwise facets seen from outside, but some tools (JointTrack's
+/// models among them) write them clockwise. Such a file is rejected as inside-out unless the
+/// user says so; then the winding is reversed on loading.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Winding {
+    /// Facets are outward (the STL convention).
+    #[default]
+    Outward,
+    /// Facets wind inward: reverse them.
+    Reverse,
+}
+
 /// Largest and smallest bounding-box extent (mm) accepted as a knee implant component.
 pub const PLAUSIBLE_EXTENT_MM: (f64, f64) = (15.0, 250.0);
 
@@ -185,6 +235,14 @@ impl TriMesh {
             .sum()
     }
 
+    /// The mesh with every triangle's winding reversed (normals flipped).
+    pub fn reversed(&self) -> Self {
+        Self {
+            vertices: self.vertices.clone(),
+            triangles: self.triangles.iter().map(|t| [t[0], t[2], t[1]]).collect(),
+        }
+    }
+
     /// The mesh scaled about the origin.
     pub fn scaled(&self, factor: f64) -> Self {
         Self {
@@ -274,7 +332,7 @@ impl TriMesh {
         let volume_mm3 = self.signed_volume();
         if volume_mm3 < 0.0 {
             return Err(invalid(format!(
-                "the mesh is inside-out (enclosed volume {volume_mm3:.1} mm³ is negative): its triangles wind clockwise seen from outside"
+                "the mesh is inside-out (enclosed volume {volume_mm3:.1} mm³ is negative): its triangles wind clockwise seen from outside; if the file is otherwise right, pass --winding reverse"
             )));
         }
         let (lo, hi) = self.bounding_box();
@@ -309,14 +367,19 @@ impl TriMesh {
     }
 }
 
-/// Reads an STL model, converts it to millimetres and validates it.
-pub fn load_implant(path: &Path, units: LengthUnit) -> Result<(TriMesh, MeshReport), MeshError> {
-    let mesh = stl::read_stl(path)?;
-    let mesh = if units == LengthUnit::Mm {
-        mesh
-    } else {
-        mesh.scaled(units.to_mm())
-    };
+/// Reads an STL model, converts it to millimetres, applies the stated winding and validates it.
+pub fn load_implant(
+    path: &Path,
+    units: LengthUnit,
+    winding: Winding,
+) -> Result<(TriMesh, MeshReport), MeshError> {
+    let mut mesh = stl::read_stl(path)?;
+    if units != LengthUnit::Mm {
+        mesh = mesh.scaled(units.to_mm());
+    }
+    if winding == Winding::Reverse {
+        mesh = mesh.reversed();
+    }
     let report = mesh.validate(&path.display().to_string())?;
     Ok((mesh, report))
 }
@@ -426,7 +489,11 @@ mod tests {
             t.swap(1, 2);
         }
         let e = m.validate("inv.stl").unwrap_err().to_string();
-        assert!(e.contains("inside-out"), "{e}");
+        assert!(
+            e.contains("inside-out") && e.contains("--winding reverse"),
+            "{e}"
+        );
+        assert!(m.reversed().validate("inv.stl").is_ok());
 
         let m = cuboid(Vector3::new(0.02, 0.015, 0.01));
         let e = m.validate("metres.stl").unwrap_err().to_string();

@@ -46,6 +46,19 @@ pub struct LmParams {
     pub residual_cap_mm: Option<f64>,
     /// Steps larger than this (mm or rad·100 mm) trigger a global ray search next time.
     pub global_search_step_mm: f64,
+    /// Largest translation per step (mm). Marquardt scaling alone lets the weakly observed
+    /// depth take steps of tens of mm from a poor start, which end in false minima.
+    pub max_step_mm: f64,
+    /// Largest rotation per step (rad).
+    pub max_step_rad: f64,
+    /// Hold the depth (motion along the focus→centroid line) fixed until the other five DOF
+    /// have converged, then free all six.
+    ///
+    /// From a poor start the cost of Eq. (1) pulls a thin shell towards the focus: rays that
+    /// miss the model cost their full distance, while rays that cross it cost at most half the
+    /// shell's thickness, so growing the silhouette always pays. Left free, depth runs off by
+    /// tens of mm into a false minimum; held until the silhouette fits, it is then well posed.
+    pub lock_depth_first: bool,
 }
 
 impl Default for LmParams {
@@ -60,6 +73,9 @@ impl Default for LmParams {
             min_sigma_mm: 0.02,
             residual_cap_mm: None,
             global_search_step_mm: 0.5,
+            max_step_mm: 3.0,
+            max_step_rad: 3f64.to_radians(),
+            lock_depth_first: true,
         }
     }
 }
@@ -216,6 +232,7 @@ pub fn solve(
     let mut iterations = 0;
     let mut trial = Evaluation::default();
     let mut needs_global = false;
+    let mut depth_locked = params.lock_depth_first;
     while iterations < params.max_iterations {
         iterations += 1;
         let max_diag = (0..6).map(|k| a[(k, k)]).fold(0.0f64, f64::max);
@@ -227,15 +244,31 @@ pub fn solve(
         for k in 0..6 {
             damped[(k, k)] += mu * a[(k, k)].max(1e-9 * max_diag);
         }
+        if depth_locked {
+            // A stiff penalty on translation along the focus→centroid line.
+            let u = cost.centroid_camera(&pose).coords.normalize();
+            let e = Vector6::new(0.0, 0.0, 0.0, u.x, u.y, u.z);
+            damped += (1e8 * max_diag) * e * e.transpose();
+        }
         let Some(chol) = damped.cholesky() else {
             mu *= nu;
             nu *= 2.0;
             continue;
         };
-        let delta = chol.solve(&(-b));
+        let mut delta = chol.solve(&(-b));
+        let limit = (delta.fixed_rows::<3>(3).norm() / params.max_step_mm)
+            .max(delta.fixed_rows::<3>(0).norm() / params.max_step_rad);
+        if limit > 1.0 {
+            delta /= limit;
+        }
         let omega = Vector3::new(delta[0], delta[1], delta[2]);
         let v = Vector3::new(delta[3], delta[4], delta[5]);
-        if v.norm() < params.step_tol_mm && omega.norm() < params.step_tol_rad {
+        let locked_done = depth_locked && v.norm() < 1e-3 && omega.norm() < 1e-5;
+        if locked_done || (v.norm() < params.step_tol_mm && omega.norm() < params.step_tol_rad) {
+            if depth_locked {
+                depth_locked = false;
+                continue;
+            }
             if advance_phase(&mut phase, params) {
                 weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
                 (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
@@ -256,17 +289,26 @@ pub fn solve(
         cost.evaluate_into(&candidate, hints, true, &mut trial);
         evaluations += 1;
         let f_new = half_cost(&trial, &w, params.residual_cap_mm);
-        // Predicted decrease of the linear model: ½ δᵀ(μDδ − b).
-        let mut mu_d_delta = Vector6::zeros();
-        for k in 0..6 {
-            mu_d_delta[k] = mu * a[(k, k)].max(1e-9 * max_diag) * delta[k];
-        }
-        let predicted = 0.5 * delta.dot(&(mu_d_delta - b));
+        // Predicted decrease of the Gauss–Newton model, −bᵀδ − ½δᵀAδ (valid for a clipped δ).
+        let predicted = -b.dot(&delta) - 0.5 * delta.dot(&(a * delta));
         let rho = if predicted > 0.0 {
             (f - f_new) / predicted
         } else {
             -1.0
         };
+        tracing::trace!(
+            iteration = iterations,
+            f,
+            f_new,
+            rho,
+            mu,
+            step_mm = v.norm(),
+            step_rad = omega.norm(),
+            global = big || needs_global,
+            fine = trial.fine_rays,
+            coarse = trial.coarse_rays,
+            "lm step"
+        );
         if rho > 0.0 && f_new.is_finite() {
             let decrease = (f - f_new) / f.max(1e-300);
             pose = candidate;
@@ -276,7 +318,11 @@ pub fn solve(
             nu = 2.0;
             weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
             (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
-            if decrease < params.relative_decrease_tol {
+            if decrease < params.relative_decrease_tol || (depth_locked && decrease < 1e-4) {
+                if depth_locked {
+                    depth_locked = false;
+                    continue;
+                }
                 if advance_phase(&mut phase, params) {
                     weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
                     (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
@@ -307,6 +353,7 @@ pub fn solve(
         if iterations < params.max_iterations {
             let rest = LmParams {
                 max_iterations: params.max_iterations - iterations,
+                lock_depth_first: false,
                 ..*params
             };
             let lambdas = ev.lambdas.clone();
