@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::pose::Pose;
 use crate::registration::cost::{Hints, RayCost};
+use crate::registration::lm::{LmParams, solve};
 
 /// How the depth window is handled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -28,6 +29,11 @@ pub enum DepthStrategy {
     /// Move and widen the window until the minimum is bracketed.
     #[default]
     Bracketed,
+    /// As `Bracketed`, but each sample is the *profile* RMSD: the other five DOF re-fitted
+    /// (depth held) at every depth, so the curve follows the depth valley instead of cutting
+    /// across it. This finds minima where depth and an out-of-plane tilt trade off, which a
+    /// curve with the other DOF frozen cannot see.
+    Profile,
 }
 
 /// Depth refinement settings.
@@ -48,6 +54,8 @@ pub struct DepthParams {
     pub widen_factor: f64,
     /// Largest total move along the line (mm).
     pub max_offset_mm: f64,
+    /// LM iterations per profile sample.
+    pub profile_iterations: usize,
 }
 
 impl Default for DepthParams {
@@ -60,6 +68,7 @@ impl Default for DepthParams {
             max_windows: 6,
             widen_factor: 1.5,
             max_offset_mm: 60.0,
+            profile_iterations: 8,
         }
     }
 }
@@ -104,6 +113,9 @@ pub struct DepthOutcome {
     pub windows: Vec<DepthWindow>,
     /// RMSD evaluations made.
     pub evaluations: usize,
+    /// Ray minimisers near the chosen pose (hints for the final LM).
+    #[serde(skip)]
+    pub lambdas: Vec<f64>,
 }
 
 /// The pose translated by `offset_mm` along the unit vector `u`.
@@ -115,12 +127,14 @@ fn moved(pose: &Pose, u: &Vector3<f64>, offset_mm: f64) -> Pose {
 }
 
 /// Refines the depth of `pose` along the focus→centroid line. `lambdas` are the ray minimisers
-/// at `pose` (from the LM outcome), used to warm-start each sample's ray searches.
+/// at `pose` (from the LM outcome), used to warm-start each sample's ray searches; `lm` is used
+/// for the profile samples.
 pub fn refine_depth(
     cost: &mut RayCost<'_>,
     pose: &Pose,
     lambdas: &[f64],
     params: &DepthParams,
+    lm: &LmParams,
 ) -> DepthOutcome {
     let g = cost.centroid_camera(pose).coords;
     let u = if g.norm() > 0.0 {
@@ -136,21 +150,55 @@ pub fn refine_depth(
     let mut chosen = 0.0;
     let max_windows = match params.strategy {
         DepthStrategy::Published => 1,
-        DepthStrategy::Bracketed => params.max_windows.max(1),
+        DepthStrategy::Bracketed | DepthStrategy::Profile => params.max_windows.max(1),
+    };
+    let profile = params.strategy == DepthStrategy::Profile;
+    let profile_lm = LmParams {
+        max_iterations: params.profile_iterations.max(1),
+        lock_depth_first: false,
+        lock_depth_always: true,
+        silhouette_aid: false,
+        stop_after_coarse: false,
+        relative_decrease_tol: 1e-6,
+        ..*lm
+    };
+    // Profile samples fitted so far: (offset, pose, minimisers).
+    let mut fitted: Vec<(f64, Pose, Vec<f64>)> = vec![(0.0, *pose, lambdas.to_vec())];
+    let mut sample = |o: f64, evaluations: &mut usize| -> f64 {
+        if !profile {
+            *evaluations += 1;
+            return cost
+                .evaluate(&moved(pose, &u, o), Hints::Shifted(lambdas, u * o), false)
+                .rmsd_mm();
+        }
+        let nearest = fitted
+            .iter()
+            .min_by(|a, b| (a.0 - o).abs().total_cmp(&(b.0 - o).abs()))
+            .map(|(oo, p, l)| (*oo, *p, l.clone()));
+        let (o0, p0, l0) = nearest.unwrap_or((0.0, *pose, lambdas.to_vec()));
+        let start = moved(&p0, &u, o - o0);
+        let out = solve(cost, &start, Hints::Shifted(&l0, u * (o - o0)), &profile_lm);
+        *evaluations += out.evaluations;
+        fitted.push((o, out.pose, out.evaluation.lambdas));
+        out.rmsd_mm
     };
     for _ in 0..max_windows {
         let half_span = 0.5 * (n - 1) as f64 * step;
         let offsets: Vec<f64> = (0..n)
             .map(|k| centre - half_span + k as f64 * step)
             .collect();
-        let rmsd: Vec<f64> = offsets
-            .iter()
-            .map(|&o| {
-                evaluations += 1;
-                cost.evaluate(&moved(pose, &u, o), Hints::Shifted(lambdas, u * o), false)
-                    .rmsd_mm()
-            })
-            .collect();
+        // Visit samples from the window centre outwards so each profile fit starts next to a
+        // fitted neighbour.
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&a, &b| {
+            (offsets[a] - centre)
+                .abs()
+                .total_cmp(&(offsets[b] - centre).abs())
+        });
+        let mut rmsd = vec![0.0; n];
+        for k in order {
+            rmsd[k] = sample(offsets[k], &mut evaluations);
+        }
         let xs: Vec<f64> = offsets.iter().map(|o| (o - centre) / half_span).collect();
         let best_k = (0..n)
             .min_by(|&a, &b| rmsd[a].total_cmp(&rmsd[b]))
@@ -182,12 +230,29 @@ pub fn refine_depth(
         step *= params.widen_factor;
         chosen = centre;
     }
+    let (pose_out, lambdas_out) = if profile {
+        let (o, p, l) = fitted
+            .iter()
+            .min_by(|a, b| (a.0 - chosen).abs().total_cmp(&(b.0 - chosen).abs()))
+            .map(|(o, p, l)| (*o, *p, l.clone()))
+            .unwrap_or((0.0, *pose, lambdas.to_vec()));
+        (moved(&p, &u, chosen - o), l)
+    } else {
+        // Each minimiser moves about `chosen·(u·d_i)` along its ray with the model.
+        let shifted = lambdas
+            .iter()
+            .zip(cost.directions())
+            .map(|(l, d)| l + chosen * u.dot(d))
+            .collect();
+        (moved(pose, &u, chosen), shifted)
+    };
     DepthOutcome {
-        pose: moved(pose, &u, chosen),
+        pose: pose_out,
         offset_mm: chosen,
         direction: u,
         windows,
         evaluations,
+        lambdas: lambdas_out,
     }
 }
 

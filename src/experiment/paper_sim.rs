@@ -329,9 +329,11 @@ pub fn run(
                         settings.start_rotation_deg,
                     );
                     let points = &view.contours[p];
-                    let mut cost = RayCost::new(input.map, &settings.fluoroscope, points);
+                    let mut cost = RayCost::new(input.map, &settings.fluoroscope, points)
+                        .with_silhouette_aid(input.mesh);
                     let mut params = settings.registration;
                     params.simplex_sa.seed = rng.next_u64();
+                    params.contour_noise_mm = contour_noise_mm(settings, settings.precisions[p]);
                     let started = Instant::now();
                     let result = register(&mut cost, &start, method, &params);
                     let time_ms = started.elapsed().as_secs_f64() * 1e3;
@@ -380,6 +382,18 @@ pub fn run(
         contours,
         records,
     })
+}
+
+/// The a-priori contour noise at the model (mm): pixel quantisation (`pitch/√12`, scaled from
+/// the image plane to the model's depth) for pixel-level contours, none for exact ones.
+pub fn contour_noise_mm(settings: &PaperSimSettings, precision: ContourPrecision) -> f64 {
+    match precision {
+        ContourPrecision::Pixel => {
+            settings.fluoroscope.pixel_pitch_mm / 12f64.sqrt() * settings.distance_mm
+                / settings.fluoroscope.principal_distance_mm
+        }
+        ContourPrecision::Subpixel => 0.0,
+    }
 }
 
 /// JSON name of a precision.

@@ -7,13 +7,42 @@
 //! then translate by `v`, see [`crate::pose::apply_camera_increment`]) and `g = R∇φ`:
 //! `∂d/∂ω = g × (x* − c)` and `∂d/∂v = −g`.
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Point2, Point3, Vector3};
 
 use super::distance_map::{DistanceMap, MapView};
 use super::ray_search::{FieldSource, SearchScratch};
+use super::silhouette_aid::NearestOutside;
 use crate::contours::ContourPoint;
 use crate::imaging::Fluoroscope;
+use crate::model::TriMesh;
 use crate::pose::Pose;
+use crate::synthetic::silhouette::Silhouette;
+
+/// Binning of the silhouette rendered for the aided coarse stage.
+const AID_BINNING: u32 = 4;
+
+/// How much wider than the image the aid's canvas is, so that a model that strays partly out
+/// of the field during a coarse step is still rendered whole.
+const AID_CANVAS_FACTOR: u32 = 3;
+
+/// The fluoroscope with `k × k` pixels binned into one, on a canvas `m` times the image's
+/// width and height about the same centre (same geometry, principal offsets unchanged).
+fn binned_scope(scope: &Fluoroscope, k: u32, m: u32) -> Fluoroscope {
+    Fluoroscope {
+        pixel_pitch_mm: scope.pixel_pitch_mm * k as f64,
+        width_px: (scope.width_px * m).div_ceil(k),
+        height_px: (scope.height_px * m).div_ceil(k),
+        ..*scope
+    }
+}
+
+/// Position on the binned canvas of a full-resolution pixel position.
+fn to_canvas(p: &Point2<f64>, scope: &Fluoroscope, canvas: &Fluoroscope, k: u32) -> Point2<f64> {
+    Point2::new(
+        (p.x - 0.5 * scope.width_px as f64) / k as f64 + 0.5 * canvas.width_px as f64,
+        (p.y - 0.5 * scope.height_px as f64) / k as f64 + 0.5 * canvas.height_px as f64,
+    )
+}
 
 /// Where each ray's minimum search starts.
 #[derive(Debug, Clone, Copy)]
@@ -66,6 +95,10 @@ pub struct RayCost<'m> {
     centroid_model: Point3<f64>,
     directions_camera: Vec<Vector3<f64>>,
     scratch: SearchScratch,
+    /// Contour pixels and the fluoroscope, when the rays came from image points.
+    image: Option<(Fluoroscope, Vec<Point2<f64>>)>,
+    /// The model mesh, for the silhouette-aided coarse stage.
+    aid_mesh: Option<&'m TriMesh>,
 }
 
 impl<'m> RayCost<'m> {
@@ -75,7 +108,40 @@ impl<'m> RayCost<'m> {
             .iter()
             .map(|p| scope.ray_direction(&p.image_mm).into_inner())
             .collect();
-        Self::from_directions(map, dirs)
+        let mut cost = Self::from_directions(map, dirs);
+        cost.image = Some((*scope, points.iter().map(|p| p.pixel).collect()));
+        cost
+    }
+
+    /// Enables the silhouette-aided coarse stage (see [`super::silhouette_aid`]): `mesh` must
+    /// be the mesh the distance map was built from. Only rays made from image points qualify.
+    pub fn with_silhouette_aid(mut self, mesh: &'m TriMesh) -> Self {
+        self.aid_mesh = Some(mesh);
+        self
+    }
+
+    /// Every `step`-th ray (for a cheaper coarse stage), keeping image points and aid.
+    pub fn subset(&self, step: usize) -> RayCost<'m> {
+        let step = step.max(1);
+        let mut sub = Self::from_directions(
+            self.map,
+            self.directions_camera
+                .iter()
+                .step_by(step)
+                .copied()
+                .collect(),
+        );
+        sub.image = self
+            .image
+            .as_ref()
+            .map(|(scope, px)| (*scope, px.iter().step_by(step).copied().collect()));
+        sub.aid_mesh = self.aid_mesh;
+        sub
+    }
+
+    /// Whether the silhouette-aided coarse stage is available.
+    pub fn has_silhouette_aid(&self) -> bool {
+        self.aid_mesh.is_some() && self.image.is_some()
     }
 
     /// Rays with the given unit directions (camera frame) from the focus.
@@ -86,6 +152,8 @@ impl<'m> RayCost<'m> {
             centroid_model: map.centroid_model(),
             directions_camera,
             scratch: SearchScratch::default(),
+            image: None,
+            aid_mesh: None,
         }
     }
 
@@ -171,6 +239,88 @@ impl<'m> RayCost<'m> {
         let mut out = Evaluation::default();
         self.evaluate_into(pose, hints, jacobian, &mut out);
         out
+    }
+
+    /// Evaluates with Jacobian; with `aided`, crossing rays are scored by their depth inside the
+    /// projected silhouette where that is larger (the coarse stage of [`super::lm::solve`]).
+    /// Returns how many rays were rescored.
+    pub fn evaluate_stage_into(
+        &mut self,
+        pose: &Pose,
+        hints: Hints<'_>,
+        aided: bool,
+        out: &mut Evaluation,
+    ) -> usize {
+        self.evaluate_into(pose, hints, true, out);
+        if !aided {
+            return 0;
+        }
+        let (Some(mesh), Some((scope, pixels))) = (self.aid_mesh, self.image.as_ref()) else {
+            return 0;
+        };
+        // A coarse stage needs only a coarse silhouette: render it binned.
+        let k = AID_BINNING;
+        let binned = binned_scope(scope, k, AID_CANVAS_FACTOR);
+        // The model may leave the image during a coarse step; then there is nothing to add.
+        let sil = match Silhouette::render(mesh, pose, &binned) {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::trace!("silhouette aid unavailable at this pose: {e}");
+                return 0;
+            }
+        };
+        let [c0, c1, r0, r1] = sil.bbox_px();
+        let (w, h) = (sil.width_px(), sil.height_px());
+        let x0 = c0.saturating_sub(1);
+        let y0 = r0.saturating_sub(1);
+        let x1 = (c1 + 2).min(w);
+        let y1 = (r1 + 2).min(h);
+        let nearest = NearestOutside::new(sil.mask(), w, x0, y0, x1, y1);
+        let rot = pose.rotation.to_rotation_matrix();
+        let rot_t = rot.transpose();
+        let origin_model = Point3::from(-(rot_t * pose.translation.vector));
+        let c_cam = self.centroid_camera(pose);
+        let mut rescored = 0;
+        for i in 0..pixels.len() {
+            if out.residuals[i] >= 0.0 {
+                continue;
+            }
+            let p = to_canvas(&pixels[i], scope, &binned, k);
+            if !(p.x >= 0.0 && p.y >= 0.0) {
+                continue;
+            }
+            let (col, row) = (p.x as usize, p.y as usize);
+            if col >= w || row >= h || !sil.is_inside(col, row) {
+                continue;
+            }
+            let Some((bx, by)) = nearest.nearest(col, row) else {
+                continue;
+            };
+            let b = Point2::new(bx as f64 + 0.5, by as f64 + 0.5);
+            // Distance to the crack between the last inside and the first outside pixel.
+            let depth_px = (b - p).norm() - 0.5;
+            if depth_px <= 1.0 {
+                continue;
+            }
+            let q = binned.pixel_to_image_mm(&b);
+            let d = scope.ray_direction(&q).into_inner();
+            let m = self
+                .view
+                .global_minimum(&origin_model, &(rot_t * d), &mut self.scratch);
+            let to_object = m.lambda_mm
+                / (q.coords.norm_squared() + scope.principal_distance_mm.powi(2)).sqrt();
+            let r = m.distance_mm - depth_px * binned.pixel_pitch_mm * to_object;
+            if r < out.residuals[i] {
+                out.residuals[i] = r;
+                let g = rot * m.gradient_model;
+                let x = Point3::from(d * m.lambda_mm);
+                let wv = g.cross(&(x - c_cam));
+                out.jacobian[i] = [wv.x, wv.y, wv.z, -g.x, -g.y, -g.z];
+                rescored += 1;
+            }
+        }
+        tracing::trace!(rescored, "silhouette aid");
+        rescored
     }
 
     /// RMSD at `pose` with a global search on every ray (Eq. 3).

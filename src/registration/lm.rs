@@ -59,6 +59,21 @@ pub struct LmParams {
     /// shell's thickness, so growing the silhouette always pays. Left free, depth runs off by
     /// tens of mm into a false minimum; held until the silhouette fits, it is then well posed.
     pub lock_depth_first: bool,
+    /// Keep depth held for the whole solve (a 5-DOF fit at the start's depth).
+    pub lock_depth_always: bool,
+    /// In the coarse stage, score crossing rays by their depth inside the projected
+    /// silhouette (see [`super::silhouette_aid`]) when the cost has the mesh to render it.
+    pub silhouette_aid: bool,
+    /// Closest the model's centroid may come to the focus (mm). Nearer, every ray starts
+    /// inside or beside the model and Eq. (1) has degenerate minima (all rays equally close).
+    pub min_focus_distance_mm: f64,
+    /// Farthest the centroid may travel from where this solve started (mm); `None` for no
+    /// limit. A fine stage refines, it does not relocate: from a poor coarse fit Eq. (1)
+    /// would otherwise carry a thin shell steadily towards the focus.
+    pub max_travel_mm: Option<f64>,
+    /// End the solve when the coarse stage ends (the caller runs the fine stage, e.g. on all
+    /// contour points after a coarse stage on a subset).
+    pub stop_after_coarse: bool,
 }
 
 impl Default for LmParams {
@@ -72,10 +87,15 @@ impl Default for LmParams {
             tukey_iterations: 1,
             min_sigma_mm: 0.02,
             residual_cap_mm: None,
-            global_search_step_mm: 0.5,
+            global_search_step_mm: 2.0,
             max_step_mm: 3.0,
             max_step_rad: 3f64.to_radians(),
             lock_depth_first: true,
+            lock_depth_always: false,
+            silhouette_aid: true,
+            stop_after_coarse: false,
+            min_focus_distance_mm: 150.0,
+            max_travel_mm: None,
         }
     }
 }
@@ -209,14 +229,26 @@ fn half_cost(ev: &Evaluation, w: &[f64], cap: Option<f64>) -> f64 {
 
 /// Minimises `E` from `start`. `hints` seeds the first evaluation's ray searches (use
 /// `Hints::Global` for a cold start).
+///
+/// The solve runs in up to two stages. The coarse stage (when `lock_depth_first` or
+/// `silhouette_aid` applies) holds depth and/or scores crossing rays by their distance inside
+/// the projected silhouette, and ends when it stops making progress; the fine stage then
+/// minimises Eq. (1) itself over all six DOF (or five with `lock_depth_always`).
 pub fn solve(
     cost: &mut RayCost<'_>,
     start: &Pose,
     hints: Hints<'_>,
     params: &LmParams,
 ) -> LmOutcome {
+    let aid_available = params.silhouette_aid && cost.has_silhouette_aid();
+    let mut coarse = params.lock_depth_first || aid_available;
+    let locked = |coarse: bool| params.lock_depth_always || (coarse && params.lock_depth_first);
+    let aided = |coarse: bool| coarse && aid_available;
+
     let mut pose = *start;
-    let mut ev = cost.evaluate(&pose, hints, true);
+    let start_centroid = cost.centroid_camera(start);
+    let mut ev = Evaluation::default();
+    cost.evaluate_stage_into(&pose, hints, aided(coarse), &mut ev);
     let mut evaluations = 1;
     let mut phase = match params.robust {
         Robust::None => Phase::Plain,
@@ -232,7 +264,6 @@ pub fn solve(
     let mut iterations = 0;
     let mut trial = Evaluation::default();
     let mut needs_global = false;
-    let mut depth_locked = params.lock_depth_first;
     while iterations < params.max_iterations {
         iterations += 1;
         let max_diag = (0..6).map(|k| a[(k, k)]).fold(0.0f64, f64::max);
@@ -244,7 +275,7 @@ pub fn solve(
         for k in 0..6 {
             damped[(k, k)] += mu * a[(k, k)].max(1e-9 * max_diag);
         }
-        if depth_locked {
+        if locked(coarse) {
             // A stiff penalty on translation along the focus→centroid line.
             let u = cost.centroid_camera(&pose).coords.normalize();
             let e = Vector6::new(0.0, 0.0, 0.0, u.x, u.y, u.z);
@@ -263,14 +294,23 @@ pub fn solve(
         }
         let omega = Vector3::new(delta[0], delta[1], delta[2]);
         let v = Vector3::new(delta[3], delta[4], delta[5]);
-        let locked_done = depth_locked && v.norm() < 1e-3 && omega.norm() < 1e-5;
-        if locked_done || (v.norm() < params.step_tol_mm && omega.norm() < params.step_tol_rad) {
-            if depth_locked {
-                depth_locked = false;
-                continue;
-            }
-            if advance_phase(&mut phase, params) {
-                weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
+        let small = if coarse {
+            v.norm() < 1e-3 && omega.norm() < 1e-5
+        } else {
+            v.norm() < params.step_tol_mm && omega.norm() < params.step_tol_rad
+        };
+        if small {
+            if next_stage(
+                cost,
+                &pose,
+                &mut coarse,
+                aid_available,
+                &mut phase,
+                params,
+                &mut ev,
+                &mut w,
+            ) {
+                evaluations += 1;
                 (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
                 continue;
             }
@@ -279,6 +319,17 @@ pub fn solve(
         }
         let c = cost.centroid_camera(&pose);
         let candidate = apply_camera_increment(&pose, &c, &omega, &v);
+        let c_new = cost.centroid_camera(&candidate);
+        let travelled = (c_new - start_centroid).norm();
+        if c_new.z > -params.min_focus_distance_mm
+            || params.max_travel_mm.is_some_and(|m| travelled > m)
+        {
+            // Out of the physical range (in front of the focus, beyond the minimum distance):
+            // treat as a failed step.
+            mu *= nu;
+            nu *= 2.0;
+            continue;
+        }
         // Large steps can move a ray's minimum to another part of the model: search globally.
         let big = v.norm().max(omega.norm() * 100.0) > params.global_search_step_mm;
         let hints = if big || needs_global {
@@ -286,7 +337,7 @@ pub fn solve(
         } else {
             Hints::From(&ev.lambdas)
         };
-        cost.evaluate_into(&candidate, hints, true, &mut trial);
+        cost.evaluate_stage_into(&candidate, hints, aided(coarse), &mut trial);
         evaluations += 1;
         let f_new = half_cost(&trial, &w, params.residual_cap_mm);
         // Predicted decrease of the Gauss–Newton model, −bᵀδ − ½δᵀAδ (valid for a clipped δ).
@@ -304,9 +355,10 @@ pub fn solve(
             mu,
             step_mm = v.norm(),
             step_rad = omega.norm(),
+            coarse,
             global = big || needs_global,
             fine = trial.fine_rays,
-            coarse = trial.coarse_rays,
+            coarse_rays = trial.coarse_rays,
             "lm step"
         );
         if rho > 0.0 && f_new.is_finite() {
@@ -318,13 +370,23 @@ pub fn solve(
             nu = 2.0;
             weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
             (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
-            if decrease < params.relative_decrease_tol || (depth_locked && decrease < 1e-4) {
-                if depth_locked {
-                    depth_locked = false;
-                    continue;
-                }
-                if advance_phase(&mut phase, params) {
-                    weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
+            let stalled = if coarse {
+                decrease < 1e-4
+            } else {
+                decrease < params.relative_decrease_tol
+            };
+            if stalled {
+                if next_stage(
+                    cost,
+                    &pose,
+                    &mut coarse,
+                    aid_available,
+                    &mut phase,
+                    params,
+                    &mut ev,
+                    &mut w,
+                ) {
+                    evaluations += 1;
                     (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
                     continue;
                 }
@@ -338,6 +400,11 @@ pub fn solve(
                 needs_global = true;
             }
         }
+    }
+    if coarse && aid_available {
+        // Stopped in the coarse stage: report Eq. (1) residuals, not the aided ones.
+        cost.evaluate_stage_into(&pose, Hints::Global, false, &mut ev);
+        evaluations += 1;
     }
     // Confirm the last warm evaluation with a global search: a ray whose true minimum moved
     // to another part of the model would otherwise go unnoticed.
@@ -354,6 +421,7 @@ pub fn solve(
             let rest = LmParams {
                 max_iterations: params.max_iterations - iterations,
                 lock_depth_first: false,
+                silhouette_aid: false,
                 ..*params
             };
             let lambdas = ev.lambdas.clone();
@@ -373,6 +441,38 @@ pub fn solve(
         evaluation: ev,
         weights: w,
     }
+}
+
+/// Moves from the coarse stage to the fine one, or on through the robust phases. Returns
+/// whether the solve goes on (with `ev` and `w` refreshed for the new stage).
+#[allow(clippy::too_many_arguments)]
+fn next_stage(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    coarse: &mut bool,
+    aid_available: bool,
+    phase: &mut Phase,
+    params: &LmParams,
+    ev: &mut Evaluation,
+    w: &mut Vec<f64>,
+) -> bool {
+    if *coarse {
+        *coarse = false;
+        if params.stop_after_coarse {
+            return false;
+        }
+        if aid_available {
+            let lambdas = ev.lambdas.clone();
+            cost.evaluate_stage_into(pose, Hints::From(&lambdas), false, ev);
+        }
+        weights_for(*phase, &ev.residuals, params.min_sigma_mm, w);
+        return true;
+    }
+    if advance_phase(phase, params) {
+        weights_for(*phase, &ev.residuals, params.min_sigma_mm, w);
+        return true;
+    }
+    false
 }
 
 /// Moves Huber → Tukey → done; returns whether another phase follows.

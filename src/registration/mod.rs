@@ -12,8 +12,10 @@ pub mod distance_map;
 pub mod geometry;
 pub mod lm;
 pub mod ray_search;
+pub mod silhouette_aid;
 pub mod simplex_sa;
 
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::depth::{DepthOutcome, DepthParams, refine_depth};
@@ -73,6 +75,12 @@ pub struct RegistrationParams {
     pub max_rmsd_mm: f64,
     /// With robust weights, the smallest fraction of points that must remain inliers.
     pub min_inlier_fraction: f64,
+    /// Restarts from mirror poses and out-of-plane rotations of a suspect fit.
+    pub restarts: RestartParams,
+    /// Expected RMS noise of the contour points, in mm at the model (e.g. pixel quantisation
+    /// `pitch/√12` scaled by depth/principal distance: about 0.07 mm for pixel-level contours
+    /// in the paper's geometry). Sets what RMSD counts as a fit.
+    pub contour_noise_mm: f64,
 }
 
 impl Default for RegistrationParams {
@@ -84,7 +92,70 @@ impl Default for RegistrationParams {
             min_points: 6,
             max_rmsd_mm: 1.0,
             min_inlier_fraction: 0.5,
+            restarts: RestartParams::default(),
+            contour_noise_mm: 0.07,
         }
+    }
+}
+
+/// Restarts against false minima.
+///
+/// Lateral views leave the rotations about the two image-plane axes (varus–valgus and
+/// internal–external rotation) poorly constrained for near-symmetric components: a start
+/// 10° off can settle where the condyle outlines overlap wrongly, with an RMSD of 0.5–2 mm
+/// instead of the contour noise. The paper notes such "false poses" from large initial errors
+/// (Sec. IV) and corrected them by hand; here the fit is restarted from rotations about those
+/// axes and the lowest RMSD kept.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RestartParams {
+    /// Restart when the RMSD exceeds this multiple of the expected floor
+    /// `sqrt(contour_noise² + map_error²)`.
+    pub rmsd_factor: f64,
+    /// …or when the 99th percentile of |d_i| exceeds `p99_factor·contour_noise + 0.05 mm`:
+    /// a false minimum leaves a stretch of contour unmatched, which raises the tail first.
+    pub p99_factor: f64,
+    /// Rotation of the restart candidates about the image-plane axes (deg).
+    pub rotation_deg: f64,
+    /// RMSD (mm) beyond which the fit is taken as lost altogether, so restarts also begin from
+    /// the start pose's mirrors and in-plane shifts of it.
+    pub gross_rmsd_mm: f64,
+    /// In-plane shift of those restarts (mm).
+    pub translation_mm: f64,
+    /// Rounds of rotated candidates after the mirror round (each from the best fit so far).
+    pub max_rounds: usize,
+}
+
+impl Default for RestartParams {
+    fn default() -> Self {
+        Self {
+            rmsd_factor: 1.25,
+            p99_factor: 2.5,
+            rotation_deg: 8.0,
+            gross_rmsd_mm: 0.5,
+            translation_mm: 6.0,
+            max_rounds: 2,
+        }
+    }
+}
+
+/// Residual left by the distance map's interpolation at a perfect fit (mm).
+const MAP_ERROR_MM: f64 = 0.015;
+
+impl RegistrationParams {
+    /// Whether a fit leaves more misfit than contour noise explains (see [`RestartParams`]).
+    pub fn fit_is_suspect(&self, ev: &Evaluation) -> bool {
+        let noise = self.contour_noise_mm.max(0.0);
+        let floor = (noise * noise + MAP_ERROR_MM * MAP_ERROR_MM).sqrt();
+        if ev.rmsd_mm() > self.restarts.rmsd_factor * floor {
+            return true;
+        }
+        let mut a: Vec<f64> = ev.residuals.iter().map(|r| r.abs()).collect();
+        if a.is_empty() {
+            return false;
+        }
+        a.sort_by(f64::total_cmp);
+        a[(a.len() * 99 / 100).min(a.len() - 1)] > self.restarts.p99_factor * noise + 0.05
     }
 }
 
@@ -165,7 +236,7 @@ pub fn register_warm(
     }
     let registration = match method {
         Method::Conventional => {
-            let out = lm::solve(cost, start, hints, &params.lm);
+            let out = lm_with_restarts(cost, start, hints, params);
             Registration {
                 pose: out.pose,
                 conventional_pose: out.pose,
@@ -180,14 +251,19 @@ pub fn register_warm(
             }
         }
         Method::Proposed => {
-            let first = lm::solve(cost, start, hints, &params.lm);
-            let depth = refine_depth(cost, &first.pose, &first.evaluation.lambdas, &params.depth);
-            let shift = depth.direction * depth.offset_mm;
+            let first = lm_with_restarts(cost, start, hints, params);
+            let depth = refine_depth(
+                cost,
+                &first.pose,
+                &first.evaluation.lambdas,
+                &params.depth,
+                &params.lm,
+            );
             let second = lm::solve(
                 cost,
                 &depth.pose,
-                Hints::Shifted(&first.evaluation.lambdas, shift),
-                &params.lm,
+                Hints::From(&depth.lambdas),
+                &fine_only(&params.lm),
             );
             Registration {
                 pose: second.pose,
@@ -251,6 +327,191 @@ pub fn register_warm(
         }),
         None => Ok(registration),
     }
+}
+
+/// LM settings without the coarse stage.
+fn fine_only(p: &LmParams) -> LmParams {
+    LmParams {
+        lock_depth_first: false,
+        silhouette_aid: false,
+        stop_after_coarse: false,
+        max_travel_mm: Some(FINE_STAGE_TRAVEL_MM),
+        ..*p
+    }
+}
+
+/// Farthest a fine stage may move the model (mm): ample for the depth a coarse stage leaves
+/// open, far short of the drift of a fine stage started from a false coarse fit.
+const FINE_STAGE_TRAVEL_MM: f64 = 25.0;
+
+/// Contour points used in the coarse stage: the silhouette is already well sampled by a few
+/// hundred, and the stage only has to reach the right basin.
+const COARSE_STAGE_POINTS: usize = 400;
+
+/// LM with its coarse stage on a subset of the rays, then the fine stage on all of them.
+fn staged_lm(
+    cost: &mut RayCost<'_>,
+    start: &Pose,
+    hints: Hints<'_>,
+    params: &LmParams,
+) -> lm::LmOutcome {
+    let coarse_wanted =
+        params.lock_depth_first || (params.silhouette_aid && cost.has_silhouette_aid());
+    if !coarse_wanted || params.lock_depth_always {
+        return lm::solve(cost, start, hints, params);
+    }
+    let step = cost.len().div_ceil(COARSE_STAGE_POINTS).max(1);
+    let mut sub = cost.subset(step);
+    let coarse = lm::solve(
+        &mut sub,
+        start,
+        Hints::Global,
+        &LmParams {
+            stop_after_coarse: true,
+            ..*params
+        },
+    );
+    // With the silhouette aid, free the depth while still scoring crossing rays by their depth
+    // in the silhouette: released straight into Eq. (1) from a poor coarse fit, the thin-shell
+    // bias of §II-D1's residual walks the model towards the focus.
+    let (mid_pose, mid_iterations, mid_evaluations) =
+        if params.silhouette_aid && cost.has_silhouette_aid() {
+            let mid = lm::solve(
+                cost,
+                &coarse.pose,
+                Hints::Global,
+                &LmParams {
+                    lock_depth_first: false,
+                    stop_after_coarse: true,
+                    ..*params
+                },
+            );
+            (mid.pose, mid.iterations, mid.evaluations)
+        } else {
+            (coarse.pose, 0, 0)
+        };
+    let mut fine = lm::solve(cost, &mid_pose, Hints::Global, &fine_only(params));
+    fine.iterations += coarse.iterations + mid_iterations;
+    fine.evaluations += coarse.evaluations + mid_evaluations;
+    fine
+}
+
+/// The mirror poses of `pose` that a single view cannot tell apart from it for a model that
+/// is nearly mirror-symmetric about a plane through its origin normal to a model axis.
+///
+/// Reflecting the model through the plane normal to the line of sight leaves its (orthographic)
+/// silhouette unchanged, and so does the model's own mirror symmetry; together they make the
+/// proper rotation `F_u · R · M_a` (`F_u` the reflection along the focus→centroid direction
+/// `u`, `M_a` the model reflection along axis `a`) a near-duplicate of `R`, told apart only by
+/// perspective. Lateral views of a tibial tray tilted a few degrees are the typical case.
+pub fn mirror_candidates(pose: &Pose, centroid_model: &nalgebra::Point3<f64>) -> Vec<Pose> {
+    let r = pose.rotation.to_rotation_matrix().into_inner();
+    let c_cam = pose * centroid_model;
+    let u = c_cam.coords.normalize();
+    let f_u = nalgebra::Matrix3::identity() - 2.0 * u * u.transpose();
+    (0..3)
+        .filter_map(|a| {
+            let mut m = nalgebra::Matrix3::identity();
+            m[(a, a)] = -1.0;
+            let r2 = nalgebra::Rotation3::from_matrix(&(f_u * r * m));
+            let q = nalgebra::UnitQuaternion::from_rotation_matrix(&r2);
+            let t = c_cam.coords - q * centroid_model.coords;
+            t.iter()
+                .all(|x| x.is_finite())
+                .then(|| Pose::from_parts(t.into(), q))
+        })
+        .collect()
+}
+
+/// [`staged_lm`], restarted while the RMSD stays above the trigger: first from the mirror
+/// poses, then from rotations about the image-plane axes of the best fit so far.
+fn lm_with_restarts(
+    cost: &mut RayCost<'_>,
+    start: &Pose,
+    hints: Hints<'_>,
+    params: &RegistrationParams,
+) -> lm::LmOutcome {
+    let mut best = staged_lm(cost, start, hints, &params.lm);
+    let r = &params.restarts;
+    let mut extra_iterations = 0;
+    let mut extra_evaluations = 0;
+    let centroid = cost.map().centroid_model();
+    for round in 0..=r.max_rounds {
+        if !params.fit_is_suspect(&best.evaluation) {
+            break;
+        }
+        let candidates: Vec<Pose> = if round == 0 {
+            let mut c = mirror_candidates(&best.pose, &centroid);
+            if best.rmsd_mm > r.gross_rmsd_mm {
+                // Nowhere near: the start itself sent the fit astray. Try from its mirror
+                // poses and from shifted copies of it too.
+                c.extend(mirror_candidates(start, &centroid));
+                let s = r.translation_mm;
+                c.extend(
+                    [(s, 0.0), (-s, 0.0), (0.0, s), (0.0, -s)]
+                        .iter()
+                        .map(|&(x, y)| {
+                            Pose::from_parts(
+                                (start.translation.vector + Vector3::new(x, y, 0.0)).into(),
+                                start.rotation,
+                            )
+                        }),
+                );
+            }
+            c
+        } else {
+            let centre = cost.centroid_camera(&best.pose);
+            let a = r.rotation_deg.to_radians();
+            [
+                (1.0, 0.0),
+                (-1.0, 0.0),
+                (0.0, 1.0),
+                (0.0, -1.0),
+                (1.0, 1.0),
+                (1.0, -1.0),
+                (-1.0, 1.0),
+                (-1.0, -1.0),
+            ]
+            .iter()
+            .map(|&(sx, sy)| {
+                crate::pose::apply_camera_increment(
+                    &best.pose,
+                    &centre,
+                    &Vector3::new(sx * a, sy * a, 0.0),
+                    &Vector3::zeros(),
+                )
+            })
+            .collect()
+        };
+        let mut improved = false;
+        for candidate in candidates {
+            if cost.centroid_camera(&candidate).z > -params.lm.min_focus_distance_mm {
+                continue;
+            }
+            let out = staged_lm(cost, &candidate, Hints::Global, &params.lm);
+            extra_iterations += out.iterations;
+            extra_evaluations += out.evaluations;
+            tracing::debug!(
+                round,
+                rmsd_mm = out.rmsd_mm,
+                best_mm = best.rmsd_mm,
+                "restart"
+            );
+            if out.rmsd_mm < best.rmsd_mm {
+                best = out;
+                improved = true;
+                if !params.fit_is_suspect(&best.evaluation) {
+                    break;
+                }
+            }
+        }
+        if !improved && round > 0 {
+            break;
+        }
+    }
+    best.iterations += extra_iterations;
+    best.evaluations += extra_evaluations;
+    best
 }
 
 fn inlier_fraction(w: &[f64]) -> f64 {

@@ -47,8 +47,8 @@ const BASIN_MARGIN_MM: f64 = 0.15;
 const BASIN_SEPARATION_MM: f64 = 2.0;
 /// The fine field is trusted for a polish when the coarse minimum is this far inside the band.
 const FINE_ENTRY_SLACK_MM: f64 = 0.3;
-/// Maximum cells a fine descent may walk.
-const MAX_FINE_STEPS: usize = 80;
+/// Maximum cells a descent may walk.
+const MAX_DESCENT_STEPS: usize = 80;
 
 /// Cubic `p0 + p1 τ + p2 τ² + p3 τ³` of the trilinear interpolant of `cell` along the segment
 /// starting at local coordinates `f0` with local direction `g` (per mm of τ).
@@ -288,57 +288,34 @@ impl MapView<'_> {
         e: &Vector3<f64>,
         t_start: f64,
     ) -> Option<RayMinimum> {
-        let g = &self.fine_geometry;
-        let (mut ijk, _) = locate(g, &(o + e * t_start))?;
-        let mut direction = 0i32; // 0 undecided, +1 forward, -1 backward
-        for _ in 0..MAX_FINE_STEPS {
-            let cell = self.fine_cell(ijk)?;
-            let lo = g_node(g, ijk);
-            let hi = lo + Vector3::repeat(g.spacing_mm);
-            let (t_in, t_out, enter_axis, exit_axis) = clip_to_box(o, e, &lo, &hi)?;
-            let len = t_out - t_in;
-            let inv = 1.0 / g.spacing_mm;
-            let p_in = o + e * t_in;
-            let f0 = [0, 1, 2].map(|a| (p_in[a] - g.origin_mm[a]) * inv - ijk[a] as f64);
-            let cubic = cell_cubic(&cell, f0, [e.x * inv, e.y * inv, e.z * inv]);
-            let (v, tau) = cubic_min(&cubic, len.max(0.0));
-            let t = t_in + tau;
-            let eps = 1e-9 * len.max(1e-6);
-            let at_end = tau >= len - eps;
-            let at_start = tau <= eps;
-            let next = if at_end && direction >= 0 && eval_cubic_derivative(&cubic, len) < 0.0 {
-                direction = 1;
-                step_cell(ijk, exit_axis, e[exit_axis] > 0.0, g)
-            } else if at_start && direction <= 0 && eval_cubic_derivative(&cubic, 0.0) > 0.0 {
-                direction = -1;
-                step_cell(ijk, enter_axis, e[enter_axis] < 0.0, g)
-            } else {
-                let p = o + e * t;
-                let mut grad = gradient_at(g, &cell, &p);
-                // A minimum on a cell face sits on a kink of the interpolant: take the mean of
-                // the two one-sided gradients.
-                let across = if at_end {
-                    step_cell(ijk, exit_axis, e[exit_axis] > 0.0, g)
-                } else if at_start {
-                    step_cell(ijk, enter_axis, e[enter_axis] < 0.0, g)
-                } else {
-                    None
-                };
-                if let Some(n) = across
-                    && let Some(nc) = self.fine_cell(n)
-                {
-                    grad = kink_gradient(grad, gradient_at(g, &nc, &p), e);
-                }
-                return Some(RayMinimum {
-                    distance_mm: v,
-                    lambda_mm: t,
-                    gradient_model: perpendicular_to(grad, e),
-                    source: FieldSource::Fine,
-                });
-            };
-            ijk = next?;
-        }
-        None
+        descent(
+            &self.fine_geometry,
+            |ijk| self.fine_cell(ijk),
+            o,
+            e,
+            t_start,
+            FieldSource::Fine,
+        )
+    }
+
+    /// The same descent in the coarse field (for warm rays that stay outside the band).
+    pub fn coarse_descent(
+        &self,
+        o: &Point3<f64>,
+        e: &Vector3<f64>,
+        t_start: f64,
+    ) -> Option<RayMinimum> {
+        let g = &self.coarse_geometry;
+        descent(
+            g,
+            |ijk| {
+                (ijk.iter().zip(&g.dims).all(|(&i, &d)| i + 1 < d)).then(|| self.coarse_cell(ijk))
+            },
+            o,
+            e,
+            t_start,
+            FieldSource::Coarse,
+        )
     }
 
     /// Global minimum along the ray over the coarse field, pruned by brick lower bounds.
@@ -402,8 +379,8 @@ impl MapView<'_> {
 
     /// The signed minimum distance along the ray `o + λe` (model coordinates, `e` unit).
     ///
-    /// With a `hint` (the previous minimiser), only a fine descent from it is made; if that
-    /// leaves the band, or without a hint, the global search runs.
+    /// With a `hint` (the previous minimiser), only a descent from it is made (fine, or coarse
+    /// then fine); without a hint, or if the descent leaves the map, the global search runs.
     pub fn ray_minimum(
         &self,
         o: &Point3<f64>,
@@ -411,10 +388,20 @@ impl MapView<'_> {
         hint: Option<f64>,
         scratch: &mut SearchScratch,
     ) -> RayMinimum {
-        if let Some(t) = hint
-            && let Some(m) = self.fine_descent(o, e, t)
-        {
-            return m;
+        if let Some(t) = hint {
+            if let Some(m) = self.fine_descent(o, e, t) {
+                return m;
+            }
+            // Outside the band: descend the coarse field, and polish if that reaches the band.
+            if let Some(c) = self.coarse_descent(o, e, t) {
+                let band = self.fine_band_raw as f64 * super::distance_map::FINE_QUANTUM_MM as f64;
+                if c.distance_mm >= band - FINE_ENTRY_SLACK_MM {
+                    return c;
+                }
+                if let Some(m) = self.fine_descent(o, e, c.lambda_mm) {
+                    return m;
+                }
+            }
         }
         self.global_minimum(o, e, scratch)
     }
@@ -465,6 +452,69 @@ impl MapView<'_> {
             }
         })
     }
+}
+
+/// Exact descent of a trilinear field along the ray from `t_start` to the nearest local
+/// minimum, walking cell to cell. `None` if the start or the walk leaves the field.
+fn descent(
+    g: &GridGeometry,
+    cell_at: impl Fn([usize; 3]) -> Option<Cell>,
+    o: &Point3<f64>,
+    e: &Vector3<f64>,
+    t_start: f64,
+    source: FieldSource,
+) -> Option<RayMinimum> {
+    let (mut ijk, _) = locate(g, &(o + e * t_start))?;
+    let mut direction = 0i32; // 0 undecided, +1 forward, -1 backward
+    let inv = 1.0 / g.spacing_mm;
+    let gl = [e.x * inv, e.y * inv, e.z * inv];
+    for _ in 0..MAX_DESCENT_STEPS {
+        let cell = cell_at(ijk)?;
+        let lo = g_node(g, ijk);
+        let hi = lo + Vector3::repeat(g.spacing_mm);
+        let (t_in, t_out, enter_axis, exit_axis) = clip_to_box(o, e, &lo, &hi)?;
+        let len = (t_out - t_in).max(0.0);
+        let p_in = o + e * t_in;
+        let f0 = [0, 1, 2].map(|a| (p_in[a] - g.origin_mm[a]) * inv - ijk[a] as f64);
+        let cubic = cell_cubic(&cell, f0, gl);
+        let (v, tau) = cubic_min(&cubic, len);
+        let t = t_in + tau;
+        let eps = 1e-9 * len.max(1e-6);
+        let at_end = tau >= len - eps;
+        let at_start = tau <= eps;
+        let next = if at_end && direction >= 0 && eval_cubic_derivative(&cubic, len) < 0.0 {
+            direction = 1;
+            step_cell(ijk, exit_axis, e[exit_axis] > 0.0, g)
+        } else if at_start && direction <= 0 && eval_cubic_derivative(&cubic, 0.0) > 0.0 {
+            direction = -1;
+            step_cell(ijk, enter_axis, e[enter_axis] < 0.0, g)
+        } else {
+            let p = o + e * t;
+            let mut grad = gradient_at(g, &cell, &p);
+            // A minimum on a cell face sits on a kink of the interpolant: combine the two
+            // one-sided gradients.
+            let across = if at_end {
+                step_cell(ijk, exit_axis, e[exit_axis] > 0.0, g)
+            } else if at_start {
+                step_cell(ijk, enter_axis, e[enter_axis] < 0.0, g)
+            } else {
+                None
+            };
+            if let Some(n) = across
+                && let Some(nc) = cell_at(n)
+            {
+                grad = kink_gradient(grad, gradient_at(g, &nc, &p), e);
+            }
+            return Some(RayMinimum {
+                distance_mm: v,
+                lambda_mm: t,
+                gradient_model: perpendicular_to(grad, e),
+                source,
+            });
+        };
+        ijk = next?;
+    }
+    None
 }
 
 /// Gradient of a minimum that sits on a kink between two one-sided gradients `g1`, `g2`.
