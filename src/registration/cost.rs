@@ -281,6 +281,7 @@ impl<'m> RayCost<'m> {
         let origin_model = Point3::from(-(rot_t * pose.translation.vector));
         let c_cam = self.centroid_camera(pose);
         let mut rescored = 0;
+        let mut boundary: Vec<((u32, u32), super::ray_search::RayMinimum)> = Vec::new();
         for i in 0..pixels.len() {
             if out.residuals[i] >= 0.0 {
                 continue;
@@ -304,9 +305,18 @@ impl<'m> RayCost<'m> {
             }
             let q = binned.pixel_to_image_mm(&b);
             let d = scope.ray_direction(&q).into_inner();
-            let m = self
-                .view
-                .global_minimum(&origin_model, &(rot_t * d), &mut self.scratch);
+            // Neighbouring contour points share nearest outside pixels: search each ray once.
+            let key = (bx as u32, by as u32);
+            let m = match boundary.iter().find(|(k, _)| *k == key) {
+                Some((_, m)) => *m,
+                None => {
+                    let m =
+                        self.view
+                            .global_minimum(&origin_model, &(rot_t * d), &mut self.scratch);
+                    boundary.push((key, m));
+                    m
+                }
+            };
             let to_object = m.lambda_mm
                 / (q.coords.norm_squared() + scope.principal_distance_mm.powi(2)).sqrt();
             let r = m.distance_mm - depth_px * binned.pixel_pitch_mm * to_object;

@@ -71,6 +71,14 @@ pub struct LmParams {
     /// limit. A fine stage refines, it does not relocate: from a poor coarse fit Eq. (1)
     /// would otherwise carry a thin shell steadily towards the focus.
     pub max_travel_mm: Option<f64>,
+    /// Initial damping μ₀ relative to the largest diagonal of JᵀJ. Small: the depth valley's
+    /// curvature is orders of magnitude below the diagonal, so a large μ₀ spends iterations
+    /// shrinking μ before any real progress along it; failed steps raise μ quickly anyway.
+    pub initial_damping: f64,
+    /// Confirm the final minimisers with a global ray search (and continue if any ray's true
+    /// minimum had moved elsewhere). Off for intermediate stages, whose result the next stage
+    /// re-examines anyway.
+    pub final_global_check: bool,
     /// End the solve when the coarse stage ends (the caller runs the fine stage, e.g. on all
     /// contour points after a coarse stage on a subset).
     pub stop_after_coarse: bool,
@@ -96,6 +104,8 @@ impl Default for LmParams {
             stop_after_coarse: false,
             min_focus_distance_mm: 150.0,
             max_travel_mm: None,
+            final_global_check: true,
+            initial_damping: 1e-6,
         }
     }
 }
@@ -258,7 +268,7 @@ pub fn solve(
     weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
     let (mut a, mut b, mut f) = normal_equations(&ev, &w, params.residual_cap_mm);
     let max_diag = (0..6).map(|k| a[(k, k)]).fold(0.0f64, f64::max);
-    let mut mu = 1e-3 * max_diag.max(1e-12);
+    let mut mu = params.initial_damping * max_diag.max(1e-12);
     let mut nu = 2.0;
     let mut termination = Termination::MaxIterations;
     let mut iterations = 0;
@@ -405,6 +415,17 @@ pub fn solve(
         // Stopped in the coarse stage: report Eq. (1) residuals, not the aided ones.
         cost.evaluate_stage_into(&pose, Hints::Global, false, &mut ev);
         evaluations += 1;
+    }
+    if !params.final_global_check {
+        return LmOutcome {
+            rmsd_mm: ev.rmsd_mm(),
+            pose,
+            iterations,
+            evaluations,
+            termination,
+            evaluation: ev,
+            weights: w,
+        };
     }
     // Confirm the last warm evaluation with a global search: a ray whose true minimum moved
     // to another part of the model would otherwise go unnoticed.

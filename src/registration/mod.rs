@@ -45,6 +45,7 @@ pub enum Method {
     /// LM, then depth refinement, then LM again (Sec. II-D2).
     Proposed,
     /// Downhill simplex modified by simulated annealing.
+    #[value(name = "simplex_sa", alias = "simplex-sa")]
     SimplexSa,
 }
 
@@ -112,17 +113,19 @@ pub struct RestartParams {
     /// Restart when the RMSD exceeds this multiple of the expected floor
     /// `sqrt(contour_noise² + map_error²)`.
     pub rmsd_factor: f64,
-    /// …or when the 99th percentile of |d_i| exceeds `p99_factor·contour_noise + 0.05 mm`:
+    /// …or when the 99th percentile of |d_i| exceeds `p99_factor·contour_noise + 0.1 mm`:
     /// a false minimum leaves a stretch of contour unmatched, which raises the tail first.
     pub p99_factor: f64,
     /// Rotation of the restart candidates about the image-plane axes (deg).
     pub rotation_deg: f64,
-    /// RMSD (mm) beyond which the fit is taken as lost altogether, so restarts also begin from
-    /// the start pose's mirrors and in-plane shifts of it.
+    /// Coarse-stage RMSD (mm, silhouette-aided, depth held) beyond which the fit is taken as
+    /// lost, so coarse stages also run from the start pose's mirrors and in-plane shifts.
     pub gross_rmsd_mm: f64,
     /// In-plane shift of those restarts (mm).
     pub translation_mm: f64,
-    /// Rounds of rotated candidates after the mirror round (each from the best fit so far).
+    /// Best coarse candidates finished per round.
+    pub finish_per_round: usize,
+    /// Rounds of candidates for a suspect fine fit (mirrors and rotations, then wider rotations).
     pub max_rounds: usize,
 }
 
@@ -132,15 +135,19 @@ impl Default for RestartParams {
             rmsd_factor: 1.25,
             p99_factor: 2.5,
             rotation_deg: 8.0,
-            gross_rmsd_mm: 0.5,
+            gross_rmsd_mm: 0.35,
             translation_mm: 6.0,
+            finish_per_round: 2,
             max_rounds: 2,
         }
     }
 }
 
-/// Residual left by the distance map's interpolation at a perfect fit (mm).
+/// Residual left by the distance map's interpolation at a perfect fit (mm, RMS).
 const MAP_ERROR_MM: f64 = 0.015;
+/// Tail allowance for the 99th percentile (mm): at sharp implant edges the 0.25 mm map
+/// overestimates grazing distances by up to about 0.1 mm even at the true pose.
+const P99_SLACK_MM: f64 = 0.1;
 
 impl RegistrationParams {
     /// Whether a fit leaves more misfit than contour noise explains (see [`RestartParams`]).
@@ -155,7 +162,7 @@ impl RegistrationParams {
             return false;
         }
         a.sort_by(f64::total_cmp);
-        a[(a.len() * 99 / 100).min(a.len() - 1)] > self.restarts.p99_factor * noise + 0.05
+        a[(a.len() * 99 / 100).min(a.len() - 1)] > self.restarts.p99_factor * noise + P99_SLACK_MM
     }
 }
 
@@ -348,41 +355,40 @@ const FINE_STAGE_TRAVEL_MM: f64 = 25.0;
 /// hundred, and the stage only has to reach the right basin.
 const COARSE_STAGE_POINTS: usize = 400;
 
-/// LM with its coarse stage on a subset of the rays, then the fine stage on all of them.
-fn staged_lm(
-    cost: &mut RayCost<'_>,
-    start: &Pose,
-    hints: Hints<'_>,
-    params: &LmParams,
-) -> lm::LmOutcome {
-    let coarse_wanted =
-        params.lock_depth_first || (params.silhouette_aid && cost.has_silhouette_aid());
-    if !coarse_wanted || params.lock_depth_always {
-        return lm::solve(cost, start, hints, params);
-    }
-    let step = cost.len().div_ceil(COARSE_STAGE_POINTS).max(1);
-    let mut sub = cost.subset(step);
-    let coarse = lm::solve(
-        &mut sub,
+/// The coarse stage (Sec. "coarse stage" of [`lm::solve`]) on a subset of the rays.
+fn coarse_stage(sub: &mut RayCost<'_>, start: &Pose, params: &LmParams) -> lm::LmOutcome {
+    lm::solve(
+        sub,
         start,
         Hints::Global,
         &LmParams {
             stop_after_coarse: true,
+            final_global_check: false,
             ..*params
         },
-    );
-    // With the silhouette aid, free the depth while still scoring crossing rays by their depth
-    // in the silhouette: released straight into Eq. (1) from a poor coarse fit, the thin-shell
-    // bias of §II-D1's residual walks the model towards the focus.
+    )
+}
+
+/// From a coarse fit to the final fit on all rays: with the silhouette aid, first free the
+/// depth while still scoring crossing rays by their depth in the silhouette (released
+/// straight into Eq. (1) from a poor coarse fit, the thin-shell bias of the residual walks the
+/// model towards the focus), then Eq. (1) alone.
+fn finish_stages(
+    cost: &mut RayCost<'_>,
+    sub: &mut RayCost<'_>,
+    coarse: &lm::LmOutcome,
+    params: &LmParams,
+) -> lm::LmOutcome {
     let (mid_pose, mid_iterations, mid_evaluations) =
-        if params.silhouette_aid && cost.has_silhouette_aid() {
+        if params.silhouette_aid && sub.has_silhouette_aid() {
             let mid = lm::solve(
-                cost,
+                sub,
                 &coarse.pose,
                 Hints::Global,
                 &LmParams {
                     lock_depth_first: false,
                     stop_after_coarse: true,
+                    final_global_check: false,
                     ..*params
                 },
             );
@@ -391,6 +397,14 @@ fn staged_lm(
             (coarse.pose, 0, 0)
         };
     let mut fine = lm::solve(cost, &mid_pose, Hints::Global, &fine_only(params));
+    tracing::debug!(
+        coarse_rmsd_mm = coarse.rmsd_mm,
+        coarse_iterations = coarse.iterations,
+        mid_iterations,
+        fine_rmsd_mm = fine.rmsd_mm,
+        fine_iterations = fine.iterations,
+        "staged lm"
+    );
     fine.iterations += coarse.iterations + mid_iterations;
     fine.evaluations += coarse.evaluations + mid_evaluations;
     fine
@@ -423,45 +437,96 @@ pub fn mirror_candidates(pose: &Pose, centroid_model: &nalgebra::Point3<f64>) ->
         .collect()
 }
 
-/// [`staged_lm`], restarted while the RMSD stays above the trigger: first from the mirror
-/// poses, then from rotations about the image-plane axes of the best fit so far.
+/// Rays in the coarse stage: every `step`-th.
+fn coarse_step(cost: &RayCost<'_>) -> usize {
+    cost.len().div_ceil(COARSE_STAGE_POINTS).max(1)
+}
+
+/// LM from `start` with the staged schedule and restarts.
+///
+/// 1. Coarse stage from the start. If its RMSD says the fit is lost (above
+///    `gross_rmsd_mm`), coarse stages also run from the start's mirror poses and in-plane
+///    shifts, and from the coarse fit's mirrors; the best coarse fit goes on.
+/// 2. Fine stages on all rays.
+/// 3. If the fine fit is suspect ([`RegistrationParams::fit_is_suspect`]), coarse stages run
+///    from its mirror poses and from rotations about the image-plane axes, and the best coarse
+///    candidates are finished; the lowest RMSD wins.
+///
+/// Candidates are ranked by their cheap coarse stage and only the best are finished, since
+/// finishing a false candidate costs as much as the whole registration.
 fn lm_with_restarts(
     cost: &mut RayCost<'_>,
     start: &Pose,
     hints: Hints<'_>,
     params: &RegistrationParams,
 ) -> lm::LmOutcome {
-    let mut best = staged_lm(cost, start, hints, &params.lm);
+    let lmp = &params.lm;
+    let staged = lmp.lock_depth_first || (lmp.silhouette_aid && cost.has_silhouette_aid());
+    if !staged || lmp.lock_depth_always {
+        return lm::solve(cost, start, hints, lmp);
+    }
     let r = &params.restarts;
-    let mut extra_iterations = 0;
-    let mut extra_evaluations = 0;
     let centroid = cost.map().centroid_model();
-    for round in 0..=r.max_rounds {
+    let mut sub = cost.subset(coarse_step(cost));
+    let mut extra = (0usize, 0usize);
+    let run_coarse =
+        |sub: &mut RayCost<'_>, p: &Pose, extra: &mut (usize, usize)| -> Option<lm::LmOutcome> {
+            if sub.centroid_camera(p).z > -lmp.min_focus_distance_mm {
+                return None;
+            }
+            let out = coarse_stage(sub, p, lmp);
+            extra.0 += out.iterations;
+            extra.1 += out.evaluations;
+            Some(out)
+        };
+    let Some(first) = run_coarse(&mut sub, start, &mut extra) else {
+        return lm::solve(cost, start, hints, &fine_only(lmp));
+    };
+    extra = (0, 0);
+    let mut best_coarse = first;
+    if best_coarse.rmsd_mm > r.gross_rmsd_mm {
+        let s = r.translation_mm;
+        let mut candidates = mirror_candidates(start, &centroid);
+        candidates.extend(
+            [(s, 0.0), (-s, 0.0), (0.0, s), (0.0, -s)]
+                .iter()
+                .map(|&(x, y)| {
+                    Pose::from_parts(
+                        (start.translation.vector + Vector3::new(x, y, 0.0)).into(),
+                        start.rotation,
+                    )
+                }),
+        );
+        candidates.extend(mirror_candidates(&best_coarse.pose, &centroid));
+        for c in candidates {
+            if let Some(out) = run_coarse(&mut sub, &c, &mut extra) {
+                tracing::debug!(
+                    rmsd_mm = out.rmsd_mm,
+                    best_mm = best_coarse.rmsd_mm,
+                    "coarse restart"
+                );
+                if out.rmsd_mm < best_coarse.rmsd_mm {
+                    best_coarse = out;
+                    if best_coarse.rmsd_mm <= r.gross_rmsd_mm {
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    let mut best = finish_stages(cost, &mut sub, &best_coarse, lmp);
+    for round in 0..r.max_rounds {
         if !params.fit_is_suspect(&best.evaluation) {
             break;
         }
-        let candidates: Vec<Pose> = if round == 0 {
-            let mut c = mirror_candidates(&best.pose, &centroid);
-            if best.rmsd_mm > r.gross_rmsd_mm {
-                // Nowhere near: the start itself sent the fit astray. Try from its mirror
-                // poses and from shifted copies of it too.
-                c.extend(mirror_candidates(start, &centroid));
-                let s = r.translation_mm;
-                c.extend(
-                    [(s, 0.0), (-s, 0.0), (0.0, s), (0.0, -s)]
-                        .iter()
-                        .map(|&(x, y)| {
-                            Pose::from_parts(
-                                (start.translation.vector + Vector3::new(x, y, 0.0)).into(),
-                                start.rotation,
-                            )
-                        }),
-                );
-            }
-            c
+        let mut candidates = if round == 0 {
+            mirror_candidates(&best.pose, &centroid)
         } else {
-            let centre = cost.centroid_camera(&best.pose);
-            let a = r.rotation_deg.to_radians();
+            Vec::new()
+        };
+        let centre = cost.centroid_camera(&best.pose);
+        let a = r.rotation_deg.to_radians() * (round + 1) as f64 / r.max_rounds.max(1) as f64;
+        candidates.extend(
             [
                 (1.0, 0.0),
                 (-1.0, 0.0),
@@ -480,17 +545,18 @@ fn lm_with_restarts(
                     &Vector3::new(sx * a, sy * a, 0.0),
                     &Vector3::zeros(),
                 )
-            })
-            .collect()
-        };
+            }),
+        );
+        let mut ranked: Vec<lm::LmOutcome> = candidates
+            .iter()
+            .filter_map(|c| run_coarse(&mut sub, c, &mut extra))
+            .collect();
+        ranked.sort_by(|x, y| x.rmsd_mm.total_cmp(&y.rmsd_mm));
         let mut improved = false;
-        for candidate in candidates {
-            if cost.centroid_camera(&candidate).z > -params.lm.min_focus_distance_mm {
-                continue;
-            }
-            let out = staged_lm(cost, &candidate, Hints::Global, &params.lm);
-            extra_iterations += out.iterations;
-            extra_evaluations += out.evaluations;
+        for c in ranked.iter().take(r.finish_per_round.max(1)) {
+            let out = finish_stages(cost, &mut sub, c, lmp);
+            extra.0 += out.iterations;
+            extra.1 += out.evaluations;
             tracing::debug!(
                 round,
                 rmsd_mm = out.rmsd_mm,
@@ -509,8 +575,8 @@ fn lm_with_restarts(
             break;
         }
     }
-    best.iterations += extra_iterations;
-    best.evaluations += extra_evaluations;
+    best.iterations += extra.0;
+    best.evaluations += extra.1;
     best
 }
 

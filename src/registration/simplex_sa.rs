@@ -68,7 +68,37 @@ pub struct SimplexSaOutcome {
 }
 
 /// Minimises the mean squared distance `E/N` from `start`.
+///
+/// With the silhouette aid available (see [`super::silhouette_aid`]) the search runs as the LM
+/// does: first on about 400 rays with crossing rays scored by their depth in the silhouette,
+/// then on all rays with Eq. (1) alone from the best point found, with a smaller simplex and a
+/// cooler start; so both optimisers are compared on the same objective.
 pub fn solve(cost: &mut RayCost<'_>, start: &Pose, params: &SimplexSaParams) -> SimplexSaOutcome {
+    if !cost.has_silhouette_aid() {
+        return anneal(cost, start, params, false);
+    }
+    let mut sub = cost.subset(cost.len().div_ceil(400).max(1));
+    let coarse = anneal(&mut sub, start, params, true);
+    let fine_params = SimplexSaParams {
+        initial_step_mm: 0.25 * params.initial_step_mm,
+        initial_step_rad: 0.25 * params.initial_step_rad,
+        initial_temperature_fraction: 0.1 * params.initial_temperature_fraction,
+        seed: params.seed ^ 0x5A5A,
+        ..*params
+    };
+    let mut fine = anneal(cost, &coarse.pose, &fine_params, false);
+    fine.iterations += coarse.iterations;
+    fine.evaluations += coarse.evaluations;
+    fine
+}
+
+/// One simplex–annealing run on `cost` (silhouette-aided or Eq. (1)).
+fn anneal(
+    cost: &mut RayCost<'_>,
+    start: &Pose,
+    params: &SimplexSaParams,
+    aided: bool,
+) -> SimplexSaOutcome {
     let centre = cost.centroid_camera(start);
     let pose_of = |x: &V6| {
         apply_camera_increment(
@@ -79,13 +109,15 @@ pub fn solve(cost: &mut RayCost<'_>, start: &Pose, params: &SimplexSaParams) -> 
         )
     };
     let n_rays = cost.len().max(1) as f64;
-    let first = cost.evaluate(start, Hints::Global, false);
+    let mut first = Evaluation::default();
+    cost.evaluate_stage_into(start, Hints::Global, aided, &mut first);
     let mut best_lambdas = first.lambdas.clone();
     let mut evaluations = 1usize;
+    let mut scratch = Evaluation::default();
     let mut f = |x: &V6, hints: &[f64], evals: &mut usize| -> (f64, Vec<f64>) {
         *evals += 1;
-        let ev = cost.evaluate(&pose_of(x), Hints::From(hints), false);
-        (ev.sum_squares() / n_rays, ev.lambdas)
+        cost.evaluate_stage_into(&pose_of(x), Hints::From(hints), aided, &mut scratch);
+        (scratch.sum_squares() / n_rays, scratch.lambdas.clone())
     };
     let mut rng = Rng::seed_from_u64(params.seed);
     let mut simplex: Vec<V6> = vec![V6::zeros()];
