@@ -60,6 +60,8 @@ enum ExperimentCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Evaluation curves of Figs. 4 and 5: RMSD against the error given to each DOF.
+    Curves(CurvesArgs),
 }
 
 #[derive(Subcommand)]
@@ -179,6 +181,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Experiment(ExperimentCommand::JtmlSilhouettes { data, json }) => {
             jtml_cmd(&data, json)
         }
+        Command::Experiment(ExperimentCommand::Curves(args)) => curves_cmd(args),
         Command::Implants(ImplantsCommand::Export { dir }) => export_cmd(&dir),
         Command::CheckModel {
             stl,
@@ -373,6 +376,134 @@ fn export_cmd(dir: &Path) -> Result<()> {
             report.extent_mm[1],
             report.extent_mm[2]
         );
+    }
+    Ok(())
+}
+
+/// Options of `experiment curves` (Figs. 4 and 5, Sec. III-A1/A2).
+#[derive(Args)]
+struct CurvesArgs {
+    /// Output directory for curves.csv, fig4_<component>.png and fig5_<component>.png.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    models: ModelArgs,
+    /// Components.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Component::Femoral])]
+    components: Vec<Component>,
+    /// Focus-to-centroid distances (mm); Fig. 4 is drawn at the largest.
+    #[arg(long, value_delimiter = ',', default_values_t = [500.0, 650.0, 850.0])]
+    distances: Vec<f64>,
+    /// Contour precision of the fixed contours rendered at the truth.
+    #[arg(long, value_enum, default_value_t = Precision::Pixel)]
+    contours: Precision,
+    /// Which lateral view of the paper-sim sweep gives the orientation.
+    #[arg(long, default_value_t = 4)]
+    view: usize,
+    /// Number of views in that sweep.
+    #[arg(long, default_value_t = 10)]
+    views: usize,
+    /// Half-range of the tx, ty errors (mm).
+    #[arg(long, default_value_t = 5.0)]
+    translation_range_mm: f64,
+    /// Step of the tx, ty errors (mm).
+    #[arg(long, default_value_t = 0.1)]
+    translation_step_mm: f64,
+    /// Half-range of the depth (tz) error (mm).
+    #[arg(long, default_value_t = 20.0)]
+    depth_range_mm: f64,
+    /// Step of the depth (tz) error (mm).
+    #[arg(long, default_value_t = 0.25)]
+    depth_step_mm: f64,
+    /// Half-range of the rotation errors (deg).
+    #[arg(long, default_value_t = 5.0)]
+    rotation_range_deg: f64,
+    /// Step of the rotation errors (deg).
+    #[arg(long, default_value_t = 0.1)]
+    rotation_step_deg: f64,
+    /// Worker threads.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Print the summary as one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+fn curves_cmd(args: CurvesArgs) -> Result<()> {
+    use fluorotrack::experiment::curves::{self, CurveSettings};
+    let started = Instant::now();
+    let settings = CurveSettings {
+        distances_mm: args.distances.clone(),
+        view: args.view,
+        views: args.views,
+        translation_range_mm: args.translation_range_mm,
+        translation_step_mm: args.translation_step_mm,
+        depth_range_mm: args.depth_range_mm,
+        depth_step_mm: args.depth_step_mm,
+        rotation_range_deg: args.rotation_range_deg,
+        rotation_step_deg: args.rotation_step_deg,
+        precision: args.contours.into(),
+        threads: args.threads.max(1),
+        ..CurveSettings::default()
+    };
+    let mut models = Vec::new();
+    for &c in &args.components {
+        let (mesh, name) = component_mesh(c, &args.models)?;
+        let map = load_map(&mesh, &name, &args.models)?;
+        models.push((c, mesh, map));
+    }
+    let inputs: Vec<ComponentInput<'_>> = models
+        .iter()
+        .map(|(c, mesh, map)| ComponentInput {
+            component: *c,
+            mesh,
+            map,
+        })
+        .collect();
+    let total = inputs.len() * settings.distances_mm.len() * settings.samples_per_case();
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} curves [{elapsed_precise}] {bar:40} {pos}/{len} RMSD samples (eta {eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let set = curves::compute(&inputs, &settings, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let mut written = vec![args.out.join("curves.csv")];
+    curves::write_csv(&written[0], &set)?;
+    let fig4_mm = settings
+        .fig4_distance_mm()
+        .context("no distance given for Fig. 4")?;
+    for &c in &args.components {
+        let p4 = args.out.join(format!("fig4_{}.png", c.name()));
+        curves::plot_fig4(&p4, &set, c, fig4_mm)?;
+        let p5 = args.out.join(format!("fig5_{}.png", c.name()));
+        curves::plot_fig5(&p5, &set, c)?;
+        written.extend([p4, p5]);
+    }
+    let summaries = curves::summarise(&set);
+    let elapsed_s = started.elapsed().as_secs_f64();
+    tracing::info!(elapsed_s, samples = total, "curves done");
+    if args.json {
+        let report = serde_json::json!({
+            "settings": set.settings,
+            "contour_points": set.contour_points,
+            "probe_offset": curves::PROBE_OFFSET,
+            "half_width_level_mm": curves::HALF_WIDTH_LEVEL_MM,
+            "summary": summaries,
+            "files": written.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+            "elapsed_s": elapsed_s,
+        });
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", curves::summary_table(&summaries));
+        for p in &written {
+            println!("wrote {}", p.display());
+        }
+        println!("{total} RMSD samples in {elapsed_s:.1} s");
     }
     Ok(())
 }
