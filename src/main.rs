@@ -163,6 +163,13 @@ impl From<Precision> for ContourPrecision {
 }
 
 fn main() {
+    // Behave like other Unix tools when the reader goes away (`fluorotrack ... | head`):
+    // end quietly on SIGPIPE instead of panicking in println!.
+    #[cfg(unix)]
+    // SAFETY: resetting a signal disposition to its default before any thread is started.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
     tracing_subscriber::fmt()
@@ -348,8 +355,24 @@ fn jtml_cmd(data: &Path, json: bool) -> Result<()> {
         .with_context(|| format!("JTML silhouette check in {}", data.display()))?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    println!(
+        "{}: models at their reference poses vs the label masks ({} / {} triangles{})",
+        report.data_dir.display(),
+        report.model_triangles[0],
+        report.model_triangles[1],
+        if report.winding_reversed.iter().any(|&r| r) { "; inward-wound STL reversed" } else { "" }
+    );
+    println!(
+        "{:<16} {:<8} {:>8} {:>10} {:>12} {:>10} {:>10}",
+        "frame", "comp", "IoU", "diff px", "centroid px", "bnd≤1px", "bnd≤2px"
+    );
+    for c in &report.checks {
+        println!(
+            "{:<16} {:<8} {:>8.5} {:>10} {:>12.3} {:>10.3} {:>10.3}",
+            c.frame, c.component, c.iou, c.differing_px, c.centroid_offset_norm_px, c.boundary_within_1px_fraction, c.boundary_within_2px_fraction
+        );
     }
     Ok(())
 }

@@ -372,4 +372,11 @@ mod tests {
         let e = read_calibration(&tm, (1024, 1024)).unwrap_err().to_string();
         assert!(e.contains("c.toml:2"), "{e}");
     }
+
+    #[test]
+    fn shipped_paper_geometry_config_matches_the_built_in_one() {
+        let text = include_str!("../../configs/paper_sim_fluoroscope.toml");
+        let parsed: CalibrationToml = toml::from_str(text).unwrap();
+        assert_eq!(parsed.fluoroscope, Fluoroscope::paper_simulation());
+    }
 }
