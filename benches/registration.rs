@@ -148,7 +148,7 @@ struct Scene {
     /// Ray minimisers at each warm start: what the previous frame's converged fit, sitting
     /// where this frame starts, hands on as hints. (A real previous frame has its own contour
     /// points; these benches reuse one contour set so that hint `i` belongs to ray `i`.)
-    warm_hints: Vec<Vec<f64>>,
+    warm_hints: Vec<Vec<[f64; 2]>>,
 }
 
 impl Scene {
@@ -217,7 +217,7 @@ impl Scene {
     }
 
     /// The starts and hints of a registration bench.
-    fn starts(&self, warm: bool) -> Vec<(Pose, Option<&[f64]>)> {
+    fn starts(&self, warm: bool) -> Vec<(Pose, Option<&[[f64; 2]]>)> {
         if warm {
             self.warm_starts
                 .iter()
@@ -241,7 +241,7 @@ fn scene(component: Component) -> &'static Scene {
     }
 }
 
-fn hints_of(h: Option<&[f64]>) -> Hints<'_> {
+fn hints_of(h: Option<&[[f64; 2]]>) -> Hints<'_> {
     h.map_or(Hints::Global, Hints::From)
 }
 
@@ -484,7 +484,7 @@ fn bench_cost(c: &mut Criterion<Clock>) {
         b.iter(|| cost.evaluate_into(black_box(&s.truth), Hints::Global, true, &mut global));
     });
 
-    let mut hints: Option<Vec<f64>> = None;
+    let mut hints: Option<Vec<[f64; 2]>> = None;
     let mut warm = Evaluation::default();
     let mut reported = false;
     g.bench_function("evaluate_warm", |b| {

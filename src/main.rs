@@ -362,7 +362,11 @@ fn jtml_cmd(data: &Path, json: bool) -> Result<()> {
         report.data_dir.display(),
         report.model_triangles[0],
         report.model_triangles[1],
-        if report.winding_reversed.iter().any(|&r| r) { "; inward-wound STL reversed" } else { "" }
+        if report.winding_reversed.iter().any(|&r| r) {
+            "; inward-wound STL reversed"
+        } else {
+            ""
+        }
     );
     println!(
         "{:<16} {:<8} {:>8} {:>10} {:>12} {:>10} {:>10}",
@@ -371,7 +375,13 @@ fn jtml_cmd(data: &Path, json: bool) -> Result<()> {
     for c in &report.checks {
         println!(
             "{:<16} {:<8} {:>8.5} {:>10} {:>12.3} {:>10.3} {:>10.3}",
-            c.frame, c.component, c.iou, c.differing_px, c.centroid_offset_norm_px, c.boundary_within_1px_fraction, c.boundary_within_2px_fraction
+            c.frame,
+            c.component,
+            c.iou,
+            c.differing_px,
+            c.centroid_offset_norm_px,
+            c.boundary_within_1px_fraction,
+            c.boundary_within_2px_fraction
         );
     }
     Ok(())

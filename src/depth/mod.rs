@@ -115,7 +115,7 @@ pub struct DepthOutcome {
     pub evaluations: usize,
     /// Ray minimisers near the chosen pose (hints for the final LM).
     #[serde(skip)]
-    pub lambdas: Vec<f64>,
+    pub lambdas: Vec<[f64; 2]>,
 }
 
 /// The pose translated by `offset_mm` along the unit vector `u`.
@@ -132,7 +132,7 @@ fn moved(pose: &Pose, u: &Vector3<f64>, offset_mm: f64) -> Pose {
 pub fn refine_depth(
     cost: &mut RayCost<'_>,
     pose: &Pose,
-    lambdas: &[f64],
+    lambdas: &[[f64; 2]],
     params: &DepthParams,
     lm: &LmParams,
 ) -> DepthOutcome {
@@ -163,7 +163,7 @@ pub fn refine_depth(
         ..*lm
     };
     // Profile samples fitted so far: (offset, pose, minimisers).
-    let mut fitted: Vec<(f64, Pose, Vec<f64>)> = vec![(0.0, *pose, lambdas.to_vec())];
+    let mut fitted: Vec<(f64, Pose, Vec<[f64; 2]>)> = vec![(0.0, *pose, lambdas.to_vec())];
     let mut sample = |o: f64, evaluations: &mut usize| -> f64 {
         if !profile {
             *evaluations += 1;
@@ -242,7 +242,7 @@ pub fn refine_depth(
         let shifted = lambdas
             .iter()
             .zip(cost.directions())
-            .map(|(l, d)| l + chosen * u.dot(d))
+            .map(|(l, d)| l.map(|x| x + chosen * u.dot(d)))
             .collect();
         (moved(pose, &u, chosen), shifted)
     };

@@ -11,12 +11,11 @@ use nalgebra::{Point2, Point3, Vector3};
 
 use super::distance_map::{DistanceMap, MapView};
 use super::ray_search::{FieldSource, SearchScratch};
-use super::silhouette_aid::NearestOutside;
+use super::silhouette_aid::CoarseSilhouette;
 use crate::contours::ContourPoint;
 use crate::imaging::Fluoroscope;
 use crate::model::TriMesh;
 use crate::pose::Pose;
-use crate::synthetic::silhouette::Silhouette;
 
 /// Binning of the silhouette rendered for the aided coarse stage.
 const AID_BINNING: u32 = 4;
@@ -49,11 +48,12 @@ fn to_canvas(p: &Point2<f64>, scope: &Fluoroscope, canvas: &Fluoroscope, k: u32)
 pub enum Hints<'a> {
     /// Global search on every ray.
     Global,
-    /// Fine descent from these minimisers (ray parameters, mm; NaN means no hint).
-    From(&'a [f64]),
+    /// Descent from these minimisers (ray parameters, mm, of the best basin and of a tracked
+    /// second basin; NaN means none).
+    From(&'a [[f64; 2]]),
     /// As `From`, for a model translated by this camera-frame vector since the hints were
     /// found: each minimiser moves by about `shift·d_i` along its ray.
-    Shifted(&'a [f64], Vector3<f64>),
+    Shifted(&'a [[f64; 2]], Vector3<f64>),
 }
 
 /// Residuals, Jacobian and minimisers of one cost evaluation.
@@ -63,8 +63,9 @@ pub struct Evaluation {
     pub residuals: Vec<f64>,
     /// `∂d_i/∂(ω, v)` for the centroid increment (rad, mm); empty unless requested.
     pub jacobian: Vec<[f64; 6]>,
-    /// Ray parameters of the minimisers (mm), usable as hints for the next evaluation.
-    pub lambdas: Vec<f64>,
+    /// Ray parameters of the minimisers (mm) and of any tracked second basin (NaN if none),
+    /// usable as hints for the next evaluation.
+    pub lambdas: Vec<[f64; 2]>,
     /// Rays whose minimum came from the fine band field.
     pub fine_rays: usize,
     /// Rays whose minimum came from the coarse field.
@@ -208,12 +209,12 @@ impl<'m> RayCost<'m> {
             let e = rot_t * d;
             let hint = match hints {
                 Hints::Global => None,
-                Hints::From(h) => h.get(i).copied().filter(|t| t.is_finite()),
+                Hints::From(h) => h.get(i).copied().filter(|t| t[0].is_finite()),
                 Hints::Shifted(h, s) => h
                     .get(i)
                     .copied()
-                    .filter(|t| t.is_finite())
-                    .map(|t| t + s.dot(&d)),
+                    .filter(|t| t[0].is_finite())
+                    .map(|t| t.map(|x| x + s.dot(&d))),
             };
             let m = self
                 .view
@@ -224,7 +225,7 @@ impl<'m> RayCost<'m> {
                 FieldSource::Outside => out.outside_rays += 1,
             }
             out.residuals.push(m.distance_mm);
-            out.lambdas.push(m.lambda_mm);
+            out.lambdas.push([m.lambda_mm, m.other_lambda_mm]);
             if jacobian {
                 let g = rot * m.gradient_model;
                 let x = Point3::from(d * m.lambda_mm);
@@ -262,20 +263,11 @@ impl<'m> RayCost<'m> {
         let k = AID_BINNING;
         let binned = binned_scope(scope, k, AID_CANVAS_FACTOR);
         // The model may leave the image during a coarse step; then there is nothing to add.
-        let sil = match Silhouette::render(mesh, pose, &binned) {
-            Ok(s) => s,
-            Err(e) => {
-                tracing::trace!("silhouette aid unavailable at this pose: {e}");
-                return 0;
-            }
+        let Some(sil) = CoarseSilhouette::render(mesh, pose, &binned) else {
+            tracing::trace!("silhouette aid unavailable at this pose");
+            return 0;
         };
-        let [c0, c1, r0, r1] = sil.bbox_px();
-        let (w, h) = (sil.width_px(), sil.height_px());
-        let x0 = c0.saturating_sub(1);
-        let y0 = r0.saturating_sub(1);
-        let x1 = (c1 + 2).min(w);
-        let y1 = (r1 + 2).min(h);
-        let nearest = NearestOutside::new(sil.mask(), w, x0, y0, x1, y1);
+        let nearest = sil.nearest_outside();
         let rot = pose.rotation.to_rotation_matrix();
         let rot_t = rot.transpose();
         let origin_model = Point3::from(-(rot_t * pose.translation.vector));
@@ -291,7 +283,7 @@ impl<'m> RayCost<'m> {
                 continue;
             }
             let (col, row) = (p.x as usize, p.y as usize);
-            if col >= w || row >= h || !sil.is_inside(col, row) {
+            if !sil.is_inside(col, row) {
                 continue;
             }
             let Some((bx, by)) = nearest.nearest(col, row) else {

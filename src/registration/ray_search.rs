@@ -34,6 +34,11 @@ pub struct RayMinimum {
     pub distance_mm: f64,
     /// Ray parameter (mm from the focus) of the minimiser.
     pub lambda_mm: f64,
+    /// Ray parameter of a second basin whose minimum comes within [`TRACK_MARGIN_MM`] of
+    /// this one (NaN if none): a ray can graze two parts of a model (both condyles in a
+    /// lateral view), and a warm search that followed only one would miss the other taking
+    /// over.
+    pub other_lambda_mm: f64,
     /// Field gradient at the minimiser, model coordinates.
     pub gradient_model: Vector3<f64>,
     /// Which field it came from.
@@ -43,6 +48,8 @@ pub struct RayMinimum {
 /// Coarse candidates within this margin of the best are polished in the fine field too, since
 /// the coarse field's interpolation error can misorder two nearly tangent basins.
 const BASIN_MARGIN_MM: f64 = 0.15;
+/// A second basin is tracked by warm searches while its minimum stays within this of the best.
+pub const TRACK_MARGIN_MM: f64 = 0.5;
 /// Candidates closer than this along the ray belong to the same basin.
 const BASIN_SEPARATION_MM: f64 = 2.0;
 /// The fine field is trusted for a polish when the coarse minimum is this far inside the band.
@@ -385,25 +392,49 @@ impl MapView<'_> {
         &self,
         o: &Point3<f64>,
         e: &Vector3<f64>,
-        hint: Option<f64>,
+        hint: Option<[f64; 2]>,
         scratch: &mut SearchScratch,
     ) -> RayMinimum {
-        if let Some(t) = hint {
-            if let Some(m) = self.fine_descent(o, e, t) {
-                return m;
+        if let Some([t1, t2]) = hint
+            && let Some(a) = self.warm_descent(o, e, t1)
+        {
+            let Some(b) = t2
+                .is_finite()
+                .then(|| self.warm_descent(o, e, t2))
+                .flatten()
+            else {
+                return a;
+            };
+            if (a.lambda_mm - b.lambda_mm).abs() <= BASIN_SEPARATION_MM {
+                return if b.distance_mm < a.distance_mm { b } else { a };
             }
-            // Outside the band: descend the coarse field, and polish if that reaches the band.
-            if let Some(c) = self.coarse_descent(o, e, t) {
-                let band = self.fine_band_raw as f64 * super::distance_map::FINE_QUANTUM_MM as f64;
-                if c.distance_mm >= band - FINE_ENTRY_SLACK_MM {
-                    return c;
-                }
-                if let Some(m) = self.fine_descent(o, e, c.lambda_mm) {
-                    return m;
-                }
+            let (mut best, other) = if b.distance_mm < a.distance_mm {
+                (b, a)
+            } else {
+                (a, b)
+            };
+            if other.distance_mm < best.distance_mm + TRACK_MARGIN_MM {
+                best.other_lambda_mm = other.lambda_mm;
             }
+            return best;
         }
         self.global_minimum(o, e, scratch)
+    }
+
+    /// Descent from `t`: fine, or coarse and then fine once it reaches the band.
+    fn warm_descent(&self, o: &Point3<f64>, e: &Vector3<f64>, t: f64) -> Option<RayMinimum> {
+        if !t.is_finite() {
+            return None;
+        }
+        if let Some(m) = self.fine_descent(o, e, t) {
+            return Some(m);
+        }
+        let c = self.coarse_descent(o, e, t)?;
+        let band = self.fine_band_raw as f64 * super::distance_map::FINE_QUANTUM_MM as f64;
+        if c.distance_mm >= band - FINE_ENTRY_SLACK_MM {
+            return Some(c);
+        }
+        Some(self.fine_descent(o, e, c.lambda_mm).unwrap_or(c))
     }
 
     /// The global search: coarse pruned walk, then fine polish of the candidate basins.
@@ -424,18 +455,29 @@ impl MapView<'_> {
             return RayMinimum {
                 distance_mm: v,
                 lambda_mm: t,
+                other_lambda_mm: f64::NAN,
                 gradient_model: grad,
                 source: FieldSource::Outside,
             };
         };
         let mut out: Option<RayMinimum> = None;
+        let mut runner_up = f64::NAN;
         for cand in [Some(best), second].into_iter().flatten() {
             if cand.0 < band - FINE_ENTRY_SLACK_MM
                 && let Some(m) = self.fine_descent(o, e, cand.1)
-                && out.is_none_or(|b| m.distance_mm < b.distance_mm)
             {
-                out = Some(m);
+                match out {
+                    Some(b) if m.distance_mm >= b.distance_mm => runner_up = m.lambda_mm,
+                    Some(b) => {
+                        runner_up = b.lambda_mm;
+                        out = Some(m);
+                    }
+                    None => out = Some(m),
+                }
             }
+        }
+        if let Some(m) = out.as_mut() {
+            m.other_lambda_mm = runner_up;
         }
         out.unwrap_or_else(|| {
             let g = &self.coarse_geometry;
@@ -447,6 +489,7 @@ impl MapView<'_> {
             RayMinimum {
                 distance_mm: best.0,
                 lambda_mm: best.1,
+                other_lambda_mm: second.map_or(f64::NAN, |s| s.1),
                 gradient_model: perpendicular_to(grad, e),
                 source: FieldSource::Coarse,
             }
@@ -508,6 +551,7 @@ fn descent(
             return Some(RayMinimum {
                 distance_mm: v,
                 lambda_mm: t,
+                other_lambda_mm: f64::NAN,
                 gradient_model: perpendicular_to(grad, e),
                 source,
             });
@@ -665,7 +709,12 @@ mod tests {
             }
             // A warm start from a nearby parameter finds the same minimum.
             if m.source == FieldSource::Fine {
-                let w = view.ray_minimum(&focus, &e, Some(m.lambda_mm + 1.5), &mut scratch);
+                let w = view.ray_minimum(
+                    &focus,
+                    &e,
+                    Some([m.lambda_mm + 1.5, f64::NAN]),
+                    &mut scratch,
+                );
                 assert!((w.distance_mm - m.distance_mm).abs() < 1e-3);
             }
         }

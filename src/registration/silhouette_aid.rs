@@ -11,6 +11,129 @@
 //! Jacobian it borrows (moving the silhouette boundary outwards deepens the point by as much).
 //! Near the solution both scores agree, and the final fit always uses Eq. (2) alone.
 
+use nalgebra::{Point2, Point3};
+
+use crate::imaging::Fluoroscope;
+use crate::model::TriMesh;
+use crate::pose::Pose;
+
+/// A coarse projected silhouette over its own bounding box (plus a one-pixel border of
+/// outside pixels), for the aid only: the exact renderer in
+/// [`crate::synthetic::silhouette`] also bins triangles for sub-pixel queries and scans the
+/// whole image, which costs several times more than the aid gains per evaluation.
+#[derive(Debug, Clone)]
+pub struct CoarseSilhouette {
+    /// Column of the crop's first pixel in the image.
+    pub x0: usize,
+    /// Row of the crop's first pixel.
+    pub y0: usize,
+    /// Crop width.
+    pub width: usize,
+    /// Crop height.
+    pub height: usize,
+    /// Row-major mask of the crop, 1 inside.
+    pub mask: Vec<u8>,
+}
+
+impl CoarseSilhouette {
+    /// Rasterises the front-facing triangles of a closed mesh at pixel centres (their union is
+    /// the silhouette). `None` if a vertex is within 1 mm of the focal plane or behind it, or
+    /// the silhouette does not lie inside the image with a one-pixel margin.
+    pub fn render(mesh: &TriMesh, pose: &Pose, scope: &Fluoroscope) -> Option<Self> {
+        let (w, h) = (scope.width_px as usize, scope.height_px as usize);
+        let mut cam: Vec<Point3<f64>> = Vec::with_capacity(mesh.vertices.len());
+        let mut px: Vec<Point2<f64>> = Vec::with_capacity(mesh.vertices.len());
+        let (mut u0, mut u1, mut v0, mut v1) = (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        );
+        for v in &mesh.vertices {
+            let c = pose * v;
+            if !(c.z < -1.0) {
+                return None;
+            }
+            let p = scope.project_to_pixel(&c)?;
+            u0 = u0.min(p.x);
+            u1 = u1.max(p.x);
+            v0 = v0.min(p.y);
+            v1 = v1.max(p.y);
+            cam.push(c);
+            px.push(p);
+        }
+        if !(u0 > 1.0 && v0 > 1.0 && u1 < w as f64 - 1.0 && v1 < h as f64 - 1.0) {
+            return None;
+        }
+        let x0 = (u0.floor() as usize).saturating_sub(1);
+        let y0 = (v0.floor() as usize).saturating_sub(1);
+        let x1 = (u1.ceil() as usize + 2).min(w);
+        let y1 = (v1.ceil() as usize + 2).min(h);
+        let (cw, ch) = (x1 - x0, y1 - y0);
+        let mut mask = vec![0u8; cw * ch];
+        for t in &mesh.triangles {
+            let [a, b, c] = [t[0] as usize, t[1] as usize, t[2] as usize];
+            // Back faces are covered by front faces of a closed mesh.
+            let n = (cam[b] - cam[a]).cross(&(cam[c] - cam[a]));
+            if n.dot(&cam[a].coords) >= 0.0 {
+                continue;
+            }
+            let (p0, p1, p2) = (px[a], px[b], px[c]);
+            let area = (p1 - p0).perp(&(p2 - p0));
+            if area.abs() < 1e-12 {
+                continue;
+            }
+            let (q1, q2) = if area > 0.0 { (p1, p2) } else { (p2, p1) };
+            let i0 = ((p0.x.min(q1.x).min(q2.x) - 0.5).ceil().max(0.0)) as usize;
+            let i1 = ((p0.x.max(q1.x).max(q2.x) - 0.5).floor()) as isize;
+            let j0 = ((p0.y.min(q1.y).min(q2.y) - 0.5).ceil().max(0.0)) as usize;
+            let j1 = ((p0.y.max(q1.y).max(q2.y) - 0.5).floor()) as isize;
+            if i1 < i0 as isize || j1 < j0 as isize {
+                continue;
+            }
+            let e = |a: Point2<f64>, b: Point2<f64>, u: f64, v: f64| {
+                (b.x - a.x) * (v - a.y) - (b.y - a.y) * (u - a.x)
+            };
+            for j in j0..=(j1 as usize).min(y1 - 1) {
+                let vc = j as f64 + 0.5;
+                for i in i0..=(i1 as usize).min(x1 - 1) {
+                    let uc = i as f64 + 0.5;
+                    if e(p0, q1, uc, vc) >= 0.0
+                        && e(q1, q2, uc, vc) >= 0.0
+                        && e(q2, p0, uc, vc) >= 0.0
+                    {
+                        mask[(j - y0) * cw + (i - x0)] = 1;
+                    }
+                }
+            }
+        }
+        Some(Self {
+            x0,
+            y0,
+            width: cw,
+            height: ch,
+            mask,
+        })
+    }
+
+    /// Whether image pixel `(col, row)` is inside.
+    pub fn is_inside(&self, col: usize, row: usize) -> bool {
+        col >= self.x0
+            && row >= self.y0
+            && col < self.x0 + self.width
+            && row < self.y0 + self.height
+            && self.mask[(row - self.y0) * self.width + (col - self.x0)] != 0
+    }
+
+    /// The nearest-outside-pixel transform of the crop.
+    pub fn nearest_outside(&self) -> NearestOutside {
+        let mut t = NearestOutside::new(&self.mask, self.width, 0, 0, self.width, self.height);
+        t.x0 = self.x0;
+        t.y0 = self.y0;
+        t
+    }
+}
+
 /// For every pixel of a crop, the index (in the crop) of the nearest pixel that is outside the
 /// silhouette, by the exact Euclidean distance transform of Felzenszwalb & Huttenlocher with
 /// feature tracking.

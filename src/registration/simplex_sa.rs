@@ -114,7 +114,7 @@ fn anneal(
     let mut best_lambdas = first.lambdas.clone();
     let mut evaluations = 1usize;
     let mut scratch = Evaluation::default();
-    let mut f = |x: &V6, hints: &[f64], evals: &mut usize| -> (f64, Vec<f64>) {
+    let mut f = |x: &V6, hints: &[[f64; 2]], evals: &mut usize| -> (f64, Vec<[f64; 2]>) {
         *evals += 1;
         cost.evaluate_stage_into(&pose_of(x), Hints::From(hints), aided, &mut scratch);
         (scratch.sum_squares() / n_rays, scratch.lambdas.clone())
