@@ -342,7 +342,10 @@ pub fn run(
                         Err(RegistrationError::NotConverged { registration, .. }) => {
                             (*registration, false)
                         }
-                        Err(RegistrationError::TooFewPoints { .. }) => {
+                        Err(
+                            RegistrationError::TooFewPoints { .. }
+                            | RegistrationError::InvalidStart { .. },
+                        ) => {
                             tick();
                             continue;
                         }

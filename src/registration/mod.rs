@@ -195,6 +195,13 @@ pub enum RegistrationError {
         /// Points needed.
         needed: usize,
     },
+    /// The start pose is not a finite rigid motion (NaN or infinite numbers, or a rotation
+    /// that is not a unit quaternion); nothing was optimised.
+    #[error("invalid start pose: {reason}")]
+    InvalidStart {
+        /// What is wrong with it.
+        reason: String,
+    },
     /// The optimiser did not reach an acceptable fit; the last pose is kept for diagnosis only.
     #[error("registration did not converge: {reason}")]
     NotConverged {
@@ -228,6 +235,17 @@ pub fn register_warm(
     method: Method,
     params: &RegistrationParams,
 ) -> Result<Registration, RegistrationError> {
+    // A non-finite start would otherwise reach `mirror_candidates`, whose rotation projection
+    // never terminates on NaN.
+    if !pose_is_finite(start) {
+        let (t, q) = (start.translation.vector, start.rotation.coords);
+        return Err(RegistrationError::InvalidStart {
+            reason: format!(
+                "the start pose is not a finite rigid motion (translation [{}, {}, {}] mm, rotation quaternion [{}, {}, {}, {}])",
+                t.x, t.y, t.z, q.x, q.y, q.z, q.w
+            ),
+        });
+    }
     if cost.len() < params.min_points.max(6) {
         return Err(RegistrationError::TooFewPoints {
             found: cost.len(),
@@ -405,6 +423,10 @@ fn staged_lm(
 /// `u`, `M_a` the model reflection along axis `a`) a near-duplicate of `R`, told apart only by
 /// perspective. Lateral views of a tibial tray tilted a few degrees are the typical case.
 pub fn mirror_candidates(pose: &Pose, centroid_model: &nalgebra::Point3<f64>) -> Vec<Pose> {
+    // `Rotation3::from_matrix` iterates until convergence, which NaN never reaches.
+    if !pose_is_finite(pose) || !centroid_model.iter().all(|x| x.is_finite()) {
+        return Vec::new();
+    }
     let r = pose.rotation.to_rotation_matrix().into_inner();
     let c_cam = pose * centroid_model;
     let u = c_cam.coords.normalize();
@@ -512,6 +534,17 @@ fn lm_with_restarts(
     best.iterations += extra_iterations;
     best.evaluations += extra_evaluations;
     best
+}
+
+/// Whether a pose is a finite rigid motion: finite numbers and a unit rotation quaternion.
+fn pose_is_finite(pose: &Pose) -> bool {
+    let q = pose.rotation.coords;
+    pose.translation
+        .vector
+        .iter()
+        .chain(q.iter())
+        .all(|x| x.is_finite())
+        && (q.norm() - 1.0).abs() <= 1e-6
 }
 
 fn inlier_fraction(w: &[f64]) -> f64 {
