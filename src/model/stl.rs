@@ -29,10 +29,11 @@ pub fn parse_stl(bytes: &[u8], path: &Path) -> Result<TriMesh, MeshError> {
             return parse_binary(bytes, n, path);
         }
     }
-    let looks_ascii = bytes
+    let looks_text = bytes
         .iter()
         .take(512)
-        .all(|&b| b.is_ascii_graphic() || b.is_ascii_whitespace())
+        .all(|&b| b.is_ascii_graphic() || b.is_ascii_whitespace());
+    let looks_ascii = looks_text
         && bytes
             .iter()
             .position(|b| !b.is_ascii_whitespace())
@@ -41,6 +42,21 @@ pub fn parse_stl(bytes: &[u8], path: &Path) -> Result<TriMesh, MeshError> {
         let text = std::str::from_utf8(bytes)
             .map_err(|e| err(format!("ASCII STL is not valid UTF-8 text: {e}")))?;
         return parse_ascii(text, path);
+    }
+    // Text that is not ASCII STL (a wrong file passed): calling it a truncated binary STL,
+    // with a facet count read from its characters, would only mislead.
+    if looks_text && bytes.len() >= 84 {
+        let first: String = String::from_utf8_lossy(bytes)
+            .lines()
+            .map(str::trim)
+            .find(|l| !l.is_empty())
+            .unwrap_or("")
+            .chars()
+            .take(40)
+            .collect();
+        return Err(err(format!(
+            "not an STL file (text that does not begin with the ASCII STL header 'solid'; first line {first:?})"
+        )));
     }
     if bytes.len() >= 84 {
         let n = u32::from_le_bytes([bytes[80], bytes[81], bytes[82], bytes[83]]) as usize;
