@@ -106,12 +106,14 @@ pub fn parse_intcalib(
         "pixel pitch (mm)",
     ];
     let mut values = [0.0f64; 4];
+    let mut value_lines = [0usize; 4];
     let mut last_line = 1;
     for (k, name) in NAMES.iter().enumerate() {
         let (n, l) = lines
             .next()
             .ok_or_else(|| parse_err(path, last_line + 1, format!("missing line: {name}")))?;
         last_line = n;
+        value_lines[k] = n;
         values[k] = l
             .parse::<f64>()
             .ok()
@@ -126,9 +128,23 @@ pub fn parse_intcalib(
         width_px,
         height_px,
     };
-    f.validate().map_err(|source| JointTrackError::Geometry {
-        path: path.to_path_buf(),
-        source,
+    f.validate().map_err(|source| {
+        // A value read from the file is reported at its line; the image size, which comes
+        // from the caller, has none.
+        let GeometryError::OutOfRange { name, .. } = &source;
+        const FIELDS: [&str; 4] = [
+            "principal_distance_mm",
+            "principal_offset_x_mm",
+            "principal_offset_y_mm",
+            "pixel_pitch_mm",
+        ];
+        match FIELDS.iter().position(|f| f == name) {
+            Some(k) => parse_err(path, value_lines[k], source.to_string()),
+            None => JointTrackError::Geometry {
+                path: path.to_path_buf(),
+                source,
+            },
+        }
     })?;
     Ok(f)
 }
