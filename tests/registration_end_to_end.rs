@@ -1,0 +1,399 @@
+//! End-to-end registration through the public API: built-in implant models, exact synthetic
+//! contours of lateral views (Sec. III-B1 of the paper), and the failure modes a caller must be
+//! able to rely on (too few points, contours that fit no nearby pose, non-finite starts).
+//!
+//! The accuracy tests use the paper's 0.25 mm distance map: it costs ~1.5 s per component to
+//! build (measured on 2 cores, test profile), and with it a registration from 3 mm / 3° off
+//! takes ~0.1 s. With a 0.5 mm map the fit is as accurate, but the map's interpolation error
+//! exceeds what the restart trigger expects of exact contours, so every fit restarts and
+//! takes 2–3 s instead: the finer map is the cheaper one here.
+
+use std::sync::OnceLock;
+use std::sync::mpsc;
+use std::time::Duration;
+
+use nalgebra::{Point3, Quaternion, Translation3, Unit, Vector3};
+
+use fluorotrack::contours::ContourPoint;
+use fluorotrack::experiment::paper_sim::view_pose;
+use fluorotrack::imaging::Fluoroscope;
+use fluorotrack::model::{Component, TriMesh, parametric};
+use fluorotrack::pose::{Pose, PoseError, apply_camera_increment};
+use fluorotrack::registration::cost::{Hints, RayCost};
+use fluorotrack::registration::distance_map::{DistanceMap, DistanceMapParams};
+use fluorotrack::registration::{
+    Method, Registration, RegistrationError, RegistrationParams, mirror_candidates, register,
+    register_warm,
+};
+use fluorotrack::synthetic::silhouette::{ContourPrecision, Silhouette};
+
+/// Focus-to-model distance of the paper's simulation (mm).
+const DISTANCE_MM: f64 = 850.0;
+/// Views of the lateral sweep that `view_pose` spreads the poses over.
+const VIEWS: usize = 10;
+
+/// A built-in component, its validated mesh and its 0.25 mm distance map, built once per test
+/// binary (tests run in parallel and share it).
+struct Fixture {
+    mesh: TriMesh,
+    map: DistanceMap,
+}
+
+fn fixture(component: Component) -> &'static Fixture {
+    static FEMORAL: OnceLock<Fixture> = OnceLock::new();
+    static TIBIAL: OnceLock<Fixture> = OnceLock::new();
+    let cell = match component {
+        Component::Femoral => &FEMORAL,
+        Component::Tibial => &TIBIAL,
+    };
+    cell.get_or_init(|| {
+        let mesh = match component {
+            Component::Femoral => parametric::femoral_component(Default::default()),
+            Component::Tibial => parametric::tibial_component(Default::default()),
+        };
+        mesh.validate(component.name())
+            .expect("built-in model is valid");
+        let params = DistanceMapParams {
+            fine_spacing_mm: 0.25,
+            ..Default::default()
+        };
+        let map = DistanceMap::build(&mesh, &params).expect("distance map builds");
+        Fixture { mesh, map }
+    })
+}
+
+fn scope() -> Fluoroscope {
+    Fluoroscope::paper_simulation()
+}
+
+/// Exact (sub-pixel) contour points of `mesh` seen at `pose`.
+fn exact_contours(mesh: &TriMesh, pose: &Pose) -> Vec<ContourPoint> {
+    let s = scope();
+    Silhouette::render(mesh, pose, &s)
+        .expect("the view fits in the image")
+        .contour_points(&s, ContourPrecision::Subpixel)
+}
+
+/// Registration settings for noise-free contours (as the paper-sim experiment sets them for
+/// sub-pixel contours): the expected contour noise is zero.
+fn exact_params() -> RegistrationParams {
+    RegistrationParams {
+        contour_noise_mm: 0.0,
+        ..Default::default()
+    }
+}
+
+/// `truth` displaced by `translation_mm` along `t_dir` and rotated by `rotation_deg` about
+/// `r_dir` (camera axes, about the model centroid, as the optimisers parametrise it).
+fn displaced(
+    truth: &Pose,
+    centroid_model: &Point3<f64>,
+    t_dir: Vector3<f64>,
+    translation_mm: f64,
+    r_dir: Vector3<f64>,
+    rotation_deg: f64,
+) -> Pose {
+    apply_camera_increment(
+        truth,
+        &(truth * centroid_model),
+        &(r_dir.normalize() * rotation_deg.to_radians()),
+        &(t_dir.normalize() * translation_mm),
+    )
+}
+
+/// Asserts the accuracy the brief asks of a converged fit to exact contours.
+fn assert_accurate(what: &str, reg: &Registration, truth: &Pose) {
+    let e = PoseError::between(&reg.pose, truth);
+    let (in_plane, rot_deg, depth) = (
+        e.in_plane_mm(),
+        e.angle_rad().to_degrees(),
+        e.translation_mm.z.abs(),
+    );
+    assert!(
+        in_plane < 0.1 && rot_deg < 0.2 && depth < 1.0,
+        "{what}: in-plane {in_plane:.4} mm (< 0.1), rotation {rot_deg:.4}° (< 0.2), \
+         depth {depth:.4} mm (< 1) — RMSD {:.4} mm after {} iterations",
+        reg.rmsd_mm,
+        reg.iterations
+    );
+}
+
+/// Starts 3 mm / 3° off the truth in a few directions, so that one lucky direction cannot make
+/// the test pass.
+fn three_off_starts(truth: &Pose, centroid_model: &Point3<f64>) -> Vec<Pose> {
+    [
+        (Vector3::new(1.0, -1.0, 1.0), Vector3::new(1.0, -1.0, 1.0)),
+        (Vector3::new(-1.0, 0.5, -1.0), Vector3::new(-0.3, 1.0, 0.6)),
+    ]
+    .iter()
+    .map(|&(t, r)| displaced(truth, centroid_model, t, 3.0, r, 3.0))
+    .collect()
+}
+
+/// Registers `component` at views of the lateral sweep from starts 3 mm / 3° off and checks
+/// every fit.
+fn recovers_lateral_views(component: Component, method: Method, views: &[usize]) {
+    let fx = fixture(component);
+    let params = exact_params();
+    for &v in views {
+        let truth = view_pose(component, v, VIEWS, DISTANCE_MM);
+        let points = exact_contours(&fx.mesh, &truth);
+        for (k, start) in three_off_starts(&truth, &fx.map.centroid_model())
+            .iter()
+            .enumerate()
+        {
+            let mut cost = RayCost::new(&fx.map, &scope(), &points).with_silhouette_aid(&fx.mesh);
+            let what = format!(
+                "{} view {v} start {k} ({})",
+                component.name(),
+                method.name()
+            );
+            match register(&mut cost, start, method, &params) {
+                Ok(reg) => assert_accurate(&what, &reg, &truth),
+                Err(e) => panic!("{what}: {e}"),
+            }
+        }
+    }
+}
+
+#[test]
+fn proposed_recovers_femoral_lateral_views_from_3mm_3deg_off() {
+    recovers_lateral_views(Component::Femoral, Method::Proposed, &[3, 8]);
+}
+
+#[test]
+fn proposed_recovers_tibial_lateral_views_from_3mm_3deg_off() {
+    recovers_lateral_views(Component::Tibial, Method::Proposed, &[3, 8]);
+}
+
+#[test]
+fn conventional_recovers_femoral_lateral_view_from_3mm_3deg_off() {
+    recovers_lateral_views(Component::Femoral, Method::Conventional, &[3]);
+}
+
+#[test]
+fn conventional_recovers_tibial_lateral_view_from_3mm_3deg_off() {
+    recovers_lateral_views(Component::Tibial, Method::Conventional, &[3]);
+}
+
+#[test]
+fn proposed_reports_depth_refinement_and_conventional_does_not() {
+    // The proposed method is LM + depth refinement + LM; its result must carry the depth
+    // outcome, and the conventional one must not (it is plain LM).
+    let fx = fixture(Component::Tibial);
+    let truth = view_pose(Component::Tibial, 3, VIEWS, DISTANCE_MM);
+    let points = exact_contours(&fx.mesh, &truth);
+    let start = three_off_starts(&truth, &fx.map.centroid_model())[0];
+    let mut cost = RayCost::new(&fx.map, &scope(), &points).with_silhouette_aid(&fx.mesh);
+    let proposed = register(&mut cost, &start, Method::Proposed, &exact_params()).unwrap();
+    assert!(proposed.depth.is_some());
+    assert!(proposed.converged);
+    assert_eq!(proposed.evaluation.residuals.len(), points.len());
+    let conventional = register(&mut cost, &start, Method::Conventional, &exact_params()).unwrap();
+    assert!(conventional.depth.is_none());
+    assert_eq!(conventional.pose, conventional.conventional_pose);
+}
+
+#[test]
+fn warm_start_from_converged_hints_stays_put() {
+    // Tracking restarts each frame from the previous pose and its ray minimisers; at a
+    // converged fit that must be a fixed point, not a drift.
+    for component in Component::BOTH {
+        let fx = fixture(component);
+        let truth = view_pose(component, 3, VIEWS, DISTANCE_MM);
+        let points = exact_contours(&fx.mesh, &truth);
+        let start = three_off_starts(&truth, &fx.map.centroid_model())[0];
+        let mut cost = RayCost::new(&fx.map, &scope(), &points).with_silhouette_aid(&fx.mesh);
+        for method in [Method::Conventional, Method::Proposed] {
+            let first = register(&mut cost, &start, method, &exact_params()).unwrap();
+            let again = register_warm(
+                &mut cost,
+                &first.pose,
+                Hints::From(&first.evaluation.lambdas),
+                method,
+                &exact_params(),
+            )
+            .unwrap_or_else(|e| panic!("{} warm {}: {e}", component.name(), method.name()));
+            let moved = PoseError::between(&again.pose, &first.pose);
+            assert!(
+                moved.translation_mm.norm() < 0.01 && moved.angle_rad().to_degrees() < 0.01,
+                "{} {}: warm start moved {:.5} mm, {:.5}°",
+                component.name(),
+                method.name(),
+                moved.translation_mm.norm(),
+                moved.angle_rad().to_degrees()
+            );
+            assert!(again.rmsd_mm <= first.rmsd_mm + 1e-4);
+            assert_accurate("warm", &again, &truth);
+        }
+    }
+}
+
+#[test]
+fn fewer_than_six_contour_points_are_too_few() {
+    let fx = fixture(Component::Femoral);
+    let truth = view_pose(Component::Femoral, 3, VIEWS, DISTANCE_MM);
+    let points = exact_contours(&fx.mesh, &truth);
+    for n in [0, 1, 5] {
+        for method in [Method::Conventional, Method::Proposed, Method::SimplexSa] {
+            let mut cost = RayCost::new(&fx.map, &scope(), &points[..n]);
+            // A lower min_points must not get below the 6 that 6 DOF need.
+            let params = RegistrationParams {
+                min_points: 3,
+                ..exact_params()
+            };
+            match register(&mut cost, &truth, method, &params) {
+                Err(RegistrationError::TooFewPoints { found, needed }) => {
+                    assert_eq!((found, needed), (n, 6));
+                }
+                Err(e) => panic!("{n} points, {}: wrong error {e}", method.name()),
+                Ok(r) => panic!(
+                    "{n} points, {}: returned a pose {:?}",
+                    method.name(),
+                    r.pose
+                ),
+            }
+        }
+    }
+    // Six points are enough to try (whether they fit is another matter).
+    let mut cost = RayCost::new(&fx.map, &scope(), &points[..6]);
+    assert!(!matches!(
+        register(&mut cost, &truth, Method::Conventional, &exact_params()),
+        Err(RegistrationError::TooFewPoints { .. })
+    ));
+}
+
+#[test]
+fn contours_of_the_other_component_do_not_converge() {
+    // No pose of the femoral component explains a tibial tray's outline: the result must be
+    // NotConverged with a reason, even when started at the very pose the contours came from.
+    let femoral = fixture(Component::Femoral);
+    let tibial = fixture(Component::Tibial);
+    let pose = view_pose(Component::Tibial, 3, VIEWS, DISTANCE_MM);
+    let points = exact_contours(&tibial.mesh, &pose);
+    let mut cost = RayCost::new(&femoral.map, &scope(), &points).with_silhouette_aid(&femoral.mesh);
+    let params = exact_params();
+    match register(&mut cost, &pose, Method::Proposed, &params) {
+        Err(RegistrationError::NotConverged {
+            reason,
+            registration,
+        }) => {
+            assert!(!reason.is_empty());
+            assert!(
+                reason.contains("RMSD") || reason.contains("iteration limit"),
+                "{reason}"
+            );
+            // The diagnostic state is kept, and it is indeed a poor fit.
+            assert!(registration.rmsd_mm > params.max_rmsd_mm, "{reason}");
+        }
+        Err(e) => panic!("wrong error: {e}"),
+        Ok(r) => panic!(
+            "femoral model fitted tibial contours silently: RMSD {:.3} mm at {:?}",
+            r.rmsd_mm, r.pose
+        ),
+    }
+}
+
+#[test]
+fn start_40mm_30deg_off_never_gives_a_silently_wrong_pose() {
+    // Contours of a pose 40 mm (in-plane) and 30° away from the start. The registration may
+    // find it (the silhouette-aided coarse stage and the restarts often do) or give up, but an
+    // `Ok` must be the contours' pose, never some other one.
+    for component in Component::BOTH {
+        let fx = fixture(component);
+        let start = view_pose(component, 3, VIEWS, DISTANCE_MM);
+        let contour_pose = displaced(
+            &start,
+            &fx.map.centroid_model(),
+            Vector3::new(1.0, 1.0, 0.0),
+            40.0,
+            Vector3::new(1.0, 1.0, 1.0),
+            30.0,
+        );
+        let points = exact_contours(&fx.mesh, &contour_pose);
+        let mut cost = RayCost::new(&fx.map, &scope(), &points).with_silhouette_aid(&fx.mesh);
+        match register(&mut cost, &start, Method::Proposed, &exact_params()) {
+            Ok(reg) => assert_accurate(
+                &format!("{} from 40 mm / 30° off", component.name()),
+                &reg,
+                &contour_pose,
+            ),
+            Err(RegistrationError::NotConverged { reason, .. }) => assert!(!reason.is_empty()),
+            Err(e) => panic!("{}: wrong error {e}", component.name()),
+        }
+    }
+}
+
+/// Runs `f` on its own thread and fails the test if it has not finished in `secs` seconds, so
+/// that a hang shows up as a failure instead of a stuck test run.
+fn within<T: Send + 'static>(secs: u64, what: &str, f: impl FnOnce() -> T + Send + 'static) -> T {
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)));
+    });
+    match rx.recv_timeout(Duration::from_secs(secs)) {
+        Ok(Ok(v)) => v,
+        Ok(Err(_)) => panic!("{what}: panicked"),
+        Err(_) => panic!("{what}: did not finish within {secs} s (hang)"),
+    }
+}
+
+/// Start poses that are not finite rigid motions: NaN or infinite numbers, a non-unit
+/// quaternion.
+fn non_finite_starts(truth: &Pose) -> Vec<(&'static str, Pose)> {
+    let mut nan_t = *truth;
+    nan_t.translation = Translation3::new(f64::NAN, 0.0, -DISTANCE_MM);
+    let mut inf_t = *truth;
+    inf_t.translation = Translation3::new(0.0, 0.0, f64::NEG_INFINITY);
+    let mut nan_r = *truth;
+    nan_r.rotation = Unit::new_unchecked(Quaternion::new(f64::NAN, 0.0, 0.0, 0.0));
+    // Finite, but not a rotation: a quaternion of norm 2 scales the model.
+    let mut scaled_r = *truth;
+    scaled_r.rotation = Unit::new_unchecked(Quaternion::new(2.0, 0.0, 0.0, 0.0));
+    vec![
+        ("NaN translation", nan_t),
+        ("infinite depth", inf_t),
+        ("NaN rotation", nan_r),
+        ("non-unit quaternion", scaled_r),
+    ]
+}
+
+#[test]
+fn invalid_start_pose_is_an_error_not_a_panic_or_hang() {
+    let truth = view_pose(Component::Femoral, 3, VIEWS, DISTANCE_MM);
+    for (what, start) in non_finite_starts(&truth) {
+        for method in [Method::Conventional, Method::Proposed, Method::SimplexSa] {
+            let label = format!("{what}, {}", method.name());
+            let result = within(60, &label, move || {
+                let fx = fixture(Component::Femoral);
+                let points = exact_contours(&fx.mesh, &truth);
+                let mut cost =
+                    RayCost::new(&fx.map, &scope(), &points).with_silhouette_aid(&fx.mesh);
+                register(&mut cost, &start, method, &exact_params()).map(|r| r.pose)
+            });
+            match result {
+                Err(RegistrationError::InvalidStart { reason }) => {
+                    assert!(reason.contains("start pose"), "{label}: {reason}");
+                }
+                Err(e) => panic!("{label}: expected InvalidStart, got {e}"),
+                Ok(pose) => panic!("{label}: returned a pose {pose:?}"),
+            }
+        }
+    }
+}
+
+#[test]
+fn mirror_candidates_of_an_invalid_pose_are_empty_not_a_hang() {
+    let truth = view_pose(Component::Tibial, 3, VIEWS, DISTANCE_MM);
+    // A finite pose has its three mirror poses.
+    assert_eq!(
+        mirror_candidates(&truth, &Point3::new(0.0, 0.0, -10.0)).len(),
+        3
+    );
+    for (what, pose) in non_finite_starts(&truth) {
+        let n = within(20, what, move || {
+            mirror_candidates(&pose, &Point3::new(0.0, 0.0, -10.0)).len()
+        });
+        assert_eq!(n, 0, "{what}");
+    }
+}
