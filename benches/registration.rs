@@ -273,7 +273,7 @@ fn registration_of(r: Result<Registration, RegistrationError>) -> (Registration,
     match r {
         Ok(r) => (r, "ok"),
         Err(RegistrationError::NotConverged { registration, .. }) => (*registration, "REJECTED"),
-        Err(e @ RegistrationError::TooFewPoints { .. }) => panic!("{e}"),
+        Err(e) => panic!("benchmark fixture is invalid: {e}"),
     }
 }
 
