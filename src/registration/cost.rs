@@ -48,6 +48,10 @@ fn to_canvas(p: &Point2<f64>, scope: &Fluoroscope, canvas: &Fluoroscope, k: u32)
 pub enum Hints<'a> {
     /// Global search on every ray.
     Global,
+    /// Descent from where each ray passes closest to the model's centroid: a cold start
+    /// without the cost of a global search, confirmed later by one (see
+    /// [`super::lm::LmParams::final_global_check`]).
+    Centroid,
     /// Descent from these minimisers (ray parameters, mm, of the best basin and of a tracked
     /// second basin; NaN means none).
     From(&'a [[f64; 2]]),
@@ -140,6 +144,53 @@ impl<'m> RayCost<'m> {
         sub
     }
 
+    /// Hints for every ray of `self` from the minimisers of a subset's rays: each ray takes
+    /// those of the nearest subset ray in the image (neighbouring contour points graze the
+    /// model at nearby points). NaN where either cost lacks image points.
+    pub fn hints_from_subset(&self, sub: &RayCost<'_>, sub_lambdas: &[[f64; 2]]) -> Vec<[f64; 2]> {
+        let none = vec![[f64::NAN; 2]; self.len()];
+        let (Some((_, px)), Some((_, sub_px))) = (self.image.as_ref(), sub.image.as_ref()) else {
+            return none;
+        };
+        if sub_px.is_empty() || sub_px.len() != sub_lambdas.len() {
+            return none;
+        }
+        // Bucket the subset's pixels on a coarse grid; search the 3 × 3 buckets around each ray.
+        const CELL_PX: f64 = 16.0;
+        let key = |p: &Point2<f64>| {
+            (
+                (p.x / CELL_PX).floor() as i64,
+                (p.y / CELL_PX).floor() as i64,
+            )
+        };
+        let mut buckets: std::collections::HashMap<(i64, i64), Vec<usize>> =
+            std::collections::HashMap::new();
+        for (k, p) in sub_px.iter().enumerate() {
+            buckets.entry(key(p)).or_default().push(k);
+        }
+        px.iter()
+            .map(|p| {
+                let (kx, ky) = key(p);
+                let mut best: Option<(f64, usize)> = None;
+                for dx in -1..=1 {
+                    for dy in -1..=1 {
+                        for &k in buckets
+                            .get(&(kx + dx, ky + dy))
+                            .map(Vec::as_slice)
+                            .unwrap_or(&[])
+                        {
+                            let d2 = (sub_px[k] - p).norm_squared();
+                            if best.is_none_or(|(b, _)| d2 < b) {
+                                best = Some((d2, k));
+                            }
+                        }
+                    }
+                }
+                best.map_or([f64::NAN; 2], |(_, k)| sub_lambdas[k])
+            })
+            .collect()
+    }
+
     /// Whether the silhouette-aided coarse stage is available.
     pub fn has_silhouette_aid(&self) -> bool {
         self.aid_mesh.is_some() && self.image.is_some()
@@ -209,6 +260,7 @@ impl<'m> RayCost<'m> {
             let e = rot_t * d;
             let hint = match hints {
                 Hints::Global => None,
+                Hints::Centroid => Some([c_cam.coords.dot(&d), f64::NAN]),
                 Hints::From(h) => h.get(i).copied().filter(|t| t[0].is_finite()),
                 Hints::Shifted(h, s) => h
                     .get(i)

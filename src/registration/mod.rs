@@ -261,7 +261,7 @@ pub fn register_warm(
     }
     let registration = match method {
         Method::Conventional => {
-            let out = lm_with_restarts(cost, start, hints, params);
+            let out = lm_with_restarts(cost, start, hints, params, true);
             Registration {
                 pose: out.pose,
                 conventional_pose: out.pose,
@@ -276,7 +276,8 @@ pub fn register_warm(
             }
         }
         Method::Proposed => {
-            let first = lm_with_restarts(cost, start, hints, params);
+            // The LM after depth refinement confirms the minimisers globally; the first need not.
+            let first = lm_with_restarts(cost, start, hints, params, false);
             let depth = refine_depth(
                 cost,
                 &first.pose,
@@ -459,6 +460,34 @@ pub fn mirror_candidates(pose: &Pose, centroid_model: &nalgebra::Point3<f64>) ->
         .collect()
 }
 
+/// `fit` with its minimisers confirmed by a global search, re-solved if that found better ones.
+fn confirmed(cost: &mut RayCost<'_>, fit: lm::LmOutcome, params: &LmParams) -> lm::LmOutcome {
+    let check = cost.evaluate(&fit.pose, Hints::Global, true);
+    let better = check
+        .residuals
+        .iter()
+        .zip(&fit.evaluation.residuals)
+        .any(|(g, l)| *g < l - 1e-3);
+    if !better {
+        return lm::LmOutcome {
+            evaluation: check,
+            ..fit
+        };
+    }
+    let mut again = lm::solve(
+        cost,
+        &fit.pose,
+        Hints::From(&check.lambdas),
+        &LmParams {
+            final_global_check: true,
+            ..fine_only(params)
+        },
+    );
+    again.iterations += fit.iterations;
+    again.evaluations += fit.evaluations + 1;
+    again
+}
+
 /// Rays in the coarse stage: every `step`-th.
 fn coarse_step(cost: &RayCost<'_>) -> usize {
     cost.len().div_ceil(COARSE_STAGE_POINTS).max(1)
@@ -481,8 +510,12 @@ fn lm_with_restarts(
     start: &Pose,
     hints: Hints<'_>,
     params: &RegistrationParams,
+    confirm: bool,
 ) -> lm::LmOutcome {
-    let lmp = &params.lm;
+    let lmp = &LmParams {
+        final_global_check: params.lm.final_global_check && confirm,
+        ..params.lm
+    };
     let staged = lmp.lock_depth_first || (lmp.silhouette_aid && cost.has_silhouette_aid());
     if !staged || lmp.lock_depth_always {
         return lm::solve(cost, start, hints, lmp);
@@ -540,6 +573,15 @@ fn lm_with_restarts(
     for round in 0..r.max_rounds {
         if !params.fit_is_suspect(&best.evaluation) {
             break;
+        }
+        if round == 0 && !lmp.final_global_check {
+            // Unconfirmed residuals can look suspect only because a warm search missed a
+            // ray's better basin: confirm before paying for restarts.
+            best = confirmed(cost, best, lmp);
+            extra.1 += 1;
+            if !params.fit_is_suspect(&best.evaluation) {
+                break;
+            }
         }
         let mut candidates = if round == 0 {
             mirror_candidates(&best.pose, &centroid)
