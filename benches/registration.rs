@@ -103,20 +103,18 @@ fn cold_params() -> RegistrationParams {
     }
 }
 
-/// Tracking settings: a start within a millimetre or a degree needs no coarse stage.
+/// Tracking settings (`RegistrationParams::tracking`): a start within a millimetre or a
+/// degree needs no coarse stage.
 fn warm_params() -> RegistrationParams {
-    let mut p = cold_params();
-    p.lm = fine_lm();
-    p
+    RegistrationParams {
+        contour_noise_mm: cold_params().contour_noise_mm,
+        ..RegistrationParams::tracking()
+    }
 }
 
-/// LM without its coarse stage (depth lock and silhouette aid off).
+/// LM without its coarse stage (`LmParams::tracking`).
 fn fine_lm() -> LmParams {
-    LmParams {
-        lock_depth_first: false,
-        silhouette_aid: false,
-        ..LmParams::default()
-    }
+    LmParams::tracking()
 }
 
 /// `target/bench-cache`: next to the build products, so `cargo clean` clears it too. Found from
@@ -195,7 +193,9 @@ impl Scene {
             scene
                 .warm_starts
                 .iter()
-                .map(|s| cost.evaluate(s, Hints::Global, false).lambdas)
+                // As a tracker hands them on: the previous frame's minimisers, basins found by
+                // the sparse global search (`Hints::Sparse`) that confirms a fit.
+                .map(|s| cost.evaluate(s, Hints::Sparse(None), false).lambdas)
                 .collect()
         };
         scene.warm_hints = warm_hints;

@@ -56,6 +56,10 @@ pub struct DepthParams {
     pub max_offset_mm: f64,
     /// LM iterations per profile sample.
     pub profile_iterations: usize,
+    /// Most rays the RMSD curve samples (every k-th contour point beyond that); `None` for
+    /// all. The curve is compared with itself, so a uniform subset changes its noise, not its
+    /// minimum; a tracker uses this to stay within its frame budget.
+    pub max_rays: Option<usize>,
 }
 
 impl Default for DepthParams {
@@ -69,6 +73,7 @@ impl Default for DepthParams {
             widen_factor: 1.5,
             max_offset_mm: 60.0,
             profile_iterations: 8,
+            max_rays: None,
         }
     }
 }
@@ -164,11 +169,26 @@ pub fn refine_depth(
     };
     // Profile samples fitted so far: (offset, pose, minimisers).
     let mut fitted: Vec<(f64, Pose, Vec<[f64; 2]>)> = vec![(0.0, *pose, lambdas.to_vec())];
+    // The fixed-pose curve may run on a uniform subset of the rays (`max_rays`).
+    let ray_step = params
+        .max_rays
+        .filter(|&m| m > 0 && !profile)
+        .map_or(1, |m| cost.len().div_ceil(m).max(1));
+    let mut curve_cost = (ray_step > 1).then(|| cost.subset(ray_step));
+    let curve_hints: Vec<[f64; 2]> = if ray_step > 1 {
+        lambdas.iter().step_by(ray_step).copied().collect()
+    } else {
+        Vec::new()
+    };
     let mut sample = |o: f64, evaluations: &mut usize| -> f64 {
         if !profile {
             *evaluations += 1;
-            return cost
-                .evaluate(&moved(pose, &u, o), Hints::Shifted(lambdas, u * o), false)
+            let (c, h): (&mut RayCost<'_>, &[[f64; 2]]) = match curve_cost.as_mut() {
+                Some(sub) => (sub, &curve_hints),
+                None => (&mut *cost, lambdas),
+            };
+            return c
+                .evaluate(&moved(pose, &u, o), Hints::Shifted(h, u * o), false)
                 .rmsd_mm();
         }
         let nearest = fitted

@@ -17,6 +17,114 @@ use crate::imaging::Fluoroscope;
 use crate::model::TriMesh;
 use crate::pose::Pose;
 
+/// The two nearest other points of each point (itself where there are fewer), by a bucket
+/// grid: contour points are a few pixels apart, so 3 × 3 buckets of 8 px suffice.
+fn nearest_two(px: &[Point2<f64>]) -> Vec<[u32; 2]> {
+    const CELL_PX: f64 = 8.0;
+    let key = |p: &Point2<f64>| {
+        (
+            (p.x / CELL_PX).floor() as i64,
+            (p.y / CELL_PX).floor() as i64,
+        )
+    };
+    let mut buckets: std::collections::HashMap<(i64, i64), Vec<u32>> =
+        std::collections::HashMap::new();
+    for (k, p) in px.iter().enumerate() {
+        buckets.entry(key(p)).or_default().push(k as u32);
+    }
+    px.iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let (kx, ky) = key(p);
+            let mut best = [(f64::INFINITY, i as u32); 2];
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for &k in buckets
+                        .get(&(kx + dx, ky + dy))
+                        .map(Vec::as_slice)
+                        .unwrap_or(&[])
+                    {
+                        if k as usize == i {
+                            continue;
+                        }
+                        let d2 = (px[k as usize] - p).norm_squared();
+                        if d2 < best[0].0 {
+                            best[1] = best[0];
+                            best[0] = (d2, k);
+                        } else if d2 < best[1].0 {
+                            best[1] = (d2, k);
+                        }
+                    }
+                }
+            }
+            [best[0].1, best[1].1]
+        })
+        .collect()
+}
+
+/// For every point, the two nearest points whose index is a multiple of [`SPARSE_STRIDE`].
+fn nearest_two_searched(px: &[Point2<f64>]) -> Vec<[u32; 2]> {
+    let searched: Vec<Point2<f64>> = px.iter().step_by(SPARSE_STRIDE).copied().collect();
+    if searched.is_empty() {
+        return vec![[0; 2]; px.len()];
+    }
+    let stride = SPARSE_STRIDE as u32;
+    // Nearest two among the searched set, mapped back to full indices.
+    nearest_two_in(&searched, px)
+        .into_iter()
+        .map(|[a, b]| [a * stride, b * stride])
+        .collect()
+}
+
+/// For every query point, the indices of its two nearest points of `set` (repeated if `set`
+/// has one point).
+fn nearest_two_in(set: &[Point2<f64>], queries: &[Point2<f64>]) -> Vec<[u32; 2]> {
+    // Bucket size adapted to the set's spacing: wide enough that 3 × 3 buckets hold two.
+    const CELL_PX: f64 = 24.0;
+    let key = |p: &Point2<f64>| {
+        (
+            (p.x / CELL_PX).floor() as i64,
+            (p.y / CELL_PX).floor() as i64,
+        )
+    };
+    let mut buckets: std::collections::HashMap<(i64, i64), Vec<u32>> =
+        std::collections::HashMap::new();
+    for (k, p) in set.iter().enumerate() {
+        buckets.entry(key(p)).or_default().push(k as u32);
+    }
+    queries
+        .iter()
+        .map(|p| {
+            let (kx, ky) = key(p);
+            let mut best = [(f64::INFINITY, 0u32); 2];
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for &k in buckets
+                        .get(&(kx + dx, ky + dy))
+                        .map(Vec::as_slice)
+                        .unwrap_or(&[])
+                    {
+                        let d2 = (set[k as usize] - p).norm_squared();
+                        if d2 < best[0].0 {
+                            best[1] = best[0];
+                            best[0] = (d2, k);
+                        } else if d2 < best[1].0 {
+                            best[1] = (d2, k);
+                        }
+                    }
+                }
+            }
+            if !best[1].0.is_finite() {
+                best[1] = best[0];
+            }
+            [best[0].1, best[1].1]
+        })
+        .collect()
+}
+
+/// Every how many rays [`Hints::Sparse`] runs the global search.
+pub const SPARSE_STRIDE: usize = 4;
+
 /// Binning of the silhouette rendered for the aided coarse stage.
 const AID_BINNING: u32 = 4;
 
@@ -58,6 +166,16 @@ pub enum Hints<'a> {
     /// As `From`, for a model translated by this camera-frame vector since the hints were
     /// found: each minimiser moves by about `shift·d_i` along its ray.
     Shifted(&'a [[f64; 2]], Vector3<f64>),
+    /// As `From`, and also descending from the minimisers of each ray's two nearest
+    /// neighbours in the image. When the part of the model that forms the silhouette changes
+    /// along the contour as the pose moves, the neighbours already graze the new part: this
+    /// catches a ray's minimum moving to another basin without a global search.
+    Neighbours(&'a [[f64; 2]]),
+    /// A global search on every [`SPARSE_STRIDE`]-th ray; every other ray descends from the
+    /// basins its two nearest searched rays found (and from its own hint, if given). The basin
+    /// structure along a contour changes slowly, so this finds each ray's global minimum for a
+    /// fraction of the cost of searching every ray.
+    Sparse(Option<&'a [[f64; 2]]>),
 }
 
 /// Residuals, Jacobian and minimisers of one cost evaluation.
@@ -104,6 +222,10 @@ pub struct RayCost<'m> {
     image: Option<(Fluoroscope, Vec<Point2<f64>>)>,
     /// The model mesh, for the silhouette-aided coarse stage.
     aid_mesh: Option<&'m TriMesh>,
+    /// Each ray's two nearest neighbours in the image (itself if it has none).
+    neighbours: Vec<[u32; 2]>,
+    /// Each ray's two nearest rays among those [`Hints::Sparse`] searches.
+    sparse_neighbours: Vec<[u32; 2]>,
 }
 
 impl<'m> RayCost<'m> {
@@ -114,7 +236,10 @@ impl<'m> RayCost<'m> {
             .map(|p| scope.ray_direction(&p.image_mm).into_inner())
             .collect();
         let mut cost = Self::from_directions(map, dirs);
-        cost.image = Some((*scope, points.iter().map(|p| p.pixel).collect()));
+        let pixels: Vec<Point2<f64>> = points.iter().map(|p| p.pixel).collect();
+        cost.neighbours = nearest_two(&pixels);
+        cost.sparse_neighbours = nearest_two_searched(&pixels);
+        cost.image = Some((*scope, pixels));
         cost
     }
 
@@ -141,6 +266,10 @@ impl<'m> RayCost<'m> {
             .as_ref()
             .map(|(scope, px)| (*scope, px.iter().step_by(step).copied().collect()));
         sub.aid_mesh = self.aid_mesh;
+        if let Some((_, px)) = &sub.image {
+            sub.neighbours = nearest_two(px);
+            sub.sparse_neighbours = nearest_two_searched(px);
+        }
         sub
     }
 
@@ -206,6 +335,8 @@ impl<'m> RayCost<'m> {
             scratch: SearchScratch::default(),
             image: None,
             aid_mesh: None,
+            neighbours: Vec::new(),
+            sparse_neighbours: Vec::new(),
         }
     }
 
@@ -255,11 +386,23 @@ impl<'m> RayCost<'m> {
         // The focus (camera origin) in model coordinates.
         let origin_model = Point3::from(-(rot_t * pose.translation.vector));
         let c_cam = self.centroid_camera(pose);
+        // Sparse: the searched rays first, so that the others can start from their basins.
+        let mut searched: Vec<[f64; 2]> = Vec::new();
+        if let Hints::Sparse(_) = hints {
+            searched = vec![[f64::NAN; 2]; n];
+            for i in (0..n).step_by(SPARSE_STRIDE) {
+                let e = rot_t * self.directions_camera[i];
+                let m = self
+                    .view
+                    .global_minimum_probed(&origin_model, &e, &mut self.scratch);
+                searched[i] = [m.lambda_mm, m.other_lambda_mm];
+            }
+        }
         for i in 0..n {
             let d = self.directions_camera[i];
             let e = rot_t * d;
             let hint = match hints {
-                Hints::Global => None,
+                Hints::Global | Hints::Neighbours(_) | Hints::Sparse(_) => None,
                 Hints::Centroid => Some([c_cam.coords.dot(&d), f64::NAN]),
                 Hints::From(h) => h.get(i).copied().filter(|t| t[0].is_finite()),
                 Hints::Shifted(h, s) => h
@@ -268,9 +411,49 @@ impl<'m> RayCost<'m> {
                     .filter(|t| t[0].is_finite())
                     .map(|t| t.map(|x| x + s.dot(&d))),
             };
-            let m = self
-                .view
-                .ray_minimum(&origin_model, &e, hint, &mut self.scratch);
+            let m = match hints {
+                Hints::Sparse(own) if searched.len() == n => {
+                    if i % SPARSE_STRIDE == 0 {
+                        // Repeat the searched ray's minimum from its basin (exact, cheap).
+                        self.view.ray_minimum_from(
+                            &origin_model,
+                            &e,
+                            &searched[i],
+                            &mut self.scratch,
+                        )
+                    } else {
+                        let [a, b] = self.sparse_neighbours.get(i).copied().unwrap_or([0; 2]);
+                        let own = own.and_then(|h| h.get(i)).copied().unwrap_or([f64::NAN; 2]);
+                        let (a, b) = (a as usize, b as usize);
+                        let starts = [
+                            searched[a][0],
+                            searched[b][0],
+                            searched[a][1],
+                            searched[b][1],
+                            own[0],
+                            own[1],
+                        ];
+                        self.view
+                            .ray_minimum_from(&origin_model, &e, &starts, &mut self.scratch)
+                    }
+                }
+                Hints::Neighbours(h) if h.len() == n => {
+                    let [a, b] = self.neighbours.get(i).copied().unwrap_or([i as u32; 2]);
+                    let starts = [
+                        h[i][0],
+                        h[i][1],
+                        h[a as usize][0],
+                        h[b as usize][0],
+                        h[a as usize][1],
+                        h[b as usize][1],
+                    ];
+                    self.view
+                        .ray_minimum_from(&origin_model, &e, &starts, &mut self.scratch)
+                }
+                _ => self
+                    .view
+                    .ray_minimum(&origin_model, &e, hint, &mut self.scratch),
+            };
             match m.source {
                 FieldSource::Fine => out.fine_rays += 1,
                 FieldSource::Coarse => out.coarse_rays += 1,

@@ -75,8 +75,8 @@ pub struct LmParams {
     /// curvature is orders of magnitude below the diagonal, so a large μ₀ spends iterations
     /// shrinking μ before any real progress along it; failed steps raise μ quickly anyway.
     pub initial_damping: f64,
-    /// Confirm the final minimisers with a global ray search (and continue if any ray's true
-    /// minimum had moved elsewhere). Off for intermediate stages, whose result the next stage
+    /// Confirm the final minimisers with a (sparse) global ray search, [`Hints::Sparse`], and
+    /// continue if any ray's true minimum had moved elsewhere. Off for intermediate stages, whose result the next stage
     /// re-examines anyway.
     pub final_global_check: bool,
     /// End the solve when the coarse stage ends (the caller runs the fine stage, e.g. on all
@@ -106,6 +106,27 @@ impl Default for LmParams {
             max_travel_mm: None,
             final_global_check: true,
             initial_damping: 1e-6,
+        }
+    }
+}
+
+impl LmParams {
+    /// Settings for frame-to-frame tracking, where the start is the previous frame's pose
+    /// (within a millimetre or a degree or so): no coarse stage, and no global confirmation of
+    /// the minimisers (warm searches follow up to two basins per ray; a tracker confirms
+    /// periodically or when the fit degrades).
+    pub fn tracking() -> Self {
+        Self {
+            lock_depth_first: false,
+            silhouette_aid: false,
+            final_global_check: false,
+            max_iterations: 30,
+            // Steps of 5 µm / 0.003° and a 1e-4 relative decrease are far below the contour
+            // noise (~0.05 mm); the cold settings polish well past that.
+            relative_decrease_tol: 1e-4,
+            step_tol_mm: 5e-3,
+            step_tol_rad: 5e-5,
+            ..Self::default()
         }
     }
 }
@@ -427,9 +448,9 @@ pub fn solve(
             weights: w,
         };
     }
-    // Confirm the last warm evaluation with a global search: a ray whose true minimum moved
-    // to another part of the model would otherwise go unnoticed.
-    let check = cost.evaluate(&pose, Hints::Global, true);
+    // Confirm the last warm evaluation: a ray whose true minimum moved to another part of
+    // the model would otherwise go unnoticed.
+    let check = cost.evaluate(&pose, Hints::Sparse(Some(&ev.lambdas)), true);
     evaluations += 1;
     let improved = check
         .residuals

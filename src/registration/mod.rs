@@ -99,6 +99,19 @@ impl Default for RegistrationParams {
     }
 }
 
+impl RegistrationParams {
+    /// Settings for frame-to-frame tracking from the previous frame's pose: LM without its
+    /// coarse stage or global confirmation ([`LmParams::tracking`]), no restarts, and the depth
+    /// curve sampled on at most 500 rays.
+    pub fn tracking() -> Self {
+        let mut p = Self::default();
+        p.lm = LmParams::tracking();
+        p.restarts.max_rounds = 0;
+        p.depth.max_rays = Some(500);
+        p
+    }
+}
+
 /// Restarts against false minima.
 ///
 /// Lateral views leave the rotations about the two image-plane axes (varus–valgus and
@@ -462,7 +475,11 @@ pub fn mirror_candidates(pose: &Pose, centroid_model: &nalgebra::Point3<f64>) ->
 
 /// `fit` with its minimisers confirmed by a global search, re-solved if that found better ones.
 fn confirmed(cost: &mut RayCost<'_>, fit: lm::LmOutcome, params: &LmParams) -> lm::LmOutcome {
-    let check = cost.evaluate(&fit.pose, Hints::Global, true);
+    let check = cost.evaluate(
+        &fit.pose,
+        Hints::Sparse(Some(&fit.evaluation.lambdas)),
+        true,
+    );
     let better = check
         .residuals
         .iter()

@@ -34,10 +34,10 @@ pub struct RayMinimum {
     pub distance_mm: f64,
     /// Ray parameter (mm from the focus) of the minimiser.
     pub lambda_mm: f64,
-    /// Ray parameter of a second basin whose minimum comes within [`TRACK_MARGIN_MM`] of
-    /// this one (NaN if none): a ray can graze two parts of a model (both condyles in a
-    /// lateral view), and a warm search that followed only one would miss the other taking
-    /// over.
+    /// Ray parameter of a second basin (NaN if none): found by a global search when its
+    /// minimum comes within [`TRACK_MARGIN_MM`] of this one, then followed by warm searches.
+    /// A ray can graze two parts of a model (both condyles in a lateral view), and a warm
+    /// search that followed only one would miss the other taking over.
     pub other_lambda_mm: f64,
     /// Field gradient at the minimiser, model coordinates.
     pub gradient_model: Vector3<f64>,
@@ -49,7 +49,9 @@ pub struct RayMinimum {
 /// the coarse field's interpolation error can misorder two nearly tangent basins.
 const BASIN_MARGIN_MM: f64 = 0.15;
 /// A second basin is tracked by warm searches while its minimum stays within this of the best.
-pub const TRACK_MARGIN_MM: f64 = 0.5;
+pub const TRACK_MARGIN_MM: f64 = 2.0;
+/// A followed second basin is dropped once its minimum is this far above the best.
+pub const DROP_MARGIN_MM: f64 = 3.0;
 /// Candidates closer than this along the ray belong to the same basin.
 const BASIN_SEPARATION_MM: f64 = 2.0;
 /// The fine field is trusted for a polish when the coarse minimum is this far inside the band.
@@ -395,30 +397,76 @@ impl MapView<'_> {
         hint: Option<[f64; 2]>,
         scratch: &mut SearchScratch,
     ) -> RayMinimum {
-        if let Some([t1, t2]) = hint
-            && let Some(a) = self.warm_descent(o, e, t1)
-        {
-            let Some(b) = t2
-                .is_finite()
-                .then(|| self.warm_descent(o, e, t2))
-                .flatten()
-            else {
-                return a;
-            };
-            if (a.lambda_mm - b.lambda_mm).abs() <= BASIN_SEPARATION_MM {
-                return if b.distance_mm < a.distance_mm { b } else { a };
-            }
-            let (mut best, other) = if b.distance_mm < a.distance_mm {
-                (b, a)
-            } else {
-                (a, b)
-            };
-            if other.distance_mm < best.distance_mm + TRACK_MARGIN_MM {
-                best.other_lambda_mm = other.lambda_mm;
-            }
-            return best;
+        match hint {
+            Some(h) => self.ray_minimum_from(o, e, &h, scratch),
+            None => self.global_minimum(o, e, scratch),
         }
-        self.global_minimum(o, e, scratch)
+    }
+
+    /// The lowest of the descents from several starting parameters (NaN entries are skipped,
+    /// and starts within [`BASIN_SEPARATION_MM`] of an earlier one are not repeated), with the
+    /// runner-up basin kept for the next search. The global search runs if no descent
+    /// succeeds.
+    pub fn ray_minimum_from(
+        &self,
+        o: &Point3<f64>,
+        e: &Vector3<f64>,
+        starts: &[f64],
+        scratch: &mut SearchScratch,
+    ) -> RayMinimum {
+        let mut best: Option<RayMinimum> = None;
+        let mut other: Option<RayMinimum> = None;
+        let mut tried = [f64::NAN; 6];
+        for (k, &t) in starts.iter().enumerate() {
+            if !t.is_finite()
+                || tried[..k.min(6)]
+                    .iter()
+                    .any(|u| (u - t).abs() < BASIN_SEPARATION_MM)
+            {
+                continue;
+            }
+            if k < 6 {
+                tried[k] = t;
+            }
+            let Some(m) = self.warm_descent(o, e, t) else {
+                continue;
+            };
+            match best {
+                None => best = Some(m),
+                Some(b) if (b.lambda_mm - m.lambda_mm).abs() <= BASIN_SEPARATION_MM => {
+                    if m.distance_mm < b.distance_mm {
+                        best = Some(m);
+                    }
+                }
+                Some(b) if m.distance_mm < b.distance_mm => {
+                    other = Some(b);
+                    best = Some(m);
+                }
+                Some(_) => {
+                    if other.is_none_or(|x| m.distance_mm < x.distance_mm) {
+                        other = Some(m);
+                    }
+                }
+            }
+        }
+        let Some(mut best) = best else {
+            return self.global_minimum(o, e, scratch);
+        };
+        // Once a second basin is known, keep following it while it stays within reach (the
+        // pose may swing back within the same solve, and only a global search could find it
+        // again); one [`DROP_MARGIN_MM`] behind it is no longer a contender.
+        if let Some(x) = other
+            && (x.lambda_mm - best.lambda_mm).abs() > BASIN_SEPARATION_MM
+            && x.distance_mm < best.distance_mm + DROP_MARGIN_MM
+        {
+            best.other_lambda_mm = x.lambda_mm;
+        }
+        best
+    }
+
+    /// The field's value at ray parameter `t`.
+    fn value_along(&self, o: &Point3<f64>, e: &Vector3<f64>, t: f64) -> f64 {
+        self.value_and_gradient(&(o + e * t)).0
     }
 
     /// Descent from `t`: fine, or coarse and then fine once it reaches the band.
@@ -443,6 +491,28 @@ impl MapView<'_> {
         o: &Point3<f64>,
         e: &Vector3<f64>,
         scratch: &mut SearchScratch,
+    ) -> RayMinimum {
+        self.global_minimum_with(o, e, scratch, false)
+    }
+
+    /// As [`Self::global_minimum`], also probing for a second basin at the near and far ends
+    /// of the model's box when the coarse search found none within its margin (so that warm
+    /// searches can follow it: see [`RayMinimum::other_lambda_mm`]).
+    pub fn global_minimum_probed(
+        &self,
+        o: &Point3<f64>,
+        e: &Vector3<f64>,
+        scratch: &mut SearchScratch,
+    ) -> RayMinimum {
+        self.global_minimum_with(o, e, scratch, true)
+    }
+
+    fn global_minimum_with(
+        &self,
+        o: &Point3<f64>,
+        e: &Vector3<f64>,
+        scratch: &mut SearchScratch,
+        probe: bool,
     ) -> RayMinimum {
         let band = self.fine_band_raw as f64 * super::distance_map::FINE_QUANTUM_MM as f64;
         let Some((best, second)) = self.coarse_global(o, e, scratch) else {
@@ -477,6 +547,30 @@ impl MapView<'_> {
             }
         }
         if let Some(m) = out.as_mut() {
+            if (runner_up - m.lambda_mm).abs() <= BASIN_SEPARATION_MM {
+                runner_up = f64::NAN;
+            }
+            // The coarse search reports a second basin only within its pruning margin. Probe
+            // the near and far ends of the model's box too: the basins a lateral ray meets
+            // (medial and lateral condyle) lie at either end, and one can take over from the
+            // other as the pose converges.
+            if probe && !runner_up.is_finite() {
+                let g = &self.fine_geometry;
+                if let Some((ta, tb, _, _)) =
+                    clip_to_box(o, e, &Point3::from(g.origin_mm), &g.max_corner())
+                {
+                    for t in [ta + 0.25 * (tb - ta), tb - 0.25 * (tb - ta)] {
+                        if let Some(p) = self.warm_descent(o, e, t)
+                            && (p.lambda_mm - m.lambda_mm).abs() > BASIN_SEPARATION_MM
+                            && p.distance_mm < m.distance_mm + TRACK_MARGIN_MM
+                            && (!runner_up.is_finite()
+                                || p.distance_mm < self.value_along(o, e, runner_up))
+                        {
+                            runner_up = p.lambda_mm;
+                        }
+                    }
+                }
+            }
             m.other_lambda_mm = runner_up;
         }
         out.unwrap_or_else(|| {
