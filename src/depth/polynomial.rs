@@ -8,12 +8,13 @@ use num_complex::Complex64;
 /// singular. Callers should scale `x` to about [-1, 1] for conditioning.
 pub fn fit(xs: &[f64], ys: &[f64], order: usize) -> Option<Vec<f64>> {
     let n = xs.len();
-    if n != ys.len() || n < order + 1 {
+    if n != ys.len() || n < order + 1 || !xs.iter().chain(ys).all(|v| v.is_finite()) {
         return None;
     }
     let v = DMatrix::from_fn(n, order + 1, |i, j| xs[i].powi(j as i32));
     let y = DVector::from_column_slice(ys);
-    let svd = v.svd(true, true);
+    // Bounded iterations: nalgebra's unbounded SVD never returns on degenerate input.
+    let svd = v.try_svd(true, true, 1e-14, 1000)?;
     let sol = svd.solve(&y, 1e-12).ok()?;
     let c: Vec<f64> = sol.iter().copied().collect();
     c.iter().all(|x| x.is_finite()).then_some(c)
@@ -131,5 +132,8 @@ mod tests {
         }
         assert_eq!(derivative(&c).len(), 4);
         assert!(fit(&xs[..3], &ys[..3], 4).is_none());
+        // Degenerate input returns None instead of an unbounded SVD.
+        let nan_x: Vec<f64> = xs.iter().map(|_| f64::NAN).collect();
+        assert!(fit(&nan_x, &ys, 4).is_none());
     }
 }

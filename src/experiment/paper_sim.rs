@@ -8,7 +8,7 @@
 
 use std::collections::BTreeMap;
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 
 use nalgebra::{Point3, Rotation3, UnitQuaternion, Vector3};
@@ -102,6 +102,18 @@ pub enum PaperSimError {
     /// Bad settings.
     #[error("paper-sim settings: {0}")]
     Settings(String),
+    /// A registration refused its input (bad settings or start): a setup fault.
+    #[error("{component} view {view} start {trial}: {source}")]
+    Registration {
+        /// Component name.
+        component: &'static str,
+        /// View index.
+        view: usize,
+        /// Start index.
+        trial: usize,
+        /// Why.
+        source: RegistrationError,
+    },
 }
 
 /// The outcome of one registration.
@@ -264,6 +276,17 @@ pub fn run(
             "views, trials, methods and precisions must be non-empty".into(),
         ));
     }
+    for (name, v) in [
+        ("distance_mm", settings.distance_mm),
+        ("start_translation_mm", settings.start_translation_mm),
+        ("start_rotation_deg", settings.start_rotation_deg),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(PaperSimError::Settings(format!(
+                "{name} = {v} must be finite and non-negative"
+            )));
+        }
+    }
     // Contours of every view, once.
     let mut views: Vec<Vec<ViewData>> = Vec::new();
     let mut contour_points = BTreeMap::new();
@@ -307,11 +330,16 @@ pub fn run(
         }
     }
     let next = AtomicUsize::new(0);
+    let abort = AtomicBool::new(false);
+    let setup_error: Mutex<Option<PaperSimError>> = Mutex::new(None);
     let records = Mutex::new(Vec::with_capacity(jobs.len()));
     std::thread::scope(|scope| {
         for _ in 0..settings.threads.max(1) {
             scope.spawn(|| {
                 loop {
+                    if abort.load(Ordering::Relaxed) {
+                        break;
+                    }
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     let Some(&(c, v, t, p, method)) = jobs.get(i) else {
                         break;
@@ -342,12 +370,19 @@ pub fn run(
                         Err(RegistrationError::NotConverged { registration, .. }) => {
                             (*registration, false)
                         }
-                        Err(
-                            RegistrationError::TooFewPoints { .. }
-                            | RegistrationError::InvalidStart { .. },
-                        ) => {
-                            tick();
-                            continue;
+                        Err(e) => {
+                            // A setup fault (bad settings or start), not a result: stop the run
+                            // rather than silently shrink the statistics.
+                            if let Ok(mut slot) = setup_error.lock() {
+                                slot.get_or_insert_with(|| PaperSimError::Registration {
+                                    component: input.component.name(),
+                                    view: v,
+                                    trial: t,
+                                    source: e,
+                                });
+                            }
+                            abort.store(true, Ordering::Relaxed);
+                            break;
                         }
                     };
                     let err = PoseError::between(&reg.pose, &view.truth);
@@ -376,6 +411,9 @@ pub fn run(
             });
         }
     });
+    if let Some(e) = setup_error.into_inner().ok().flatten() {
+        return Err(e);
+    }
     let mut records = records.into_inner().unwrap_or_default();
     records.sort_by_key(|r| (r.component, r.precision as u8, r.method, r.view, r.trial));
     let contours = summarise(&records, settings);

@@ -10,74 +10,65 @@
 use nalgebra::{Point2, Point3, Vector3};
 
 use super::distance_map::{DistanceMap, MapView};
-use super::ray_search::{FieldSource, SearchScratch};
+use super::ray_search::{FieldSource, RayMinimum, SearchScratch};
 use super::silhouette_aid::CoarseSilhouette;
 use crate::contours::ContourPoint;
 use crate::imaging::Fluoroscope;
 use crate::model::TriMesh;
 use crate::pose::Pose;
 
-/// The two nearest other points of each point (itself where there are fewer), by a bucket
-/// grid: contour points are a few pixels apart, so 3 × 3 buckets of 8 px suffice.
-fn nearest_two(px: &[Point2<f64>]) -> Vec<[u32; 2]> {
-    const CELL_PX: f64 = 8.0;
-    let key = |p: &Point2<f64>| {
-        (
-            (p.x / CELL_PX).floor() as i64,
-            (p.y / CELL_PX).floor() as i64,
-        )
-    };
-    let mut buckets: std::collections::HashMap<(i64, i64), Vec<u32>> =
-        std::collections::HashMap::new();
-    for (k, p) in px.iter().enumerate() {
-        buckets.entry(key(p)).or_default().push(k as u32);
-    }
-    px.iter()
+/// The rays [`Hints::Sparse`] searches, chosen in image space (the first point in each
+/// [`SPARSE_CELL_PX`] square, so that every stretch of contour is covered whatever the order of
+/// the points), and for every point its two nearest searched points.
+fn sparse_plan(px: &[Point2<f64>]) -> (Vec<u32>, Vec<[u32; 2]>) {
+    let mut seen = std::collections::HashSet::new();
+    let searched: Vec<u32> = px
+        .iter()
         .enumerate()
-        .map(|(i, p)| {
-            let (kx, ky) = key(p);
-            let mut best = [(f64::INFINITY, i as u32); 2];
-            for dx in -1..=1 {
-                for dy in -1..=1 {
-                    for &k in buckets
-                        .get(&(kx + dx, ky + dy))
-                        .map(Vec::as_slice)
-                        .unwrap_or(&[])
-                    {
-                        if k as usize == i {
-                            continue;
-                        }
-                        let d2 = (px[k as usize] - p).norm_squared();
-                        if d2 < best[0].0 {
-                            best[1] = best[0];
-                            best[0] = (d2, k);
-                        } else if d2 < best[1].0 {
-                            best[1] = (d2, k);
-                        }
-                    }
-                }
-            }
-            [best[0].1, best[1].1]
+        .filter(|(_, p)| {
+            seen.insert((
+                (p.x / SPARSE_CELL_PX).floor() as i64,
+                (p.y / SPARSE_CELL_PX).floor() as i64,
+            ))
         })
-        .collect()
-}
-
-/// For every point, the two nearest points whose index is a multiple of [`SPARSE_STRIDE`].
-fn nearest_two_searched(px: &[Point2<f64>]) -> Vec<[u32; 2]> {
-    let searched: Vec<Point2<f64>> = px.iter().step_by(SPARSE_STRIDE).copied().collect();
-    if searched.is_empty() {
-        return vec![[0; 2]; px.len()];
-    }
-    let stride = SPARSE_STRIDE as u32;
-    // Nearest two among the searched set, mapped back to full indices.
-    nearest_two_in(&searched, px)
+        .map(|(i, _)| i as u32)
+        .collect();
+    let at: Vec<Point2<f64>> = searched.iter().map(|&i| px[i as usize]).collect();
+    let near = nearest_two_in(&at, px)
         .into_iter()
-        .map(|[a, b]| [a * stride, b * stride])
-        .collect()
+        .map(|pair| {
+            pair.map(|k| {
+                if k == NONE {
+                    NONE
+                } else {
+                    searched[k as usize]
+                }
+            })
+        })
+        .collect();
+    (searched, near)
 }
 
-/// For every query point, the indices of its two nearest points of `set` (repeated if `set`
-/// has one point).
+/// `∂d/∂(ω, v)` of a ray minimum for the centroid increment (module docs): with
+/// `g = R∇φ`, `(g × (x* − c), −g)`.
+#[inline]
+fn jacobian_row(
+    rot: &nalgebra::Rotation3<f64>,
+    m: &RayMinimum,
+    d: &Vector3<f64>,
+    c_cam: &Point3<f64>,
+) -> [f64; 6] {
+    let g = rot * m.gradient_model;
+    let x = Point3::from(d * m.lambda_mm);
+    let w = g.cross(&(x - c_cam));
+    [w.x, w.y, w.z, -g.x, -g.y, -g.z]
+}
+
+/// Marks "no point found" in [`nearest_two_in`].
+const NONE: u32 = u32::MAX;
+
+/// For every query point, the indices of its two nearest points of `set` within about two
+/// bucket widths (the nearest repeated if there is only one, [`NONE`] if there is none).
 fn nearest_two_in(set: &[Point2<f64>], queries: &[Point2<f64>]) -> Vec<[u32; 2]> {
     // Bucket size adapted to the set's spacing: wide enough that 3 × 3 buckets hold two.
     const CELL_PX: f64 = 24.0;
@@ -96,7 +87,7 @@ fn nearest_two_in(set: &[Point2<f64>], queries: &[Point2<f64>]) -> Vec<[u32; 2]>
         .iter()
         .map(|p| {
             let (kx, ky) = key(p);
-            let mut best = [(f64::INFINITY, 0u32); 2];
+            let mut best = [(f64::INFINITY, NONE); 2];
             for dx in -1..=1 {
                 for dy in -1..=1 {
                     for &k in buckets
@@ -122,8 +113,9 @@ fn nearest_two_in(set: &[Point2<f64>], queries: &[Point2<f64>]) -> Vec<[u32; 2]>
         .collect()
 }
 
-/// Every how many rays [`Hints::Sparse`] runs the global search.
-pub const SPARSE_STRIDE: usize = 4;
+/// Side of the image squares in each of which [`Hints::Sparse`] searches one ray globally
+/// (pixels; contour points are about a pixel apart, so roughly every 4th–6th point).
+pub const SPARSE_CELL_PX: f64 = 4.0;
 
 /// Binning of the silhouette rendered for the aided coarse stage.
 const AID_BINNING: u32 = 4;
@@ -156,22 +148,13 @@ fn to_canvas(p: &Point2<f64>, scope: &Fluoroscope, canvas: &Fluoroscope, k: u32)
 pub enum Hints<'a> {
     /// Global search on every ray.
     Global,
-    /// Descent from where each ray passes closest to the model's centroid: a cold start
-    /// without the cost of a global search, confirmed later by one (see
-    /// [`super::lm::LmParams::final_global_check`]).
-    Centroid,
     /// Descent from these minimisers (ray parameters, mm, of the best basin and of a tracked
     /// second basin; NaN means none).
     From(&'a [[f64; 2]]),
     /// As `From`, for a model translated by this camera-frame vector since the hints were
     /// found: each minimiser moves by about `shift·d_i` along its ray.
     Shifted(&'a [[f64; 2]], Vector3<f64>),
-    /// As `From`, and also descending from the minimisers of each ray's two nearest
-    /// neighbours in the image. When the part of the model that forms the silhouette changes
-    /// along the contour as the pose moves, the neighbours already graze the new part: this
-    /// catches a ray's minimum moving to another basin without a global search.
-    Neighbours(&'a [[f64; 2]]),
-    /// A global search on every [`SPARSE_STRIDE`]-th ray; every other ray descends from the
+    /// A global search on one ray per [`SPARSE_CELL_PX`] square; every other ray descends from the
     /// basins its two nearest searched rays found (and from its own hint, if given). The basin
     /// structure along a contour changes slowly, so this finds each ray's global minimum for a
     /// fraction of the cost of searching every ray.
@@ -222,9 +205,9 @@ pub struct RayCost<'m> {
     image: Option<(Fluoroscope, Vec<Point2<f64>>)>,
     /// The model mesh, for the silhouette-aided coarse stage.
     aid_mesh: Option<&'m TriMesh>,
-    /// Each ray's two nearest neighbours in the image (itself if it has none).
-    neighbours: Vec<[u32; 2]>,
-    /// Each ray's two nearest rays among those [`Hints::Sparse`] searches.
+    /// The rays [`Hints::Sparse`] searches globally (ascending).
+    sparse_searched: Vec<u32>,
+    /// Each ray's two nearest rays among those.
     sparse_neighbours: Vec<[u32; 2]>,
 }
 
@@ -237,8 +220,7 @@ impl<'m> RayCost<'m> {
             .collect();
         let mut cost = Self::from_directions(map, dirs);
         let pixels: Vec<Point2<f64>> = points.iter().map(|p| p.pixel).collect();
-        cost.neighbours = nearest_two(&pixels);
-        cost.sparse_neighbours = nearest_two_searched(&pixels);
+        (cost.sparse_searched, cost.sparse_neighbours) = sparse_plan(&pixels);
         cost.image = Some((*scope, pixels));
         cost
     }
@@ -267,16 +249,16 @@ impl<'m> RayCost<'m> {
             .map(|(scope, px)| (*scope, px.iter().step_by(step).copied().collect()));
         sub.aid_mesh = self.aid_mesh;
         if let Some((_, px)) = &sub.image {
-            sub.neighbours = nearest_two(px);
-            sub.sparse_neighbours = nearest_two_searched(px);
+            (sub.sparse_searched, sub.sparse_neighbours) = sparse_plan(px);
         }
         sub
     }
 
-    /// Hints for every ray of `self` from the minimisers of a subset's rays: each ray takes
-    /// those of the nearest subset ray in the image (neighbouring contour points graze the
-    /// model at nearby points). NaN where either cost lacks image points.
-    pub fn hints_from_subset(&self, sub: &RayCost<'_>, sub_lambdas: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    /// Hints for every ray of `self` from the minimisers of another cost's rays — a subset of
+    /// these contour points, or the previous frame's: each ray takes those of the nearest of
+    /// the other rays in the image (neighbouring contour points graze the model at nearby
+    /// points). NaN where either cost lacks image points.
+    pub fn hints_from_nearest(&self, sub: &RayCost<'_>, sub_lambdas: &[[f64; 2]]) -> Vec<[f64; 2]> {
         let none = vec![[f64::NAN; 2]; self.len()];
         let (Some((_, px)), Some((_, sub_px))) = (self.image.as_ref(), sub.image.as_ref()) else {
             return none;
@@ -284,38 +266,13 @@ impl<'m> RayCost<'m> {
         if sub_px.is_empty() || sub_px.len() != sub_lambdas.len() {
             return none;
         }
-        // Bucket the subset's pixels on a coarse grid; search the 3 × 3 buckets around each ray.
-        const CELL_PX: f64 = 16.0;
-        let key = |p: &Point2<f64>| {
-            (
-                (p.x / CELL_PX).floor() as i64,
-                (p.y / CELL_PX).floor() as i64,
-            )
-        };
-        let mut buckets: std::collections::HashMap<(i64, i64), Vec<usize>> =
-            std::collections::HashMap::new();
-        for (k, p) in sub_px.iter().enumerate() {
-            buckets.entry(key(p)).or_default().push(k);
-        }
-        px.iter()
-            .map(|p| {
-                let (kx, ky) = key(p);
-                let mut best: Option<(f64, usize)> = None;
-                for dx in -1..=1 {
-                    for dy in -1..=1 {
-                        for &k in buckets
-                            .get(&(kx + dx, ky + dy))
-                            .map(Vec::as_slice)
-                            .unwrap_or(&[])
-                        {
-                            let d2 = (sub_px[k] - p).norm_squared();
-                            if best.is_none_or(|(b, _)| d2 < b) {
-                                best = Some((d2, k));
-                            }
-                        }
-                    }
-                }
-                best.map_or([f64::NAN; 2], |(_, k)| sub_lambdas[k])
+        nearest_two_in(sub_px, px)
+            .into_iter()
+            .map(|[k, _]| {
+                sub_lambdas
+                    .get(k as usize)
+                    .copied()
+                    .unwrap_or([f64::NAN; 2])
             })
             .collect()
     }
@@ -335,7 +292,7 @@ impl<'m> RayCost<'m> {
             scratch: SearchScratch::default(),
             image: None,
             aid_mesh: None,
-            neighbours: Vec::new(),
+            sparse_searched: Vec::new(),
             sparse_neighbours: Vec::new(),
         }
     }
@@ -388,9 +345,12 @@ impl<'m> RayCost<'m> {
         let c_cam = self.centroid_camera(pose);
         // Sparse: the searched rays first, so that the others can start from their basins.
         let mut searched: Vec<[f64; 2]> = Vec::new();
-        if let Hints::Sparse(_) = hints {
+        if let Hints::Sparse(_) = hints
+            && self.sparse_neighbours.len() == n
+        {
             searched = vec![[f64::NAN; 2]; n];
-            for i in (0..n).step_by(SPARSE_STRIDE) {
+            for &i in &self.sparse_searched {
+                let i = i as usize;
                 let e = rot_t * self.directions_camera[i];
                 let m = self
                     .view
@@ -402,8 +362,7 @@ impl<'m> RayCost<'m> {
             let d = self.directions_camera[i];
             let e = rot_t * d;
             let hint = match hints {
-                Hints::Global | Hints::Neighbours(_) | Hints::Sparse(_) => None,
-                Hints::Centroid => Some([c_cam.coords.dot(&d), f64::NAN]),
+                Hints::Global | Hints::Sparse(_) => None,
                 Hints::From(h) => h.get(i).copied().filter(|t| t[0].is_finite()),
                 Hints::Shifted(h, s) => h
                     .get(i)
@@ -412,8 +371,12 @@ impl<'m> RayCost<'m> {
                     .map(|t| t.map(|x| x + s.dot(&d))),
             };
             let m = match hints {
+                // Without image positions there are no neighbours to borrow from: search all.
+                Hints::Sparse(_) if self.sparse_neighbours.len() != n => self
+                    .view
+                    .global_minimum_probed(&origin_model, &e, &mut self.scratch),
                 Hints::Sparse(own) if searched.len() == n => {
-                    if i % SPARSE_STRIDE == 0 {
+                    if searched[i][0].is_finite() {
                         // Repeat the searched ray's minimum from its basin (exact, cheap).
                         self.view.ray_minimum_from(
                             &origin_model,
@@ -422,33 +385,25 @@ impl<'m> RayCost<'m> {
                             &mut self.scratch,
                         )
                     } else {
-                        let [a, b] = self.sparse_neighbours.get(i).copied().unwrap_or([0; 2]);
+                        let [a, b] = self.sparse_neighbours.get(i).copied().unwrap_or([NONE; 2]);
                         let own = own.and_then(|h| h.get(i)).copied().unwrap_or([f64::NAN; 2]);
-                        let (a, b) = (a as usize, b as usize);
-                        let starts = [
-                            searched[a][0],
-                            searched[b][0],
-                            searched[a][1],
-                            searched[b][1],
-                            own[0],
-                            own[1],
-                        ];
-                        self.view
-                            .ray_minimum_from(&origin_model, &e, &starts, &mut self.scratch)
+                        let basin =
+                            |k: u32| searched.get(k as usize).copied().unwrap_or([f64::NAN; 2]);
+                        let (a, b) = (basin(a), basin(b));
+                        let starts = [a[0], b[0], a[1], b[1], own[0], own[1]];
+                        if starts.iter().any(|t| t.is_finite()) {
+                            self.view.ray_minimum_from(
+                                &origin_model,
+                                &e,
+                                &starts,
+                                &mut self.scratch,
+                            )
+                        } else {
+                            // No searched ray nearby and no hint: search this one too.
+                            self.view
+                                .global_minimum_probed(&origin_model, &e, &mut self.scratch)
+                        }
                     }
-                }
-                Hints::Neighbours(h) if h.len() == n => {
-                    let [a, b] = self.neighbours.get(i).copied().unwrap_or([i as u32; 2]);
-                    let starts = [
-                        h[i][0],
-                        h[i][1],
-                        h[a as usize][0],
-                        h[b as usize][0],
-                        h[a as usize][1],
-                        h[b as usize][1],
-                    ];
-                    self.view
-                        .ray_minimum_from(&origin_model, &e, &starts, &mut self.scratch)
                 }
                 _ => self
                     .view
@@ -462,10 +417,7 @@ impl<'m> RayCost<'m> {
             out.residuals.push(m.distance_mm);
             out.lambdas.push([m.lambda_mm, m.other_lambda_mm]);
             if jacobian {
-                let g = rot * m.gradient_model;
-                let x = Point3::from(d * m.lambda_mm);
-                let w = g.cross(&(x - c_cam));
-                out.jacobian.push([w.x, w.y, w.z, -g.x, -g.y, -g.z]);
+                out.jacobian.push(jacobian_row(&rot, &m, &d, &c_cam));
             }
         }
     }
@@ -509,11 +461,11 @@ impl<'m> RayCost<'m> {
         let c_cam = self.centroid_camera(pose);
         let mut rescored = 0;
         let mut boundary: Vec<((u32, u32), super::ray_search::RayMinimum)> = Vec::new();
-        for i in 0..pixels.len() {
+        for (i, pixel) in pixels.iter().enumerate() {
             if out.residuals[i] >= 0.0 {
                 continue;
             }
-            let p = to_canvas(&pixels[i], scope, &binned, k);
+            let p = to_canvas(pixel, scope, &binned, k);
             if !(p.x >= 0.0 && p.y >= 0.0) {
                 continue;
             }
@@ -549,10 +501,7 @@ impl<'m> RayCost<'m> {
             let r = m.distance_mm - depth_px * binned.pixel_pitch_mm * to_object;
             if r < out.residuals[i] {
                 out.residuals[i] = r;
-                let g = rot * m.gradient_model;
-                let x = Point3::from(d * m.lambda_mm);
-                let wv = g.cross(&(x - c_cam));
-                out.jacobian[i] = [wv.x, wv.y, wv.z, -g.x, -g.y, -g.z];
+                out.jacobian[i] = jacobian_row(&rot, &m, &d, &c_cam);
                 rescored += 1;
             }
         }
@@ -676,6 +625,104 @@ mod tests {
         let w = cost.evaluate(&pose, Hints::From(&g.lambdas), false);
         for (a, b) in g.residuals.iter().zip(&w.residuals) {
             assert!((a - b).abs() < 1e-6);
+        }
+    }
+
+    /// Two boxes one behind the other along the view, sized so that their outlines coincide
+    /// in the image: rays near the outline graze both, the double-basin case of a lateral
+    /// femoral view (both condyles).
+    fn two_boxes() -> (DistanceMap, Fluoroscope, Pose, Vec<ContourPoint>) {
+        let a = cuboid(Vector3::new(15.0, 10.0, 8.0));
+        // 40 mm nearer the focus at ~850 mm: 810/850 of the width projects the same.
+        let mut b = cuboid(Vector3::new(15.0 * 810.0 / 850.0, 10.0, 8.0));
+        for v in &mut b.vertices {
+            v.z += 40.0;
+        }
+        let offset = a.vertices.len() as u32;
+        let mut mesh = a.clone();
+        mesh.vertices.extend(b.vertices.iter().copied());
+        mesh.triangles
+            .extend(b.triangles.iter().map(|t| t.map(|k| k + offset)));
+        let map = DistanceMap::build(&mesh, &DistanceMapParams::default()).unwrap();
+        let scope = Fluoroscope::paper_simulation();
+        let pose = pose_from_euler312(Vector3::new(2.0, -3.0, -850.0), 0.0, 0.0, 0.0);
+        let c = scope
+            .project_to_pixel(&(pose * Point3::new(0.0, 0.0, 20.0)))
+            .unwrap();
+        let mut pts = Vec::new();
+        for j in 0..60 {
+            for x in [-62.0, 62.0] {
+                let px = Point2::new(c.x + x + 0.02 * j as f64, c.y - 30.0 + j as f64);
+                pts.push(ContourPoint::from_pixel(
+                    &scope,
+                    px,
+                    nalgebra::Vector2::zeros(),
+                    1.0,
+                ));
+            }
+        }
+        (map, scope, pose, pts)
+    }
+
+    #[test]
+    fn sparse_search_matches_the_global_one() {
+        let (map, scope, pose, pts) = two_boxes();
+        let mut cost = RayCost::new(&map, &scope, &pts);
+        for shift in [0.0, 0.7, -1.3] {
+            let p = Pose::from_parts(
+                (pose.translation.vector + Vector3::new(shift, 0.2 * shift, 0.0)).into(),
+                pose.rotation,
+            );
+            let g = cost.evaluate(&p, Hints::Global, false);
+            let s = cost.evaluate(&p, Hints::Sparse(None), false);
+            // Exact where it matters, near the surface; farther out, where a coarse basin is
+            // broad, a descent from a neighbour's basin may stop a little higher.
+            for (i, (a, b)) in g.residuals.iter().zip(&s.residuals).enumerate() {
+                assert!(*b >= a - 1e-3, "ray {i}: sparse {b} below global {a}");
+                if a.abs() < 1.0 {
+                    assert!(
+                        (a - b).abs() < 1e-6,
+                        "ray {i} at shift {shift}: global {a} sparse {b}"
+                    );
+                }
+            }
+            assert!(s.rmsd_mm() < 1.05 * g.rmsd_mm());
+        }
+    }
+
+    #[test]
+    fn warm_search_follows_the_second_basin_when_it_takes_over() {
+        let (map, scope, pose, pts) = two_boxes();
+        let mut cost = RayCost::new(&map, &scope, &pts);
+        let start = cost.evaluate(&pose, Hints::Sparse(None), false);
+        assert!(start.lambdas.iter().filter(|l| l[1].is_finite()).count() > pts.len() / 2);
+        // Turning the pair about the vertical axis moves the near box one way and the far box
+        // the other: on each side the outline passes from one box to the other.
+        let c = cost.centroid_camera(&pose);
+        let moved = crate::pose::apply_camera_increment(
+            &pose,
+            &c,
+            &Vector3::new(0.0, 0.02, 0.0),
+            &Vector3::zeros(),
+        );
+        let warm = cost.evaluate(&moved, Hints::From(&start.lambdas), false);
+        let global = cost.evaluate(&moved, Hints::Global, false);
+        for (i, (w, g)) in warm.residuals.iter().zip(&global.residuals).enumerate() {
+            assert!((w - g).abs() < 1e-6, "ray {i}: warm {w} global {g}");
+        }
+    }
+
+    #[test]
+    fn hints_from_a_subset_seed_the_full_set() {
+        let (_, map, scope, pose, pts) = setup();
+        let mut cost = RayCost::new(&map, &scope, &pts);
+        let mut sub = cost.subset(3);
+        let sub_ev = sub.evaluate(&pose, Hints::Global, false);
+        let hints = cost.hints_from_nearest(&sub, &sub_ev.lambdas);
+        let seeded = cost.evaluate(&pose, Hints::From(&hints), false);
+        let global = cost.evaluate(&pose, Hints::Global, false);
+        for (a, b) in seeded.residuals.iter().zip(&global.residuals) {
+            assert!((a - b).abs() < 1e-4, "seeded {a} global {b}");
         }
     }
 }

@@ -232,8 +232,23 @@ pub enum CacheOutcome {
     Loaded,
 }
 
-const MAGIC: &[u8; 8] = b"FTSDF\0\0\x02";
+const MAGIC: &[u8; 8] = b"FTSDF\0\0\x03";
 const HEADER_BYTES: usize = 4096;
+/// Offset of the checksum in the header (after magic, key and mesh hash).
+const DIGEST_AT: usize = 24;
+
+/// Checksum of a cache file: the header (with its checksum field zeroed) and the payload,
+/// so that a damaged parameter or grid geometry is caught as surely as damaged distances.
+fn file_digest(header: &[u8], fine: &[u8], coarse: &[u8], bricks: &[u8]) -> u64 {
+    let mut h = xxhash_rust::xxh3::Xxh3::new();
+    h.update(&header[..DIGEST_AT]);
+    h.update(&[0u8; 8]);
+    h.update(&header[DIGEST_AT + 8..]);
+    h.update(fine);
+    h.update(coarse);
+    h.update(bricks);
+    h.digest()
+}
 
 impl DistanceMap {
     /// The parameters the map was built with.
@@ -380,12 +395,20 @@ impl DistanceMap {
             }
         }
         let map = Self::build(mesh, params)?;
-        std::fs::create_dir_all(dir).map_err(|source| DistanceMapError::Io {
-            path: dir.to_path_buf(),
-            source,
-        })?;
-        map.save(&path, key)?;
-        Ok((map, CacheOutcome::BuiltAndCached))
+        // A cache that cannot be written costs the next start a rebuild, not this run.
+        let saved = std::fs::create_dir_all(dir)
+            .map_err(|source| DistanceMapError::Io {
+                path: dir.to_path_buf(),
+                source,
+            })
+            .and_then(|()| map.save(&path, key));
+        match saved {
+            Ok(()) => Ok((map, CacheOutcome::BuiltAndCached)),
+            Err(e) => {
+                tracing::warn!("distance map not cached: {e}");
+                Ok((map, CacheOutcome::Built))
+            }
+        }
     }
 
     /// Writes the map to `path` (atomically, through a temporary file).
@@ -403,17 +426,12 @@ impl DistanceMap {
         let brick_off = align(coarse_off + coarse.len());
         let total = brick_off + bricks.len();
 
-        let mut payload_hash = xxhash_rust::xxh3::Xxh3::new();
-        payload_hash.update(fine);
-        payload_hash.update(coarse);
-        payload_hash.update(bricks);
-
         let mut header = Vec::with_capacity(HEADER_BYTES);
         header.extend_from_slice(MAGIC);
         let put_u64 = |h: &mut Vec<u8>, v: u64| h.extend_from_slice(&v.to_le_bytes());
         put_u64(&mut header, key);
         put_u64(&mut header, self.mesh_hash);
-        put_u64(&mut header, payload_hash.digest());
+        put_u64(&mut header, 0); // digest, filled in below
         for v in [
             self.params.fine_spacing_mm,
             self.params.band_mm,
@@ -447,25 +465,31 @@ impl DistanceMap {
             put_u64(&mut header, o as u64);
         }
         header.resize(HEADER_BYTES, 0);
+        let digest = file_digest(&header, fine, coarse, bricks);
+        header[DIGEST_AT..DIGEST_AT + 8].copy_from_slice(&digest.to_le_bytes());
 
         let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-        let mut f = std::io::BufWriter::new(File::create(&tmp).map_err(io)?);
-        let mut pos = 0usize;
-        for (off, bytes) in [
-            (0usize, &header[..]),
-            (fine_off, fine),
-            (coarse_off, coarse),
-            (brick_off, bricks),
-        ] {
-            f.write_all(&vec![0u8; off - pos]).map_err(io)?;
-            f.write_all(bytes).map_err(io)?;
-            pos = off + bytes.len();
-        }
-        f.into_inner()
-            .map_err(|e| io(e.into_error()))?
-            .sync_all()
-            .map_err(io)?;
-        std::fs::rename(&tmp, path).map_err(io)
+        let write = || -> std::io::Result<()> {
+            let mut f = std::io::BufWriter::new(File::create(&tmp)?);
+            let mut pos = 0usize;
+            for (off, bytes) in [
+                (0usize, &header[..]),
+                (fine_off, fine),
+                (coarse_off, coarse),
+                (brick_off, bricks),
+            ] {
+                f.write_all(&vec![0u8; off - pos])?;
+                f.write_all(bytes)?;
+                pos = off + bytes.len();
+            }
+            f.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+            std::fs::rename(&tmp, path)
+        };
+        write().map_err(|e| {
+            // Leave no partial file behind.
+            let _ = std::fs::remove_file(&tmp);
+            io(e)
+        })
     }
 
     /// Memory-maps a cache file and checks that it is complete and belongs to `key`.
@@ -478,8 +502,9 @@ impl DistanceMap {
             path: path.to_path_buf(),
             source,
         })?;
-        // SAFETY: cache files are written once through a temporary name and renamed into place,
-        // never modified afterwards; the payload checksum below detects a foreign truncation.
+        // SAFETY: cache files are written once through a temporary name and renamed into place
+        // and never modified afterwards; the checksum below rejects a file damaged or truncated
+        // before it was opened. Truncating it *while* mapped (by another program) would fault.
         let map = unsafe { Mmap::map(&file) }.map_err(|source| DistanceMapError::Io {
             path: path.to_path_buf(),
             source,
@@ -529,14 +554,37 @@ impl DistanceMap {
             )));
         }
         let [fine_off, coarse_off, brick_off, total] = offs;
-        let fine_len = geoms[0].len();
-        let coarse_len = geoms[1].len();
-        let brick_len = brick_dims.iter().product::<usize>();
+        let layout_error = || {
+            bad(format!(
+                "layout does not match the file ({} bytes): truncated, damaged or from another version",
+                map.len()
+            ))
+        };
+        // Every size comes from the file: checked arithmetic, so a damaged header is an error
+        // and never an overflow.
+        let count = |d: &[usize]| d.iter().try_fold(1usize, |acc, &x| acc.checked_mul(x));
+        let (Some(fine_len), Some(coarse_len), Some(brick_len)) = (
+            count(&geoms[0].dims),
+            count(&geoms[1].dims),
+            count(&brick_dims),
+        ) else {
+            return Err(layout_error());
+        };
+        let end = |off: usize, len: usize, size: usize| {
+            len.checked_mul(size).and_then(|b| off.checked_add(b))
+        };
+        let (Some(fine_end), Some(coarse_end), Some(brick_end)) = (
+            end(fine_off, fine_len, 2),
+            end(coarse_off, coarse_len, 4),
+            end(brick_off, brick_len, 4),
+        ) else {
+            return Err(layout_error());
+        };
         let consistent = total == map.len()
             && fine_off >= HEADER_BYTES
-            && fine_off + fine_len * 2 <= coarse_off
-            && coarse_off + coarse_len * 4 <= brick_off
-            && brick_off + brick_len * 4 == total
+            && fine_end <= coarse_off
+            && coarse_end <= brick_off
+            && brick_end == total
             && fine_off % 64 == 0
             && coarse_off % 64 == 0
             && brick_off % 64 == 0
@@ -544,17 +592,16 @@ impl DistanceMap {
                 .iter()
                 .all(|g| g.spacing_mm > 0.0 && g.dims.iter().all(|&d| d >= 2));
         if !consistent {
-            return Err(bad(format!(
-                "layout does not match the file ({} bytes): truncated or from another version",
-                map.len()
-            )));
+            return Err(layout_error());
         }
-        let mut h = xxhash_rust::xxh3::Xxh3::new();
-        h.update(&map[fine_off..fine_off + fine_len * 2]);
-        h.update(&map[coarse_off..coarse_off + coarse_len * 4]);
-        h.update(&map[brick_off..brick_off + brick_len * 4]);
-        if h.digest() != payload_digest {
-            return Err(bad("payload checksum mismatch: the file is damaged".into()));
+        let digest = file_digest(
+            &map[..HEADER_BYTES],
+            &map[fine_off..fine_end],
+            &map[coarse_off..coarse_end],
+            &map[brick_off..brick_end],
+        );
+        if digest != payload_digest {
+            return Err(bad("checksum mismatch: the file is damaged".into()));
         }
         let map = Arc::new(map);
         Ok(Self {
@@ -880,7 +927,7 @@ fn brick_minima(g: &GridGeometry, values: &[f32]) -> ([usize; 3], Vec<f32>) {
 fn brick_range(node: usize, count: usize) -> (usize, usize) {
     let b = node / BRICK_CELLS;
     let hi = b.min(count - 1);
-    let lo = if node % BRICK_CELLS == 0 && b > 0 {
+    let lo = if node.is_multiple_of(BRICK_CELLS) && b > 0 {
         b - 1
     } else {
         hi
@@ -987,6 +1034,10 @@ impl MapView<'_> {
     /// the band, the coarse field elsewhere, and beyond the coarse box the coarse value at the
     /// nearest box point plus the distance to it (an upper bound that keeps growing outwards).
     pub fn value_and_gradient(&self, p: &Point3<f64>) -> (f64, Vector3<f64>) {
+        // The clamping below would map NaN to a box corner and report a plausible distance.
+        if !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite()) {
+            return (f64::INFINITY, Vector3::zeros());
+        }
         if let Some((ijk, f)) = locate(&self.fine_geometry, p)
             && let Some(cell) = self.fine_cell(ijk)
         {
@@ -1164,16 +1215,30 @@ mod tests {
         assert_eq!(o3, CacheOutcome::BuiltAndCached);
         std::fs::write(&path, &bytes[..5000]).unwrap();
         assert!(DistanceMap::open(&path, key).is_err());
+        // A damaged header (a parameter, a grid size) is caught as surely as the payload.
+        bytes[n - 10] ^= 0xff; // undo the payload damage
+        for (at, flip) in [(40usize, 0x01u8), (175, 0x40)] {
+            let mut b = bytes.clone();
+            b[at] ^= flip;
+            std::fs::write(&path, &b).unwrap();
+            assert!(DistanceMap::open(&path, key).is_err(), "byte {at}");
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        assert!(DistanceMap::open(&path, key).is_ok());
     }
 
     #[test]
     fn bad_params_are_rejected() {
         let mesh = uv_sphere(18.0, 10, 20);
-        let mut p = DistanceMapParams::default();
-        p.fine_spacing_mm = 0.0;
+        let p = DistanceMapParams {
+            fine_spacing_mm: 0.0,
+            ..Default::default()
+        };
         assert!(DistanceMap::build(&mesh, &p).is_err());
-        let mut p = DistanceMapParams::default();
-        p.band_mm = f64::NAN;
+        let p = DistanceMapParams {
+            band_mm: f64::NAN,
+            ..Default::default()
+        };
         assert!(DistanceMap::build(&mesh, &p).is_err());
     }
 }

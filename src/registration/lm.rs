@@ -71,9 +71,9 @@ pub struct LmParams {
     /// limit. A fine stage refines, it does not relocate: from a poor coarse fit Eq. (1)
     /// would otherwise carry a thin shell steadily towards the focus.
     pub max_travel_mm: Option<f64>,
-    /// Initial damping μ₀ relative to the largest diagonal of JᵀJ. Small: the depth valley's
-    /// curvature is orders of magnitude below the diagonal, so a large μ₀ spends iterations
-    /// shrinking μ before any real progress along it; failed steps raise μ quickly anyway.
+    /// Initial damping μ₀ (dimensionless: the damping term is `μ·diag(JᵀJ)`). Small, so that
+    /// the first steps are nearly Gauss–Newton: a large μ₀ spends iterations shrinking μ before
+    /// any real progress along the weakly curved depth valley, and failed steps raise μ quickly.
     pub initial_damping: f64,
     /// Confirm the final minimisers with a (sparse) global ray search, [`Hints::Sparse`], and
     /// continue if any ray's true minimum had moved elsewhere. Off for intermediate stages, whose result the next stage
@@ -105,7 +105,7 @@ impl Default for LmParams {
             min_focus_distance_mm: 150.0,
             max_travel_mm: None,
             final_global_check: true,
-            initial_damping: 1e-6,
+            initial_damping: 1e-3,
         }
     }
 }
@@ -143,6 +143,8 @@ pub enum Termination {
     MaxIterations,
     /// The normal equations were singular (contours do not constrain all 6 DOF).
     Singular,
+    /// The solve ended pressed against a limit (focus distance or travel), not at a minimum.
+    AtBound,
 }
 
 /// Result of one LM solve.
@@ -173,6 +175,9 @@ impl LmOutcome {
         )
     }
 }
+
+/// Damping beyond which no step can be taken any more (it would only shrink towards zero).
+const MAX_DAMPING: f64 = 1e12;
 
 /// Robust scale: 1.4826 × median absolute deviation from the median.
 fn robust_sigma(r: &[f64], floor: f64) -> f64 {
@@ -288,13 +293,13 @@ pub fn solve(
     let mut w = Vec::new();
     weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
     let (mut a, mut b, mut f) = normal_equations(&ev, &w, params.residual_cap_mm);
-    let max_diag = (0..6).map(|k| a[(k, k)]).fold(0.0f64, f64::max);
-    let mut mu = params.initial_damping * max_diag.max(1e-12);
+    let mut mu = params.initial_damping;
     let mut nu = 2.0;
     let mut termination = Termination::MaxIterations;
     let mut iterations = 0;
     let mut trial = Evaluation::default();
     let mut needs_global = false;
+    let mut at_bound = false;
     while iterations < params.max_iterations {
         iterations += 1;
         let max_diag = (0..6).map(|k| a[(k, k)]).fold(0.0f64, f64::max);
@@ -356,9 +361,14 @@ pub fn solve(
             || params.max_travel_mm.is_some_and(|m| travelled > m)
         {
             // Out of the physical range (in front of the focus, beyond the minimum distance):
-            // treat as a failed step.
+            // treat as a failed step, and remember that a limit is holding the solve.
+            at_bound = true;
             mu *= nu;
             nu *= 2.0;
+            if mu > MAX_DAMPING {
+                termination = Termination::AtBound;
+                break;
+            }
             continue;
         }
         // Large steps can move a ray's minimum to another part of the model: search globally.
@@ -394,6 +404,7 @@ pub fn solve(
         );
         if rho > 0.0 && f_new.is_finite() {
             let decrease = (f - f_new) / f.max(1e-300);
+            at_bound = false;
             pose = candidate;
             std::mem::swap(&mut ev, &mut trial);
             needs_global = false;
@@ -430,7 +441,23 @@ pub fn solve(
             if big {
                 needs_global = true;
             }
+            if mu > MAX_DAMPING {
+                termination = if at_bound {
+                    Termination::AtBound
+                } else {
+                    Termination::SmallStep
+                };
+                break;
+            }
         }
+    }
+    if at_bound
+        && matches!(
+            termination,
+            Termination::SmallStep | Termination::SmallDecrease
+        )
+    {
+        termination = Termination::AtBound;
     }
     if coarse && aid_available {
         // Stopped in the coarse stage: report Eq. (1) residuals, not the aided ones.

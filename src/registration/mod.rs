@@ -104,11 +104,19 @@ impl RegistrationParams {
     /// coarse stage or global confirmation ([`LmParams::tracking`]), no restarts, and the depth
     /// curve sampled on at most 500 rays.
     pub fn tracking() -> Self {
-        let mut p = Self::default();
-        p.lm = LmParams::tracking();
-        p.restarts.max_rounds = 0;
-        p.depth.max_rays = Some(500);
-        p
+        let d = Self::default();
+        Self {
+            lm: LmParams::tracking(),
+            restarts: RestartParams {
+                max_rounds: 0,
+                ..d.restarts
+            },
+            depth: DepthParams {
+                max_rays: Some(500),
+                ..d.depth
+            },
+            ..d
+        }
     }
 }
 
@@ -163,6 +171,41 @@ const MAP_ERROR_MM: f64 = 0.015;
 const P99_SLACK_MM: f64 = 0.1;
 
 impl RegistrationParams {
+    /// Checks the settings whose bad values would make a solve meaningless or endless.
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = |name: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(format!("{name} = {v} must be finite and positive"))
+            }
+        };
+        let d = &self.depth;
+        positive("depth.step_mm", d.step_mm)?;
+        positive("depth.max_offset_mm", d.max_offset_mm)?;
+        if !(d.widen_factor.is_finite() && d.widen_factor >= 1.0) {
+            return Err(format!(
+                "depth.widen_factor = {} must be at least 1",
+                d.widen_factor
+            ));
+        }
+        if !(2..=8).contains(&d.order) {
+            return Err(format!("depth.order = {} must lie in 2..=8", d.order));
+        }
+        let l = &self.lm;
+        positive("lm.min_focus_distance_mm", l.min_focus_distance_mm)?;
+        positive("lm.max_step_mm", l.max_step_mm)?;
+        positive("lm.max_step_rad", l.max_step_rad)?;
+        positive("max_rmsd_mm", self.max_rmsd_mm)?;
+        if !(self.contour_noise_mm.is_finite() && self.contour_noise_mm >= 0.0) {
+            return Err(format!(
+                "contour_noise_mm = {} must be finite and non-negative",
+                self.contour_noise_mm
+            ));
+        }
+        Ok(())
+    }
+
     /// Whether a fit leaves more misfit than contour noise explains (see [`RestartParams`]).
     pub fn fit_is_suspect(&self, ev: &Evaluation) -> bool {
         let noise = self.contour_noise_mm.max(0.0);
@@ -198,6 +241,8 @@ pub struct Registration {
     pub evaluations: usize,
     /// Whether the last optimiser ended at a stationary point.
     pub converged: bool,
+    /// Why the last LM stopped (`None` for the simplex baseline).
+    pub termination: Option<lm::Termination>,
     /// Depth refinement details (proposed method only).
     pub depth: Option<DepthOutcome>,
     /// Final evaluation (residuals and ray minimisers) for warm starts and display.
@@ -220,6 +265,13 @@ pub enum RegistrationError {
     #[error("invalid start pose: {reason}")]
     InvalidStart {
         /// What is wrong with it.
+        reason: String,
+    },
+    /// A contour point is not a finite image position, or the settings are out of range;
+    /// nothing was optimised.
+    #[error("invalid input: {reason}")]
+    InvalidInput {
+        /// What is wrong.
         reason: String,
     },
     /// The optimiser did not reach an acceptable fit; the last pose is kept for diagnosis only.
@@ -266,6 +318,18 @@ pub fn register_warm(
             ),
         });
     }
+    if let Some(i) = cost
+        .directions()
+        .iter()
+        .position(|d| !d.iter().all(|x| x.is_finite()))
+    {
+        return Err(RegistrationError::InvalidInput {
+            reason: format!("contour point {i} is not a finite image position"),
+        });
+    }
+    params
+        .validate()
+        .map_err(|reason| RegistrationError::InvalidInput { reason })?;
     if cost.len() < params.min_points.max(6) {
         return Err(RegistrationError::TooFewPoints {
             found: cost.len(),
@@ -284,6 +348,7 @@ pub fn register_warm(
                 iterations: out.iterations,
                 evaluations: out.evaluations,
                 converged: out.converged(),
+                termination: Some(out.termination),
                 depth: None,
                 evaluation: out.evaluation,
             }
@@ -313,6 +378,7 @@ pub fn register_warm(
                 iterations: first.iterations + second.iterations,
                 evaluations: first.evaluations + depth.evaluations + second.evaluations,
                 converged: second.converged(),
+                termination: Some(second.termination),
                 depth: Some(depth),
                 evaluation: second.evaluation,
             }
@@ -329,6 +395,7 @@ pub fn register_warm(
                 iterations: out.iterations,
                 evaluations: out.evaluations,
                 converged: out.converged,
+                termination: None,
                 depth: None,
                 evaluation: out.evaluation,
             }
@@ -341,8 +408,17 @@ pub fn register_warm(
         registration.rmsd_mm
     };
     let reason = if !registration.converged && method != Method::SimplexSa {
+        let why = match registration.termination {
+            Some(lm::Termination::Singular) => {
+                "the contours do not constrain all six DOF (singular normal equations)"
+            }
+            Some(lm::Termination::AtBound) => {
+                "the fit is held at a limit (too near the focus, or beyond the travel a fine stage allows)"
+            }
+            _ => "the optimiser stopped at its iteration limit",
+        };
         Some(format!(
-            "the optimiser stopped at its iteration limit ({} iterations, RMSD {:.3} mm)",
+            "{why} ({} iterations, RMSD {:.3} mm)",
             registration.iterations, registration.rmsd_mm
         ))
     } else if !fit_rmsd.is_finite() || fit_rmsd > params.max_rmsd_mm {
@@ -437,8 +513,9 @@ fn finish_stages(
         fine_iterations = fine.iterations,
         "staged lm"
     );
-    fine.iterations += coarse.iterations + mid_iterations;
-    fine.evaluations += coarse.evaluations + mid_evaluations;
+    // The coarse stage's work is counted by the caller, which may run several.
+    fine.iterations += mid_iterations;
+    fine.evaluations += mid_evaluations;
     fine
 }
 
@@ -457,13 +534,21 @@ pub fn mirror_candidates(pose: &Pose, centroid_model: &nalgebra::Point3<f64>) ->
     }
     let r = pose.rotation.to_rotation_matrix().into_inner();
     let c_cam = pose * centroid_model;
+    if !(c_cam.coords.norm() > 1e-9) {
+        return Vec::new();
+    }
     let u = c_cam.coords.normalize();
     let f_u = nalgebra::Matrix3::identity() - 2.0 * u * u.transpose();
     (0..3)
         .filter_map(|a| {
             let mut m = nalgebra::Matrix3::identity();
             m[(a, a)] = -1.0;
-            let r2 = nalgebra::Rotation3::from_matrix(&(f_u * r * m));
+            let r2 = nalgebra::Rotation3::from_matrix_eps(
+                &(f_u * r * m),
+                1e-12,
+                100,
+                nalgebra::Rotation3::identity(),
+            );
             let q = nalgebra::UnitQuaternion::from_rotation_matrix(&r2);
             let t = c_cam.coords - q * centroid_model.coords;
             t.iter()
@@ -473,7 +558,8 @@ pub fn mirror_candidates(pose: &Pose, centroid_model: &nalgebra::Point3<f64>) ->
         .collect()
 }
 
-/// `fit` with its minimisers confirmed by a global search, re-solved if that found better ones.
+/// `fit` with its minimisers confirmed by a (sparse) global search, re-solved if that found
+/// better ones. The outcome's iteration and evaluation counts are the new work only.
 fn confirmed(cost: &mut RayCost<'_>, fit: lm::LmOutcome, params: &LmParams) -> lm::LmOutcome {
     let check = cost.evaluate(
         &fit.pose,
@@ -488,6 +574,8 @@ fn confirmed(cost: &mut RayCost<'_>, fit: lm::LmOutcome, params: &LmParams) -> l
     if !better {
         return lm::LmOutcome {
             evaluation: check,
+            iterations: 0,
+            evaluations: 1,
             ..fit
         };
     }
@@ -500,8 +588,7 @@ fn confirmed(cost: &mut RayCost<'_>, fit: lm::LmOutcome, params: &LmParams) -> l
             ..fine_only(params)
         },
     );
-    again.iterations += fit.iterations;
-    again.evaluations += fit.evaluations + 1;
+    again.evaluations += 1;
     again
 }
 
@@ -554,7 +641,6 @@ fn lm_with_restarts(
     let Some(first) = run_coarse(&mut sub, start, &mut extra) else {
         return lm::solve(cost, start, hints, &fine_only(lmp));
     };
-    extra = (0, 0);
     let mut best_coarse = first;
     if best_coarse.rmsd_mm > r.gross_rmsd_mm {
         let s = r.translation_mm;
@@ -587,6 +673,8 @@ fn lm_with_restarts(
         }
     }
     let mut best = finish_stages(cost, &mut sub, &best_coarse, lmp);
+    extra.0 += best.iterations;
+    extra.1 += best.evaluations;
     for round in 0..r.max_rounds {
         if !params.fit_is_suspect(&best.evaluation) {
             break;
@@ -595,7 +683,8 @@ fn lm_with_restarts(
             // Unconfirmed residuals can look suspect only because a warm search missed a
             // ray's better basin: confirm before paying for restarts.
             best = confirmed(cost, best, lmp);
-            extra.1 += 1;
+            extra.0 += best.iterations;
+            extra.1 += best.evaluations;
             if !params.fit_is_suspect(&best.evaluation) {
                 break;
             }
@@ -656,8 +745,9 @@ fn lm_with_restarts(
             break;
         }
     }
-    best.iterations += extra.0;
-    best.evaluations += extra.1;
+    // Report all the work done, counted once: every coarse stage, finish and confirmation.
+    best.iterations = extra.0;
+    best.evaluations = extra.1;
     best
 }
 
@@ -691,5 +781,103 @@ fn inlier_rmsd(ev: &Evaluation, w: &[f64]) -> f64 {
         f64::INFINITY
     } else {
         (s / n as f64).sqrt()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::test_meshes::cuboid;
+    use crate::registration::distance_map::{DistanceMap, DistanceMapParams};
+
+    fn small_map() -> DistanceMap {
+        let params = DistanceMapParams {
+            fine_spacing_mm: 0.5,
+            coarse_margin_mm: 10.0,
+            ..Default::default()
+        };
+        DistanceMap::build(&cuboid(Vector3::new(20.0, 15.0, 10.0)), &params).unwrap()
+    }
+
+    fn start() -> Pose {
+        Pose::from_parts(
+            Vector3::new(0.0, 0.0, -850.0).into(),
+            nalgebra::UnitQuaternion::identity(),
+        )
+    }
+
+    #[test]
+    fn a_non_finite_contour_point_is_refused_not_iterated_on() {
+        let map = small_map();
+        let mut dirs: Vec<Vector3<f64>> = (0..50)
+            .map(|k| Vector3::new(0.001 * k as f64, 0.0, -1.0).normalize())
+            .collect();
+        dirs[7] = Vector3::new(f64::NAN, 0.0, -1.0);
+        let mut cost = RayCost::from_directions(&map, dirs);
+        for method in [Method::Conventional, Method::Proposed, Method::SimplexSa] {
+            let e =
+                register(&mut cost, &start(), method, &RegistrationParams::default()).unwrap_err();
+            assert!(matches!(e, RegistrationError::InvalidInput { .. }), "{e}");
+            assert!(e.to_string().contains("contour point 7"), "{e}");
+        }
+    }
+
+    #[test]
+    fn settings_that_would_never_finish_are_refused() {
+        let map = small_map();
+        let dirs: Vec<Vector3<f64>> = (0..50)
+            .map(|k| Vector3::new(0.001 * k as f64, 0.0, -1.0).normalize())
+            .collect();
+        let mut cost = RayCost::from_directions(&map, dirs);
+        for bad in [
+            RegistrationParams {
+                depth: DepthParams {
+                    step_mm: 0.0,
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+            RegistrationParams {
+                depth: DepthParams {
+                    widen_factor: f64::NAN,
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+            RegistrationParams {
+                depth: DepthParams {
+                    order: 0,
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+            RegistrationParams {
+                lm: LmParams {
+                    min_focus_distance_mm: 0.0,
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+        ] {
+            let e = register(&mut cost, &start(), Method::Proposed, &bad).unwrap_err();
+            assert!(matches!(e, RegistrationError::InvalidInput { .. }), "{e}");
+        }
+    }
+
+    #[test]
+    fn mirror_candidates_of_a_pose_at_the_focus_are_empty() {
+        let p = Pose::from_parts(
+            Vector3::zeros().into(),
+            nalgebra::UnitQuaternion::identity(),
+        );
+        assert!(mirror_candidates(&p, &nalgebra::Point3::origin()).is_empty());
+        // A regular pose has three, each a proper rotation with the centroid kept in place.
+        let q = start();
+        let c = nalgebra::Point3::new(1.0, 2.0, 3.0);
+        let m = mirror_candidates(&q, &c);
+        assert_eq!(m.len(), 3);
+        for p in m {
+            assert!(((p * c) - (q * c)).norm() < 1e-9);
+        }
     }
 }

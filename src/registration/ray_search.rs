@@ -34,8 +34,9 @@ pub struct RayMinimum {
     pub distance_mm: f64,
     /// Ray parameter (mm from the focus) of the minimiser.
     pub lambda_mm: f64,
-    /// Ray parameter of a second basin (NaN if none): found by a global search when its
-    /// minimum comes within [`TRACK_MARGIN_MM`] of this one, then followed by warm searches.
+    /// Ray parameter of a second basin (NaN if none): found by a global search (within the
+    /// coarse search's margin, or by the probes of [`MapView::global_minimum_probed`] within
+    /// [`TRACK_MARGIN_MM`]), then followed by warm searches.
     /// A ray can graze two parts of a model (both condyles in a lateral view), and a warm
     /// search that followed only one would miss the other taking over.
     pub other_lambda_mm: f64,
@@ -281,6 +282,9 @@ fn gradient_at(g: &GridGeometry, cell: &Cell, p: &Point3<f64>) -> Vector3<f64> {
     Vector3::new(lg[0] * inv, lg[1] * inv, lg[2] * inv)
 }
 
+/// A basin's minimum along a ray: `(value (mm), ray parameter (mm))`.
+pub type Basin = (f64, f64);
+
 /// Reusable buffers for the global search (no allocation per ray).
 #[derive(Debug, Default)]
 pub struct SearchScratch {
@@ -335,7 +339,7 @@ impl MapView<'_> {
         o: &Point3<f64>,
         e: &Vector3<f64>,
         scratch: &mut SearchScratch,
-    ) -> Option<((f64, f64), Option<(f64, f64)>)> {
+    ) -> Option<(Basin, Option<Basin>)> {
         let g = &self.coarse_geometry;
         let lo = Point3::from(g.origin_mm);
         let hi = g.max_corner();
@@ -526,7 +530,7 @@ impl MapView<'_> {
                 distance_mm: v,
                 lambda_mm: t,
                 other_lambda_mm: f64::NAN,
-                gradient_model: grad,
+                gradient_model: perpendicular_to(grad, e),
                 source: FieldSource::Outside,
             };
         };

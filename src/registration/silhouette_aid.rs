@@ -51,7 +51,8 @@ impl CoarseSilhouette {
         );
         for v in &mesh.vertices {
             let c = pose * v;
-            if !(c.z < -1.0) {
+            // Also rejects NaN.
+            if c.z.is_nan() || c.z >= -1.0 {
                 return None;
             }
             let p = scope.project_to_pixel(&c)?;
