@@ -397,3 +397,102 @@ fn mirror_candidates_of_an_invalid_pose_are_empty_not_a_hang() {
         assert_eq!(n, 0, "{what}");
     }
 }
+
+/// Depth refinement on its own (Sec. II-D2): a pose 15 mm too deep along the focus→centroid
+/// line, the other five DOF exact. The published ±4.5 mm window cannot reach the minimum and
+/// stops at its edge; the bracketed window moves and widens until it has it.
+#[test]
+fn bracketed_depth_refinement_reaches_a_minimum_outside_the_published_window() {
+    use fluorotrack::depth::{DepthParams, DepthStrategy, refine_depth};
+    use fluorotrack::registration::lm::LmParams;
+    let fx = fixture(Component::Femoral);
+    let truth = view_pose(Component::Femoral, 3, VIEWS, DISTANCE_MM);
+    let points = exact_contours(&fx.mesh, &truth);
+    let mut cost = RayCost::new(&fx.map, &scope(), &points);
+    let u = (truth * fx.map.centroid_model()).coords.normalize();
+    let off = Pose::from_parts((truth.translation.vector + u * 15.0).into(), truth.rotation);
+    let lambdas = cost.evaluate(&off, Hints::Global, false).lambdas;
+    let depth_error = |p: &Pose| (p.translation.vector - truth.translation.vector).dot(&u);
+
+    let published = DepthParams {
+        strategy: DepthStrategy::Published,
+        ..Default::default()
+    };
+    let out = refine_depth(&mut cost, &off, &lambdas, &published, &LmParams::default());
+    assert_eq!(out.windows.len(), 1);
+    assert!(
+        !out.windows[0].bracketed,
+        "the published window should not bracket a 15 mm error"
+    );
+    assert!(
+        depth_error(&out.pose) > 10.0,
+        "published moved {:.2} mm",
+        out.offset_mm
+    );
+
+    let bracketed = DepthParams {
+        strategy: DepthStrategy::Bracketed,
+        ..Default::default()
+    };
+    let out = refine_depth(&mut cost, &off, &lambdas, &bracketed, &LmParams::default());
+    assert!(out.windows.len() > 1 && out.windows.last().is_some_and(|w| w.bracketed));
+    assert!(
+        depth_error(&out.pose).abs() < 1.0,
+        "bracketed left {:.2} mm",
+        depth_error(&out.pose)
+    );
+}
+
+/// Robust weights (Huber, then Tukey): with a tenth of the contour points replaced by
+/// spurious edges 3–8 mm off the silhouette, plain least squares is pulled off, the robust fit
+/// is not.
+#[test]
+fn robust_weights_ignore_spurious_edges_that_pull_least_squares_off() {
+    use fluorotrack::registration::lm::Robust;
+    let fx = fixture(Component::Tibial);
+    let truth = view_pose(Component::Tibial, 5, VIEWS, DISTANCE_MM);
+    let s = scope();
+    let mut points = exact_contours(&fx.mesh, &truth);
+    // Every 10th point moved outwards along its normal by 12–30 px (3.6–9 mm on the detector).
+    for (k, p) in points.iter_mut().enumerate().filter(|(k, _)| k % 10 == 0) {
+        let shift = 12.0 + (k % 7) as f64 * 3.0;
+        *p = ContourPoint::from_pixel(&s, p.pixel + p.normal_px * shift, p.normal_px, 1.0);
+    }
+    let start = apply_camera_increment(
+        &truth,
+        &(truth * fx.map.centroid_model()),
+        &Vector3::new(0.02, -0.02, 0.02),
+        &Vector3::new(1.0, -1.0, 1.0),
+    );
+    let run = |robust: Robust| {
+        let mut params = exact_params();
+        params.lm.robust = robust;
+        params.max_rmsd_mm = 5.0;
+        let mut cost = RayCost::new(&fx.map, &s, &points).with_silhouette_aid(&fx.mesh);
+        let r = match register(&mut cost, &start, Method::Proposed, &params) {
+            Ok(r) => r,
+            Err(RegistrationError::NotConverged { registration, .. }) => *registration,
+            Err(e) => panic!("{e}"),
+        };
+        PoseError::between(&r.pose, &truth)
+    };
+    let plain = run(Robust::None);
+    let robust = run(Robust::HuberThenTukey);
+    assert!(
+        robust.in_plane_mm() < 0.05,
+        "robust in-plane {:.3} mm",
+        robust.in_plane_mm()
+    );
+    assert!(
+        robust.angle_rad().to_degrees() < 0.2,
+        "robust {:.3}°",
+        robust.angle_rad().to_degrees()
+    );
+    assert!(
+        plain.in_plane_mm() > 3.0 * robust.in_plane_mm() + 0.02
+            || plain.translation_mm.z.abs() > robust.translation_mm.z.abs() + 0.5,
+        "spurious edges should bias plain least squares (plain {:?}, robust {:?})",
+        plain.as_mm_deg(),
+        robust.as_mm_deg()
+    );
+}

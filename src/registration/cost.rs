@@ -220,7 +220,6 @@ impl<'m> RayCost<'m> {
             .collect();
         let mut cost = Self::from_directions(map, dirs);
         let pixels: Vec<Point2<f64>> = points.iter().map(|p| p.pixel).collect();
-        (cost.sparse_searched, cost.sparse_neighbours) = sparse_plan(&pixels);
         cost.image = Some((*scope, pixels));
         cost
     }
@@ -248,9 +247,6 @@ impl<'m> RayCost<'m> {
             .as_ref()
             .map(|(scope, px)| (*scope, px.iter().step_by(step).copied().collect()));
         sub.aid_mesh = self.aid_mesh;
-        if let Some((_, px)) = &sub.image {
-            (sub.sparse_searched, sub.sparse_neighbours) = sparse_plan(px);
-        }
         sub
     }
 
@@ -344,6 +340,13 @@ impl<'m> RayCost<'m> {
         let origin_model = Point3::from(-(rot_t * pose.translation.vector));
         let c_cam = self.centroid_camera(pose);
         // Sparse: the searched rays first, so that the others can start from their basins.
+        // The sparse plan is built on first use: a tracker that never asks for it pays nothing.
+        if matches!(hints, Hints::Sparse(_))
+            && self.sparse_neighbours.is_empty()
+            && let Some((_, px)) = &self.image
+        {
+            (self.sparse_searched, self.sparse_neighbours) = sparse_plan(px);
+        }
         let mut searched: Vec<[f64; 2]> = Vec::new();
         if let Hints::Sparse(_) = hints
             && self.sparse_neighbours.len() == n
