@@ -252,6 +252,33 @@ fn component_mesh(component: Component, args: &ModelArgs) -> Result<(TriMesh, St
     }
 }
 
+/// Mesh and distance map of each component asked for.
+fn load_components(
+    components: &[Component],
+    args: &ModelArgs,
+) -> Result<Vec<(Component, TriMesh, DistanceMap)>> {
+    components
+        .iter()
+        .map(|&c| {
+            let (mesh, name) = component_mesh(c, args)?;
+            let map = load_map(&mesh, &name, args)?;
+            Ok((c, mesh, map))
+        })
+        .collect()
+}
+
+/// Borrowed views of loaded components for the experiments.
+fn component_inputs(models: &[(Component, TriMesh, DistanceMap)]) -> Vec<ComponentInput<'_>> {
+    models
+        .iter()
+        .map(|(c, mesh, map)| ComponentInput {
+            component: *c,
+            mesh,
+            map,
+        })
+        .collect()
+}
+
 fn load_map(mesh: &TriMesh, name: &str, args: &ModelArgs) -> Result<DistanceMap> {
     let params = DistanceMapParams {
         fine_spacing_mm: args.map_spacing_mm,
@@ -274,20 +301,8 @@ fn paper_sim_cmd(args: PaperSimArgs) -> Result<()> {
     if args.views == 0 || args.trials == 0 {
         bail!("--views and --trials must be at least 1");
     }
-    let mut models = Vec::new();
-    for &c in &args.components {
-        let (mesh, name) = component_mesh(c, &args.models)?;
-        let map = load_map(&mesh, &name, &args.models)?;
-        models.push((c, mesh, map));
-    }
-    let inputs: Vec<ComponentInput<'_>> = models
-        .iter()
-        .map(|(c, mesh, map)| ComponentInput {
-            component: *c,
-            mesh,
-            map,
-        })
-        .collect();
+    let models = load_components(&args.components, &args.models)?;
+    let inputs = component_inputs(&models);
     let mut settings = PaperSimSettings {
         views: args.views,
         trials: args.trials,
@@ -481,20 +496,8 @@ fn curves_cmd(args: CurvesArgs) -> Result<()> {
         threads: args.threads.max(1),
         ..CurveSettings::default()
     };
-    let mut models = Vec::new();
-    for &c in &args.components {
-        let (mesh, name) = component_mesh(c, &args.models)?;
-        let map = load_map(&mesh, &name, &args.models)?;
-        models.push((c, mesh, map));
-    }
-    let inputs: Vec<ComponentInput<'_>> = models
-        .iter()
-        .map(|(c, mesh, map)| ComponentInput {
-            component: *c,
-            mesh,
-            map,
-        })
-        .collect();
+    let models = load_components(&args.components, &args.models)?;
+    let inputs = component_inputs(&models);
     let total = inputs.len() * settings.distances_mm.len() * settings.samples_per_case();
     let bar = ProgressBar::new(total as u64);
     bar.set_style(

@@ -146,6 +146,24 @@ impl GridGeometry {
         )
     }
 
+    /// Node index ranges (inclusive, per axis) of the triangle's bounding box grown by `r`,
+    /// `None` if that box misses the grid.
+    fn nodes_near_triangle(
+        &self,
+        a: &Point3<f64>,
+        b: &Point3<f64>,
+        c: &Point3<f64>,
+        r: f64,
+    ) -> Option<[(usize, usize); 3]> {
+        let lo = a.inf(b).inf(c) - Vector3::repeat(r);
+        let hi = a.sup(b).sup(c) + Vector3::repeat(r);
+        Some([
+            self.node_range(0, lo.x, hi.x)?,
+            self.node_range(1, lo.y, hi.y)?,
+            self.node_range(2, lo.z, hi.z)?,
+        ])
+    }
+
     /// Node index range `[lo, hi]` (inclusive, clamped) whose positions along `axis` lie in
     /// `[a, b]`.
     fn node_range(&self, axis: usize, a: f64, b: f64) -> Option<(usize, usize)> {
@@ -674,13 +692,7 @@ fn build_fine(mesh: &TriMesh, g: &GridGeometry, band: f64) -> Vec<i16> {
     for t in 0..mesh.triangles.len() {
         let [a, b, c] = mesh.corners(t);
         let n = super::geometry::triangle_normal(&a, &b, &c);
-        let lo = a.inf(&b).inf(&c) - Vector3::repeat(band);
-        let hi = a.sup(&b).sup(&c) + Vector3::repeat(band);
-        let (Some((i0, i1)), Some((j0, j1)), Some((k0, k1))) = (
-            g.node_range(0, lo.x, hi.x),
-            g.node_range(1, lo.y, hi.y),
-            g.node_range(2, lo.z, hi.z),
-        ) else {
+        let Some([(i0, i1), (j0, j1), (k0, k1)]) = g.nodes_near_triangle(&a, &b, &c, band) else {
             continue;
         };
         let plane_d0 = n.dot(&(g.node(0, 0, 0) - a));
@@ -813,13 +825,7 @@ fn build_coarse(mesh: &TriMesh, g: &GridGeometry) -> Vec<f32> {
     let r = 1.5 * h;
     for t in 0..mesh.triangles.len() {
         let [a, b, c] = mesh.corners(t);
-        let lo = a.inf(&b).inf(&c) - Vector3::repeat(r);
-        let hi = a.sup(&b).sup(&c) + Vector3::repeat(r);
-        let (Some((i0, i1)), Some((j0, j1)), Some((k0, k1))) = (
-            g.node_range(0, lo.x, hi.x),
-            g.node_range(1, lo.y, hi.y),
-            g.node_range(2, lo.z, hi.z),
-        ) else {
+        let Some([(i0, i1), (j0, j1), (k0, k1)]) = g.nodes_near_triangle(&a, &b, &c, r) else {
             continue;
         };
         for k in k0..=k1 {

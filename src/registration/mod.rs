@@ -534,7 +534,8 @@ pub fn mirror_candidates(pose: &Pose, centroid_model: &nalgebra::Point3<f64>) ->
     }
     let r = pose.rotation.to_rotation_matrix().into_inner();
     let c_cam = pose * centroid_model;
-    if !(c_cam.coords.norm() > 1e-9) {
+    let r_mm = c_cam.coords.norm();
+    if r_mm.is_nan() || r_mm <= 1e-9 {
         return Vec::new();
     }
     let u = c_cam.coords.normalize();
