@@ -965,6 +965,33 @@ pub fn tibial_component(detail: Detail) -> TriMesh {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn shipped_stl_files_are_the_built_in_models() {
+        // configs/implants/*.stl are what `fluorotrack implants export` writes; a change to the
+        // builders must be re-exported, or users loading the files get other models.
+        for (bytes, mesh) in [
+            (
+                &include_bytes!("../../../configs/implants/femoral.stl")[..],
+                femoral_component(Detail::default()),
+            ),
+            (
+                &include_bytes!("../../../configs/implants/tibial.stl")[..],
+                tibial_component(Detail::default()),
+            ),
+        ] {
+            let shipped =
+                crate::model::stl::parse_stl(bytes, std::path::Path::new("shipped")).unwrap();
+            assert_eq!(shipped.triangles.len(), mesh.triangles.len());
+            let (lo_a, hi_a) = shipped.bounding_box();
+            let (lo_b, hi_b) = mesh.bounding_box();
+            assert!((lo_a - lo_b).norm() < 1e-4 && (hi_a - hi_b).norm() < 1e-4);
+            assert!(
+                (shipped.signed_volume() - mesh.signed_volume()).abs()
+                    < 1e-3 * mesh.signed_volume()
+            );
+        }
+    }
+
     use std::collections::HashMap;
     use std::sync::OnceLock;
 
