@@ -300,6 +300,27 @@ pub fn solve(
     let mut trial = Evaluation::default();
     let mut needs_global = false;
     let mut at_bound = false;
+    // At a stationary point: go on in the next stage (or robust phase), or stop for `$why`.
+    macro_rules! next_stage_or_stop {
+        ($why:expr) => {{
+            if next_stage(
+                cost,
+                &pose,
+                &mut coarse,
+                aid_available,
+                &mut phase,
+                params,
+                &mut ev,
+                &mut w,
+            ) {
+                evaluations += 1;
+                (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
+                continue;
+            }
+            termination = $why;
+            break;
+        }};
+    }
     while iterations < params.max_iterations {
         iterations += 1;
         let max_diag = (0..6).map(|k| a[(k, k)]).fold(0.0f64, f64::max);
@@ -336,22 +357,7 @@ pub fn solve(
             v.norm() < params.step_tol_mm && omega.norm() < params.step_tol_rad
         };
         if small {
-            if next_stage(
-                cost,
-                &pose,
-                &mut coarse,
-                aid_available,
-                &mut phase,
-                params,
-                &mut ev,
-                &mut w,
-            ) {
-                evaluations += 1;
-                (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
-                continue;
-            }
-            termination = Termination::SmallStep;
-            break;
+            next_stage_or_stop!(Termination::SmallStep);
         }
         let c = cost.centroid_camera(&pose);
         let candidate = apply_camera_increment(&pose, &c, &omega, &v);
@@ -418,22 +424,7 @@ pub fn solve(
                 decrease < params.relative_decrease_tol
             };
             if stalled {
-                if next_stage(
-                    cost,
-                    &pose,
-                    &mut coarse,
-                    aid_available,
-                    &mut phase,
-                    params,
-                    &mut ev,
-                    &mut w,
-                ) {
-                    evaluations += 1;
-                    (a, b, f) = normal_equations(&ev, &w, params.residual_cap_mm);
-                    continue;
-                }
-                termination = Termination::SmallDecrease;
-                break;
+                next_stage_or_stop!(Termination::SmallDecrease);
             }
         } else {
             mu *= nu;
