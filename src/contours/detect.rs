@@ -34,7 +34,7 @@ use nalgebra::{Point2, Vector2};
 use serde::{Deserialize, Serialize};
 
 use crate::contours::ContourPoint;
-use crate::imaging::{Fluoroscope, GrayFrame};
+use crate::imaging::{Fluoroscope, FrameRef};
 use crate::model::{Component, TriMesh};
 use crate::pose::Pose;
 use crate::synthetic::silhouette::{ContourPrecision, Silhouette};
@@ -331,12 +331,13 @@ impl Roi {
 /// unassigned; with predictions (one per component) only the band around the predicted
 /// silhouettes is searched and points are assigned. An empty result is not an error: it comes
 /// with [`ContourSet::empty_reason`].
-pub fn detect_contours(
-    frame: &GrayFrame,
+pub fn detect_contours<'f>(
+    frame: impl Into<FrameRef<'f>>,
     scope: &Fluoroscope,
     params: &DetectorParams,
     predictions: &[Prediction],
 ) -> Result<ContourSet, ContourError> {
+    let frame: FrameRef<'f> = frame.into();
     params.validate()?;
     let (w, h) = (frame.width as usize, frame.height as usize);
     if frame.pixels.len() != w * h {
@@ -951,6 +952,7 @@ mod tests {
     use crate::model::test_meshes::cuboid;
     use crate::rng::Rng;
     use crate::synthetic::xray::{SceneMesh, XrayRenderer, XrayScene, XraySettings};
+    use crate::imaging::GrayFrame;
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
     fn scope() -> Fluoroscope {

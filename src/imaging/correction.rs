@@ -16,7 +16,7 @@
 
 use nalgebra::Point2;
 
-use crate::imaging::GrayFrame;
+use crate::imaging::{FrameRef, GrayFrame};
 use crate::imaging::calibration::DistortionCalibration;
 
 /// A frame that does not fit the correction, or a calibration that cannot be used.
@@ -153,7 +153,7 @@ impl Undistorter {
     }
 
     /// Checks a frame against the corrector's size.
-    fn check(&self, frame: &GrayFrame) -> Result<(), CorrectionError> {
+    fn check(&self, frame: &FrameRef<'_>) -> Result<(), CorrectionError> {
         if (frame.width, frame.height) != (self.width, self.height) {
             return Err(CorrectionError::SizeMismatch {
                 frame_width: frame.width,
@@ -180,18 +180,37 @@ impl Undistorter {
         frame: &GrayFrame,
         out: &mut GrayFrame,
     ) -> Result<(), CorrectionError> {
-        self.check(frame)?;
+        self.check(&frame.view())?;
         out.width = frame.width;
         out.height = frame.height;
         out.bits = frame.bits;
         out.pixels.resize(frame.pixels.len(), 0);
+        self.undistort_samples(frame.view(), &mut out.pixels)
+    }
+
+    /// Undistorts `frame` into `out`, a buffer of exactly `width × height` samples (e.g. a
+    /// sample loaned from shared memory); the bit depth is the input's.
+    pub fn undistort_samples(
+        &self,
+        frame: FrameRef<'_>,
+        out: &mut [u16],
+    ) -> Result<(), CorrectionError> {
+        self.check(&frame)?;
+        if out.len() != frame.pixels.len() {
+            return Err(CorrectionError::BadBuffer {
+                len: out.len(),
+                width: frame.width,
+                height: frame.height,
+                needed: frame.pixels.len(),
+            });
+        }
         if self.calibration.is_none() {
-            out.pixels.copy_from_slice(&frame.pixels);
+            out.copy_from_slice(frame.pixels);
             return Ok(());
         }
-        let src = &frame.pixels[..];
+        let src = frame.pixels;
         let w = self.width as usize;
-        for (o, r) in out.pixels.iter_mut().zip(&self.table) {
+        for (o, r) in out.iter_mut().zip(&self.table) {
             if r.index == NO_SOURCE {
                 *o = 0;
                 continue;

@@ -190,7 +190,62 @@ pub struct GrayFrame {
     pub pixels: Vec<u16>,
 }
 
+/// A borrowed view of a frame's samples: what the stages read, so a frame held in shared
+/// memory is processed where it lies instead of being copied into a [`GrayFrame`] first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameRef<'a> {
+    /// Width (pixels).
+    pub width: u32,
+    /// Height (pixels).
+    pub height: u32,
+    /// Significant bits per sample (1–16).
+    pub bits: u8,
+    /// `width × height` samples, row-major, top row first.
+    pub pixels: &'a [u16],
+}
+
+impl FrameRef<'_> {
+    /// The largest sample value the frame's bit depth allows.
+    pub fn max_value(&self) -> u16 {
+        max_value_for_bits(self.bits)
+    }
+
+    /// A copy as an owned frame.
+    pub fn to_owned_frame(&self) -> GrayFrame {
+        GrayFrame {
+            width: self.width,
+            height: self.height,
+            bits: self.bits,
+            pixels: self.pixels.to_vec(),
+        }
+    }
+}
+
+impl<'a> From<&'a GrayFrame> for FrameRef<'a> {
+    fn from(frame: &'a GrayFrame) -> Self {
+        frame.view()
+    }
+}
+
+fn max_value_for_bits(bits: u8) -> u16 {
+    if bits >= 16 {
+        u16::MAX
+    } else {
+        (1u16 << bits.min(15)) - 1
+    }
+}
+
 impl GrayFrame {
+    /// A borrowed view of the samples.
+    pub fn view(&self) -> FrameRef<'_> {
+        FrameRef {
+            width: self.width,
+            height: self.height,
+            bits: self.bits,
+            pixels: &self.pixels,
+        }
+    }
+
     /// An all-zero frame.
     pub fn zeros(width: u32, height: u32, bits: u8) -> Self {
         Self {
@@ -203,11 +258,7 @@ impl GrayFrame {
 
     /// The largest sample value the frame's bit depth allows.
     pub fn max_value(&self) -> u16 {
-        if self.bits >= 16 {
-            u16::MAX
-        } else {
-            (1u16 << self.bits) - 1
-        }
+        max_value_for_bits(self.bits)
     }
 
     /// The sample at column `i`, row `j` (`None` outside the frame).
