@@ -948,11 +948,11 @@ impl PointBins {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::imaging::GrayFrame;
     use crate::imaging::distortion::DistortionModel;
     use crate::model::test_meshes::cuboid;
     use crate::rng::Rng;
     use crate::synthetic::xray::{SceneMesh, XrayRenderer, XrayScene, XraySettings};
-    use crate::imaging::GrayFrame;
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
     fn scope() -> Fluoroscope {

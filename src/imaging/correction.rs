@@ -16,8 +16,8 @@
 
 use nalgebra::Point2;
 
-use crate::imaging::{FrameRef, GrayFrame};
 use crate::imaging::calibration::DistortionCalibration;
+use crate::imaging::{FrameRef, GrayFrame};
 
 /// A frame that does not fit the correction, or a calibration that cannot be used.
 #[derive(Debug, thiserror::Error, PartialEq)]

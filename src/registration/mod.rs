@@ -357,32 +357,14 @@ pub fn register_warm(
         Method::Proposed => {
             // The LM after depth refinement confirms the minimisers globally; the first need not.
             let first = lm_with_restarts(cost, start, hints, params, false);
-            let depth = refine_depth(
+            refined_after(
                 cost,
                 &first.pose,
                 &first.evaluation.lambdas,
-                &params.depth,
-                &params.lm,
-            );
-            let second = lm::solve(
-                cost,
-                &depth.pose,
-                Hints::From(&depth.lambdas),
-                &fine_only(&params.lm),
-            );
-            Registration {
-                pose: second.pose,
-                conventional_pose: first.pose,
-                rmsd_mm: second.rmsd_mm,
-                inlier_rmsd_mm: inlier_rmsd(&second.evaluation, &second.weights),
-                inlier_fraction: inlier_fraction(&second.weights),
-                iterations: first.iterations + second.iterations,
-                evaluations: first.evaluations + depth.evaluations + second.evaluations,
-                converged: second.converged(),
-                termination: Some(second.termination),
-                depth: Some(depth),
-                evaluation: second.evaluation,
-            }
+                first.iterations,
+                first.evaluations,
+                params,
+            )
         }
         Method::SimplexSa => {
             let out = simplex_sa::solve(cost, start, &params.simplex_sa);
@@ -402,6 +384,87 @@ pub fn register_warm(
             }
         }
     };
+    accept(registration, method, params)
+}
+
+/// Depth refinement (Sec. II-D2) and the final LM from a conventional fit, then the same
+/// acceptance as [`register`]: `register(.., Method::Proposed, ..)` is a conventional fit
+/// followed by this. The streaming tracker runs the two halves in separate stages, so the
+/// conventional pose is published (and recorded) before the refinement.
+///
+/// `lambdas` are the conventional fit's ray minimisers (hints for the depth samples);
+/// `conventional_iterations`/`_evaluations` are carried into the totals.
+pub fn refine_registration(
+    cost: &mut RayCost<'_>,
+    conventional_pose: &Pose,
+    lambdas: &[[f64; 2]],
+    conventional_iterations: usize,
+    conventional_evaluations: usize,
+    params: &RegistrationParams,
+) -> Result<Registration, RegistrationError> {
+    if !pose_is_finite(conventional_pose) {
+        return Err(RegistrationError::InvalidStart {
+            reason: "the conventional pose is not a finite rigid motion".into(),
+        });
+    }
+    params
+        .validate()
+        .map_err(|reason| RegistrationError::InvalidInput { reason })?;
+    if cost.len() < params.min_points.max(6) {
+        return Err(RegistrationError::TooFewPoints {
+            found: cost.len(),
+            needed: params.min_points.max(6),
+        });
+    }
+    let registration = refined_after(
+        cost,
+        conventional_pose,
+        lambdas,
+        conventional_iterations,
+        conventional_evaluations,
+        params,
+    );
+    accept(registration, Method::Proposed, params)
+}
+
+/// Eq. (4) depth refinement along F→G from `pose`, then LM once more (Sec. II-D2).
+fn refined_after(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    lambdas: &[[f64; 2]],
+    iterations: usize,
+    evaluations: usize,
+    params: &RegistrationParams,
+) -> Registration {
+    let depth = refine_depth(cost, pose, lambdas, &params.depth, &params.lm);
+    let second = lm::solve(
+        cost,
+        &depth.pose,
+        Hints::From(&depth.lambdas),
+        &fine_only(&params.lm),
+    );
+    Registration {
+        pose: second.pose,
+        conventional_pose: *pose,
+        rmsd_mm: second.rmsd_mm,
+        inlier_rmsd_mm: inlier_rmsd(&second.evaluation, &second.weights),
+        inlier_fraction: inlier_fraction(&second.weights),
+        iterations: iterations + second.iterations,
+        evaluations: evaluations + depth.evaluations + second.evaluations,
+        converged: second.converged(),
+        termination: Some(second.termination),
+        depth: Some(depth),
+        evaluation: second.evaluation,
+    }
+}
+
+/// A result that stopped at a limit or does not fit is an error carrying its state, never a
+/// pose.
+fn accept(
+    registration: Registration,
+    method: Method,
+    params: &RegistrationParams,
+) -> Result<Registration, RegistrationError> {
     let robust = params.lm.robust != Robust::None && method != Method::SimplexSa;
     let fit_rmsd = if robust {
         registration.inlier_rmsd_mm
