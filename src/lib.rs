@@ -21,6 +21,7 @@ pub mod experiment;
 pub mod imaging;
 pub mod kinematics;
 pub mod model;
+pub mod pipeline;
 pub mod pose;
 pub mod recording;
 pub mod registration;

@@ -1,0 +1,198 @@
+//! Warm start: where each component should be in the next frame.
+//!
+//! Frame k starts from a constant-velocity step from the refined poses of frames k−1 and
+//! k−2 when both were tracked, from k−1 alone when only it was, and from the last good pose
+//! (no velocity, wider search band) once the track was lost: a failed frame's pose is never
+//! carried forward. The first frame starts from the configured initial pose.
+
+use nalgebra::{Translation3, UnitQuaternion};
+
+use crate::model::Component;
+use crate::pipeline::messages::{PoseHeader, PoseWire, PredictionWire, Status, component_index};
+use crate::pose::Pose;
+
+/// Longest gap (frames) a velocity is extrapolated across.
+const MAX_EXTRAPOLATION_FRAMES: u64 = 2;
+
+#[derive(Debug, Clone, Copy)]
+struct Good {
+    frame_index: u64,
+    pose: Pose,
+}
+
+#[derive(Debug, Clone)]
+struct Track {
+    initial: Pose,
+    /// Last two good refined poses, newest last.
+    good: Vec<Good>,
+    /// Newest frame a result (good or not) was seen for, and whether it was good.
+    last_result: Option<(u64, bool)>,
+}
+
+/// The warm-start predictor of both components.
+#[derive(Debug, Clone)]
+pub struct Predictor {
+    tracks: [Track; 2],
+    constant_velocity: bool,
+}
+
+impl Predictor {
+    /// Starts from `initial` poses (femoral, tibial).
+    pub fn new(initial: [Pose; 2], constant_velocity: bool) -> Self {
+        let track = |p| Track {
+            initial: p,
+            good: Vec::new(),
+            last_result: None,
+        };
+        Self {
+            tracks: [track(initial[0]), track(initial[1])],
+            constant_velocity,
+        }
+    }
+
+    /// Takes a refined-pose message into account (out of order and repeated messages are
+    /// ignored).
+    pub fn observe(&mut self, msg: &PoseHeader) {
+        let status = msg.status();
+        if status == Status::End {
+            return;
+        }
+        let t = &mut self.tracks[component_index(msg.component())];
+        if t.last_result.is_some_and(|(k, _)| k >= msg.frame_index) {
+            return;
+        }
+        let pose = (status == Status::Ok).then(|| msg.pose.to_pose()).flatten();
+        t.last_result = Some((msg.frame_index, pose.is_some()));
+        if let Some(pose) = pose {
+            t.good.push(Good {
+                frame_index: msg.frame_index,
+                pose,
+            });
+            if t.good.len() > 2 {
+                t.good.remove(0);
+            }
+        }
+    }
+
+    /// Whether both components have reported a result for `frame_index` (or later).
+    pub fn has_results_for(&self, frame_index: u64) -> bool {
+        self.tracks
+            .iter()
+            .all(|t| t.last_result.is_some_and(|(k, _)| k >= frame_index))
+    }
+
+    /// The start pose of `component` for frame `frame_index`.
+    pub fn predict(&self, component: Component, frame_index: u64) -> PredictionWire {
+        let t = &self.tracks[component_index(component)];
+        let lost = t.last_result.is_some_and(|(_, good)| !good);
+        let Some(last) = t.good.last().copied() else {
+            return PredictionWire {
+                start: PoseWire::from(&t.initial),
+                from_frame: u64::MAX,
+                constant_velocity: 0,
+                recovering: lost as u32,
+                points: 0,
+                _pad: 0,
+            };
+        };
+        let mut start = last.pose;
+        let mut cv = false;
+        if self.constant_velocity
+            && !lost
+            && t.good.len() == 2
+            && frame_index > last.frame_index
+            && frame_index - last.frame_index <= MAX_EXTRAPOLATION_FRAMES
+        {
+            let prev = t.good[0];
+            let span = last.frame_index - prev.frame_index;
+            if span > 0 && span <= MAX_EXTRAPOLATION_FRAMES {
+                let s = (frame_index - last.frame_index) as f64 / span as f64;
+                start = extrapolate(&prev.pose, &last.pose, s);
+                cv = true;
+            }
+        }
+        PredictionWire {
+            start: PoseWire::from(&start),
+            from_frame: last.frame_index,
+            constant_velocity: cv as u32,
+            recovering: lost as u32,
+            points: 0,
+            _pad: 0,
+        }
+    }
+}
+
+/// `b` moved on by `s` times the motion from `a` to `b` (rotation about the camera axes
+/// through the model origin, translation of the model origin), except in depth: single-plane
+/// depth is the poorly observed DOF (Sec. II-D2), its frame-to-frame error is larger than its
+/// motion, and extrapolating it would double that error, so the depth stays `b`'s.
+pub fn extrapolate(a: &Pose, b: &Pose, s: f64) -> Pose {
+    let step = b.rotation * a.rotation.inverse();
+    let rotation = UnitQuaternion::from_scaled_axis(step.scaled_axis() * s) * b.rotation;
+    let mut t = b.translation.vector + (b.translation.vector - a.translation.vector) * s;
+    t.z = b.translation.vector.z;
+    Pose::from_parts(Translation3::from(t), rotation)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+
+    fn msg(component: Component, k: u64, pose: Option<Pose>) -> PoseHeader {
+        PoseHeader {
+            frame_index: k,
+            component: component_index(component) as u32,
+            status: if pose.is_some() {
+                Status::Ok as u32
+            } else {
+                Status::Failed as u32
+            },
+            pose: pose.map(|p| PoseWire::from(&p)).unwrap_or_default(),
+            ..Default::default()
+        }
+    }
+
+    fn pose_at(k: f64) -> Pose {
+        Pose::from_parts(
+            Translation3::new(1.0 * k, -2.0 * k, -900.0),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.02 * k, 0.0, -0.01 * k)),
+        )
+    }
+
+    #[test]
+    fn constant_velocity_continues_a_uniform_in_plane_motion_exactly() {
+        let mut p = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
+        for k in 0..2 {
+            p.observe(&msg(Component::Femoral, k, Some(pose_at(k as f64))));
+            p.observe(&msg(Component::Tibial, k, Some(pose_at(k as f64))));
+        }
+        assert!(p.has_results_for(1) && !p.has_results_for(2));
+        let pred = p.predict(Component::Femoral, 2);
+        assert_eq!(pred.constant_velocity, 1);
+        let got = pred.start.to_pose().unwrap();
+        let want = pose_at(2.0);
+        assert!((got.translation.vector - want.translation.vector).norm() < 1e-9);
+        assert!(got.rotation.angle_to(&want.rotation) < 1e-9);
+    }
+
+    #[test]
+    fn a_lost_track_restarts_from_the_last_good_pose_without_velocity() {
+        let mut p = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
+        p.observe(&msg(Component::Tibial, 0, Some(pose_at(0.0))));
+        p.observe(&msg(Component::Tibial, 1, Some(pose_at(1.0))));
+        p.observe(&msg(Component::Tibial, 2, None));
+        let pred = p.predict(Component::Tibial, 3);
+        assert_eq!(
+            (pred.recovering, pred.constant_velocity, pred.from_frame),
+            (1, 0, 1)
+        );
+        assert_eq!(pred.start, PoseWire::from(&pose_at(1.0)));
+        // The femoral track has seen nothing: the initial pose.
+        let f = p.predict(Component::Femoral, 3);
+        assert_eq!(f.from_frame, u64::MAX);
+        // Old or repeated results change nothing.
+        p.observe(&msg(Component::Tibial, 1, Some(pose_at(5.0))));
+        assert_eq!(p.predict(Component::Tibial, 3), pred);
+    }
+}

@@ -1,0 +1,221 @@
+//! Registration stage (one per component): contour points + warm start → conventional pose
+//! (LM over all 6 DOF, Sec. II-D1), published with its rays so that the depth stage can
+//! refine it without the contour message.
+
+use crate::contours::ContourPoint;
+use crate::imaging::Fluoroscope;
+use crate::model::{Component, TriMesh};
+use crate::pipeline::messages::{
+    ContourHeader, ContourPointWire, PoseHeader, PoseWire, RayWire, Reason, Status, component_index,
+};
+use crate::pose::Pose;
+use crate::registration::cost::{Hints, RayCost};
+use crate::registration::distance_map::DistanceMap;
+use crate::registration::{Method, RegistrationParams, register_warm};
+
+/// When a result counts as diverged from its start (the track is then lost, not moved).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DivergenceLimits {
+    /// Largest translation from the start (mm).
+    pub max_translation_mm: f64,
+    /// Largest rotation from the start (degrees in the config).
+    pub max_rotation_deg: f64,
+}
+
+impl Default for DivergenceLimits {
+    fn default() -> Self {
+        // A knee at 7.5 fps moves its components by < 10 mm and < 10° between frames; a fit
+        // that lands farther from a constant-velocity start has slipped to another minimum.
+        Self {
+            max_translation_mm: 15.0,
+            max_rotation_deg: 15.0,
+        }
+    }
+}
+
+impl DivergenceLimits {
+    /// Why `pose` is too far from `start`, if it is.
+    pub fn check(&self, start: &Pose, pose: &Pose) -> Option<String> {
+        let dt = (pose.translation.vector - start.translation.vector).norm();
+        let da = pose.rotation.angle_to(&start.rotation).to_degrees();
+        (dt > self.max_translation_mm || da > self.max_rotation_deg).then(|| {
+            format!(
+                "diverged: {dt:.1} mm / {da:.1}° from its start (limits {} mm / {}°)",
+                self.max_translation_mm, self.max_rotation_deg
+            )
+        })
+    }
+}
+
+/// Previous frame's rays, for ray-search hints.
+struct Previous {
+    frame_index: u64,
+    points: Vec<ContourPoint>,
+    lambdas: Vec<[f64; 2]>,
+}
+
+/// The registration stage of one component.
+pub struct RegistrationStage {
+    component: Component,
+    scope: Fluoroscope,
+    mesh: TriMesh,
+    map: DistanceMap,
+    params: RegistrationParams,
+    recover_params: RegistrationParams,
+    limits: DivergenceLimits,
+    min_points: usize,
+    previous: Option<Previous>,
+}
+
+impl RegistrationStage {
+    /// A stage for `component` (its mesh and distance map) with tracking `params` for
+    /// frames predicted from a tracked pose, and `recover_params` (a cold-start schedule with
+    /// coarse stages and restarts) for the first frame and after a lost track, whose start
+    /// can be several millimetres and degrees off.
+    pub fn new(
+        component: Component,
+        scope: Fluoroscope,
+        mesh: TriMesh,
+        map: DistanceMap,
+        params: RegistrationParams,
+        recover_params: RegistrationParams,
+        limits: DivergenceLimits,
+        min_points: usize,
+    ) -> Self {
+        Self {
+            component,
+            scope,
+            mesh,
+            map,
+            params,
+            recover_params,
+            limits,
+            min_points,
+            previous: None,
+        }
+    }
+
+    /// The component.
+    pub fn component(&self) -> Component {
+        self.component
+    }
+
+    /// Fits the conventional pose of the frame's points of this component from its
+    /// prediction. Returns the pose message and its rays (empty without a pose).
+    pub fn process(
+        &mut self,
+        contours: &ContourHeader,
+        points: &[ContourPointWire],
+    ) -> (PoseHeader, Vec<RayWire>) {
+        let ci = component_index(self.component);
+        let prediction = contours.predictions[ci];
+        let mut header = PoseHeader {
+            frame_index: contours.frame_index,
+            capture_time_ns: contours.capture_time_ns,
+            captured_mono_ns: contours.captured_mono_ns,
+            component: ci as u32,
+            status: Status::Ok as u32,
+            start: prediction,
+            dropped_total: contours.dropped_total,
+            stamps: contours.stamps,
+            ..Default::default()
+        };
+        let fail = |mut h: PoseHeader, status: Status, why: String| {
+            h.status = status as u32;
+            h.reason = Reason::new(&why);
+            (h, Vec::new())
+        };
+        if contours.status() != Status::Ok {
+            return fail(header, Status::Skipped, contours.reason.as_str().to_owned());
+        }
+        let mine: Vec<ContourPoint> = points
+            .iter()
+            .filter(|p| p.component as usize == ci)
+            .map(ContourPointWire::to_point)
+            .collect();
+        header.points = mine.len() as u32;
+        if mine.len() < self.min_points {
+            let detail = contours.reason.to_option().map(|r| format!(": {r}"));
+            return fail(
+                header,
+                Status::Failed,
+                format!(
+                    "{} contour points, need {}{}",
+                    mine.len(),
+                    self.min_points,
+                    detail.unwrap_or_default()
+                ),
+            );
+        }
+        let Some(start) = prediction.start.to_pose() else {
+            return fail(
+                header,
+                Status::Failed,
+                "the start pose is not a rigid motion".into(),
+            );
+        };
+        let mut cost = RayCost::new(&self.map, &self.scope, &mine).with_silhouette_aid(&self.mesh);
+        // The previous frame's minimisers, mapped to this frame's rays by image proximity.
+        let hints = self
+            .previous
+            .as_ref()
+            .filter(|p| p.frame_index + 2 >= contours.frame_index)
+            .map(|p| {
+                let prev = RayCost::new(&self.map, &self.scope, &p.points);
+                cost.hints_from_nearest(&prev, &p.lambdas)
+            });
+        let cold = prediction.recovering != 0 || prediction.from_frame == u64::MAX;
+        let result = register_warm(
+            &mut cost,
+            &start,
+            if cold {
+                Hints::Global
+            } else {
+                Hints::Sparse(hints.as_deref())
+            },
+            Method::Conventional,
+            if cold {
+                &self.recover_params
+            } else {
+                &self.params
+            },
+        );
+        match result {
+            Ok(r) => {
+                // Depth is the poorly observed DOF a conventional fit may get wrong by
+                // several mm (the refinement's job); a jump in-plane or in rotation is a slip.
+                let mut in_plane = r.pose;
+                in_plane.translation.vector.z = start.translation.vector.z;
+                if let Some(why) = self.limits.check(&start, &in_plane) {
+                    self.previous = None;
+                    return fail(header, Status::Failed, why);
+                }
+                header.pose = PoseWire::from(&r.pose);
+                header.conventional = header.pose;
+                header.rmsd_mm = r.rmsd_mm;
+                header.conventional_rmsd_mm = r.rmsd_mm;
+                header.iterations = r.iterations as u32;
+                let rays = mine
+                    .iter()
+                    .zip(&r.evaluation.lambdas)
+                    .map(|(p, l)| RayWire {
+                        pixel: [p.pixel.x, p.pixel.y],
+                        image_mm: [p.image_mm.x, p.image_mm.y],
+                        lambda: *l,
+                    })
+                    .collect();
+                self.previous = Some(Previous {
+                    frame_index: contours.frame_index,
+                    points: mine,
+                    lambdas: r.evaluation.lambdas,
+                });
+                (header, rays)
+            }
+            Err(e) => {
+                self.previous = None;
+                fail(header, Status::Failed, e.to_string())
+            }
+        }
+    }
+}
