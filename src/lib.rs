@@ -13,6 +13,7 @@
 //! * [`synthetic`] — exact synthetic silhouettes and contours (Sec. III-B1), and realistic 12-bit fluoroscopy of a chair rise with ground truth;
 //! * [`kinematics`] — knee joint angles and translations between the components (Grood & Suntay 1983);
 //! * [`recording`] — MCAP session files (frames, poses, metadata, attachments) for Foxglove and replay;
+//! * [`pipeline`] — the streaming tracker: capture adapters (live synthetic, image folders, MCAP replay, watched folders);
 //! * [`experiment`] — the paper's simulation test, evaluation curves and renderer checks.
 
 pub mod contours;
@@ -21,6 +22,7 @@ pub mod experiment;
 pub mod imaging;
 pub mod kinematics;
 pub mod model;
+pub mod pipeline;
 pub mod pose;
 pub mod recording;
 pub mod registration;

@@ -278,6 +278,22 @@ impl SyntheticWorld {
             .map_err(|source| WorldError::Frame { frame: k, source })
     }
 
+    /// Renders frame `k` of a run that repeats the trial: the pose of trial frame
+    /// `k mod frames`, the noise of stream `k`, so every frame of a long live run is distinct
+    /// while `k < frames` gives exactly [`Self::render_frame`]'s frame.
+    pub fn render_repeating(&mut self, k: u64) -> Result<GrayFrame, WorldError> {
+        let n = self.truth.len() as u64;
+        let t = &self.truth[(k % n) as usize];
+        let mut rng = self.noise_stream(k);
+        let scene = scene(&self.femoral, &self.tibial, t, self.settings.anatomy);
+        self.renderer
+            .render(&scene, &mut rng)
+            .map_err(|source| WorldError::Frame {
+                frame: (k % n) as usize,
+                source,
+            })
+    }
+
     /// The bead-grid and calibration-cage phantoms in this world's field.
     pub fn phantoms(&self) -> [Phantom; 2] {
         let scope = self.renderer.scope();

@@ -1,0 +1,246 @@
+//! The `mcap` adapter: frames of a recording's topic in log-time order, paced at their
+//! recorded intervals or as fast as asked, with the recording's ground truth, calibration,
+//! bead-grid frame, camera response and implant models.
+//!
+//! The reader decodes lazily and borrows the open file, so a reader thread owns the session
+//! and hands frames over a two-slot channel: back-pressure reaches the file, and at most two
+//! decoded frames wait in memory.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use crossbeam_channel::{Receiver, bounded};
+
+use crate::model::Component;
+use crate::pipeline::capture::images::{grid_pitch_mm, settings_response};
+use crate::pipeline::capture::{
+    CaptureError, CaptureItem, CapturedFrame, FrameSource, FrameTruth, GridShot, OpenOptions,
+    Pacing, ShapeCheck, SourceContext, sleep_until,
+};
+use crate::pose::Pose;
+use crate::recording::{RecordedSession, RecordingError, TimedFrame, names, topics};
+
+/// See the module doc.
+pub(super) struct RecordingSource {
+    path: PathBuf,
+    frames: Receiver<Result<TimedFrame, RecordingError>>,
+    truth: HashMap<u64, FrameTruth>,
+    pacing: Pacing,
+    options: OpenOptions,
+    shape: ShapeCheck,
+    next: u64,
+    /// (clock reading, log time) of the first frame, the origin of recorded pacing.
+    origin: Option<(u64, u64)>,
+    failed: bool,
+    context: SourceContext,
+    description: String,
+}
+
+impl RecordingSource {
+    pub(super) fn open(
+        path: &Path,
+        topic: &str,
+        pacing: Pacing,
+        options: OpenOptions,
+    ) -> Result<Self, CaptureError> {
+        let session = RecordedSession::open(path, topic)?;
+        let count = session.frame_count();
+        if count == 0 {
+            return Err(CaptureError::NoFrames {
+                what: path.display().to_string(),
+                detail: format!("topic {topic} has no messages"),
+            });
+        }
+        let truth = ground_truth(&session)?;
+        let context = recording_context(&session, count)?;
+        let description = format!(
+            "mcap: {}#{topic} ({count} frames, {})",
+            path.display(),
+            match pacing {
+                Pacing::Recorded => "paced as recorded",
+                Pacing::Asap => "as fast as asked",
+            }
+        );
+        let (tx, rx) = bounded(2);
+        let thread_path = path.to_path_buf();
+        std::thread::Builder::new()
+            .name("mcap-capture".into())
+            .spawn(move || {
+                let frames = match session.frames() {
+                    Ok(f) => f,
+                    Err(e) => {
+                        let _ = tx.send(Err(e));
+                        return;
+                    }
+                };
+                for item in frames {
+                    // The consumer went away: stop reading.
+                    if tx.send(item).is_err() {
+                        return;
+                    }
+                }
+                tracing::debug!("{}: all frames read", thread_path.display());
+            })
+            .map_err(|source| CaptureError::Io {
+                path: path.to_path_buf(),
+                action: "cannot start the reader thread".into(),
+                source,
+            })?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            frames: rx,
+            truth,
+            pacing,
+            options,
+            shape: ShapeCheck::default(),
+            next: 0,
+            origin: None,
+            failed: false,
+            context,
+            description,
+        })
+    }
+}
+
+impl FrameSource for RecordingSource {
+    fn next_item(&mut self) -> Result<Option<CaptureItem>, CaptureError> {
+        if self.failed || self.options.stop.is_stopped() {
+            return Ok(None);
+        }
+        let Ok(item) = self.frames.recv() else {
+            return Ok(None);
+        };
+        let k = self.next;
+        self.next += 1;
+        let source = format!("mcap:{}#{k}", self.path.display());
+        let timed = match item {
+            Ok(t) => t,
+            Err(RecordingError::BadMessage {
+                log_time_ns,
+                detail,
+                ..
+            }) => {
+                tracing::warn!("{source}: frame skipped: {detail}");
+                return Ok(Some(CaptureItem::Bad {
+                    frame_index: k,
+                    capture_time_ns: log_time_ns,
+                    source,
+                    reason: detail,
+                }));
+            }
+            Err(e) => {
+                self.failed = true;
+                return Err(e.into());
+            }
+        };
+        let frame = match self.shape.check(timed.frame) {
+            Ok(f) => f,
+            Err(reason) => {
+                tracing::warn!("{source}: frame skipped: {reason}");
+                return Ok(Some(CaptureItem::Bad {
+                    frame_index: k,
+                    capture_time_ns: timed.log_time_ns,
+                    source,
+                    reason,
+                }));
+            }
+        };
+        let clock = &*self.options.clock;
+        if self.pacing == Pacing::Recorded {
+            let (clock0, log0) = *self
+                .origin
+                .get_or_insert_with(|| (clock.now_ns(), timed.log_time_ns));
+            let due = clock0.saturating_add(timed.log_time_ns.saturating_sub(log0));
+            if !sleep_until(clock, due, &self.options.stop) {
+                return Ok(None);
+            }
+        }
+        Ok(Some(CaptureItem::Frame(CapturedFrame {
+            frame_index: k,
+            capture_time_ns: timed.log_time_ns,
+            arrival_ns: clock.now_ns(),
+            frame,
+            source,
+            truth: self.truth.get(&timed.log_time_ns).copied(),
+        })))
+    }
+
+    fn is_live(&self) -> bool {
+        false
+    }
+
+    fn describe(&self) -> String {
+        self.description.clone()
+    }
+
+    fn session_context(&self) -> &SourceContext {
+        &self.context
+    }
+}
+
+/// Both components' truth by log time (only instants where both are recorded).
+fn ground_truth(session: &RecordedSession) -> Result<HashMap<u64, FrameTruth>, CaptureError> {
+    let femoral: HashMap<u64, Pose> = session
+        .ground_truth(Component::Femoral)?
+        .into_iter()
+        .map(|p| (p.log_time_ns, p.pose))
+        .collect();
+    Ok(session
+        .ground_truth(Component::Tibial)?
+        .into_iter()
+        .filter_map(|t| {
+            femoral.get(&t.log_time_ns).map(|f| {
+                (
+                    t.log_time_ns,
+                    FrameTruth {
+                        camera_from_femoral: *f,
+                        camera_from_tibial: t.pose,
+                    },
+                )
+            })
+        })
+        .collect())
+}
+
+fn recording_context(session: &RecordedSession, count: u64) -> Result<SourceContext, CaptureError> {
+    let reader = session.reader();
+    let path = reader.path();
+    let mut context = SourceContext {
+        scope: session.calibration()?,
+        frame_count: Some(count),
+        ..SourceContext::default()
+    };
+    context.femoral_mesh = session.implant(Component::Femoral)?;
+    context.tibial_mesh = session.implant(Component::Tibial)?;
+    if let Some(text) = reader.attachment(names::SETTINGS_ATTACHMENT)? {
+        let where_ = path.join(names::SETTINGS_ATTACHMENT);
+        let text = String::from_utf8_lossy(&text).into_owned();
+        match settings_response(&text, &where_) {
+            Ok(r) => context.response = Some(r),
+            // Settings of another version: the response is then the caller's to give.
+            Err(e) => tracing::warn!("{e}"),
+        }
+        if let Ok(s) = toml::from_str::<crate::synthetic::world::SynthSettings>(&text) {
+            context.nominal_fps = Some(s.fps);
+        }
+    }
+    let has_grid = reader
+        .topics()
+        .iter()
+        .any(|t| t.topic == topics::CALIBRATION_BEAD_GRID && t.message_count > 0);
+    if has_grid && let Some(json) = reader.attachment(names::BEAD_GRID_TRUTH_ATTACHMENT)? {
+        let pitch_mm = grid_pitch_mm(&json, &path.join(names::BEAD_GRID_TRUTH_ATTACHMENT))?;
+        match reader.frames(topics::CALIBRATION_BEAD_GRID)?.next() {
+            Some(Ok(f)) => {
+                context.distortion_grid = Some(GridShot {
+                    frame: f.frame,
+                    pitch_mm,
+                    source: format!("mcap:{}#{}", path.display(), topics::CALIBRATION_BEAD_GRID),
+                })
+            }
+            Some(Err(e)) => return Err(e.into()),
+            None => {}
+        }
+    }
+    Ok(context)
+}
