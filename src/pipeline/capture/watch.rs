@@ -191,9 +191,11 @@ impl WatchSource {
             match self.pending.get_mut(&Name(name.clone())) {
                 Some(p) if p.size == size && p.modified == modified => p.stable += 1,
                 Some(p) => {
+                    // Still being written: whatever failed to decode before is not final.
                     p.size = size;
                     p.modified = modified;
                     p.stable = 0;
+                    p.failing = None;
                 }
                 None => {
                     self.last_news = Instant::now();
