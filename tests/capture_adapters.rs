@@ -128,8 +128,8 @@ fn synthetic_unpaced_repeats_the_trial_with_fresh_noise_and_carries_truth() -> T
         assert_eq!(truth.camera_from_tibial, t.camera_from_tibial);
     }
     // Inside the trial: exactly the world's frames; past it, same pose, new noise.
-    for k in 0..3 {
-        assert_eq!(frames[k].frame, world.render_frame(k)?);
+    for (k, f) in frames.iter().take(3).enumerate() {
+        assert_eq!(f.frame, world.render_frame(k)?);
     }
     assert_eq!(frames[3].truth, frames[0].truth);
     assert_ne!(frames[3].frame, frames[0].frame);
