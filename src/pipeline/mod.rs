@@ -11,7 +11,7 @@
 //! crossbeam channels between threads), [`services`] sets every queue, and [`supervisor`]
 //! starts, watches and restarts the stage processes.
 
-// pub mod capture; (merged from the capture branch)
+pub mod capture;
 pub mod messages;
 pub mod services;
 pub mod stages;
