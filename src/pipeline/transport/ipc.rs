@@ -236,9 +236,8 @@ pub struct IpcPublisher<H: Header, E: Element> {
 impl<H: Header, E: Element> IpcPublisher<H, E> {
     pub(super) fn send_with(
         &mut self,
-        header: &H,
         len: usize,
-        fill: impl FnOnce(&mut [E]),
+        fill: impl FnOnce(&mut [E]) -> H,
     ) -> Result<(), TransportError> {
         if len > self.max_len {
             return Err(TransportError::TooLong {
@@ -251,8 +250,8 @@ impl<H: Header, E: Element> IpcPublisher<H, E> {
             .publisher
             .loan_slice(len)
             .map_err(|e| ipc_err(format!("loaning a sample on {}", self.topic), e))?;
-        *sample.user_header_mut() = *header;
-        fill(sample.payload_mut());
+        let header = fill(sample.payload_mut());
+        *sample.user_header_mut() = header;
         sample
             .send()
             .map_err(|e| ipc_err(format!("sending on {}", self.topic), e))?;

@@ -115,9 +115,8 @@ pub struct LocalPublisher<H: Header, E: Element> {
 impl<H: Header, E: Element> LocalPublisher<H, E> {
     pub(super) fn send_with(
         &mut self,
-        header: &H,
         len: usize,
-        fill: impl FnOnce(&mut [E]),
+        fill: impl FnOnce(&mut [E]) -> H,
     ) -> Result<(), TransportError> {
         if len > self.max_len {
             return Err(TransportError::TooLong {
@@ -127,8 +126,8 @@ impl<H: Header, E: Element> LocalPublisher<H, E> {
             });
         }
         let mut payload = vec![E::default(); len];
-        fill(&mut payload);
-        let message: Message<H, E> = Arc::new((*header, payload));
+        let header = fill(&mut payload);
+        let message: Message<H, E> = Arc::new((header, payload));
         for (tx, rx) in &self.outputs {
             let mut m = message.clone();
             loop {

@@ -79,20 +79,23 @@ pub enum Publisher<H: Header, E: Element> {
 impl<H: Header, E: Element> Publisher<H, E> {
     /// Sends a copy of `payload` with `header`, then wakes the subscribers' stages.
     pub fn send(&mut self, header: &H, payload: &[E]) -> Result<(), TransportError> {
-        self.send_with(header, payload.len(), |out| out.copy_from_slice(payload))
+        self.send_with(payload.len(), |out| {
+            out.copy_from_slice(payload);
+            *header
+        })
     }
 
-    /// Sends a message of `len` elements written in place by `fill` (in shared memory: into
-    /// the loaned sample, so a frame is written once and never copied).
+    /// Sends a message of `len` elements written in place by `fill`, which returns the
+    /// header (in shared memory: into the loaned sample, so a frame is written once and never
+    /// copied; the header can report what writing it found).
     pub fn send_with(
         &mut self,
-        header: &H,
         len: usize,
-        fill: impl FnOnce(&mut [E]),
+        fill: impl FnOnce(&mut [E]) -> H,
     ) -> Result<(), TransportError> {
         match self {
-            Publisher::Local(p) => p.send_with(header, len, fill),
-            Publisher::Ipc(p) => p.send_with(header, len, fill),
+            Publisher::Local(p) => p.send_with(len, fill),
+            Publisher::Ipc(p) => p.send_with(len, fill),
         }
     }
 }

@@ -1,0 +1,530 @@
+//! The stage loops: each wraps a stage's logic in its transport, identical for threads
+//! (crossbeam) and processes (iceoryx2). A loop sleeps in its [`Inbox`](super::transport::Inbox)
+//! until a publisher feeding it sends, drains its subscribers, and ends when the end of the
+//! stream has passed through it or its stop flag is set.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use super::capture::{CaptureItem, FrameSource};
+use super::messages::{
+    COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseHeader, PoseWire,
+    ProgressHeader, RayWire, Reason, StageId, Status, monotonic_ns,
+};
+use super::services::{MAX_IN_FLIGHT, Topics};
+use super::stages::contours::ContourStage;
+use super::stages::correction::CorrectionStage;
+use super::stages::depth::DepthStage;
+use super::stages::predictor::Predictor;
+use super::stages::recorder::RecorderStage;
+use super::stages::registration::RegistrationStage;
+use super::transport::{Bus, TransportError};
+
+/// How long an idle loop sleeps before looking at its stop flag again.
+const IDLE_WAIT: Duration = Duration::from_millis(200);
+
+/// Why a stage loop ended with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// Moving a message failed.
+    #[error("{stage}: {source}")]
+    Transport {
+        /// The stage.
+        stage: &'static str,
+        /// What failed.
+        source: TransportError,
+    },
+    /// The stage's own work failed in a way that ends the session (e.g. the recording
+    /// cannot be written, the capture source vanished).
+    #[error("{stage}: {detail}")]
+    Stage {
+        /// The stage.
+        stage: &'static str,
+        /// What failed.
+        detail: String,
+    },
+}
+
+/// What every loop gets: the bus, the topics, the stop flag.
+#[derive(Clone)]
+pub struct LoopContext {
+    /// Topics of the session.
+    pub topics: Topics,
+    /// Set to end the loop (SIGTERM in a process, the session ending in threads).
+    pub stop: Arc<AtomicBool>,
+}
+
+impl LoopContext {
+    fn stopped(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+}
+
+fn tr(stage: StageId) -> impl Fn(TransportError) -> StageError {
+    move |source| StageError::Transport {
+        stage: stage.name(),
+        source,
+    }
+}
+
+fn elapsed_ns(t: Instant) -> u64 {
+    t.elapsed().as_nanos() as u64
+}
+
+/// Capture: pulls items from the source and publishes them as raw frames, keeping at most
+/// [`MAX_IN_FLIGHT`] frames between capture and recorder. A live source is never blocked:
+/// a frame that finds the pipeline full is dropped and counted. A replay source waits for
+/// the recorder (back-pressure, nothing dropped) — unless the pipeline stalls for
+/// `stall_timeout` (a stage died with frames inside), then the waiting frames count as lost
+/// and the stream goes on.
+pub fn run_capture(
+    bus: &Bus,
+    ctx: &LoopContext,
+    source: &mut dyn FrameSource,
+    width: u32,
+    height: u32,
+    bits: u32,
+    stall_timeout: Duration,
+) -> Result<u64, StageError> {
+    let me = StageId::Capture;
+    let e = tr(me);
+    let mut raw = bus.publisher::<FrameHeader, u16>(&ctx.topics.raw).map_err(&e)?;
+    let mut progress = bus
+        .subscriber::<ProgressHeader, u8>(&ctx.topics.progress, me)
+        .map_err(&e)?;
+    let mut inbox = bus.inbox(me).map_err(&e)?;
+    let live = source.is_live();
+    let mut published = 0u64;
+    let mut recorded = 0u64;
+    let mut resume_after: Option<u64> = None;
+    let mut dropped_busy = 0u64;
+    // Progress history tells a restarted capture stage where the session is.
+    while let Some(p) = progress.try_recv(|h, _| *h).map_err(&e)? {
+        recorded = p.frames_recorded;
+        resume_after = Some(p.frame_index);
+    }
+    published = published.max(recorded);
+    let end_header = |frame_index: u64| FrameHeader {
+        frame_index,
+        status: Status::End as u32,
+        width,
+        height,
+        bits,
+        captured_mono_ns: monotonic_ns(),
+        ..Default::default()
+    };
+    let mut last_index = 0u64;
+    loop {
+        while let Some(p) = progress.try_recv(|h, _| *h).map_err(&e)? {
+            recorded = recorded.max(p.frames_recorded);
+        }
+        if ctx.stopped() {
+            break;
+        }
+        if !live {
+            let waited = Instant::now();
+            while published.saturating_sub(recorded) >= MAX_IN_FLIGHT && !ctx.stopped() {
+                if waited.elapsed() > stall_timeout {
+                    tracing::warn!(
+                        "capture: the pipeline has not finished a frame for {:.1} s; {} frames in flight count as lost",
+                        stall_timeout.as_secs_f64(),
+                        published - recorded
+                    );
+                    recorded = published;
+                    break;
+                }
+                inbox.wait(IDLE_WAIT).map_err(&e)?;
+                while let Some(p) = progress.try_recv(|h, _| *h).map_err(&e)? {
+                    recorded = recorded.max(p.frames_recorded);
+                }
+            }
+        }
+        let item = match source.next_item() {
+            Ok(Some(item)) => item,
+            Ok(None) => break,
+            Err(err) => {
+                raw.send(&end_header(last_index + 1), &[]).map_err(&e)?;
+                return Err(StageError::Stage {
+                    stage: me.name(),
+                    detail: err.to_string(),
+                });
+            }
+        };
+        let index = item.frame_index();
+        last_index = index;
+        if resume_after.is_some_and(|r| index <= r) {
+            continue;
+        }
+        if live && published.saturating_sub(recorded) >= MAX_IN_FLIGHT {
+            dropped_busy += 1;
+            tracing::debug!("capture: frame {index} dropped, the pipeline is busy");
+            continue;
+        }
+        let dropped_total = source.dropped() + dropped_busy;
+        match item {
+            CaptureItem::Frame(f) => {
+                let t = Instant::now();
+                let mut h = FrameHeader {
+                    frame_index: f.frame_index,
+                    capture_time_ns: f.capture_time_ns,
+                    captured_mono_ns: f.arrival_ns,
+                    width: f.frame.width,
+                    height: f.frame.height,
+                    bits: f.frame.bits as u32,
+                    status: Status::Ok as u32,
+                    dropped_total,
+                    reason: Reason::new(&f.source),
+                    ..Default::default()
+                };
+                if let Some(truth) = &f.truth {
+                    h.has_truth = 1;
+                    h.truth_femoral = PoseWire::from(&truth.camera_from_femoral);
+                    h.truth_tibial = PoseWire::from(&truth.camera_from_tibial);
+                }
+                let fits = (f.frame.width, f.frame.height) == (width, height)
+                    && f.frame.pixels.len() == h.sample_count();
+                if !fits {
+                    h.status = Status::Skipped as u32;
+                    h.reason = Reason::new(&format!(
+                        "{}: {}×{} pixels, the session's frames are {width}×{height}",
+                        f.source, f.frame.width, f.frame.height
+                    ));
+                    h.width = width;
+                    h.height = height;
+                    raw.send(&h, &[]).map_err(&e)?;
+                } else {
+                    h.stamps.set(me, elapsed_ns(t));
+                    raw.send(&h, &f.frame.pixels).map_err(&e)?;
+                }
+            }
+            CaptureItem::Bad {
+                frame_index,
+                capture_time_ns,
+                source: name,
+                reason,
+            } => {
+                let h = FrameHeader {
+                    frame_index,
+                    capture_time_ns,
+                    captured_mono_ns: monotonic_ns(),
+                    width,
+                    height,
+                    bits,
+                    status: Status::Skipped as u32,
+                    dropped_total,
+                    reason: Reason::new(&format!("{name}: {reason}")),
+                    ..Default::default()
+                };
+                raw.send(&h, &[]).map_err(&e)?;
+            }
+        }
+        published += 1;
+    }
+    raw.send(&end_header(last_index + 1), &[]).map_err(&e)?;
+    Ok(published)
+}
+
+/// Correction: raw frame → corrected frame, written straight into the outgoing sample.
+pub fn run_correction(bus: &Bus, ctx: &LoopContext, stage: &CorrectionStage) -> Result<(), StageError> {
+    let me = StageId::Correction;
+    let e = tr(me);
+    let mut sub = bus.subscriber::<FrameHeader, u16>(&ctx.topics.raw, me).map_err(&e)?;
+    let mut corrected = bus
+        .publisher::<FrameHeader, u16>(&ctx.topics.corrected)
+        .map_err(&e)?;
+    let mut inbox = bus.inbox(me).map_err(&e)?;
+    loop {
+        let mut ended = false;
+        while let Some(r) = sub
+            .try_recv(|h, pixels| -> Result<bool, TransportError> {
+                if h.status() == Status::End {
+                    corrected.send(h, &[])?;
+                    return Ok(true);
+                }
+                let t = Instant::now();
+                if stage.check(h, pixels).is_ok() {
+                    corrected.send_with(stage.output_len(), |out| {
+                        let mut out_header = stage.process(h, pixels, out);
+                        out_header.stamps.set(me, elapsed_ns(t));
+                        out_header
+                    })?;
+                } else {
+                    let skipped = stage.process(h, pixels, &mut []);
+                    corrected.send(&skipped, &[])?;
+                }
+                Ok(false)
+            })
+            .map_err(&e)?
+        {
+            ended |= r.map_err(&e)?;
+        }
+        if ended || ctx.stopped() {
+            return Ok(());
+        }
+        inbox.wait(IDLE_WAIT).map_err(&e)?;
+    }
+}
+
+/// Contours: waits until both components have reported on the previous frame it sent (the
+/// warm start of this frame depends on them; at most `result_timeout`, after which it goes on
+/// with what it has), then detects around the predictions. Refined poses arrive on the
+/// feedback topics (with history, so a restarted stage resumes from the last poses).
+pub fn run_contours(
+    bus: &Bus,
+    ctx: &LoopContext,
+    stage: &ContourStage,
+    predictor: &mut Predictor,
+    result_timeout: Duration,
+) -> Result<(), StageError> {
+    let me = StageId::Contours;
+    let e = tr(me);
+    let mut frames = bus
+        .subscriber::<FrameHeader, u16>(&ctx.topics.corrected, me)
+        .map_err(&e)?;
+    let mut feedback = COMPONENTS
+        .iter()
+        .map(|&c| bus.subscriber::<PoseHeader, RayWire>(ctx.topics.refined_of(c), me))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(&e)?;
+    let mut out = bus
+        .publisher::<ContourHeader, ContourPointWire>(&ctx.topics.contours)
+        .map_err(&e)?;
+    let mut inbox = bus.inbox(me).map_err(&e)?;
+    let mut last_sent: Option<u64> = None;
+    let mut waiting_since: Option<Instant> = None;
+    loop {
+        for sub in feedback.iter_mut() {
+            while let Some(h) = sub.try_recv(|h, _| *h).map_err(&e)? {
+                predictor.observe(&h);
+            }
+        }
+        let ready = match last_sent {
+            None => true,
+            Some(k) if predictor.has_results_for(k) => true,
+            Some(k) => {
+                let since = *waiting_since.get_or_insert_with(Instant::now);
+                if since.elapsed() > result_timeout {
+                    tracing::warn!(
+                        "contours: no poses for frame {k} after {:.1} s; going on from the last poses",
+                        result_timeout.as_secs_f64()
+                    );
+                    true
+                } else {
+                    false
+                }
+            }
+        };
+        if ready {
+            let handled = frames
+                .try_recv(|h, pixels| -> Result<(u64, bool), TransportError> {
+                    if h.status() == Status::End {
+                        let end = ContourHeader {
+                            frame_index: h.frame_index,
+                            status: Status::End as u32,
+                            ..Default::default()
+                        };
+                        out.send(&end, &[])?;
+                        return Ok((h.frame_index, true));
+                    }
+                    let t = Instant::now();
+                    let predictions = COMPONENTS.map(|c| predictor.predict(c, h.frame_index));
+                    let (mut header, points) = stage.process(h, pixels, predictions);
+                    header.stamps.set(me, elapsed_ns(t));
+                    out.send(&header, &points)?;
+                    Ok((h.frame_index, false))
+                })
+                .map_err(&e)?;
+            if let Some(r) = handled {
+                let (k, ended) = r.map_err(&e)?;
+                if ended {
+                    return Ok(());
+                }
+                last_sent = Some(k);
+                waiting_since = None;
+                continue;
+            }
+        }
+        if ctx.stopped() {
+            return Ok(());
+        }
+        inbox.wait(IDLE_WAIT).map_err(&e)?;
+    }
+}
+
+/// Registration of one component: contours → conventional pose (+ its rays).
+pub fn run_registration(
+    bus: &Bus,
+    ctx: &LoopContext,
+    stage: &mut RegistrationStage,
+) -> Result<(), StageError> {
+    let component = stage.component();
+    let me = StageId::registration(component);
+    let e = tr(me);
+    let mut sub = bus
+        .subscriber::<ContourHeader, ContourPointWire>(&ctx.topics.contours, me)
+        .map_err(&e)?;
+    let mut out = bus
+        .publisher::<PoseHeader, RayWire>(ctx.topics.conventional_of(component))
+        .map_err(&e)?;
+    let mut inbox = bus.inbox(me).map_err(&e)?;
+    loop {
+        let mut ended = false;
+        while let Some(r) = sub
+            .try_recv(|h, points| -> Result<bool, TransportError> {
+                if h.status() == Status::End {
+                    let end = PoseHeader {
+                        frame_index: h.frame_index,
+                        component: super::messages::component_index(component) as u32,
+                        status: Status::End as u32,
+                        ..Default::default()
+                    };
+                    out.send(&end, &[])?;
+                    return Ok(true);
+                }
+                let t = Instant::now();
+                let (mut header, rays) = stage.process(h, points);
+                header.stamps.set(me, elapsed_ns(t));
+                out.send(&header, &rays)?;
+                Ok(false)
+            })
+            .map_err(&e)?
+        {
+            ended |= r.map_err(&e)?;
+        }
+        if ended || ctx.stopped() {
+            return Ok(());
+        }
+        inbox.wait(IDLE_WAIT).map_err(&e)?;
+    }
+}
+
+/// Depth refinement of one component: conventional pose → refined pose.
+pub fn run_depth(bus: &Bus, ctx: &LoopContext, stage: &DepthStage) -> Result<(), StageError> {
+    let component = stage.component();
+    let me = StageId::depth(component);
+    let e = tr(me);
+    let mut sub = bus
+        .subscriber::<PoseHeader, RayWire>(ctx.topics.conventional_of(component), me)
+        .map_err(&e)?;
+    let mut out = bus
+        .publisher::<PoseHeader, RayWire>(ctx.topics.refined_of(component))
+        .map_err(&e)?;
+    let mut inbox = bus.inbox(me).map_err(&e)?;
+    loop {
+        let mut ended = false;
+        while let Some(r) = sub
+            .try_recv(|h, rays| -> Result<bool, TransportError> {
+                if h.status() == Status::End {
+                    out.send(h, &[])?;
+                    return Ok(true);
+                }
+                let t = Instant::now();
+                let mut refined = stage.process(h, rays);
+                refined.stamps.set(me, elapsed_ns(t));
+                out.send(&refined, &[])?;
+                Ok(false)
+            })
+            .map_err(&e)?
+        {
+            ended |= r.map_err(&e)?;
+        }
+        if ended || ctx.stopped() {
+            return Ok(());
+        }
+        inbox.wait(IDLE_WAIT).map_err(&e)?;
+    }
+}
+
+/// Recorder: writes raw (and corrected) frames as they come, assembles each frame's results,
+/// writes them, and publishes its progress. Ends after the end of the stream has come through
+/// the raw frames and both components' refined poses (or on stop), finishing the file.
+pub fn run_recorder(
+    bus: &Bus,
+    ctx: &LoopContext,
+    recorder: &mut RecorderStage,
+    record_corrected: bool,
+) -> Result<(), StageError> {
+    let me = StageId::Recorder;
+    let e = tr(me);
+    let fail = |detail: String| StageError::Stage {
+        stage: me.name(),
+        detail,
+    };
+    let mut raw = bus.subscriber::<FrameHeader, u16>(&ctx.topics.raw, me).map_err(&e)?;
+    let mut corrected = if record_corrected {
+        Some(
+            bus.subscriber::<FrameHeader, u16>(&ctx.topics.corrected, me)
+                .map_err(&e)?,
+        )
+    } else {
+        None
+    };
+    let mut contours = bus
+        .subscriber::<ContourHeader, ContourPointWire>(&ctx.topics.contours, me)
+        .map_err(&e)?;
+    let mut conventional = COMPONENTS
+        .iter()
+        .map(|&c| bus.subscriber::<PoseHeader, RayWire>(ctx.topics.conventional_of(c), me))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(&e)?;
+    let mut refined = COMPONENTS
+        .iter()
+        .map(|&c| bus.subscriber::<PoseHeader, RayWire>(ctx.topics.refined_of(c), me))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(&e)?;
+    let mut progress = bus
+        .publisher::<ProgressHeader, u8>(&ctx.topics.progress)
+        .map_err(&e)?;
+    let mut inbox = bus.inbox(me).map_err(&e)?;
+    let mut last_flush = Instant::now();
+    loop {
+        while let Some(r) = raw
+            .try_recv(|h, px| recorder.raw_frame(h, px))
+            .map_err(&e)?
+        {
+            r.map_err(|x| fail(x.to_string()))?;
+        }
+        if let Some(sub) = corrected.as_mut() {
+            while let Some(r) = sub
+                .try_recv(|h, px| recorder.corrected_frame(h, px))
+                .map_err(&e)?
+            {
+                r.map_err(|x| fail(x.to_string()))?;
+            }
+        }
+        while contours
+            .try_recv(|h, pts| recorder.contours(h, pts))
+            .map_err(&e)?
+            .is_some()
+        {}
+        for sub in conventional.iter_mut() {
+            while sub
+                .try_recv(|h, _| recorder.conventional(h))
+                .map_err(&e)?
+                .is_some()
+            {}
+        }
+        for sub in refined.iter_mut() {
+            while sub
+                .try_recv(|h, _| recorder.refined(h))
+                .map_err(&e)?
+                .is_some()
+            {}
+        }
+        for p in recorder.write_completed().map_err(|x| fail(x.to_string()))? {
+            progress.send(&p, &[]).map_err(&e)?;
+        }
+        // A crash loses at most the last second (issue 5, item 6).
+        if last_flush.elapsed() >= Duration::from_secs(1) {
+            recorder.flush().map_err(|x| fail(x.to_string()))?;
+            last_flush = Instant::now();
+        }
+        if recorder.stream_ended() || ctx.stopped() {
+            let p = recorder.finish_pending().map_err(|x| fail(x.to_string()))?;
+            progress.send(&p, &[]).map_err(&e)?;
+            return Ok(());
+        }
+        inbox.wait(IDLE_WAIT).map_err(&e)?;
+    }
+}
