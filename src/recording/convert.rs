@@ -13,6 +13,7 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 
 use super::GrayFrame;
+use crate::imaging::FrameRef;
 use crate::pose::Pose;
 
 /// Millimetres per metre: the API speaks mm, `PoseInFrame` requires m.
@@ -59,7 +60,7 @@ fn ns_from_sec_nsec(sec: u64, nsec: u64) -> Option<u64> {
 }
 
 /// Checks a frame before it is written: size, bit depth, and that no sample exceeds the bits.
-pub(crate) fn check_frame(frame: &GrayFrame) -> Result<(), String> {
+pub(crate) fn check_frame(frame: &FrameRef<'_>) -> Result<(), String> {
     if frame.bits == 0 || frame.bits > 16 {
         return Err(format!(
             "frame has {} significant bits; 1 to 16 are supported",
@@ -90,12 +91,12 @@ pub(crate) fn check_frame(frame: &GrayFrame) -> Result<(), String> {
 
 /// Builds the `mono16` RawImage of a checked frame (little-endian samples, `step = 2 * width`).
 pub(crate) fn raw_image_from_frame(
-    frame: &GrayFrame,
+    frame: &FrameRef<'_>,
     frame_id: &str,
     timestamp: Timestamp,
 ) -> RawImage {
     let mut data = Vec::with_capacity(frame.pixels.len() * 2);
-    for &p in &frame.pixels {
+    for &p in frame.pixels {
         data.extend_from_slice(&p.to_le_bytes());
     }
     RawImage {
@@ -564,12 +565,12 @@ mod tests {
             bits: 12,
             pixels: vec![0, 1, 2, 4095],
         };
-        assert!(check_frame(&f).is_ok());
+        assert!(check_frame(&f.view()).is_ok());
         f.pixels[0] = 4096;
-        assert!(check_frame(&f).is_err());
+        assert!(check_frame(&f.view()).is_err());
         f.pixels.pop();
-        assert!(check_frame(&f).is_err());
+        assert!(check_frame(&f.view()).is_err());
         f.bits = 0;
-        assert!(check_frame(&f).is_err());
+        assert!(check_frame(&f.view()).is_err());
     }
 }

@@ -206,31 +206,47 @@ impl SessionReader {
     ///
     /// Poses are small, so they are read at once; any undecodable pose is an error.
     pub fn poses(&self, topic: &str) -> Result<Vec<TimedPose>, RecordingError> {
-        let channels = self.channels_of(topic, "foxglove.PoseInFrame")?;
+        self.decode_all(topic, "foxglove.PoseInFrame", |wire, header, data| {
+            decode_pose_in_frame(wire, data).map(|p| TimedPose {
+                log_time_ns: header.log_time,
+                sequence: header.sequence,
+                timestamp_ns: p.timestamp_ns,
+                frame_id: p.frame_id,
+                pose: p.pose,
+            })
+        })
+    }
+
+    /// Every message of `topic` (whose channels must carry `schema_name`) decoded by `decode`,
+    /// in log-time order (stable: messages of one log time keep their file order). Any
+    /// undecodable message is an error naming the topic, sequence and log time.
+    ///
+    /// For small per-frame messages (poses, kinematics, diagnostics) that are read at once.
+    pub(crate) fn decode_all<T>(
+        &self,
+        topic: &str,
+        schema_name: &str,
+        mut decode: impl FnMut(WireEncoding, &MessageHeader, &[u8]) -> Result<T, String>,
+    ) -> Result<Vec<T>, RecordingError> {
+        let channels = self.channels_of(topic, schema_name)?;
         let wires: HashMap<u16, WireEncoding> =
             channels.iter().map(|&(id, wire, _)| (id, wire)).collect();
         let mut cursor = self.cursor(topic, wires.keys().copied().collect())?;
-        let mut poses = Vec::new();
+        let mut out = Vec::new();
         while let Some(item) = cursor.next_with(|header, data| {
             let wire = wires
                 .get(&header.channel_id)
                 .copied()
                 .unwrap_or(WireEncoding::Protobuf);
-            decode_pose_in_frame(wire, data)
-                .map(|p| TimedPose {
-                    log_time_ns: header.log_time,
-                    sequence: header.sequence,
-                    timestamp_ns: p.timestamp_ns,
-                    frame_id: p.frame_id,
-                    pose: p.pose,
-                })
+            decode(wire, header, data)
+                .map(|v| (header.log_time, v))
                 .map_err(|detail| bad_message(&self.path, topic, header, detail))
         }) {
-            poses.push(item??);
+            out.push(item??);
         }
         // Already in log-time order when indexed; a scanned file is in file order.
-        poses.sort_by_key(|p| p.log_time_ns);
-        Ok(poses)
+        out.sort_by_key(|(t, _)| *t);
+        Ok(out.into_iter().map(|(_, v)| v).collect())
     }
 
     /// All metadata records, by name. If a name appears twice (not written by us), the last

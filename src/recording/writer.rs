@@ -7,13 +7,13 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use foxglove::Encode;
-use foxglove::messages::{PoseInFrame, RawImage};
 use mcap::records::{MessageHeader, Metadata};
 
 use super::convert::{
     check_frame, pose_in_frame_from_pose, raw_image_from_frame, timestamp_from_ns,
 };
 use super::{GrayFrame, RecordingError, SIGNIFICANT_BITS_KEY};
+use crate::imaging::FrameRef;
 use crate::pose::Pose;
 
 /// Uncompressed chunk size: large enough that zstd sees several frames' worth of similar data,
@@ -26,26 +26,11 @@ const ZSTD_LEVEL: u32 = 3;
 /// Output buffer in front of the file.
 const FILE_BUFFER_BYTES: usize = 1 << 20;
 
-/// Message type of a channel, so a topic cannot be reused with another schema.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Kind {
-    RawImage,
-    PoseInFrame,
-}
-
-impl Kind {
-    fn schema_name(self) -> &'static str {
-        match self {
-            Kind::RawImage => "foxglove.RawImage",
-            Kind::PoseInFrame => "foxglove.PoseInFrame",
-        }
-    }
-}
-
 /// One registered channel.
 struct ChannelState {
     id: u16,
-    kind: Kind,
+    /// Schema name, so a topic cannot be reused with another schema.
+    schema_name: String,
     next_sequence: u32,
     /// Significant bits of a frame topic (stored in the channel metadata, so fixed per topic).
     bits: Option<u8>,
@@ -164,15 +149,22 @@ impl SessionWriter {
         frame_id: &str,
         frame: &GrayFrame,
     ) -> Result<(), RecordingError> {
-        check_frame(frame).map_err(|detail| self.invalid(format!("topic {topic}: {detail}")))?;
+        self.write_frame_ref(topic, capture_time_ns, frame_id, frame.view())
+    }
+
+    /// [`write_frame`](Self::write_frame) for a borrowed frame (e.g. one lying in shared
+    /// memory), without copying it into a [`GrayFrame`] first.
+    pub fn write_frame_ref(
+        &mut self,
+        topic: &str,
+        capture_time_ns: u64,
+        frame_id: &str,
+        frame: FrameRef<'_>,
+    ) -> Result<(), RecordingError> {
+        check_frame(&frame).map_err(|detail| self.invalid(format!("topic {topic}: {detail}")))?;
         let timestamp = self.timestamp(topic, capture_time_ns)?;
-        let channel = self.channel(topic, Kind::RawImage, Some(frame.bits))?;
-        let image = raw_image_from_frame(frame, frame_id, timestamp);
-        self.message_buf.clear();
-        image
-            .encode(&mut self.message_buf)
-            .map_err(|e| self.invalid(format!("topic {topic}: cannot encode the frame: {e}")))?;
-        self.write_message(topic, channel, capture_time_ns)
+        let image = raw_image_from_frame(&frame, frame_id, timestamp);
+        self.write_encoded(topic, capture_time_ns, &image, Some(frame.bits))
     }
 
     /// Writes one pose as a `foxglove.PoseInFrame`: position in metres (the schema requires
@@ -191,11 +183,84 @@ impl SessionWriter {
         let Some(msg) = pose_in_frame_from_pose(pose, frame_id, timestamp) else {
             return Err(self.invalid(format!("topic {topic}: pose {pose} is not finite")));
         };
-        let channel = self.channel(topic, Kind::PoseInFrame, None)?;
+        self.write_encoded(topic, time_ns, &msg, None)
+    }
+
+    /// Writes any message with a schema (a Foxglove well-known type from
+    /// `foxglove::messages`, or one of our own protobuf messages) on `topic`, with log time =
+    /// publish time = `time_ns`. The topic's channel and schema are registered on first use;
+    /// a later message of another schema on the same topic is refused.
+    ///
+    /// Callers stamp the message's own `timestamp` field, if it has one, with the same time.
+    pub fn write_message<M: Encode>(
+        &mut self,
+        topic: &str,
+        time_ns: u64,
+        message: &M,
+    ) -> Result<(), RecordingError> {
+        self.write_encoded(topic, time_ns, message, None)
+    }
+
+    /// Encodes `message` into the buffer and writes it on its topic's channel.
+    fn write_encoded<M: Encode>(
+        &mut self,
+        topic: &str,
+        time_ns: u64,
+        message: &M,
+        bits: Option<u8>,
+    ) -> Result<(), RecordingError> {
+        let Some(schema) = M::get_schema() else {
+            return Err(self.invalid(format!("topic {topic}: the message type has no schema")));
+        };
+        let channel = self.channel(topic, &schema, &M::get_message_encoding(), bits)?;
         self.message_buf.clear();
-        msg.encode(&mut self.message_buf)
-            .map_err(|e| self.invalid(format!("topic {topic}: cannot encode the pose: {e}")))?;
-        self.write_message(topic, channel, time_ns)
+        message.encode(&mut self.message_buf).map_err(|e| {
+            self.invalid(format!("topic {topic}: cannot encode {}: {e}", schema.name))
+        })?;
+        self.write_message_buf(topic, channel, time_ns)
+    }
+
+    /// Copies an already-encoded message (e.g. one salvaged from a crashed recording) onto
+    /// `topic`, registering the channel with the given schema on first use. Sequence numbers
+    /// continue the topic's own count.
+    pub(crate) fn write_encoded_bytes(
+        &mut self,
+        topic: &str,
+        schema: &foxglove::Schema,
+        message_encoding: &str,
+        bits: Option<u8>,
+        time_ns: u64,
+        data: &[u8],
+    ) -> Result<(), RecordingError> {
+        let channel = self.channel(topic, schema, message_encoding, bits)?;
+        self.message_buf.clear();
+        self.message_buf.extend_from_slice(data);
+        self.write_message_buf(topic, channel, time_ns)
+    }
+
+    /// Ends the current chunk and hands everything written so far to the operating system,
+    /// so a crash of this process (even `kill -9`) loses nothing written before the call.
+    ///
+    /// The file is still only a temporary one without summary; a later writer recovers it
+    /// (see `recording::track::TrackWriter::create_resuming`).
+    pub fn flush(&mut self) -> Result<(), RecordingError> {
+        let result = self.writer_mut()?.flush();
+        result.map_err(|e| self.mcap_error("cannot flush the recording", e))
+    }
+
+    /// The temporary file being written (renamed to [`path`](Self::path) by `finish`).
+    pub fn temp_path(&self) -> &Path {
+        &self.temp_path
+    }
+
+    /// Whether a metadata record of this name was written already.
+    pub(crate) fn has_metadata(&self, name: &str) -> bool {
+        self.metadata_names.contains(name)
+    }
+
+    /// Whether an attachment of this name was written already.
+    pub(crate) fn has_attachment(&self, name: &str) -> bool {
+        self.attachment_names.contains(name)
     }
 
     /// Writes a named metadata record (string key/value pairs), e.g. the run configuration.
@@ -283,15 +348,15 @@ impl SessionWriter {
     fn channel(
         &mut self,
         topic: &str,
-        kind: Kind,
+        schema: &foxglove::Schema,
+        message_encoding: &str,
         bits: Option<u8>,
     ) -> Result<u16, RecordingError> {
         if let Some(ch) = self.channels.get(topic) {
-            if ch.kind != kind {
+            if ch.schema_name != schema.name {
                 return Err(self.invalid(format!(
                     "topic {topic} carries {}, cannot write {} to it",
-                    ch.kind.schema_name(),
-                    kind.schema_name()
+                    ch.schema_name, schema.name
                 )));
             }
             if ch.bits != bits {
@@ -303,17 +368,6 @@ impl SessionWriter {
             }
             return Ok(ch.id);
         }
-        let schema = match kind {
-            Kind::RawImage => RawImage::get_schema(),
-            Kind::PoseInFrame => PoseInFrame::get_schema(),
-        };
-        let Some(schema) = schema else {
-            return Err(self.invalid(format!("no schema for {}", kind.schema_name())));
-        };
-        let message_encoding = match kind {
-            Kind::RawImage => RawImage::get_message_encoding(),
-            Kind::PoseInFrame => PoseInFrame::get_message_encoding(),
-        };
         let mut channel_metadata = BTreeMap::new();
         if let Some(b) = bits {
             channel_metadata.insert(SIGNIFICANT_BITS_KEY.to_owned(), b.to_string());
@@ -322,14 +376,14 @@ impl SessionWriter {
         let registered = writer
             .add_schema(&schema.name, &schema.encoding, &schema.data)
             .and_then(|schema_id| {
-                writer.add_channel(schema_id, topic, &message_encoding, &channel_metadata)
+                writer.add_channel(schema_id, topic, message_encoding, &channel_metadata)
             });
         let id = registered.map_err(|e| self.mcap_error(format!("cannot add topic {topic}"), e))?;
         self.channels.insert(
             topic.to_owned(),
             ChannelState {
                 id,
-                kind,
+                schema_name: schema.name.clone(),
                 next_sequence: 0,
                 bits,
             },
@@ -338,7 +392,7 @@ impl SessionWriter {
     }
 
     /// Writes `message_buf` on a registered channel with the next sequence number.
-    fn write_message(
+    fn write_message_buf(
         &mut self,
         topic: &str,
         channel_id: u16,
