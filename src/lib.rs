@@ -17,6 +17,7 @@
 
 pub mod contours;
 pub mod depth;
+pub mod evaluate;
 pub mod experiment;
 pub mod imaging;
 pub mod kinematics;

@@ -47,6 +47,8 @@ enum Command {
     Contours(cli::contours::ContoursArgs),
     /// Register both components on one frame from initial poses; print and write the poses.
     Register(cli::register::RegisterArgs),
+    /// Accuracy of a tracked recording against its ground truth (Tables I/II style).
+    Evaluate(cli::evaluate::EvaluateArgs),
     /// Built-in implant models.
     #[command(subcommand)]
     Implants(ImplantsCommand),
@@ -251,6 +253,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Inspect(args) => cli::synth::inspect_cmd(args),
         Command::Contours(args) => cli::contours::contours_cmd(args),
         Command::Register(args) => cli::register::register_cmd(args),
+        Command::Evaluate(args) => cli::evaluate::evaluate_cmd(args),
         Command::Implants(ImplantsCommand::Export { dir }) => export_cmd(&dir),
         Command::CheckModel {
             stl,

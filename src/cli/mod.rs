@@ -2,5 +2,6 @@
 
 pub mod calibrate;
 pub mod contours;
+pub mod evaluate;
 pub mod register;
 pub mod synth;

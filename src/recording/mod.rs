@@ -19,13 +19,18 @@
 //! `camera_from_model` with translations in millimetres in the API and in metres inside the file
 //! (the `foxglove.PoseInFrame` schema requires metres).
 
-mod convert;
+pub(crate) mod convert;
 mod reader;
 pub mod session;
+pub mod track;
 mod writer;
 
 pub use reader::{AttachmentInfo, Frames, SessionReader, TopicInfo};
 pub use session::RecordedSession;
+pub use track::{
+    ComponentResult, FrameDiagnostics, FrameResult, LogLevel, ResumeReport, TrackSessionInfo,
+    TrackWriter, TrackedRecording,
+};
 pub use writer::SessionWriter;
 
 use std::path::PathBuf;
@@ -44,6 +49,30 @@ pub mod topics {
     pub const CALIBRATION_BEAD_GRID: &str = "/calibration/bead_grid/raw";
     /// Raw frames of the intrinsic-calibration cage (`foxglove.RawImage`).
     pub const CALIBRATION_CAGE: &str = "/calibration/cage/raw";
+    /// Distortion-corrected frames a tracker saw (`foxglove.RawImage`, optional).
+    pub const CORRECTED_FRAMES: &str = "/fluoro/corrected";
+    /// Contours and projected outlines in corrected-image pixels (`foxglove.ImageAnnotations`).
+    pub const CORRECTED_ANNOTATIONS: &str = "/fluoro/corrected/annotations";
+    /// The same annotations mapped into raw-image pixels (`foxglove.ImageAnnotations`).
+    pub const RAW_ANNOTATIONS: &str = "/fluoro/raw/annotations";
+    /// Refined femoral pose, `camera_from_femoral` (`foxglove.PoseInFrame`).
+    pub const FEMORAL_POSE: &str = "/femoral/pose";
+    /// Refined tibial pose, `camera_from_tibial` (`foxglove.PoseInFrame`).
+    pub const TIBIAL_POSE: &str = "/tibial/pose";
+    /// Conventional (pre-refinement) femoral pose (`foxglove.PoseInFrame`).
+    pub const FEMORAL_POSE_CONVENTIONAL: &str = "/femoral/pose_conventional";
+    /// Conventional (pre-refinement) tibial pose (`foxglove.PoseInFrame`).
+    pub const TIBIAL_POSE_CONVENTIONAL: &str = "/tibial/pose_conventional";
+    /// Source → femoral and source → tibial at the refined poses (`foxglove.FrameTransforms`).
+    pub const TRANSFORMS: &str = "/tf";
+    /// Both implant meshes in their component frames (`foxglove.SceneUpdate`, once).
+    pub const IMPLANTS: &str = "/implants";
+    /// Grood–Suntay knee kinematics per frame (`fluorotrack.Kinematics`).
+    pub const KINEMATICS: &str = "/kinematics";
+    /// Per-frame tracker diagnostics (`fluorotrack.Diagnostics`).
+    pub const DIAGNOSTICS: &str = "/diagnostics";
+    /// Log lines of the pipeline's stages (`foxglove.Log`).
+    pub const LOG: &str = "/log";
 }
 
 /// Metadata-record and attachment names a session uses, in one place like [`topics`].
@@ -74,6 +103,16 @@ pub mod names {
     pub const FEMORAL_MODEL_ATTACHMENT: &str = "implants/femoral.stl";
     /// Attachment: the tibial component model (binary STL).
     pub const TIBIAL_MODEL_ATTACHMENT: &str = "implants/tibial.stl";
+    /// Metadata record of a tracking session (source, side, version, extra metadata).
+    pub const TRACK_METADATA: &str = "fluorotrack.track";
+    /// Attachment: the fluoroscope calibration in its TOML form (`[fluoroscope]`).
+    pub const CALIBRATION_TOML_ATTACHMENT: &str = "calibration/fluoroscope.toml";
+    /// Attachment: the distortion calibration a tracker applied (`DistortionCalibration`
+    /// TOML, distorted → corrected pixels; unlike [`DISTORTION_ATTACHMENT`], a synthetic
+    /// session's ideal → distorted model).
+    pub const DISTORTION_CALIBRATION_ATTACHMENT: &str = "calibration/distortion_calibration.toml";
+    /// Attachment: the resolved run configuration of a tracking session (TOML).
+    pub const CONFIG_ATTACHMENT: &str = "config/run.toml";
     /// Media type of TOML attachments.
     pub const TOML_MEDIA_TYPE: &str = "application/toml";
     /// Media type of STL attachments (what Foxglove's model primitives expect).

@@ -1,0 +1,250 @@
+//! Reading a tracking session back: poses, kinematics and diagnostics per frame, for
+//! `fluorotrack evaluate`, the tests and replay comparisons.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use prost::Message;
+
+use super::schema::{
+    ComponentDiagnosticsMessage, DIAGNOSTICS_SCHEMA, DiagnosticsMessage, KINEMATICS_SCHEMA,
+    KinematicsMessage,
+};
+use super::{FrameDiagnostics, side_name};
+use crate::kinematics::{KneeKinematics, Side};
+use crate::model::Component;
+use crate::pose::Pose;
+use crate::recording::convert::WireEncoding;
+use crate::recording::{RecordingError, SessionReader, TimedPose, names, topics};
+
+/// One component of a [`RecordedFrame`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedComponent {
+    /// Refined pose (`/…/pose` at the frame's capture time).
+    pub refined: Option<Pose>,
+    /// Conventional pose (`/…/pose_conventional`).
+    pub conventional: Option<Pose>,
+    /// RMSD of the refined fit (mm).
+    pub rmsd_mm: f64,
+    /// RMSD of the conventional fit (mm).
+    pub conventional_rmsd_mm: f64,
+    /// LM iterations.
+    pub iterations: u32,
+    /// Contour points the registration used.
+    pub points: u32,
+    /// Contour points assigned to the component.
+    pub contour_points: u32,
+    /// Why there is no (refined) pose.
+    pub failure: Option<String>,
+}
+
+/// One frame's result as recorded (everything but the contour points, which live in the
+/// annotations).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedFrame {
+    /// Frame index.
+    pub frame_index: u64,
+    /// Capture time (ns).
+    pub capture_time_ns: u64,
+    /// Femoral component.
+    pub femoral: RecordedComponent,
+    /// Tibial component.
+    pub tibial: RecordedComponent,
+    /// Kinematics as recorded (`/kinematics`, back in radians).
+    pub kinematics: Option<KneeKinematics>,
+    /// Pipeline figures.
+    pub diagnostics: FrameDiagnostics,
+}
+
+/// A finished tracking session opened for reading (checked like any [`SessionReader`]).
+pub struct TrackedRecording {
+    reader: SessionReader,
+}
+
+impl TrackedRecording {
+    /// Opens and checks the file (errors name it: not MCAP, truncated, corrupt).
+    pub fn open(path: &Path) -> Result<Self, RecordingError> {
+        Ok(Self {
+            reader: SessionReader::open(path)?,
+        })
+    }
+
+    /// The underlying reader.
+    pub fn reader(&self) -> &SessionReader {
+        &self.reader
+    }
+
+    /// Whether the file has messages on `topic`.
+    pub fn has_messages(&self, topic: &str) -> bool {
+        self.reader
+            .topics()
+            .iter()
+            .any(|t| t.topic == topic && t.message_count > 0)
+    }
+
+    /// The side recorded in the session metadata (`fluorotrack.track`), if any.
+    pub fn side(&self) -> Result<Option<Side>, RecordingError> {
+        let metadata = self.reader.metadata()?;
+        let Some(side) = metadata
+            .get(names::TRACK_METADATA)
+            .and_then(|m| m.get("side"))
+        else {
+            return Ok(None);
+        };
+        match side.as_str() {
+            s if s == side_name(Side::Right) => Ok(Some(Side::Right)),
+            s if s == side_name(Side::Left) => Ok(Some(Side::Left)),
+            other => Err(RecordingError::InvalidInput {
+                path: self.reader.path().to_path_buf(),
+                detail: format!(
+                    "metadata {} says side = {other:?}; expected right or left",
+                    names::TRACK_METADATA
+                ),
+            }),
+        }
+    }
+
+    /// Refined poses of a component in log-time order; empty if the topic is absent.
+    pub fn refined_poses(&self, component: Component) -> Result<Vec<TimedPose>, RecordingError> {
+        self.poses_if_present(match component {
+            Component::Femoral => topics::FEMORAL_POSE,
+            Component::Tibial => topics::TIBIAL_POSE,
+        })
+    }
+
+    /// Conventional (pre-refinement) poses; empty if the topic is absent.
+    pub fn conventional_poses(
+        &self,
+        component: Component,
+    ) -> Result<Vec<TimedPose>, RecordingError> {
+        self.poses_if_present(match component {
+            Component::Femoral => topics::FEMORAL_POSE_CONVENTIONAL,
+            Component::Tibial => topics::TIBIAL_POSE_CONVENTIONAL,
+        })
+    }
+
+    /// Ground-truth poses; empty if the topic is absent.
+    pub fn ground_truth(&self, component: Component) -> Result<Vec<TimedPose>, RecordingError> {
+        self.poses_if_present(match component {
+            Component::Femoral => topics::GROUND_TRUTH_FEMORAL_POSE,
+            Component::Tibial => topics::GROUND_TRUTH_TIBIAL_POSE,
+        })
+    }
+
+    fn poses_if_present(&self, topic: &str) -> Result<Vec<TimedPose>, RecordingError> {
+        if self.reader.topics().iter().any(|t| t.topic == topic) {
+            self.reader.poses(topic)
+        } else {
+            Ok(Vec::new())
+        }
+    }
+
+    /// `(frame index, capture time, kinematics)` of every `/kinematics` message, log-time
+    /// order; empty if the topic is absent.
+    pub fn kinematics(&self) -> Result<Vec<(u64, u64, KneeKinematics)>, RecordingError> {
+        if !self
+            .reader
+            .topics()
+            .iter()
+            .any(|t| t.topic == topics::KINEMATICS)
+        {
+            return Ok(Vec::new());
+        }
+        self.reader
+            .decode_all(topics::KINEMATICS, KINEMATICS_SCHEMA, |wire, _, data| {
+                let m: KinematicsMessage = decode_protobuf(wire, data)?;
+                Ok((
+                    m.frame_index,
+                    m.capture_time_ns,
+                    kinematics_from_message(&m),
+                ))
+            })
+    }
+
+    /// Every frame with a `/diagnostics` message, in log-time order, joined with its poses and
+    /// kinematics by capture time. Refuses a file without `/diagnostics` (not a tracking
+    /// session) with an error naming it.
+    pub fn frames(&self) -> Result<Vec<RecordedFrame>, RecordingError> {
+        let diagnostics =
+            self.reader
+                .decode_all(topics::DIAGNOSTICS, DIAGNOSTICS_SCHEMA, |wire, _, data| {
+                    decode_protobuf::<DiagnosticsMessage>(wire, data)
+                })?;
+        let by_time = |poses: Vec<TimedPose>| -> HashMap<u64, Pose> {
+            poses.into_iter().map(|p| (p.log_time_ns, p.pose)).collect()
+        };
+        let refined = [
+            by_time(self.refined_poses(Component::Femoral)?),
+            by_time(self.refined_poses(Component::Tibial)?),
+        ];
+        let conventional = [
+            by_time(self.conventional_poses(Component::Femoral)?),
+            by_time(self.conventional_poses(Component::Tibial)?),
+        ];
+        let kinematics: HashMap<u64, KneeKinematics> = self
+            .kinematics()?
+            .into_iter()
+            .map(|(_, t, k)| (t, k))
+            .collect();
+        Ok(diagnostics
+            .into_iter()
+            .map(|d| {
+                let t = d.capture_time_ns;
+                let component = |m: &Option<ComponentDiagnosticsMessage>, i: usize| {
+                    let m = m.clone().unwrap_or_default();
+                    RecordedComponent {
+                        refined: refined[i].get(&t).copied(),
+                        conventional: conventional[i].get(&t).copied(),
+                        rmsd_mm: m.rmsd_mm,
+                        conventional_rmsd_mm: m.conventional_rmsd_mm,
+                        iterations: m.iterations,
+                        points: m.points,
+                        contour_points: m.contour_points,
+                        failure: non_empty(m.failure),
+                    }
+                };
+                RecordedFrame {
+                    frame_index: d.frame_index,
+                    capture_time_ns: t,
+                    femoral: component(&d.femoral, 0),
+                    tibial: component(&d.tibial, 1),
+                    kinematics: kinematics.get(&t).copied(),
+                    diagnostics: FrameDiagnostics {
+                        stage_latency_ns: d
+                            .stages
+                            .into_iter()
+                            .map(|s| (s.stage, s.latency_ns))
+                            .collect(),
+                        capture_to_record_ns: d.capture_to_record_ns,
+                        dropped_frames_total: d.dropped_frames_total,
+                        lost_frames_total: d.lost_frames_total,
+                        note: non_empty(d.note),
+                    },
+                }
+            })
+            .collect())
+    }
+}
+
+fn non_empty(s: String) -> Option<String> {
+    (!s.is_empty()).then_some(s)
+}
+
+fn decode_protobuf<M: Message + Default>(wire: WireEncoding, data: &[u8]) -> Result<M, String> {
+    match wire {
+        WireEncoding::Protobuf => M::decode(data).map_err(|e| format!("not a valid message: {e}")),
+        WireEncoding::Json => Err("JSON-encoded tracking messages are not supported".to_owned()),
+    }
+}
+
+/// The message's degrees back to the library's radians.
+fn kinematics_from_message(m: &KinematicsMessage) -> KneeKinematics {
+    KneeKinematics {
+        flexion_rad: m.flexion_deg.to_radians(),
+        varus_rad: m.varus_deg.to_radians(),
+        internal_rotation_rad: m.internal_rotation_deg.to_radians(),
+        lateral_shift_mm: m.lateral_shift_mm,
+        anterior_drawer_mm: m.anterior_drawer_mm,
+        distraction_mm: m.distraction_mm,
+    }
+}
