@@ -13,6 +13,8 @@
 
 pub mod capture;
 pub mod messages;
+pub mod runner;
 pub mod services;
+pub mod session;
 pub mod stages;
 pub mod transport;

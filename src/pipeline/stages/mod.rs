@@ -6,4 +6,5 @@ pub mod contours;
 pub mod correction;
 pub mod depth;
 pub mod predictor;
+pub mod recorder;
 pub mod registration;

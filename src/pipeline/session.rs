@@ -1,0 +1,678 @@
+//! A tracking session: the run config (`configs/*.toml`), its preparation into a
+//! [`SessionPlan`] (calibration, models, start poses, all resolved once, written to the
+//! session directory so every stage process reads the same), the construction of each stage
+//! from the plan, and the in-process run (all stages as threads over crossbeam).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use super::capture::{CaptureConfig, FrameSource, OpenOptions, StopSignal, open_source};
+use super::messages::{COMPONENTS, PoseWire, StageId};
+use super::runner::{
+    LoopContext, StageError, run_capture, run_contours, run_correction, run_depth,
+    run_recorder, run_registration,
+};
+use super::services::Topics;
+use super::stages::contours::ContourStage;
+use super::stages::correction::CorrectionStage;
+use super::stages::depth::DepthStage;
+use super::stages::predictor::Predictor;
+use super::stages::recorder::{RecorderStage, RecorderTotals};
+use super::stages::registration::{DivergenceLimits, RegistrationStage};
+use super::transport::Bus;
+use super::transport::local::LocalBus;
+use crate::contours::detect::DetectorParams;
+use crate::imaging::Fluoroscope;
+use crate::imaging::calibration::distortion_fit::{
+    DistortionCalibration, DistortionFitParams, calibrate_distortion,
+};
+use crate::imaging::correction::Undistorter;
+use crate::imaging::jointtrack;
+use crate::kinematics::Side;
+use crate::model::{Component, TriMesh, stl};
+use crate::pose::{Pose, pose_from_euler312};
+use crate::recording::track::{TrackSessionInfo, TrackWriter};
+use crate::registration::RegistrationParams;
+use crate::registration::distance_map::{DistanceMap, DistanceMapParams};
+
+/// Why a session could not be set up or run. Every variant names the file or setting.
+#[derive(Debug, thiserror::Error)]
+pub enum SessionError {
+    /// The config file.
+    #[error("{}: {detail}", .path.display())]
+    Config {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        detail: String,
+    },
+    /// Something the session needs is missing or unusable.
+    #[error("{0}")]
+    Setup(String),
+    /// A stage failed.
+    #[error(transparent)]
+    Stage(#[from] StageError),
+}
+
+fn setup(e: impl std::fmt::Display) -> SessionError {
+    SessionError::Setup(e.to_string())
+}
+
+/// A start pose in the config: translation (mm) and JointTrack Euler 3-1-2 angles (degrees).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseSpec {
+    /// Translation (mm), camera frame.
+    pub translation_mm: [f64; 3],
+    /// Rotations z, x, y (degrees), `JT_EULER_312`.
+    pub euler312_deg: [f64; 3],
+}
+
+impl PoseSpec {
+    /// As a pose.
+    pub fn pose(&self) -> Pose {
+        let [z, x, y] = self.euler312_deg.map(f64::to_radians);
+        pose_from_euler312(Vector3::from(self.translation_mm), z, x, y)
+    }
+}
+
+/// Where the first frame's start poses come from: the config, pose files (`JT_EULER_312`,
+/// first row), or the source (pose files it names).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitialPoses {
+    /// Femoral start pose.
+    pub femoral: Option<PoseSpec>,
+    /// Tibial start pose.
+    pub tibial: Option<PoseSpec>,
+    /// Femoral `JT_EULER_312` file.
+    pub femoral_jts: Option<PathBuf>,
+    /// Tibial `JT_EULER_312` file.
+    pub tibial_jts: Option<PathBuf>,
+}
+
+/// Tracking settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackingParams {
+    /// Search band around a tracked prediction (pixels).
+    pub band_px: f64,
+    /// Search band around the prediction after a lost track (pixels).
+    pub recover_band_px: f64,
+    /// Constant-velocity prediction from the last two poses (else the last pose).
+    pub constant_velocity: bool,
+    /// Fewest contour points to register a component.
+    pub min_points: usize,
+    /// LM iterations per fit while tracking.
+    pub max_iterations: usize,
+    /// How long contours wait for the previous frame's poses (ms).
+    pub result_timeout_ms: u64,
+    /// How long a replay capture waits for a stalled pipeline (ms).
+    pub stall_timeout_ms: u64,
+    /// When a fit counts as a slip.
+    pub divergence: DivergenceLimits,
+}
+
+impl Default for TrackingParams {
+    fn default() -> Self {
+        Self {
+            band_px: 15.0,
+            recover_band_px: 30.0,
+            constant_velocity: true,
+            min_points: 30,
+            max_iterations: 60,
+            result_timeout_ms: 1500,
+            stall_timeout_ms: 3000,
+            divergence: DivergenceLimits::default(),
+        }
+    }
+}
+
+/// What the recording holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordingParams {
+    /// Output file (overridden by `--out`).
+    pub out: Option<PathBuf>,
+    /// Also record the corrected frames.
+    pub corrected: bool,
+    /// Draw the projected model outlines in the annotations.
+    pub outlines: bool,
+}
+
+impl Default for RecordingParams {
+    fn default() -> Self {
+        Self {
+            out: None,
+            corrected: false,
+            outlines: true,
+        }
+    }
+}
+
+/// The distortion correction: calibrated from the source's bead-grid frame (`"grid"`), none
+/// (`"none"`: frames are already corrected), or a `DistortionCalibration` TOML file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum DistortionSource {
+    /// Calibrate from the source's grid frame.
+    #[default]
+    Grid,
+    /// No correction.
+    None,
+    /// A calibration file.
+    File(PathBuf),
+}
+
+/// A run config (`fluorotrack run --config FILE`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// The capture adapter.
+    pub capture: CaptureConfig,
+    /// Which knee.
+    #[serde(default)]
+    pub side: Side,
+    /// Start poses of the first frame.
+    #[serde(default)]
+    pub initial: InitialPoses,
+    /// Distortion correction.
+    #[serde(default)]
+    pub distortion: DistortionSource,
+    /// Contour detector settings (the response is taken from the source when it knows it).
+    #[serde(default)]
+    pub detector: DetectorParams,
+    /// Tracking settings.
+    #[serde(default)]
+    pub tracking: TrackingParams,
+    /// Recording settings.
+    #[serde(default)]
+    pub recording: RecordingParams,
+}
+
+impl PipelineConfig {
+    /// Reads a config file.
+    pub fn load(path: &Path) -> Result<Self, SessionError> {
+        let text = std::fs::read_to_string(path).map_err(|e| SessionError::Config {
+            path: path.to_path_buf(),
+            detail: format!("cannot read: {e}"),
+        })?;
+        toml::from_str(&text).map_err(|e| SessionError::Config {
+            path: path.to_path_buf(),
+            detail: e.to_string(),
+        })
+    }
+}
+
+/// Everything a stage needs, resolved once by [`prepare`] and written to
+/// `DIR/session.json` for the stage processes.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SessionPlan {
+    /// Session id (unique on the machine while it runs).
+    pub id: String,
+    /// iceoryx2 domain prefix of the session.
+    pub prefix: String,
+    /// Session directory (plan, calibration, models).
+    pub dir: PathBuf,
+    /// The config as given.
+    pub config: PipelineConfig,
+    /// The config text (attached to the recording).
+    pub config_toml: String,
+    /// Geometry of the corrected frames.
+    pub scope: Fluoroscope,
+    /// Significant bits of the frames.
+    pub bits: u32,
+    /// Distortion calibration file in `dir` (None: no correction).
+    pub distortion: Option<PathBuf>,
+    /// Femoral model (binary STL in `dir`).
+    pub femoral_stl: PathBuf,
+    /// Tibial model.
+    pub tibial_stl: PathBuf,
+    /// Start poses (femoral, tibial) as translation (mm) + quaternion `[i, j, k, w]`.
+    pub initial: [[f64; 7]; 2],
+    /// Detector settings with the source's response applied.
+    pub detector: DetectorParams,
+    /// The recording.
+    pub out: PathBuf,
+    /// Distance-map cache directory.
+    pub cache_dir: Option<PathBuf>,
+    /// One line describing the source.
+    pub source: String,
+}
+
+fn wire(p: &Pose) -> [f64; 7] {
+    let w = PoseWire::from(p);
+    let [x, y, z] = w.translation_mm;
+    let [i, j, k, r] = w.rotation_ijkw;
+    [x, y, z, i, j, k, r]
+}
+
+fn unwire(a: &[f64; 7]) -> Option<Pose> {
+    PoseWire {
+        translation_mm: [a[0], a[1], a[2]],
+        rotation_ijkw: [a[3], a[4], a[5], a[6]],
+    }
+    .to_pose()
+}
+
+/// The distance-map cache: `$FLUOROTRACK_CACHE_DIR`, else `~/.cache/fluorotrack`.
+pub fn default_cache_dir() -> Option<PathBuf> {
+    std::env::var_os("FLUOROTRACK_CACHE_DIR")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/fluorotrack")))
+}
+
+static SESSION_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+/// Resolves a config into a plan: opens the source once for what it knows (geometry, grid
+/// frame, response, models, start poses), calibrates the distortion, writes models and
+/// calibration into `dir`, and builds the distance maps into the cache so stage processes
+/// start fast.
+pub fn prepare(
+    config: &PipelineConfig,
+    config_toml: &str,
+    out: &Path,
+    dir: &Path,
+) -> Result<SessionPlan, SessionError> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| setup(format!("cannot create {}: {e}", dir.display())))?;
+    let source = open_source(&config.capture, &OpenOptions::default()).map_err(setup)?;
+    let ctx = source.session_context().clone();
+    let describe = source.describe();
+    drop(source);
+    let scope = ctx.scope.ok_or_else(|| {
+        setup(format!(
+            "{describe}: the source has no calibration (give the adapter's `calibration` file)"
+        ))
+    })?;
+    let distortion = match &config.distortion {
+        DistortionSource::None => None,
+        DistortionSource::File(p) => {
+            DistortionCalibration::load(p).map_err(setup)?;
+            Some(p.clone())
+        }
+        DistortionSource::Grid => {
+            let grid = ctx.distortion_grid.as_ref().ok_or_else(|| {
+                setup(format!(
+                    "{describe}: no bead-grid frame to calibrate the distortion from (set `distortion = \"none\"` or a calibration file)"
+                ))
+            })?;
+            let fit = calibrate_distortion(
+                &grid.frame,
+                &grid.source,
+                grid.pitch_mm,
+                &DistortionFitParams::default(),
+            )
+            .map_err(setup)?;
+            tracing::info!(
+                "distortion calibrated from {}: {:.3} px RMS",
+                grid.source,
+                fit.calibration.rms_residual_px
+            );
+            let p = dir.join("distortion.toml");
+            fit.calibration.save(&p).map_err(setup)?;
+            Some(p)
+        }
+    };
+    let mesh = |m: &Option<TriMesh>, c: Component| -> Result<TriMesh, SessionError> {
+        m.clone().ok_or_else(|| {
+            setup(format!(
+                "{describe}: no {} model (give the adapter's model file)",
+                c.name()
+            ))
+        })
+    };
+    let meshes = [
+        mesh(&ctx.femoral_mesh, Component::Femoral)?,
+        mesh(&ctx.tibial_mesh, Component::Tibial)?,
+    ];
+    let stls = [dir.join("femoral.stl"), dir.join("tibial.stl")];
+    for (m, p) in meshes.iter().zip(&stls) {
+        stl::write_binary(p, m, "fluorotrack session model").map_err(setup)?;
+    }
+    let initial = initial_poses(config, &ctx.initial_poses)?;
+    let cache_dir = default_cache_dir();
+    for m in &meshes {
+        DistanceMap::load_or_build(m, &DistanceMapParams::default(), cache_dir.as_deref())
+            .map_err(setup)?;
+    }
+    let mut detector = config.detector;
+    if let Some(r) = ctx.response {
+        detector.response_gamma = r.gamma;
+        detector.offset_dn = r.offset_dn;
+    }
+    detector.band_px = config.tracking.band_px;
+    let id = format!(
+        "{}-{}",
+        std::process::id(),
+        SESSION_COUNTER.fetch_add(1, Ordering::Relaxed)
+    );
+    let plan = SessionPlan {
+        prefix: format!("ft{}_", id.replace('-', "_")),
+        id,
+        dir: dir.to_path_buf(),
+        config: config.clone(),
+        config_toml: config_toml.to_owned(),
+        scope,
+        bits: ctx
+            .frame_bits()
+            .unwrap_or(12),
+        distortion,
+        femoral_stl: stls[0].clone(),
+        tibial_stl: stls[1].clone(),
+        initial: [wire(&initial[0]), wire(&initial[1])],
+        detector,
+        out: out.to_path_buf(),
+        cache_dir,
+        source: describe,
+    };
+    let json = serde_json::to_string_pretty(&plan).map_err(setup)?;
+    jointtrack::write_atomically(&dir.join("session.json"), &json).map_err(setup)?;
+    Ok(plan)
+}
+
+fn initial_poses(
+    config: &PipelineConfig,
+    from_source: &Option<super::capture::FrameTruth>,
+) -> Result<[Pose; 2], SessionError> {
+    let i = &config.initial;
+    let one = |spec: &Option<PoseSpec>, jts: &Option<PathBuf>, c: Component, src: Option<Pose>| {
+        if let Some(s) = spec {
+            return Ok(s.pose());
+        }
+        if let Some(p) = jts {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| setup(format!("{}: {e}", p.display())))?;
+            let poses = jointtrack::parse_euler312(&text, p).map_err(setup)?;
+            return poses
+                .first()
+                .copied()
+                .ok_or_else(|| setup(format!("{}: no pose rows", p.display())));
+        }
+        src.ok_or_else(|| {
+            setup(format!(
+                "no start pose for the {} component: give [initial] {0} or {0}_jts in the config",
+                c.name()
+            ))
+        })
+    };
+    Ok([
+        one(
+            &i.femoral,
+            &i.femoral_jts,
+            Component::Femoral,
+            from_source.as_ref().map(|t| t.camera_from_femoral),
+        )?,
+        one(
+            &i.tibial,
+            &i.tibial_jts,
+            Component::Tibial,
+            from_source.as_ref().map(|t| t.camera_from_tibial),
+        )?,
+    ])
+}
+
+impl SessionPlan {
+    /// Reads `DIR/session.json`.
+    pub fn load(dir: &Path) -> Result<Self, SessionError> {
+        let p = dir.join("session.json");
+        let text = std::fs::read_to_string(&p)
+            .map_err(|e| setup(format!("{}: {e}", p.display())))?;
+        serde_json::from_str(&text).map_err(|e| setup(format!("{}: {e}", p.display())))
+    }
+
+    /// The topics of the session.
+    pub fn topics(&self) -> Topics {
+        Topics::new(
+            self.scope.width_px,
+            self.scope.height_px,
+            self.config.recording.corrected,
+        )
+    }
+
+    /// A mesh of the session.
+    pub fn mesh(&self, c: Component) -> Result<TriMesh, SessionError> {
+        let p = match c {
+            Component::Femoral => &self.femoral_stl,
+            Component::Tibial => &self.tibial_stl,
+        };
+        stl::read(p).map_err(setup)
+    }
+
+    fn map(&self, mesh: &TriMesh) -> Result<DistanceMap, SessionError> {
+        DistanceMap::load_or_build(mesh, &DistanceMapParams::default(), self.cache_dir.as_deref())
+            .map(|(m, _)| m)
+            .map_err(setup)
+    }
+
+    fn distortion_calibration(&self) -> Result<Option<DistortionCalibration>, SessionError> {
+        self.distortion
+            .as_ref()
+            .map(|p| DistortionCalibration::load(p).map_err(setup))
+            .transpose()
+    }
+
+    /// The correction stage.
+    pub fn correction_stage(&self) -> Result<CorrectionStage, SessionError> {
+        let undistorter = match self.distortion_calibration()? {
+            Some(c) => Undistorter::new(&c).map_err(setup)?,
+            None => Undistorter::identity(self.scope.width_px, self.scope.height_px),
+        };
+        Ok(CorrectionStage::new(
+            undistorter,
+            self.scope.width_px,
+            self.scope.height_px,
+            self.bits,
+        ))
+    }
+
+    /// The contour stage and its predictor.
+    pub fn contour_stage(&self) -> Result<(ContourStage, Predictor), SessionError> {
+        let meshes = [self.mesh(Component::Femoral)?, self.mesh(Component::Tibial)?];
+        let initial = [
+            unwire(&self.initial[0]).ok_or_else(|| setup("femoral start pose is not rigid"))?,
+            unwire(&self.initial[1]).ok_or_else(|| setup("tibial start pose is not rigid"))?,
+        ];
+        let t = &self.config.tracking;
+        Ok((
+            ContourStage::new(self.scope, self.detector, meshes, t.recover_band_px),
+            Predictor::new(initial, t.constant_velocity),
+        ))
+    }
+
+    fn registration_params(&self) -> (RegistrationParams, RegistrationParams) {
+        let mut tracking = RegistrationParams::tracking();
+        tracking.lm.max_iterations = self.config.tracking.max_iterations;
+        (tracking, RegistrationParams::default())
+    }
+
+    /// The registration stage of a component.
+    pub fn registration_stage(&self, c: Component) -> Result<RegistrationStage, SessionError> {
+        let mesh = self.mesh(c)?;
+        let map = self.map(&mesh)?;
+        let (tracking, cold) = self.registration_params();
+        Ok(RegistrationStage::new(
+            c,
+            self.scope,
+            mesh,
+            map,
+            tracking,
+            cold,
+            self.config.tracking.divergence,
+            self.config.tracking.min_points,
+        ))
+    }
+
+    /// The depth stage of a component.
+    pub fn depth_stage(&self, c: Component) -> Result<DepthStage, SessionError> {
+        let mesh = self.mesh(c)?;
+        let map = self.map(&mesh)?;
+        let (tracking, _) = self.registration_params();
+        Ok(DepthStage::new(
+            c,
+            self.scope,
+            map,
+            tracking,
+            self.config.tracking.divergence,
+        ))
+    }
+
+    /// The recorder stage; `resume` salvages an earlier (crashed) recorder's file.
+    pub fn recorder_stage(&self, resume: bool) -> Result<RecorderStage, SessionError> {
+        let femoral = self.mesh(Component::Femoral)?;
+        let tibial = self.mesh(Component::Tibial)?;
+        let distortion = self.distortion_calibration()?;
+        let info = TrackSessionInfo {
+            scope: &self.scope,
+            distortion: distortion.as_ref(),
+            femoral_mesh: &femoral,
+            tibial_mesh: &tibial,
+            side: self.config.side,
+            config_toml: &self.config_toml,
+            source: &self.source,
+            metadata: [("session".to_owned(), self.id.clone())].into_iter().collect(),
+            start_time_ns: 0,
+            annotate_outlines: self.config.recording.outlines,
+        };
+        let (writer, last) = if resume {
+            let (w, report) = TrackWriter::create_resuming(&self.out, &info).map_err(setup)?;
+            if !report.salvaged_files.is_empty() {
+                tracing::warn!(
+                    "recorder: salvaged {} messages of {} frames from {:?}",
+                    report.messages,
+                    report.frame_indices.len(),
+                    report.salvaged_files
+                );
+            }
+            (w, report.frame_indices.last().copied())
+        } else {
+            (TrackWriter::create(&self.out, &info).map_err(setup)?, None)
+        };
+        Ok(RecorderStage::new(writer, self.config.side, last))
+    }
+
+    /// Opens the capture source.
+    pub fn open_source(&self, stop: StopSignal) -> Result<Box<dyn FrameSource>, SessionError> {
+        open_source(
+            &self.config.capture,
+            &OpenOptions {
+                stop,
+                ..OpenOptions::default()
+            },
+        )
+        .map_err(setup)
+    }
+}
+
+/// What a finished session reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct SessionSummary {
+    /// The recording.
+    pub recording: PathBuf,
+    /// Frames the capture stage published.
+    pub frames_in: u64,
+    /// Recorder totals.
+    pub totals: RecorderTotals,
+    /// Capture → recorded latency (ms): median, p99, max.
+    pub latency_ms: [f64; 3],
+}
+
+/// Latency percentiles (ms) of `ns`: median, p99, max.
+pub fn latency_summary(ns: &[u64]) -> [f64; 3] {
+    if ns.is_empty() {
+        return [f64::NAN; 3];
+    }
+    let mut v: Vec<f64> = ns.iter().map(|&x| x as f64 / 1e6).collect();
+    v.sort_by(f64::total_cmp);
+    let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    [q(0.5), q(0.99), v[v.len() - 1]]
+}
+
+/// Runs every stage of `plan` as a thread over crossbeam channels (`run --in-process`,
+/// tests), until the source ends or `stop` is set.
+pub fn run_in_process(plan: &SessionPlan, stop: Arc<AtomicBool>) -> Result<SessionSummary, SessionError> {
+    let bus = Bus::Local(LocalBus::new());
+    let ctx = LoopContext {
+        topics: plan.topics(),
+        stop: stop.clone(),
+    };
+    // Every stage is built before any runs, so a setup error stops nothing half-way.
+    let correction = plan.correction_stage()?;
+    let (contours, mut predictor) = plan.contour_stage()?;
+    let mut regs = COMPONENTS
+        .iter()
+        .map(|&c| plan.registration_stage(c))
+        .collect::<Result<Vec<_>, _>>()?;
+    let depths = COMPONENTS
+        .iter()
+        .map(|&c| plan.depth_stage(c))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut recorder = plan.recorder_stage(false)?;
+    let mut source = plan.open_source(StopSignal::from_flag(stop.clone()))?;
+    let t = &plan.config.tracking;
+    let (w, h, bits) = (plan.scope.width_px, plan.scope.height_px, plan.bits);
+    let result_timeout = Duration::from_millis(t.result_timeout_ms);
+    let stall = Duration::from_millis(t.stall_timeout_ms);
+    let record_corrected = plan.config.recording.corrected;
+    std::thread::scope(|s| -> Result<SessionSummary, SessionError> {
+        let (bus, ctx) = (&bus, &ctx);
+        let mut handles = Vec::new();
+        handles.push(s.spawn(move || run_correction(bus, ctx, &correction).map(|_| 0)));
+        handles.push(s.spawn(move || {
+            run_contours(bus, ctx, &contours, &mut predictor, result_timeout).map(|_| 0)
+        }));
+        for r in regs.iter_mut() {
+            handles.push(s.spawn(move || run_registration(bus, ctx, r).map(|_| 0)));
+        }
+        for d in depths.iter() {
+            handles.push(s.spawn(move || run_depth(bus, ctx, d).map(|_| 0)));
+        }
+        let rec = s.spawn(|| {
+            run_recorder(bus, ctx, &mut recorder, record_corrected)?;
+            Ok::<_, StageError>((recorder.totals(), recorder.latencies_ns().to_vec()))
+        });
+        let frames_in = run_capture(bus, ctx, source.as_mut(), w, h, bits, stall);
+        let recorded = rec.join();
+        // The recorder has finished (or failed): nothing downstream is needed any more.
+        stop.store(true, Ordering::Relaxed);
+        let mut first_err: Option<StageError> = None;
+        for hdl in handles {
+            match hdl.join() {
+                Ok(Err(e)) => {
+                    first_err.get_or_insert(e);
+                }
+                Ok(Ok(_)) => {}
+                Err(_) => {
+                    first_err.get_or_insert(StageError::Stage {
+                        stage: "thread",
+                        detail: "a stage thread panicked".into(),
+                    });
+                }
+            }
+        }
+        let frames_in = frames_in?;
+        let (totals, lat) = match recorded {
+            Ok(r) => r?,
+            Err(_) => {
+                return Err(SessionError::Stage(StageError::Stage {
+                    stage: StageId::Recorder.name(),
+                    detail: "the recorder thread panicked".into(),
+                }));
+            }
+        };
+        if let Some(e) = first_err {
+            return Err(e.into());
+        }
+        Ok(SessionSummary {
+            recording: plan.out.clone(),
+            frames_in,
+            totals,
+            latency_ms: latency_summary(&lat),
+        })
+    })
+}

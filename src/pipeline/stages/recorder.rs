@@ -1,0 +1,370 @@
+//! Recorder stage: assembles each frame's messages (raw frame, contours, conventional and
+//! refined poses of both components) into one [`FrameResult`] and writes it with the
+//! [`TrackWriter`]. Raw frames are written the moment they arrive, so a frame is recorded
+//! even when the pipeline loses it (a stage crash): such a frame is written as lost once a
+//! later frame has completed (every stage handles frames in order, so an older frame that is
+//! still incomplete then will never complete).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use nalgebra::Point2;
+
+use crate::imaging::FrameRef;
+use crate::kinematics::{Side, knee_kinematics};
+use crate::pipeline::messages::{
+    COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseHeader, ProgressHeader,
+    StageId, Status, component_index, monotonic_ns,
+};
+use crate::recording::RecordingError;
+use crate::recording::track::{
+    ComponentResult, FrameDiagnostics, FrameResult, LogLevel, TrackWriter,
+};
+
+#[derive(Debug, Default)]
+struct Pending {
+    capture_time_ns: u64,
+    captured_mono_ns: u64,
+    dropped_total: u64,
+    skipped: Option<String>,
+    contour_pixels: [Vec<Point2<f64>>; 2],
+    conventional: [Option<PoseHeader>; 2],
+    refined: [Option<PoseHeader>; 2],
+    contour_header: Option<ContourHeader>,
+}
+
+/// Totals of a recorded session.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct RecorderTotals {
+    /// Frames written (tracked, failed, skipped or lost).
+    pub frames_recorded: u64,
+    /// Frames with both refined poses.
+    pub frames_tracked: u64,
+    /// Frames skipped as unusable (bad file, wrong size).
+    pub frames_skipped: u64,
+    /// Frames lost inside the pipeline.
+    pub frames_lost: u64,
+    /// Frames the capture adapter dropped.
+    pub frames_dropped: u64,
+}
+
+/// The recorder stage.
+pub struct RecorderStage {
+    writer: Option<TrackWriter>,
+    side: Side,
+    pending: BTreeMap<u64, Pending>,
+    /// Frames already written (a restarted capture may resend one).
+    written_up_to: Option<u64>,
+    raw_ended: bool,
+    refined_ended: [bool; 2],
+    totals: RecorderTotals,
+    latencies_ns: Vec<u64>,
+}
+
+impl RecorderStage {
+    /// A recorder writing with `writer`; `already_written` is the last frame a salvaged
+    /// earlier recording of this session holds.
+    pub fn new(writer: TrackWriter, side: Side, already_written: Option<u64>) -> Self {
+        Self {
+            writer: Some(writer),
+            side,
+            pending: BTreeMap::new(),
+            written_up_to: already_written,
+            raw_ended: false,
+            refined_ended: [false; 2],
+            totals: RecorderTotals::default(),
+            latencies_ns: Vec::new(),
+        }
+    }
+
+    fn writer(&mut self) -> Result<&mut TrackWriter, RecordingError> {
+        self.writer.as_mut().ok_or_else(|| RecordingError::InvalidInput {
+            path: PathBuf::new(),
+            detail: "the recording is already finished".into(),
+        })
+    }
+
+    fn is_new(&self, frame_index: u64) -> bool {
+        self.written_up_to.is_none_or(|w| frame_index > w)
+    }
+
+    /// A raw frame: written at once (with its ground truth), and its result awaited.
+    pub fn raw_frame(&mut self, h: &FrameHeader, pixels: &[u16]) -> Result<(), RecordingError> {
+        if h.status() == Status::End {
+            self.raw_ended = true;
+            return Ok(());
+        }
+        if !self.is_new(h.frame_index) || self.pending.contains_key(&h.frame_index) {
+            return Ok(());
+        }
+        if h.status() == Status::Ok && !pixels.is_empty() {
+            let frame = FrameRef {
+                width: h.width,
+                height: h.height,
+                bits: h.bits as u8,
+                pixels,
+            };
+            self.writer()?
+                .write_raw_frame(h.frame_index, h.capture_time_ns, frame)?;
+        }
+        if h.has_truth != 0
+            && let (Some(f), Some(t)) = (h.truth_femoral.to_pose(), h.truth_tibial.to_pose())
+        {
+            self.writer()?
+                .write_ground_truth(h.frame_index, h.capture_time_ns, &f, &t)?;
+        }
+        let p = self.pending.entry(h.frame_index).or_default();
+        p.capture_time_ns = h.capture_time_ns;
+        p.captured_mono_ns = h.captured_mono_ns;
+        p.dropped_total = h.dropped_total;
+        if h.status() != Status::Ok {
+            p.skipped = Some(h.reason.as_str().to_owned());
+        }
+        self.totals.frames_dropped = self.totals.frames_dropped.max(h.dropped_total);
+        Ok(())
+    }
+
+    /// A corrected frame (recorded when the config asks for it).
+    pub fn corrected_frame(
+        &mut self,
+        h: &FrameHeader,
+        pixels: &[u16],
+    ) -> Result<(), RecordingError> {
+        if h.status() != Status::Ok || pixels.is_empty() || !self.is_new(h.frame_index) {
+            return Ok(());
+        }
+        let frame = FrameRef {
+            width: h.width,
+            height: h.height,
+            bits: h.bits as u8,
+            pixels,
+        };
+        self.writer()?
+            .write_corrected_frame(h.frame_index, h.capture_time_ns, frame)
+    }
+
+    /// A frame's contour points.
+    pub fn contours(&mut self, h: &ContourHeader, points: &[ContourPointWire]) {
+        if h.status() == Status::End || !self.is_new(h.frame_index) {
+            return;
+        }
+        let p = self.pending.entry(h.frame_index).or_default();
+        for q in points {
+            if let Some(v) = p.contour_pixels.get_mut(q.component as usize) {
+                v.push(Point2::new(q.pixel[0], q.pixel[1]));
+            }
+        }
+        p.contour_header = Some(*h);
+    }
+
+    /// A conventional pose.
+    pub fn conventional(&mut self, h: &PoseHeader) {
+        if h.status() == Status::End || !self.is_new(h.frame_index) {
+            return;
+        }
+        let p = self.pending.entry(h.frame_index).or_default();
+        p.conventional[component_index(h.component())] = Some(*h);
+    }
+
+    /// A refined pose (the last message of a component's branch).
+    pub fn refined(&mut self, h: &PoseHeader) {
+        if h.status() == Status::End {
+            self.refined_ended[component_index(h.component())] = true;
+            return;
+        }
+        if !self.is_new(h.frame_index) {
+            return;
+        }
+        let p = self.pending.entry(h.frame_index).or_default();
+        p.refined[component_index(h.component())] = Some(*h);
+    }
+
+    /// Whether the end of the stream has come through every branch.
+    pub fn stream_ended(&self) -> bool {
+        self.raw_ended && self.refined_ended.iter().all(|&e| e)
+    }
+
+    /// Writes every frame that is complete, and every older one as lost. Returns the
+    /// progress messages to publish (one per frame written).
+    pub fn write_completed(&mut self) -> Result<Vec<ProgressHeader>, RecordingError> {
+        let Some(newest_complete) = self
+            .pending
+            .iter()
+            .rev()
+            .find(|(_, p)| p.refined.iter().all(Option::is_some))
+            .map(|(&k, _)| k)
+        else {
+            return Ok(Vec::new());
+        };
+        let keys: Vec<u64> = self
+            .pending
+            .range(..=newest_complete)
+            .map(|(&k, _)| k)
+            .collect();
+        let mut out = Vec::with_capacity(keys.len());
+        for k in keys {
+            if let Some(p) = self.pending.remove(&k) {
+                out.push(self.write_frame(k, p)?);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Writes what is still pending as lost and finishes the file. Returns the final
+    /// progress message.
+    pub fn finish_pending(&mut self) -> Result<ProgressHeader, RecordingError> {
+        let pending = std::mem::take(&mut self.pending);
+        let mut last = ProgressHeader::default();
+        for (k, p) in pending {
+            last = self.write_frame(k, p)?;
+        }
+        if let Some(w) = self.writer.take() {
+            let path = w.finish()?;
+            tracing::info!("recording finished: {}", path.display());
+        }
+        last.finished = 1;
+        last.frames_recorded = self.totals.frames_recorded;
+        last.frames_tracked = self.totals.frames_tracked;
+        last.frames_lost = self.totals.frames_lost;
+        Ok(last)
+    }
+
+    /// Ends the current chunk.
+    pub fn flush(&mut self) -> Result<(), RecordingError> {
+        match self.writer.as_mut() {
+            Some(w) => w.flush(),
+            None => Ok(()),
+        }
+    }
+
+    /// The session's totals so far.
+    pub fn totals(&self) -> RecorderTotals {
+        self.totals
+    }
+
+    /// Capture → recorded latencies of the frames written so far (ns).
+    pub fn latencies_ns(&self) -> &[u64] {
+        &self.latencies_ns
+    }
+
+    fn write_frame(&mut self, k: u64, p: Pending) -> Result<ProgressHeader, RecordingError> {
+        let complete = p.refined.iter().all(Option::is_some);
+        let mut stamps = p
+            .contour_header
+            .map(|c| c.stamps)
+            .unwrap_or_default();
+        let mut components: Vec<ComponentResult> = Vec::with_capacity(2);
+        for (i, c) in COMPONENTS.into_iter().enumerate() {
+            let conv = p.conventional[i];
+            let refd = p.refined[i];
+            if let Some(r) = &refd {
+                stamps = stamps.merged(&r.stamps);
+            }
+            let ok = |h: &Option<PoseHeader>| {
+                h.filter(|h| h.status() == Status::Ok)
+                    .and_then(|h| h.pose.to_pose())
+            };
+            let failure = match (&refd, &p.skipped) {
+                (_, Some(why)) => Some(format!("skipped: {why}")),
+                (None, None) => Some(format!(
+                    "lost in the pipeline (no {} result arrived)",
+                    c.name()
+                )),
+                (Some(r), None) if r.status() != Status::Ok => Some(r.reason.as_str().to_owned()),
+                _ => None,
+            };
+            components.push(ComponentResult {
+                contour_pixels: p.contour_pixels[i].clone(),
+                conventional: ok(&conv),
+                refined: ok(&refd),
+                conventional_rmsd_mm: conv
+                    .filter(|h| h.status() == Status::Ok)
+                    .map_or(f64::NAN, |h| h.rmsd_mm),
+                rmsd_mm: refd
+                    .filter(|h| h.status() == Status::Ok)
+                    .map_or(f64::NAN, |h| h.rmsd_mm),
+                iterations: refd.map_or(0, |h| h.iterations),
+                points: conv.map_or(0, |h| h.points),
+                failure,
+            });
+        }
+        let tibial = components.pop().unwrap_or_default();
+        let femoral = components.pop().unwrap_or_default();
+        let kinematics = match (&femoral.refined, &tibial.refined) {
+            (Some(f), Some(t)) => Some(knee_kinematics(f, t, self.side)),
+            _ => None,
+        };
+        let lost = !complete && p.skipped.is_none();
+        let skipped = p.skipped.is_some();
+        if lost {
+            self.totals.frames_lost += 1;
+        }
+        if skipped {
+            self.totals.frames_skipped += 1;
+        }
+        if kinematics.is_some() {
+            self.totals.frames_tracked += 1;
+        }
+        self.totals.frames_recorded += 1;
+        let latency = if p.captured_mono_ns > 0 {
+            monotonic_ns().saturating_sub(p.captured_mono_ns)
+        } else {
+            0
+        };
+        if complete && !skipped {
+            self.latencies_ns.push(latency);
+        }
+        let recovering: Vec<&str> = COMPONENTS
+            .iter()
+            .zip(p.contour_header.iter().flat_map(|c| c.predictions))
+            .filter(|(_, pr)| pr.recovering != 0)
+            .map(|(c, _)| c.name())
+            .collect();
+        let note = if lost {
+            Some("frame lost in the pipeline (a stage stopped or restarted)".to_owned())
+        } else if !recovering.is_empty() {
+            Some(format!(
+                "warm start re-initialised from the last good pose ({} track lost)",
+                recovering.join(", ")
+            ))
+        } else {
+            None
+        };
+        let stage_latency_ns = StageId::ALL
+            .iter()
+            .filter(|&&s| s != StageId::Recorder && stamps.busy_ns[s as usize] > 0)
+            .map(|&s| (s.name().to_owned(), stamps.busy_ns[s as usize]))
+            .collect();
+        let result = FrameResult {
+            frame_index: k,
+            capture_time_ns: p.capture_time_ns,
+            femoral,
+            tibial,
+            kinematics,
+            diagnostics: FrameDiagnostics {
+                stage_latency_ns,
+                capture_to_record_ns: latency,
+                dropped_frames_total: p.dropped_total,
+                lost_frames_total: self.totals.frames_lost,
+                note: note.clone(),
+            },
+        };
+        let side_note = note.filter(|_| lost || skipped);
+        let w = self.writer()?;
+        w.write_frame_result(&result)?;
+        if let Some(why) = &result.femoral.failure.as_ref().filter(|_| skipped) {
+            w.write_log(p.capture_time_ns, LogLevel::Warning, "pipeline", &format!("frame {k} {why}"))?;
+        } else if let Some(n) = side_note {
+            w.write_log(p.capture_time_ns, LogLevel::Warning, "pipeline", &format!("frame {k}: {n}"))?;
+        }
+        self.written_up_to = Some(self.written_up_to.map_or(k, |w| w.max(k)));
+        Ok(ProgressHeader {
+            frame_index: k,
+            frames_recorded: self.totals.frames_recorded,
+            frames_tracked: self.totals.frames_tracked,
+            frames_lost: self.totals.frames_lost,
+            finished: 0,
+            _pad: 0,
+        })
+    }
+}
