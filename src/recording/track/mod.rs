@@ -726,6 +726,3 @@ fn with_frame(e: RecordingError, frame_index: u64) -> RecordingError {
         other => other,
     }
 }
-
-#[cfg(test)]
-mod tests;

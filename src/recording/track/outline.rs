@@ -98,7 +98,7 @@ fn trace_loops(s: &Silhouette) -> Vec<Vec<Point2<f64>>> {
     let point = |e: u64| {
         let cell = (e / 2) as usize;
         let (i, j) = ((cell % w) as f64 + 0.5, (cell / w) as f64 + 0.5);
-        if e % 2 == 0 {
+        if e.is_multiple_of(2) {
             Point2::new(i + 0.5, j)
         } else {
             Point2::new(i, j + 0.5)

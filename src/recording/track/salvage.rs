@@ -223,17 +223,13 @@ pub(super) fn copy_into(
                         report.raw_frames += 1;
                     }
                 }
-                Record::Attachment { header, data, .. } => {
-                    if !w.has_attachment(&header.name) {
-                        w.attach(&header.name, &header.media_type, header.log_time, &data)?;
-                        report.attachments_and_metadata += 1;
-                    }
+                Record::Attachment { header, data, .. } if !w.has_attachment(&header.name) => {
+                    w.attach(&header.name, &header.media_type, header.log_time, &data)?;
+                    report.attachments_and_metadata += 1;
                 }
-                Record::Metadata(m) => {
-                    if !w.has_metadata(&m.name) {
-                        w.write_metadata(&m.name, &m.metadata)?;
-                        report.attachments_and_metadata += 1;
-                    }
+                Record::Metadata(m) if !w.has_metadata(&m.name) => {
+                    w.write_metadata(&m.name, &m.metadata)?;
+                    report.attachments_and_metadata += 1;
                 }
                 Record::DataEnd(_) => break "end of the data section".to_owned(),
                 _ => {}

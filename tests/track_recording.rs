@@ -1,0 +1,594 @@
+//! The tracking recorder and `fluorotrack evaluate` end to end: a tracked session built from
+//! the synthetic world's truth plus known offsets must evaluate to exactly those offsets, pass
+//! the official Python MCAP reader, come out byte-identical from identical calls, survive a
+//! crash after a flush (salvage), and bad files must give errors that name them.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use fluorotrack::evaluate::{EvaluateError, evaluate_recording};
+use fluorotrack::kinematics::{KneeKinematics, Side, knee_kinematics};
+use fluorotrack::pose::Pose;
+use fluorotrack::recording::{
+    ComponentResult, FrameDiagnostics, FrameResult, LogLevel, SessionReader, SessionWriter,
+    TrackSessionInfo, TrackWriter, TrackedRecording, topics,
+};
+use fluorotrack::synthetic::world::{SynthSettings, SyntheticWorld};
+use nalgebra::{Point2, Translation3, UnitQuaternion, Vector3};
+use serde_json::Value;
+
+const FRAMES: usize = 6;
+/// Frame whose tibial registration "fails" (no poses, a reason).
+const FAILED_TIBIAL_FRAME: usize = 4;
+
+/// Known errors given to the estimates: translation (mm) and rotation vector (rad), camera
+/// frame; `[femoral, tibial]`.
+const REFINED_T_MM: [[f64; 3]; 2] = [[0.05, -0.08, 0.40], [-0.03, 0.02, -0.70]];
+const REFINED_R_RAD: [[f64; 3]; 2] = [[0.002, 0.0, -0.001], [0.0, 0.003, 0.0]];
+const CONVENTIONAL_T_MM: [[f64; 3]; 2] = [[0.10, 0.00, 3.00], [0.00, -0.10, -4.00]];
+const CONVENTIONAL_R_RAD: [[f64; 3]; 2] = [[0.0, 0.004, 0.0], [0.005, 0.0, 0.0]];
+/// Offset given to the recorded kinematics: flexion, varus, rotation (rad), translations (mm).
+const KINEMATICS_OFFSET: [f64; 6] = [0.01, -0.004, 0.002, 0.3, -0.2, 0.1];
+
+fn tmp() -> tempfile::TempDir {
+    match tempfile::tempdir() {
+        Ok(d) => d,
+        Err(e) => panic!("no temporary directory: {e}"),
+    }
+}
+
+fn new_world() -> SyntheticWorld {
+    let settings = SynthSettings {
+        frames: FRAMES,
+        anatomy: false,
+        ..SynthSettings::default()
+    };
+    match SyntheticWorld::new(settings) {
+        Ok(w) => w,
+        Err(e) => panic!("synthetic world: {e}"),
+    }
+}
+
+/// `truth` moved by a camera-frame error: `t + dt`, `R = exp(dr) · R_true`, so
+/// `PoseError::between(result, truth)` is exactly `(dt, dr)`.
+fn offset(truth: &Pose, dt: [f64; 3], dr: [f64; 3]) -> Pose {
+    let r = UnitQuaternion::from_scaled_axis(Vector3::from(dr)) * truth.rotation;
+    Pose::from_parts(
+        Translation3::from(truth.translation.vector + Vector3::from(dt)),
+        r,
+    )
+}
+
+fn with_offset(k: &KneeKinematics) -> KneeKinematics {
+    let o = KINEMATICS_OFFSET;
+    KneeKinematics {
+        flexion_rad: k.flexion_rad + o[0],
+        varus_rad: k.varus_rad + o[1],
+        internal_rotation_rad: k.internal_rotation_rad + o[2],
+        lateral_shift_mm: k.lateral_shift_mm + o[3],
+        anterior_drawer_mm: k.anterior_drawer_mm + o[4],
+        distraction_mm: k.distraction_mm + o[5],
+    }
+}
+
+fn info<'a>(world: &'a SyntheticWorld, outlines: bool) -> TrackSessionInfo<'a> {
+    TrackSessionInfo {
+        scope: world.renderer().scope(),
+        distortion: None,
+        femoral_mesh: world.femoral_mesh(),
+        tibial_mesh: world.tibial_mesh(),
+        side: Side::Right,
+        config_toml: "[tracker]\nwarm_start = \"constant_velocity\"\n",
+        source: "synthetic",
+        metadata: BTreeMap::from([("test".to_owned(), "track_recording".to_owned())]),
+        start_time_ns: world.capture_time_ns(0),
+        annotate_outlines: outlines,
+    }
+}
+
+/// The result the fake tracker reports for frame `k`: truth plus the known offsets, contour
+/// points from the true outline's neighbourhood, one tibial failure.
+fn result(world: &SyntheticWorld, k: usize) -> FrameResult {
+    let truth = world.truth()[k];
+    let t = world.capture_time_ns(k);
+    let component = |i: usize, pose: &Pose| ComponentResult {
+        contour_pixels: (0..50)
+            .map(|j| Point2::new(400.0 + j as f64, 300.0 + (i * 200) as f64))
+            .collect(),
+        conventional: Some(offset(pose, CONVENTIONAL_T_MM[i], CONVENTIONAL_R_RAD[i])),
+        refined: Some(offset(pose, REFINED_T_MM[i], REFINED_R_RAD[i])),
+        conventional_rmsd_mm: 0.3,
+        rmsd_mm: 0.1 + 0.01 * k as f64,
+        iterations: 7 + k as u32,
+        points: 900 - i as u32 * 300,
+        failure: None,
+    };
+    let femoral = component(0, &truth.camera_from_femoral);
+    let mut tibial = component(1, &truth.camera_from_tibial);
+    if k == FAILED_TIBIAL_FRAME {
+        tibial = ComponentResult {
+            conventional: None,
+            refined: None,
+            rmsd_mm: f64::NAN,
+            conventional_rmsd_mm: f64::NAN,
+            failure: Some("too few contour points (12 < 100)".to_owned()),
+            ..tibial
+        };
+    }
+    let kinematics = (tibial.refined.is_some()).then(|| {
+        with_offset(&knee_kinematics(
+            &truth.camera_from_femoral,
+            &truth.camera_from_tibial,
+            Side::Right,
+        ))
+    });
+    FrameResult {
+        frame_index: k as u64,
+        capture_time_ns: t,
+        femoral,
+        tibial,
+        kinematics,
+        diagnostics: FrameDiagnostics {
+            stage_latency_ns: vec![
+                ("correction".to_owned(), 2_000_000),
+                ("contours".to_owned(), 9_000_000 + k as u64),
+                ("registration/femoral".to_owned(), 12_000_000),
+            ],
+            capture_to_record_ns: 30_000_000 + 1_000_000 * k as u64,
+            dropped_frames_total: k as u64 / 3,
+            lost_frames_total: 0,
+            note: (k == 2).then(|| "warm start re-initialised".to_owned()),
+        },
+    }
+}
+
+/// Writes frames `range` (results, truth, a log line each; raw frames if `raw`).
+fn write_frames(
+    w: &mut TrackWriter,
+    world: &mut SyntheticWorld,
+    range: std::ops::Range<usize>,
+    raw: bool,
+) {
+    for k in range {
+        let t = world.capture_time_ns(k);
+        if raw {
+            let frame = match world.render_frame(k) {
+                Ok(f) => f,
+                Err(e) => panic!("frame {k}: {e}"),
+            };
+            ok(w.write_raw_frame(k as u64, t, frame.view()));
+        }
+        let truth = world.truth()[k];
+        ok(w.write_ground_truth(
+            k as u64,
+            t,
+            &truth.camera_from_femoral,
+            &truth.camera_from_tibial,
+        ));
+        ok(w.write_frame_result(&result(world, k)));
+        ok(w.write_log(
+            t,
+            LogLevel::Info,
+            "recorder",
+            &format!("frame {k} recorded"),
+        ));
+    }
+}
+
+fn ok<T, E: std::fmt::Display>(r: Result<T, E>) -> T {
+    match r {
+        Ok(v) => v,
+        Err(e) => panic!("{e}"),
+    }
+}
+
+fn write_session(path: &Path, raw: bool, outlines: bool) -> PathBuf {
+    let mut world = new_world();
+    let world_info = new_world();
+    let mut w = ok(TrackWriter::create(path, &info(&world_info, outlines)));
+    write_frames(&mut w, &mut world, 0..FRAMES, raw);
+    ok(w.finish())
+}
+
+fn python_check(file: &Path, expect: &[(&str, usize)]) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/mcap_check.py");
+    let mut cmd = Command::new("python3");
+    cmd.arg(&script).arg(file);
+    for (topic, n) in expect {
+        cmd.arg("--expect").arg(format!("{topic}={n}"));
+    }
+    let out = match cmd.output() {
+        Ok(o) => o,
+        Err(e) => panic!("cannot run python3 ({e}); see .ci/run"),
+    };
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "mcap_check.py failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    ok(serde_json::from_str(&stdout))
+}
+
+/// Message counts of a complete session of `FRAMES` frames (one tibial failure).
+fn expected_counts(raw: bool) -> Vec<(&'static str, usize)> {
+    let mut v = vec![
+        (topics::FEMORAL_POSE, FRAMES),
+        (topics::TIBIAL_POSE, FRAMES - 1),
+        (topics::FEMORAL_POSE_CONVENTIONAL, FRAMES),
+        (topics::TIBIAL_POSE_CONVENTIONAL, FRAMES - 1),
+        (topics::GROUND_TRUTH_FEMORAL_POSE, FRAMES),
+        (topics::GROUND_TRUTH_TIBIAL_POSE, FRAMES),
+        (topics::TRANSFORMS, FRAMES),
+        (topics::KINEMATICS, FRAMES - 1),
+        (topics::DIAGNOSTICS, FRAMES),
+        (topics::CORRECTED_ANNOTATIONS, FRAMES),
+        (topics::RAW_ANNOTATIONS, FRAMES),
+        (topics::IMPLANTS, 1),
+        (topics::LOG, FRAMES),
+    ];
+    if raw {
+        v.push((topics::RAW_FRAMES, FRAMES));
+    }
+    v
+}
+
+fn close(a: f64, b: f64, what: &str) {
+    assert!((a - b).abs() < 1e-9, "{what}: {a} vs {b}");
+}
+
+#[test]
+fn a_tracked_session_evaluates_to_the_offsets_it_was_given_and_passes_the_python_reader() {
+    let dir = tmp();
+    let path = write_session(&dir.path().join("tracked.mcap"), true, true);
+    let report = ok(evaluate_recording(&path));
+    assert_eq!(report.frames_with_results, FRAMES);
+    assert_eq!(report.frames_with_ground_truth, FRAMES);
+    assert_eq!(report.frames_without_result, 0);
+    assert_eq!(report.side, Side::Right);
+    for (i, c) in report.components.iter().enumerate() {
+        let failed = usize::from(i == 1);
+        assert_eq!(c.frames_tracked, FRAMES - failed, "{}", c.component);
+        assert_eq!(c.frames_failed, failed, "{}", c.component);
+        for (errors, t, r) in [
+            (c.refined, REFINED_T_MM[i], REFINED_R_RAD[i]),
+            (c.conventional, CONVENTIONAL_T_MM[i], CONVENTIONAL_R_RAD[i]),
+        ] {
+            let Some(e) = errors else {
+                panic!("{}: no errors", c.component)
+            };
+            assert_eq!(e.frames, FRAMES - failed);
+            let expected = [
+                t[0],
+                t[1],
+                t[2],
+                r[0].to_degrees(),
+                r[1].to_degrees(),
+                r[2].to_degrees(),
+            ];
+            for (k, x) in expected.iter().enumerate() {
+                close(e.mean.to_array()[k], *x, "mean");
+                close(e.rmse.to_array()[k], x.abs(), "rmse");
+                close(e.sd.to_array()[k], 0.0, "sd");
+            }
+        }
+    }
+    let Some(kin) = report.kinematics else {
+        panic!("no kinematics evaluation")
+    };
+    assert_eq!(kin.frames, FRAMES - 1);
+    let o = KINEMATICS_OFFSET;
+    let expected = [
+        o[0].to_degrees(),
+        o[1].to_degrees(),
+        o[2].to_degrees(),
+        o[3],
+        o[4],
+        o[5],
+    ];
+    for (k, x) in expected.iter().enumerate() {
+        close(kin.mean.to_array()[k], *x, "kinematics mean");
+        close(kin.max_abs.to_array()[k], x.abs(), "kinematics max");
+    }
+    let Some(latency) = report.pipeline.latency_ms else {
+        panic!("no latency")
+    };
+    close(latency.max, 30.0 + (FRAMES - 1) as f64, "latency max");
+    assert_eq!(
+        report.pipeline.dropped_frames_total,
+        (FRAMES as u64 - 1) / 3
+    );
+
+    // Read back: everything the results said, per frame.
+    let rec = ok(TrackedRecording::open(&path));
+    let frames = ok(rec.frames());
+    assert_eq!(frames.len(), FRAMES);
+    let world = new_world();
+    for (k, f) in frames.iter().enumerate() {
+        let r = result(&world, k);
+        assert_eq!(f.frame_index, k as u64);
+        assert_eq!(f.diagnostics, r.diagnostics);
+        assert_eq!(f.femoral.iterations, r.femoral.iterations);
+        assert_eq!(f.femoral.contour_points, 50);
+        assert_eq!(f.tibial.failure, r.tibial.failure);
+        assert_eq!(f.tibial.refined.is_some(), r.tibial.refined.is_some());
+        if let (Some(a), Some(b)) = (f.femoral.refined, r.femoral.refined) {
+            close(
+                (a.translation.vector - b.translation.vector).norm(),
+                0.0,
+                "pose",
+            );
+        }
+    }
+
+    // The official reader: CRCs, every message decoded against its embedded schema, counts.
+    let checked = python_check(&path, &expected_counts(true));
+    let first = &checked["topics"][topics::KINEMATICS]["first"];
+    assert!(first["flexion_deg"].as_f64().is_some(), "{first}");
+    let diag = &checked["topics"][topics::DIAGNOSTICS]["first"];
+    assert_eq!(diag["stages"].as_array().map(Vec::len), Some(3), "{diag}");
+    let ann = &checked["topics"][topics::CORRECTED_ANNOTATIONS]["first"];
+    // Enum values come back as numbers: POINTS = 1, LINE_LOOP = 2.
+    let kinds: Vec<i64> = ann["points"]
+        .as_array()
+        .map(|v| v.iter().filter_map(|p| p["type"].as_i64()).collect())
+        .unwrap_or_default();
+    assert_eq!(kinds.iter().filter(|&&k| k == 1).count(), 2, "{kinds:?}");
+    let attachments = &checked["attachments"];
+    for name in [
+        "calibration/jt_intcalib.txt",
+        "calibration/fluoroscope.toml",
+        "config/run.toml",
+        "implants/femoral.stl",
+        "implants/tibial.stl",
+    ] {
+        assert!(attachments.get(name).is_some(), "{name}: {attachments}");
+    }
+    assert_eq!(checked["metadata"]["fluorotrack.track"]["side"], "right");
+
+    // The CLI prints the same report.
+    let out = Command::new(env!("CARGO_BIN_EXE_fluorotrack"))
+        .arg("evaluate")
+        .arg(&path)
+        .arg("--json")
+        .output();
+    let out = ok(out);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // The same text as the library's report (parsed both ways: serde_json's float parsing
+    // may round the last digit, identically for identical text).
+    let json: Value = ok(serde_json::from_slice(&out.stdout));
+    let text = ok(serde_json::to_string_pretty(&report));
+    assert_eq!(json, ok(serde_json::from_str::<Value>(&text)));
+}
+
+#[test]
+fn the_annotations_carry_the_projected_outlines() {
+    let dir = tmp();
+    let path = write_session(&dir.path().join("outlines.mcap"), false, true);
+    let checked = python_check(&path, &expected_counts(false));
+    let ann = &checked["topics"][topics::CORRECTED_ANNOTATIONS]["first"];
+    let loops: Vec<usize> = ann["points"]
+        .as_array()
+        .map(|v| {
+            v.iter()
+                .filter(|p| p["type"] == 2)
+                .filter_map(|p| p["points"].as_array().map(Vec::len))
+                .collect()
+        })
+        .unwrap_or_default();
+    assert!(loops.len() >= 2, "an outline per component: {loops:?}");
+    assert!(
+        loops.iter().sum::<usize>() <= 2 * 300 + 20,
+        "decimated: {loops:?}"
+    );
+}
+
+#[test]
+fn identical_calls_write_identical_bytes() {
+    let dir = tmp();
+    let a = write_session(&dir.path().join("a.mcap"), false, true);
+    let b = write_session(&dir.path().join("b.mcap"), false, true);
+    let (a, b) = (ok(std::fs::read(a)), ok(std::fs::read(b)));
+    assert!(a.len() > 1000);
+    assert!(
+        a == b,
+        "two identical sessions differ ({} vs {} bytes)",
+        a.len(),
+        b.len()
+    );
+}
+
+/// Every hidden temporary file of `name` in `dir`.
+fn temporaries(dir: &Path, name: &str) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = ok(std::fs::read_dir(dir))
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with(&format!(".{name}.")))
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+/// A pid that is not running: a child that has exited and been reaped.
+fn dead_pid() -> u32 {
+    let mut child = ok(Command::new("true").spawn());
+    let pid = child.id();
+    ok(child.wait());
+    pid
+}
+
+fn crash_after_flush_then_resume(dead_writer_is_another_process: bool) {
+    let dir = tmp();
+    let path = dir.path().join("crashed.mcap");
+    let mut world = new_world();
+    let world_info = new_world();
+    let mut w = ok(TrackWriter::create(&path, &info(&world_info, false)));
+    write_frames(&mut w, &mut world, 0..3, false);
+    ok(w.flush());
+    // Frame 3 is written but not flushed: the crash loses it.
+    write_frames(&mut w, &mut world, 3..4, false);
+    let temp = w.temp_path().to_path_buf();
+    // A crash: no finish, no Drop (which would delete the temporary file).
+    std::mem::forget(w);
+    assert!(
+        !path.exists(),
+        "an unfinished session must not look finished"
+    );
+    if dead_writer_is_another_process {
+        let name = ok(path.file_name().ok_or("no name"))
+            .to_string_lossy()
+            .into_owned();
+        let dead = dir.path().join(format!(".{name}.partial-{}", dead_pid()));
+        ok(std::fs::rename(&temp, &dead));
+    }
+    // The torn file is refused by the reader with a clear error.
+    let torn = temporaries(dir.path(), "crashed.mcap");
+    assert_eq!(torn.len(), 1, "{torn:?}");
+    let err = match SessionReader::open(&torn[0]) {
+        Ok(_) => panic!("a torn file opened"),
+        Err(e) => e.to_string(),
+    };
+    assert!(err.contains("truncated"), "{err}");
+
+    let (mut w, report) = ok(TrackWriter::create_resuming(
+        &path,
+        &info(&world_info, false),
+    ));
+    assert_eq!(
+        report.frame_indices.iter().copied().collect::<Vec<_>>(),
+        vec![0, 1, 2],
+        "{report:?}"
+    );
+    assert_eq!(report.salvaged_files.len(), 1, "{report:?}");
+    assert_eq!(report.last_log_time_ns, Some(world.capture_time_ns(2)));
+    write_frames(&mut w, &mut world, 3..FRAMES, false);
+    ok(w.finish());
+    assert_eq!(
+        temporaries(dir.path(), "crashed.mcap"),
+        Vec::<PathBuf>::new(),
+        "the salvaged file is deleted"
+    );
+    let frames = ok(ok(TrackedRecording::open(&path)).frames());
+    let indices: Vec<u64> = frames.iter().map(|f| f.frame_index).collect();
+    assert_eq!(indices, (0..FRAMES as u64).collect::<Vec<_>>());
+    python_check(&path, &expected_counts(false));
+    let report = ok(evaluate_recording(&path));
+    assert_eq!(report.frames_with_results, FRAMES);
+}
+
+#[test]
+fn a_recorder_killed_after_a_flush_is_salvaged_by_the_next_writer_of_the_path() {
+    crash_after_flush_then_resume(true);
+}
+
+#[test]
+fn a_writer_abandoned_in_this_process_is_salvaged_too() {
+    crash_after_flush_then_resume(false);
+}
+
+#[test]
+fn bad_recordings_give_errors_that_name_the_file_and_the_fault() {
+    let dir = tmp();
+    let run = |file: &Path| -> (bool, String) {
+        let out = ok(Command::new(env!("CARGO_BIN_EXE_fluorotrack"))
+            .arg("evaluate")
+            .arg(file)
+            .output());
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+
+    // Not an MCAP file.
+    let text = dir.path().join("notes.mcap");
+    ok(std::fs::write(&text, "not a recording\n"));
+    let err = match evaluate_recording(&text) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("a text file evaluated"),
+    };
+    assert!(
+        err.contains("notes.mcap") && err.contains("not an MCAP file"),
+        "{err}"
+    );
+    let (success, stderr) = run(&text);
+    assert!(!success && stderr.contains("not an MCAP file"), "{stderr}");
+
+    // Truncated: a finished session cut in half.
+    let full = write_session(&dir.path().join("full.mcap"), false, false);
+    let bytes = ok(std::fs::read(&full));
+    let cut = dir.path().join("cut.mcap");
+    ok(std::fs::write(&cut, &bytes[..bytes.len() / 2]));
+    let err = match evaluate_recording(&cut) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("a truncated file evaluated"),
+    };
+    assert!(
+        err.contains("cut.mcap") && err.contains("truncated"),
+        "{err}"
+    );
+
+    // A tracked session without ground truth.
+    let world = new_world();
+    let no_truth = dir.path().join("no_truth.mcap");
+    let mut w = ok(TrackWriter::create(&no_truth, &info(&world, false)));
+    ok(w.write_frame_result(&result(&world, 0)));
+    ok(w.finish());
+    match evaluate_recording(&no_truth) {
+        Err(e @ EvaluateError::NoGroundTruth { .. }) => {
+            let m = e.to_string();
+            assert!(
+                m.contains("no_truth.mcap") && m.contains(topics::GROUND_TRUTH_FEMORAL_POSE),
+                "{m}"
+            );
+        }
+        other => panic!("expected NoGroundTruth, got {other:?}"),
+    }
+    let (success, stderr) = run(&no_truth);
+    assert!(!success && stderr.contains("no ground truth"), "{stderr}");
+
+    // Ground truth but no tracking results (a synthetic session, never tracked).
+    let untracked = dir.path().join("untracked.mcap");
+    let mut w = ok(SessionWriter::create(&untracked));
+    let truth = world.truth()[0];
+    ok(w.write_pose(
+        topics::GROUND_TRUTH_FEMORAL_POSE,
+        1,
+        "fluoroscope",
+        &truth.camera_from_femoral,
+    ));
+    ok(w.finish());
+    match evaluate_recording(&untracked) {
+        Err(e @ EvaluateError::NoResults { .. }) => {
+            assert!(e.to_string().contains("untracked.mcap"), "{e}")
+        }
+        other => panic!("expected NoResults, got {other:?}"),
+    }
+
+    // Results without a single pose.
+    let no_poses = dir.path().join("no_poses.mcap");
+    let mut w = ok(TrackWriter::create(&no_poses, &info(&world, false)));
+    let mut r = result(&world, 0);
+    for c in [&mut r.femoral, &mut r.tibial] {
+        c.refined = None;
+        c.conventional = None;
+        c.failure = Some("lost".to_owned());
+    }
+    r.kinematics = None;
+    ok(w.write_frame_result(&r));
+    ok(w.finish());
+    match evaluate_recording(&no_poses) {
+        Err(e @ EvaluateError::NoPoses { .. }) => {
+            assert!(e.to_string().contains("no_poses.mcap"), "{e}")
+        }
+        other => panic!("expected NoPoses, got {other:?}"),
+    }
+}
