@@ -49,6 +49,12 @@ enum Command {
     Register(cli::register::RegisterArgs),
     /// Accuracy of a tracked recording against its ground truth (Tables I/II style).
     Evaluate(cli::evaluate::EvaluateArgs),
+    /// Track a session: every stage as a process over iceoryx2 (or threads), MCAP out.
+    Run(cli::run::RunArgs),
+    /// Re-track a recorded session.
+    Replay(cli::run::ReplayArgs),
+    /// One pipeline stage as a process (started by `run`).
+    Stage(cli::run::StageArgs),
     /// Built-in implant models.
     #[command(subcommand)]
     Implants(ImplantsCommand),
@@ -254,6 +260,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Contours(args) => cli::contours::contours_cmd(args),
         Command::Register(args) => cli::register::register_cmd(args),
         Command::Evaluate(args) => cli::evaluate::evaluate_cmd(args),
+        Command::Run(args) => cli::run::run_cmd(args),
+        Command::Replay(args) => cli::run::replay_cmd(args),
+        Command::Stage(args) => cli::run::stage_cmd(args),
         Command::Implants(ImplantsCommand::Export { dir }) => export_cmd(&dir),
         Command::CheckModel {
             stl,

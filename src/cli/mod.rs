@@ -4,4 +4,5 @@ pub mod calibrate;
 pub mod contours;
 pub mod evaluate;
 pub mod register;
+pub mod run;
 pub mod synth;

@@ -17,4 +17,5 @@ pub mod runner;
 pub mod services;
 pub mod session;
 pub mod stages;
+pub mod supervisor;
 pub mod transport;

@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 
 use super::capture::{CaptureItem, FrameSource};
 use super::messages::{
-    COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseHeader, PoseWire,
-    ProgressHeader, RayWire, Reason, StageId, Status, monotonic_ns,
+    COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseHeader, PoseWire, ProgressHeader,
+    RayWire, Reason, StageId, Status, monotonic_ns,
 };
 use super::services::{MAX_IN_FLIGHT, Topics};
 use super::stages::contours::ContourStage;
@@ -89,7 +89,9 @@ pub fn run_capture(
 ) -> Result<u64, StageError> {
     let me = StageId::Capture;
     let e = tr(me);
-    let mut raw = bus.publisher::<FrameHeader, u16>(&ctx.topics.raw).map_err(&e)?;
+    let mut raw = bus
+        .publisher::<FrameHeader, u16>(&ctx.topics.raw)
+        .map_err(&e)?;
     let mut progress = bus
         .subscriber::<ProgressHeader, u8>(&ctx.topics.progress, me)
         .map_err(&e)?;
@@ -226,10 +228,16 @@ pub fn run_capture(
 }
 
 /// Correction: raw frame → corrected frame, written straight into the outgoing sample.
-pub fn run_correction(bus: &Bus, ctx: &LoopContext, stage: &CorrectionStage) -> Result<(), StageError> {
+pub fn run_correction(
+    bus: &Bus,
+    ctx: &LoopContext,
+    stage: &CorrectionStage,
+) -> Result<(), StageError> {
     let me = StageId::Correction;
     let e = tr(me);
-    let mut sub = bus.subscriber::<FrameHeader, u16>(&ctx.topics.raw, me).map_err(&e)?;
+    let mut sub = bus
+        .subscriber::<FrameHeader, u16>(&ctx.topics.raw, me)
+        .map_err(&e)?;
     let mut corrected = bus
         .publisher::<FrameHeader, u16>(&ctx.topics.corrected)
         .map_err(&e)?;
@@ -451,7 +459,9 @@ pub fn run_recorder(
         stage: me.name(),
         detail,
     };
-    let mut raw = bus.subscriber::<FrameHeader, u16>(&ctx.topics.raw, me).map_err(&e)?;
+    let mut raw = bus
+        .subscriber::<FrameHeader, u16>(&ctx.topics.raw, me)
+        .map_err(&e)?;
     let mut corrected = if record_corrected {
         Some(
             bus.subscriber::<FrameHeader, u16>(&ctx.topics.corrected, me)
@@ -512,7 +522,10 @@ pub fn run_recorder(
                 .is_some()
             {}
         }
-        for p in recorder.write_completed().map_err(|x| fail(x.to_string()))? {
+        for p in recorder
+            .write_completed()
+            .map_err(|x| fail(x.to_string()))?
+        {
             progress.send(&p, &[]).map_err(&e)?;
         }
         // A crash loses at most the last second (issue 5, item 6).

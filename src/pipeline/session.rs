@@ -14,8 +14,8 @@ use serde::{Deserialize, Serialize};
 use super::capture::{CaptureConfig, FrameSource, OpenOptions, StopSignal, open_source};
 use super::messages::{COMPONENTS, PoseWire, StageId};
 use super::runner::{
-    LoopContext, StageError, run_capture, run_contours, run_correction, run_depth,
-    run_recorder, run_registration,
+    LoopContext, StageError, run_capture, run_contours, run_correction, run_depth, run_recorder,
+    run_registration,
 };
 use super::services::Topics;
 use super::stages::contours::ContourStage;
@@ -359,9 +359,9 @@ pub fn prepare(
         config: config.clone(),
         config_toml: config_toml.to_owned(),
         scope,
-        bits: ctx
-            .frame_bits()
-            .unwrap_or(12),
+        // Frames keep their own significant bits (8-bit grabs, 12-bit digital); this is
+        // the bound the correction stage checks.
+        bits: 16,
         distortion,
         femoral_stl: stls[0].clone(),
         tibial_stl: stls[1].clone(),
@@ -386,8 +386,8 @@ fn initial_poses(
             return Ok(s.pose());
         }
         if let Some(p) = jts {
-            let text = std::fs::read_to_string(p)
-                .map_err(|e| setup(format!("{}: {e}", p.display())))?;
+            let text =
+                std::fs::read_to_string(p).map_err(|e| setup(format!("{}: {e}", p.display())))?;
             let poses = jointtrack::parse_euler312(&text, p).map_err(setup)?;
             return poses
                 .first()
@@ -421,8 +421,8 @@ impl SessionPlan {
     /// Reads `DIR/session.json`.
     pub fn load(dir: &Path) -> Result<Self, SessionError> {
         let p = dir.join("session.json");
-        let text = std::fs::read_to_string(&p)
-            .map_err(|e| setup(format!("{}: {e}", p.display())))?;
+        let text =
+            std::fs::read_to_string(&p).map_err(|e| setup(format!("{}: {e}", p.display())))?;
         serde_json::from_str(&text).map_err(|e| setup(format!("{}: {e}", p.display())))
     }
 
@@ -441,13 +441,17 @@ impl SessionPlan {
             Component::Femoral => &self.femoral_stl,
             Component::Tibial => &self.tibial_stl,
         };
-        stl::read(p).map_err(setup)
+        stl::read_stl(p).map_err(setup)
     }
 
     fn map(&self, mesh: &TriMesh) -> Result<DistanceMap, SessionError> {
-        DistanceMap::load_or_build(mesh, &DistanceMapParams::default(), self.cache_dir.as_deref())
-            .map(|(m, _)| m)
-            .map_err(setup)
+        DistanceMap::load_or_build(
+            mesh,
+            &DistanceMapParams::default(),
+            self.cache_dir.as_deref(),
+        )
+        .map(|(m, _)| m)
+        .map_err(setup)
     }
 
     fn distortion_calibration(&self) -> Result<Option<DistortionCalibration>, SessionError> {
@@ -473,7 +477,10 @@ impl SessionPlan {
 
     /// The contour stage and its predictor.
     pub fn contour_stage(&self) -> Result<(ContourStage, Predictor), SessionError> {
-        let meshes = [self.mesh(Component::Femoral)?, self.mesh(Component::Tibial)?];
+        let meshes = [
+            self.mesh(Component::Femoral)?,
+            self.mesh(Component::Tibial)?,
+        ];
         let initial = [
             unwire(&self.initial[0]).ok_or_else(|| setup("femoral start pose is not rigid"))?,
             unwire(&self.initial[1]).ok_or_else(|| setup("tibial start pose is not rigid"))?,
@@ -535,7 +542,9 @@ impl SessionPlan {
             side: self.config.side,
             config_toml: &self.config_toml,
             source: &self.source,
-            metadata: [("session".to_owned(), self.id.clone())].into_iter().collect(),
+            metadata: [("session".to_owned(), self.id.clone())]
+                .into_iter()
+                .collect(),
             start_time_ns: 0,
             annotate_outlines: self.config.recording.outlines,
         };
@@ -595,7 +604,10 @@ pub fn latency_summary(ns: &[u64]) -> [f64; 3] {
 
 /// Runs every stage of `plan` as a thread over crossbeam channels (`run --in-process`,
 /// tests), until the source ends or `stop` is set.
-pub fn run_in_process(plan: &SessionPlan, stop: Arc<AtomicBool>) -> Result<SessionSummary, SessionError> {
+pub fn run_in_process(
+    plan: &SessionPlan,
+    stop: Arc<AtomicBool>,
+) -> Result<SessionSummary, SessionError> {
     let bus = Bus::Local(LocalBus::new());
     let ctx = LoopContext {
         topics: plan.topics(),
@@ -675,4 +687,67 @@ pub fn run_in_process(plan: &SessionPlan, stop: Arc<AtomicBool>) -> Result<Sessi
             latency_ms: latency_summary(&lat),
         })
     })
+}
+
+/// The body of `fluorotrack stage NAME --session DIR`: one stage as a process on the
+/// session's iceoryx2 domain, until the end of the stream has passed or SIGTERM/SIGINT.
+pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(), SessionError> {
+    use super::transport::ipc::IpcBus;
+    let plan = SessionPlan::load(dir)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(sig, stop.clone()).map_err(setup)?;
+    }
+    let bus = Bus::Ipc(IpcBus::new(&plan.prefix, &plan.id, stage.name()).map_err(setup)?);
+    let ctx = LoopContext {
+        topics: plan.topics(),
+        stop: stop.clone(),
+    };
+    let t = &plan.config.tracking;
+    match stage {
+        StageId::Capture => {
+            let mut source = plan.open_source(StopSignal::from_flag(stop.clone()))?;
+            run_capture(
+                &bus,
+                &ctx,
+                source.as_mut(),
+                plan.scope.width_px,
+                plan.scope.height_px,
+                plan.bits,
+                Duration::from_millis(t.stall_timeout_ms),
+            )?;
+        }
+        StageId::Correction => run_correction(&bus, &ctx, &plan.correction_stage()?)?,
+        StageId::Contours => {
+            let (stage, mut predictor) = plan.contour_stage()?;
+            run_contours(
+                &bus,
+                &ctx,
+                &stage,
+                &mut predictor,
+                Duration::from_millis(t.result_timeout_ms),
+            )?
+        }
+        StageId::RegistrationFemoral | StageId::RegistrationTibial => {
+            let c = if stage == StageId::RegistrationFemoral {
+                Component::Femoral
+            } else {
+                Component::Tibial
+            };
+            run_registration(&bus, &ctx, &mut plan.registration_stage(c)?)?
+        }
+        StageId::DepthFemoral | StageId::DepthTibial => {
+            let c = if stage == StageId::DepthFemoral {
+                Component::Femoral
+            } else {
+                Component::Tibial
+            };
+            run_depth(&bus, &ctx, &plan.depth_stage(c)?)?
+        }
+        StageId::Recorder => {
+            let mut rec = plan.recorder_stage(resume)?;
+            run_recorder(&bus, &ctx, &mut rec, plan.config.recording.corrected)?
+        }
+    }
+    Ok(())
 }

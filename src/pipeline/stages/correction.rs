@@ -66,7 +66,7 @@ impl CorrectionStage {
         let frame = FrameRef {
             width: header.width,
             height: header.height,
-            bits: self.bits as u8,
+            bits: header.bits as u8,
             pixels,
         };
         if let Err(e) = self.undistorter.undistort_samples(frame, out) {
@@ -74,7 +74,6 @@ impl CorrectionStage {
             h.reason = Reason::new(&format!("frame {}: {e}", header.frame_index));
             return h;
         }
-        h.bits = self.bits;
         h
     }
 

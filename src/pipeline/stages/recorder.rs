@@ -13,8 +13,8 @@ use nalgebra::Point2;
 use crate::imaging::FrameRef;
 use crate::kinematics::{Side, knee_kinematics};
 use crate::pipeline::messages::{
-    COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseHeader, ProgressHeader,
-    StageId, Status, component_index, monotonic_ns,
+    COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseHeader, ProgressHeader, StageId,
+    Status, component_index, monotonic_ns,
 };
 use crate::recording::RecordingError;
 use crate::recording::track::{
@@ -78,10 +78,12 @@ impl RecorderStage {
     }
 
     fn writer(&mut self) -> Result<&mut TrackWriter, RecordingError> {
-        self.writer.as_mut().ok_or_else(|| RecordingError::InvalidInput {
-            path: PathBuf::new(),
-            detail: "the recording is already finished".into(),
-        })
+        self.writer
+            .as_mut()
+            .ok_or_else(|| RecordingError::InvalidInput {
+                path: PathBuf::new(),
+                detail: "the recording is already finished".into(),
+            })
     }
 
     fn is_new(&self, frame_index: u64) -> bool {
@@ -249,10 +251,7 @@ impl RecorderStage {
 
     fn write_frame(&mut self, k: u64, p: Pending) -> Result<ProgressHeader, RecordingError> {
         let complete = p.refined.iter().all(Option::is_some);
-        let mut stamps = p
-            .contour_header
-            .map(|c| c.stamps)
-            .unwrap_or_default();
+        let mut stamps = p.contour_header.map(|c| c.stamps).unwrap_or_default();
         let mut components: Vec<ComponentResult> = Vec::with_capacity(2);
         for (i, c) in COMPONENTS.into_iter().enumerate() {
             let conv = p.conventional[i];
@@ -353,9 +352,19 @@ impl RecorderStage {
         let w = self.writer()?;
         w.write_frame_result(&result)?;
         if let Some(why) = &result.femoral.failure.as_ref().filter(|_| skipped) {
-            w.write_log(p.capture_time_ns, LogLevel::Warning, "pipeline", &format!("frame {k} {why}"))?;
+            w.write_log(
+                p.capture_time_ns,
+                LogLevel::Warning,
+                "pipeline",
+                &format!("frame {k} {why}"),
+            )?;
         } else if let Some(n) = side_note {
-            w.write_log(p.capture_time_ns, LogLevel::Warning, "pipeline", &format!("frame {k}: {n}"))?;
+            w.write_log(
+                p.capture_time_ns,
+                LogLevel::Warning,
+                "pipeline",
+                &format!("frame {k}: {n}"),
+            )?;
         }
         self.written_up_to = Some(self.written_up_to.map_or(k, |w| w.max(k)));
         Ok(ProgressHeader {

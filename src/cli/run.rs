@@ -1,0 +1,215 @@
+//! `fluorotrack run`, `stage`, `replay`: the streaming tracker from the command line.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+
+use fluorotrack::evaluate::evaluate_recording;
+use fluorotrack::pipeline::capture::{CaptureConfig, Pacing};
+use fluorotrack::pipeline::messages::StageId;
+use fluorotrack::pipeline::session::{
+    PipelineConfig, SessionPlan, prepare, run_in_process, run_stage_process,
+};
+use fluorotrack::pipeline::supervisor::{clean_stale_sessions, runtime_root, supervise};
+
+/// `fluorotrack run`.
+#[derive(Args)]
+pub struct RunArgs {
+    /// Run config (TOML).
+    #[arg(long, default_value = "configs/chair_rise_live.toml")]
+    pub config: PathBuf,
+    /// Output recording (default: the config's `recording.out`, else `session.mcap`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Run every stage as a thread over crossbeam channels instead of processes over iceoryx2.
+    #[arg(long)]
+    pub in_process: bool,
+    /// Replace an existing output file.
+    #[arg(long)]
+    pub force: bool,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `fluorotrack replay`.
+#[derive(Args)]
+pub struct ReplayArgs {
+    /// Recording to re-track (frames on `/fluoro/raw`).
+    pub input: PathBuf,
+    /// Output recording.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Run config for the tracking settings (its capture section is replaced by the input).
+    #[arg(long, default_value = "configs/replay.toml")]
+    pub config: PathBuf,
+    /// Reproduce the recorded frame intervals instead of running as fast as possible.
+    #[arg(long)]
+    pub paced: bool,
+    /// Threads instead of processes.
+    #[arg(long)]
+    pub in_process: bool,
+    /// Replace an existing output file.
+    #[arg(long)]
+    pub force: bool,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `fluorotrack stage NAME --session DIR` (started by the supervisor).
+#[derive(Args)]
+pub struct StageArgs {
+    /// Stage name: capture, correction, contours, registration-femoral, registration-tibial,
+    /// depth-femoral, depth-tibial, recorder.
+    pub name: String,
+    /// Session directory written by the supervisor.
+    #[arg(long)]
+    pub session: PathBuf,
+    /// Recorder only: salvage the file of a recorder that died.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+fn refuse_existing(out: &Path, force: bool) -> Result<()> {
+    if out.exists() && !force {
+        bail!("{} exists; pass --force to replace it", out.display());
+    }
+    // Another run writing the same file leaves its temporary `.NAME.partial-PID`.
+    if let (Some(dir), Some(name)) = (out.parent(), out.file_name()) {
+        let dir = if dir.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            dir
+        };
+        let prefix = format!(".{}.partial-", name.to_string_lossy());
+        if let Ok(entries) = std::fs::read_dir(dir) {
+            for e in entries.flatten() {
+                let n = e.file_name().to_string_lossy().into_owned();
+                if let Some(pid) = n.strip_prefix(&prefix).and_then(|p| p.parse::<i32>().ok()) {
+                    // SAFETY: signal 0 only checks that the process exists.
+                    if unsafe { libc::kill(pid, 0) } == 0 {
+                        bail!(
+                            "{} is being written by another run (process {pid}); choose another --out",
+                            out.display()
+                        );
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn run_session(
+    config: &PipelineConfig,
+    config_toml: &str,
+    out: &Path,
+    in_process: bool,
+    json: bool,
+) -> Result<()> {
+    let root = runtime_root();
+    let cleaned = clean_stale_sessions(&root);
+    if cleaned > 0 {
+        tracing::info!("removed {cleaned} stale session(s) of dead runs");
+    }
+    let dir = root.join(format!("session-{}-{}", std::process::id(), out_stem(out)));
+    let plan = prepare(config, config_toml, out, &dir).context("preparing the session")?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
+    }
+    tracing::info!(
+        "session {}: {} → {} ({})",
+        plan.id,
+        plan.source,
+        out.display(),
+        if in_process { "threads" } else { "processes" }
+    );
+    let result = if in_process {
+        run_in_process(&plan, stop).map(|s| serde_json::json!({ "session": s }))
+    } else {
+        let exe = std::env::current_exe().context("locating the fluorotrack binary")?;
+        supervise(&plan, &exe, stop, |_, _| {}).map(|r| serde_json::json!({ "supervisor": r }))
+    };
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut summary = result.context("running the pipeline")?;
+    if !out.exists() {
+        bail!("the recorder did not finish {}", out.display());
+    }
+    match evaluate_recording(out) {
+        Ok(report) => {
+            if json {
+                summary["evaluation"] = serde_json::to_value(&report)?;
+            } else {
+                println!("{}", report.to_table());
+            }
+        }
+        Err(e) => tracing::warn!("no accuracy summary: {e}"),
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    }
+    println!("recording: {}", out.display());
+    Ok(())
+}
+
+fn out_stem(out: &Path) -> String {
+    out.file_stem()
+        .map(|s| {
+            s.to_string_lossy()
+                .chars()
+                .filter(|c| c.is_ascii_alphanumeric())
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// `fluorotrack run`.
+pub fn run_cmd(args: RunArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&args.config)
+        .with_context(|| format!("reading {}", args.config.display()))?;
+    let config = PipelineConfig::load(&args.config)?;
+    let out = args
+        .out
+        .clone()
+        .or_else(|| config.recording.out.clone())
+        .unwrap_or_else(|| PathBuf::from("session.mcap"));
+    refuse_existing(&out, args.force)?;
+    run_session(&config, &text, &out, args.in_process, args.json)
+}
+
+/// `fluorotrack replay`.
+pub fn replay_cmd(args: ReplayArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&args.config)
+        .with_context(|| format!("reading {}", args.config.display()))?;
+    let mut config = PipelineConfig::load(&args.config)?;
+    config.capture = CaptureConfig::Mcap {
+        path: args.input.clone(),
+        topic: fluorotrack::recording::topics::RAW_FRAMES.to_owned(),
+        pacing: if args.paced {
+            Pacing::Recorded
+        } else {
+            Pacing::Asap
+        },
+    };
+    refuse_existing(&args.out, args.force)?;
+    run_session(&config, &text, &args.out, args.in_process, args.json)
+}
+
+/// `fluorotrack stage`.
+pub fn stage_cmd(args: StageArgs) -> Result<()> {
+    let stage = StageId::from_name(&args.name).with_context(|| {
+        format!(
+            "unknown stage {:?} (one of: {})",
+            args.name,
+            StageId::ALL.map(|s| s.name()).join(", ")
+        )
+    })?;
+    let _ = SessionPlan::load(&args.session)?;
+    run_stage_process(stage, &args.session, args.resume)
+        .with_context(|| format!("stage {}", stage.name()))
+}

@@ -1,0 +1,279 @@
+//! The supervisor: starts every stage as a process (`fluorotrack stage NAME --session DIR`),
+//! watches them, restarts a stage that dies (its warm start comes back from the refined-pose
+//! history; a restarted recorder salvages its file), stops the session cleanly on request,
+//! and reaps every child.
+//!
+//! Children run in their own process group, so a Ctrl-C in the terminal reaches only the
+//! supervisor, which then ends the stream at the capture stage and lets the end travel
+//! through the pipeline: the recorder finishes and indexes the MCAP before anything is
+//! stopped.
+
+use std::collections::BTreeMap;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use super::messages::StageId;
+use super::session::{SessionError, SessionPlan};
+use super::transport::ipc::{cleanup_dead_nodes, session_config};
+
+/// How often the supervisor looks at its children (a `waitpid(WNOHANG)` per child).
+const WATCH_INTERVAL: Duration = Duration::from_millis(20);
+
+/// How long the stages get to finish after the end of the stream before they are killed.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(20);
+
+/// One stage restart.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Restart {
+    /// The stage.
+    pub stage: &'static str,
+    /// How it ended.
+    pub exit: String,
+    /// Seconds since the session started.
+    pub at_s: f64,
+    /// Time from noticing the death to the new process running (ms).
+    pub restart_ms: f64,
+}
+
+/// What the supervisor saw.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct SupervisorReport {
+    /// Restarts, in order.
+    pub restarts: Vec<Restart>,
+    /// Process ids of the stages at the end (for RSS reports).
+    pub pids: BTreeMap<&'static str, u32>,
+    /// Whether the recorder finished the file.
+    pub recorder_finished: bool,
+}
+
+/// A running stage process.
+struct StageProcess {
+    stage: StageId,
+    child: Child,
+}
+
+fn spawn(
+    exe: &Path,
+    stage: StageId,
+    dir: &Path,
+    resume: bool,
+) -> Result<StageProcess, SessionError> {
+    let mut cmd = Command::new(exe);
+    cmd.arg("stage").arg(stage.name()).arg("--session").arg(dir);
+    if resume {
+        cmd.arg("--resume");
+    }
+    cmd.stdin(Stdio::null()).process_group(0);
+    let child = cmd.spawn().map_err(|e| {
+        SessionError::Setup(format!(
+            "cannot start stage {} ({}): {e}",
+            stage.name(),
+            exe.display()
+        ))
+    })?;
+    Ok(StageProcess { stage, child })
+}
+
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) on a child's pid; an already-exited child only gives ESRCH.
+    unsafe {
+        libc::kill(pid as i32, sig);
+    }
+}
+
+/// Removes what crashed earlier sessions left: session directories under `runtime_root`
+/// whose supervisor is gone, with their iceoryx2 domain's dead nodes and shared memory.
+pub fn clean_stale_sessions(runtime_root: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(runtime_root) else {
+        return 0;
+    };
+    let mut cleaned = 0;
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(pid) = name
+            .strip_prefix("session-")
+            .and_then(|s| s.split('-').next())
+            .and_then(|p| p.parse::<i32>().ok())
+        else {
+            continue;
+        };
+        // SAFETY: kill with signal 0 only checks that the process exists.
+        let alive = unsafe { libc::kill(pid, 0) } == 0;
+        if alive {
+            continue;
+        }
+        if let Ok(plan) = SessionPlan::load(&entry.path()) {
+            if let Ok(config) = session_config(&plan.prefix) {
+                let _ = cleanup_dead_nodes(&config);
+            }
+            remove_shm(&plan.prefix);
+        }
+        let _ = std::fs::remove_dir_all(entry.path());
+        cleaned += 1;
+    }
+    cleaned
+}
+
+/// Deletes the shared-memory files of a domain prefix (the FAQ's last resort, for a domain
+/// whose every process is known dead).
+fn remove_shm(prefix: &str) {
+    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+/// Where session directories live: `$FLUOROTRACK_RUNTIME_DIR`, else
+/// `$TMPDIR/fluorotrack`.
+pub fn runtime_root() -> PathBuf {
+    std::env::var_os("FLUOROTRACK_RUNTIME_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| std::env::temp_dir().join("fluorotrack"))
+}
+
+/// Runs the session's stages as processes until the recorder has finished the file (the
+/// source ended, or `stop` was set and the end travelled through), restarting any stage that
+/// dies. `on_start` is told each stage's pid (tests kill one).
+pub fn supervise(
+    plan: &SessionPlan,
+    exe: &Path,
+    stop: Arc<AtomicBool>,
+    mut on_start: impl FnMut(StageId, u32),
+) -> Result<SupervisorReport, SessionError> {
+    let started = Instant::now();
+    let mut report = SupervisorReport::default();
+    // Downstream first, so every subscriber exists before the first frame is sent.
+    let order = [
+        StageId::Recorder,
+        StageId::DepthFemoral,
+        StageId::DepthTibial,
+        StageId::RegistrationFemoral,
+        StageId::RegistrationTibial,
+        StageId::Contours,
+        StageId::Correction,
+        StageId::Capture,
+    ];
+    let mut children: Vec<StageProcess> = Vec::new();
+    let kill_all = |children: &mut Vec<StageProcess>| {
+        for c in children.iter_mut() {
+            let _ = c.child.kill();
+            let _ = c.child.wait();
+        }
+    };
+    for &s in &order {
+        match spawn(exe, s, &plan.dir, false) {
+            Ok(p) => {
+                on_start(s, p.child.id());
+                children.push(p);
+            }
+            Err(e) => {
+                kill_all(&mut children);
+                return Err(e);
+            }
+        }
+        // Give the downstream stages a moment to open their ports (they reap nothing and
+        // need no more; a late subscriber would only miss the first frames).
+        if s == StageId::Correction {
+            std::thread::sleep(Duration::from_millis(300));
+        }
+    }
+    let mut stop_sent = false;
+    let mut stream_done_at: Option<Instant> = None;
+    loop {
+        if stop.load(Ordering::Relaxed) && !stop_sent {
+            if let Some(c) = children.iter().find(|c| c.stage == StageId::Capture) {
+                signal(c.child.id(), libc::SIGTERM);
+            }
+            stop_sent = true;
+        }
+        let mut i = 0;
+        while i < children.len() {
+            let status = match children[i].child.try_wait() {
+                Ok(s) => s,
+                Err(e) => {
+                    tracing::warn!("supervisor: waiting for {}: {e}", children[i].stage.name());
+                    None
+                }
+            };
+            let Some(status) = status else {
+                i += 1;
+                continue;
+            };
+            let stage = children[i].stage;
+            if status.success() {
+                // A stage that ends by itself has passed the end of the stream on.
+                tracing::debug!("stage {} finished", stage.name());
+                if stage == StageId::Recorder {
+                    report.recorder_finished = true;
+                }
+                if stage == StageId::Capture {
+                    stream_done_at.get_or_insert_with(Instant::now);
+                }
+                children.remove(i);
+                continue;
+            }
+            let noticed = Instant::now();
+            let exit = format!("{status}");
+            tracing::warn!("stage {} died ({exit}); restarting it", stage.name());
+            let resume = stage == StageId::Recorder;
+            match spawn(exe, stage, &plan.dir, resume) {
+                Ok(p) => {
+                    on_start(stage, p.child.id());
+                    children[i] = p;
+                    report.restarts.push(Restart {
+                        stage: stage.name(),
+                        exit,
+                        at_s: started.elapsed().as_secs_f64(),
+                        restart_ms: noticed.elapsed().as_secs_f64() * 1e3,
+                    });
+                }
+                Err(e) => {
+                    kill_all(&mut children);
+                    return Err(e);
+                }
+            }
+            i += 1;
+        }
+        if report.recorder_finished {
+            break;
+        }
+        if stream_done_at.is_some_and(|t| t.elapsed() > SHUTDOWN_GRACE) {
+            tracing::error!(
+                "supervisor: the pipeline did not finish within {} s of the end of the stream",
+                SHUTDOWN_GRACE.as_secs()
+            );
+            break;
+        }
+        std::thread::sleep(WATCH_INTERVAL);
+    }
+    for c in &children {
+        report.pids.insert(c.stage.name(), c.child.id());
+        signal(c.child.id(), libc::SIGTERM);
+    }
+    let deadline = Instant::now() + Duration::from_secs(3);
+    for c in children.iter_mut() {
+        loop {
+            match c.child.try_wait() {
+                Ok(Some(_)) | Err(_) => break,
+                Ok(None) if Instant::now() > deadline => {
+                    let _ = c.child.kill();
+                    let _ = c.child.wait();
+                    break;
+                }
+                Ok(None) => std::thread::sleep(WATCH_INTERVAL),
+            }
+        }
+    }
+    if let Ok(config) = session_config(&plan.prefix) {
+        let _ = cleanup_dead_nodes(&config);
+    }
+    remove_shm(&plan.prefix);
+    Ok(report)
+}
