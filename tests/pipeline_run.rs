@@ -1,0 +1,195 @@
+//! The streaming tracker end to end on a short synthetic stream: threads over crossbeam and
+//! processes over iceoryx2 give a valid recording the official Python reader opens, and a
+//! replay of one recording twice gives bit-identical poses.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use fluorotrack::model::Component;
+use fluorotrack::recording::track::TrackedRecording;
+
+fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_fluorotrack")
+}
+
+const CONFIG: &str = r#"
+side = "right"
+distortion = "grid"
+[capture]
+adapter = "synthetic"
+paced = false
+frames = 4
+[initial.femoral]
+translation_mm = [-15.0, 49.0, -842.0]
+euler312_deg = [-3.0, 1.5, -93.0]
+[initial.tibial]
+translation_mm = [-15.0, 7.0, -842.0]
+euler312_deg = [-93.0, 2.0, -87.0]
+[tracking]
+result_timeout_ms = 600000
+stall_timeout_ms = 600000
+[recording]
+outlines = true
+"#;
+
+fn run(dir: &Path, args: &[&str]) -> std::process::Output {
+    let out = Command::new(bin())
+        .args(args)
+        .env("FLUOROTRACK_RUNTIME_DIR", dir.join("runtime"))
+        .env("FLUOROTRACK_CACHE_DIR", dir.join("cache"))
+        .output()
+        .expect("fluorotrack runs");
+    assert!(
+        out.status.success(),
+        "fluorotrack {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn python_check(file: &Path) {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/mcap_check.py");
+    let out = Command::new("python3")
+        .arg(script)
+        .arg(file)
+        .args(["--expect", "/fluoro/raw=4", "--expect", "/diagnostics=4"])
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "the official MCAP reader refused {}:\n{}{}",
+        file.display(),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn poses(file: &Path) -> Vec<(u64, [f64; 7])> {
+    let rec = TrackedRecording::open(file).expect("recording opens");
+    let mut v = Vec::new();
+    for c in [Component::Femoral, Component::Tibial] {
+        for p in rec.refined_poses(c).expect("poses") {
+            let t = p.pose.translation.vector;
+            let q = p.pose.rotation.coords;
+            v.push((p.log_time_ns, [t.x, t.y, t.z, q.x, q.y, q.z, q.w]));
+        }
+    }
+    v
+}
+
+fn setup() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let config = dir.path().join("run.toml");
+    std::fs::write(&config, CONFIG).expect("config written");
+    (dir, config)
+}
+
+#[test]
+fn threads_and_processes_track_a_short_stream_into_a_valid_recording() {
+    let (dir, config) = setup();
+    let threads = dir.path().join("threads.mcap");
+    let processes = dir.path().join("processes.mcap");
+    let c = config.to_str().unwrap();
+    run(
+        dir.path(),
+        &[
+            "run",
+            "--config",
+            c,
+            "--out",
+            threads.to_str().unwrap(),
+            "--in-process",
+        ],
+    );
+    run(
+        dir.path(),
+        &["run", "--config", c, "--out", processes.to_str().unwrap()],
+    );
+    for f in [&threads, &processes] {
+        python_check(f);
+        let rec = TrackedRecording::open(f).unwrap();
+        assert_eq!(rec.frames().unwrap().len(), 4, "{}", f.display());
+        // The femoral component is tracked on every frame of the short stream.
+        assert_eq!(rec.refined_poses(Component::Femoral).unwrap().len(), 4);
+    }
+    // Same inputs, same stage code: threads and processes agree exactly.
+    assert_eq!(poses(&threads), poses(&processes));
+    // Nothing of the session is left in shared memory or the runtime directory.
+    let runtime = dir.path().join("runtime");
+    let left: Vec<_> = std::fs::read_dir(&runtime)
+        .map(|r| r.flatten().map(|e| e.path()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "left behind: {left:?}");
+}
+
+#[test]
+fn replaying_a_recording_twice_gives_bit_identical_poses() {
+    let (dir, config) = setup();
+    let input = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/sample_chair_rise.mcap");
+    let a = dir.path().join("a.mcap");
+    let b = dir.path().join("b.mcap");
+    let c = config.to_str().unwrap();
+    for out in [&a, &b] {
+        run(
+            dir.path(),
+            &[
+                "replay",
+                input.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+                "--config",
+                c,
+            ],
+        );
+    }
+    let (pa, pb) = (poses(&a), poses(&b));
+    assert!(!pa.is_empty());
+    assert_eq!(pa, pb);
+}
+
+#[test]
+fn bad_configs_and_busy_outputs_are_refused_with_the_reason() {
+    let (dir, _) = setup();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[capture]\nadapter = \"synthetic\"\nframs = 3\n").unwrap();
+    let out = Command::new(bin())
+        .args(["run", "--config", bad.to_str().unwrap(), "--out"])
+        .arg(dir.path().join("x.mcap"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.toml") && err.contains("frams"), "{err}");
+    let missing = Command::new(bin())
+        .args(["replay", "/nonexistent/in.mcap", "--out"])
+        .arg(dir.path().join("y.mcap"))
+        .output()
+        .unwrap();
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent/in.mcap"));
+}
+
+#[test]
+fn the_default_configs_start_near_the_synthetic_first_frame() {
+    use fluorotrack::pipeline::session::PipelineConfig;
+    use fluorotrack::synthetic::world::{SynthSettings, SyntheticWorld};
+    let world = SyntheticWorld::new(SynthSettings::default()).unwrap();
+    let truth = world.truth()[0];
+    for name in ["configs/chair_rise_live.toml", "configs/replay.toml"] {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(name);
+        let config = PipelineConfig::load(&path).unwrap();
+        for (spec, t) in [
+            (config.initial.femoral, truth.camera_from_femoral),
+            (config.initial.tibial, truth.camera_from_tibial),
+        ] {
+            let start = spec.expect("the default configs give start poses").pose();
+            let dt = (start.translation.vector - t.translation.vector).norm();
+            let da = start.rotation.angle_to(&t.rotation).to_degrees();
+            // A manual alignment's accuracy: a few mm / degrees, never the truth itself.
+            assert!(
+                dt < 4.0 && da < 4.0 && (dt > 0.5 || da > 0.5),
+                "{name}: {dt} mm, {da}°"
+            );
+        }
+    }
+}
