@@ -149,6 +149,13 @@ pub struct FramesCheckArgs {
     /// Frames of the synthetic chair rise.
     #[arg(long, default_value_t = 29)]
     pub frames: usize,
+    /// Register with the tracking settings (`RegistrationParams::tracking()`: no coarse
+    /// stage, no restarts, no global confirmation), as the streaming tracker does.
+    #[arg(long)]
+    pub tracking: bool,
+    /// Also print one line per frame and component (errors, points, why a fit was refused).
+    #[arg(long)]
+    pub per_frame: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -157,7 +164,12 @@ pub struct FramesCheckArgs {
 /// Runs `experiment frames-check`.
 pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
     let bar = super::synth::progress_bar(args.frames as u64, "registering");
-    let report = fluorotrack::experiment::frames_check::frames_check(args.frames, || bar.inc(1))?;
+    let options = fluorotrack::experiment::frames_check::FramesCheckOptions {
+        frames: args.frames,
+        tracking: args.tracking,
+    };
+    let report = fluorotrack::experiment::frames_check::frames_check(&options, || bar.inc(1))
+        .context("frames-check")?;
     bar.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -165,9 +177,33 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
     }
     println!(
         "end to end on {} synthetic frames (distortion calibrated from the grid frame: fit {:.3} px RMS), \
-         start = previous frame's truth + 2 mm / 2° per axis; {:.0} ms per frame (median, both components):",
-        report.frames, report.distortion_fit_rms_px, report.frame_ms.median
+         start = previous frame's truth + 2 mm / 2° per axis, {} registration settings; {:.0} ms per frame (median, both components):",
+        report.frames, report.distortion_fit_rms_px, report.registration, report.frame_ms.median
     );
+    if args.per_frame {
+        for r in &report.rows {
+            match (&r.error, &r.failure) {
+                (Some(e), _) => println!(
+                    "  frame {:2} {:<8} {:4} points  RMSD {:.3} mm  error x {:+.3} y {:+.3} z {:+.3} mm, rot {:+.3}° {:+.3}° {:+.3}°",
+                    r.frame,
+                    r.component,
+                    r.points,
+                    r.rmsd_mm.unwrap_or(f64::NAN),
+                    e[0],
+                    e[1],
+                    e[2],
+                    e[3],
+                    e[4],
+                    e[5]
+                ),
+                (None, Some(f)) => println!(
+                    "  frame {:2} {:<8} {:4} points  not registered: {f}",
+                    r.frame, r.component, r.points
+                ),
+                (None, None) => {}
+            }
+        }
+    }
     for c in &report.components {
         println!(
             "  {:<8} {} registered, {} failed, {:.0} points/frame: depth RMSE {:.3} mm (bias {:+.3}), \

@@ -18,9 +18,10 @@ use crate::imaging::calibration::distortion_fit::{DistortionFitParams, calibrate
 use crate::imaging::correction::{CorrectionError, Undistorter};
 use crate::model::Component;
 use crate::pose::{Pose, PoseError};
-use crate::registration::RegistrationParams;
 use crate::registration::distance_map::{DistanceMap, DistanceMapError, DistanceMapParams};
+use crate::registration::frame::FrameRegistrationError;
 use crate::registration::frame::{ComponentInput, register_frame};
+use crate::registration::{RegistrationError, RegistrationParams};
 use crate::synthetic::world::{SynthSettings, SyntheticWorld, WorldError};
 
 /// Why the check could not run.
@@ -64,6 +65,34 @@ pub struct ComponentResult {
     pub points_median: f64,
 }
 
+/// One component on one frame: what the diagnosis of a failure needs.
+#[derive(Debug, Clone, Serialize)]
+pub struct FrameRow {
+    /// Frame index.
+    pub frame: usize,
+    /// `femoral` / `tibial`.
+    pub component: String,
+    /// Contour points of the final fit.
+    pub points: usize,
+    /// Why there is no pose (`None` when registered).
+    pub failure: Option<String>,
+    /// Pose error against the truth (x, y, z mm; rotation about x, y, z degrees), when
+    /// registered.
+    pub error: Option<[f64; 6]>,
+    /// Final RMSD (mm), also for refused fits when the registration core ran.
+    pub rmsd_mm: Option<f64>,
+}
+
+/// Options of [`frames_check`].
+#[derive(Debug, Clone, Copy)]
+pub struct FramesCheckOptions {
+    /// Frames of the chair rise.
+    pub frames: usize,
+    /// Register with [`RegistrationParams::tracking`] (what the streaming tracker uses) instead
+    /// of the default (cold-start) schedule.
+    pub tracking: bool,
+}
+
 /// What `experiment frames-check` prints.
 #[derive(Debug, Clone, Serialize)]
 pub struct FramesCheckReport {
@@ -71,8 +100,12 @@ pub struct FramesCheckReport {
     pub frames: usize,
     /// Distortion fit residual (bead centroids), px RMS.
     pub distortion_fit_rms_px: f64,
+    /// Registration settings: `default` or `tracking`.
+    pub registration: String,
     /// Per component.
     pub components: Vec<ComponentResult>,
+    /// Per frame and component.
+    pub rows: Vec<FrameRow>,
     /// Time per frame: correction + contours + both registrations (ms).
     pub frame_ms: Summary,
 }
@@ -90,9 +123,10 @@ pub fn perturbed_start(truth: &Pose) -> Pose {
 
 /// Runs the whole chain on `frames` synthetic frames (distortion on, default dose).
 pub fn frames_check(
-    frames: usize,
+    options: &FramesCheckOptions,
     mut on_frame: impl FnMut(),
 ) -> Result<FramesCheckReport, FramesCheckError> {
+    let frames = options.frames;
     let settings = SynthSettings {
         frames,
         ..SynthSettings::default()
@@ -116,7 +150,12 @@ pub fn frames_check(
     let map_params = DistanceMapParams::default();
     let femoral_map = DistanceMap::build(world.femoral_mesh(), &map_params)?;
     let tibial_map = DistanceMap::build(world.tibial_mesh(), &map_params)?;
-    let registration = RegistrationParams::default();
+    let registration = if options.tracking {
+        RegistrationParams::tracking()
+    } else {
+        RegistrationParams::default()
+    };
+    let mut rows = Vec::new();
     let mut stats = [ErrorStats::default(), ErrorStats::default()];
     let mut failed = [0usize; 2];
     let mut points: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
@@ -129,6 +168,7 @@ pub fn frames_check(
             perturbed_start(&previous.camera_from_femoral),
             perturbed_start(&previous.camera_from_tibial),
         ];
+        tracing::debug!(frame = k, femoral = ?truth.camera_from_femoral, tibial = ?truth.camera_from_tibial, "truth");
         let t0 = Instant::now();
         let frame = undistorter.undistort(&raw)?;
         let inputs = [
@@ -148,6 +188,14 @@ pub fn frames_check(
         let (outcomes, _) = register_frame(&frame, &scope, &params, &inputs, &registration)?;
         for (c, outcome) in outcomes.iter().enumerate() {
             points[c].push(outcome.points as f64);
+            let mut row = FrameRow {
+                frame: k,
+                component: outcome.component.name().to_string(),
+                points: outcome.points,
+                failure: None,
+                error: None,
+                rmsd_mm: None,
+            };
             match &outcome.result {
                 Ok(r) => {
                     let t = if c == 0 {
@@ -155,10 +203,24 @@ pub fn frames_check(
                     } else {
                         truth.camera_from_tibial
                     };
-                    stats[c].push(&PoseError::between(&r.pose, &t));
+                    let e = PoseError::between(&r.pose, &t);
+                    stats[c].push(&e);
+                    row.error = Some(e.as_mm_deg());
+                    row.rmsd_mm = Some(r.rmsd_mm);
                 }
-                Err(_) => failed[c] += 1,
+                Err(e) => {
+                    failed[c] += 1;
+                    row.failure = Some(e.to_string());
+                    if let FrameRegistrationError::Registration(RegistrationError::NotConverged {
+                        registration,
+                        ..
+                    }) = e
+                    {
+                        row.rmsd_mm = Some(registration.rmsd_mm);
+                    }
+                }
             }
+            rows.push(row);
         }
         frame_ms.push(t0.elapsed().as_secs_f64() * 1e3);
         on_frame();
@@ -188,7 +250,14 @@ pub fn frames_check(
     Ok(FramesCheckReport {
         frames,
         distortion_fit_rms_px: fit.calibration.rms_residual_px,
+        registration: if options.tracking {
+            "tracking"
+        } else {
+            "default"
+        }
+        .to_string(),
         components,
+        rows,
         frame_ms: Summary::of(&frame_ms),
     })
 }

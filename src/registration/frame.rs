@@ -11,15 +11,17 @@
 //! around a start too far off sees only part of the contour, and its fit can slip (measured:
 //! a 54° tibial slip when such a fallback was allowed).
 
+use crate::contours::ContourPoint;
 use crate::contours::detect::{
     ContourError, ContourSet, DetectorParams, Prediction, detect_contours,
 };
-use crate::imaging::{Fluoroscope, GrayFrame};
+use crate::imaging::{Fluoroscope, FrameRef, GrayFrame};
 use crate::model::{Component, TriMesh};
 use crate::pose::Pose;
 use crate::registration::cost::RayCost;
 use crate::registration::distance_map::DistanceMap;
 use crate::registration::{Method, Registration, RegistrationError, RegistrationParams, register};
+use crate::synthetic::silhouette::{ContourPrecision, Silhouette};
 
 /// Fewest contour points a component needs to be registered.
 pub const MIN_POINTS: usize = 30;
@@ -100,6 +102,24 @@ pub fn register_frame(
             .collect()
     };
     let starts: Vec<Pose> = components.iter().map(|c| c.start).collect();
+    // Re-centre the starts on the edges of a very wide band (see `align_in_plane`).
+    let search = DetectorParams {
+        band_px: detector.band_px.max(ALIGN_BAND_PX),
+        ..*detector
+    };
+    let frame: FrameRef<'_> = frame.into();
+    let around = detect_contours(frame, scope, &search, &predict(&starts))?;
+    let edges: Vec<ContourPoint> = around
+        .femoral
+        .iter()
+        .chain(&around.tibial)
+        .chain(&around.unassigned)
+        .copied()
+        .collect();
+    let starts: Vec<Pose> = components
+        .iter()
+        .map(|c| align_in_plane(&edges, c.mesh, &c.start, scope))
+        .collect();
     let first = detect_contours(frame, scope, &wide, &predict(&starts))?;
     let fit_with =
         |contours: &ContourSet, c: &ComponentInput, start: &Pose, p: &RegistrationParams| {
@@ -122,8 +142,23 @@ pub fn register_frame(
         };
     let first_results: Vec<_> = components
         .iter()
-        .map(|c| fit_with(&first, c, &c.start, registration))
+        .zip(&starts)
+        .map(|(c, start)| fit_with(&first, c, start, registration))
         .collect();
+    for (c, (n, r)) in components.iter().zip(&first_results) {
+        match r {
+            Ok(r) => tracing::debug!(
+                component = c.component.name(),
+                points = n,
+                rmsd_mm = r.rmsd_mm,
+                pose = ?r.pose,
+                "first pass"
+            ),
+            Err(e) => {
+                tracing::debug!(component = c.component.name(), points = n, error = %e, "first pass")
+            }
+        }
+    }
     // Second pass, only for the components whose first fit succeeded, around those fits.
     let refined: Vec<(usize, Pose)> = first_results
         .iter()
@@ -178,4 +213,166 @@ pub fn register_frame(
     }
     let contours = second.unwrap_or(first);
     Ok((outcomes, contours))
+}
+
+/// Half-width of the band searched for the in-plane re-centring of the start poses (pixels).
+pub const ALIGN_BAND_PX: f64 = 70.0;
+
+/// Largest image shift the re-centring tries (pixels).
+pub const ALIGN_MAX_SHIFT_PX: i32 = 64;
+
+/// Distance (pixels) at which a predicted boundary point counts as unmatched in the
+/// re-centring score (truncated chamfer distance).
+const ALIGN_CAP_PX: f32 = 6.0;
+
+/// Re-centres a start pose in the image plane on the detected edges.
+///
+/// A leg that moves 10 mm between frames (a chair rise at 7.5 fps) shifts the silhouette by
+/// 40 px, beyond any band that keeps neighbouring edges out: the first pass then sees only a
+/// fragment of the contour, the fit slips and the frame is lost. The start's silhouette is
+/// therefore shifted over the edges of a very wide band first (truncated chamfer distance,
+/// with the normals required to agree, coarse-to-fine over ±[`ALIGN_MAX_SHIFT_PX`]), and the
+/// start pose moved parallel to the image plane by the best shift at its depth. Only the
+/// image position is changed; the registration then fits all six DOF. Returns the start
+/// unchanged when no shift matches better than none.
+pub fn align_in_plane(
+    edges: &[ContourPoint],
+    mesh: &TriMesh,
+    start: &Pose,
+    scope: &Fluoroscope,
+) -> Pose {
+    let Ok(sil) = Silhouette::render(mesh, start, scope) else {
+        return *start;
+    };
+    let predicted = sil.contour_points(scope, ContourPrecision::Pixel);
+    if predicted.is_empty() || edges.is_empty() {
+        return *start;
+    }
+    // At most ~300 predicted points: the score only has to rank shifts.
+    let stride = predicted.len().div_ceil(300).max(1);
+    let predicted: Vec<&ContourPoint> = predicted.iter().step_by(stride).collect();
+    // Distance images of the edges, one per quantised normal direction (8 sectors; a point
+    // matches edges of its own and the neighbouring sectors), on the grid of the region the
+    // shifted silhouette can reach.
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for p in &predicted {
+        x0 = x0.min(p.pixel.x);
+        x1 = x1.max(p.pixel.x);
+        y0 = y0.min(p.pixel.y);
+        y1 = y1.max(p.pixel.y);
+    }
+    let pad = ALIGN_MAX_SHIFT_PX as f64 + 2.0;
+    let (gx0, gy0) = ((x0 - pad).floor(), (y0 - pad).floor());
+    let gw = ((x1 + pad).ceil() - gx0) as usize + 1;
+    let gh = ((y1 + pad).ceil() - gy0) as usize + 1;
+    let sector = |n: &nalgebra::Vector2<f64>| -> usize {
+        let a = n.y.atan2(n.x);
+        ((a / std::f64::consts::FRAC_PI_4).round() as i64).rem_euclid(8) as usize
+    };
+    let mut grids: Vec<Vec<f32>> = vec![vec![ALIGN_CAP_PX; gw * gh]; 8];
+    for e in edges {
+        let (i, j) = ((e.pixel.x - gx0).floor(), (e.pixel.y - gy0).floor());
+        if i < 0.0 || j < 0.0 || i >= gw as f64 || j >= gh as f64 {
+            continue;
+        }
+        let s = sector(&e.normal_px);
+        for ds in [7, 0, 1] {
+            grids[(s + ds) % 8][j as usize * gw + i as usize] = 0.0;
+        }
+    }
+    for g in &mut grids {
+        chamfer(g, gw, gh);
+    }
+    let score = |du: i32, dv: i32| -> f32 {
+        predicted
+            .iter()
+            .map(|p| {
+                let i = (p.pixel.x - gx0).floor() as i64 + du as i64;
+                let j = (p.pixel.y - gy0).floor() as i64 + dv as i64;
+                if i < 0 || j < 0 || i >= gw as i64 || j >= gh as i64 {
+                    return ALIGN_CAP_PX;
+                }
+                grids[sector(&p.normal_px)][j as usize * gw + i as usize]
+            })
+            .sum()
+    };
+    let mut best = (score(0, 0), 0, 0);
+    let zero = best.0;
+    for dv in (-ALIGN_MAX_SHIFT_PX..=ALIGN_MAX_SHIFT_PX).step_by(4) {
+        for du in (-ALIGN_MAX_SHIFT_PX..=ALIGN_MAX_SHIFT_PX).step_by(4) {
+            let s = score(du, dv);
+            if s < best.0 {
+                best = (s, du, dv);
+            }
+        }
+    }
+    let (_, cu, cv) = best;
+    for dv in cv - 3..=cv + 3 {
+        for du in cu - 3..=cu + 3 {
+            let s = score(du, dv);
+            if s < best.0 {
+                best = (s, du, dv);
+            }
+        }
+    }
+    let (s, du, dv) = best;
+    if s >= zero || (du == 0 && dv == 0) {
+        return *start;
+    }
+    // Parallel to the image plane at the centroid's depth: a pixel is pitch·|z|/PD there
+    // (camera y is up, rows grow down).
+    let c = start * mesh.volume_centroid();
+    let mm_per_px = scope.pixel_pitch_mm * (-c.z) / scope.principal_distance_mm;
+    tracing::debug!(du, dv, score = s, zero_score = zero, "in-plane re-centring");
+    let mut moved = *start;
+    moved.translation.vector +=
+        nalgebra::Vector3::new(du as f64 * mm_per_px, -(dv as f64) * mm_per_px, 0.0);
+    moved
+}
+
+/// Two-pass chamfer distance transform in place (steps 1 and √2 pixels; cells start at 0 on
+/// an edge and at the cap elsewhere).
+fn chamfer(g: &mut [f32], w: usize, h: usize) {
+    let (a, b) = (1.0f32, std::f32::consts::SQRT_2);
+    for j in 0..h {
+        for i in 0..w {
+            let mut v = g[j * w + i];
+            if i > 0 {
+                v = v.min(g[j * w + i - 1] + a);
+            }
+            if j > 0 {
+                v = v.min(g[(j - 1) * w + i] + a);
+                if i > 0 {
+                    v = v.min(g[(j - 1) * w + i - 1] + b);
+                }
+                if i + 1 < w {
+                    v = v.min(g[(j - 1) * w + i + 1] + b);
+                }
+            }
+            g[j * w + i] = v;
+        }
+    }
+    for j in (0..h).rev() {
+        for i in (0..w).rev() {
+            let mut v = g[j * w + i];
+            if i + 1 < w {
+                v = v.min(g[j * w + i + 1] + a);
+            }
+            if j + 1 < h {
+                v = v.min(g[(j + 1) * w + i] + a);
+                if i + 1 < w {
+                    v = v.min(g[(j + 1) * w + i + 1] + b);
+                }
+                if i > 0 {
+                    v = v.min(g[(j + 1) * w + i - 1] + b);
+                }
+            }
+            g[j * w + i] = v;
+        }
+    }
 }
