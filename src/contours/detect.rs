@@ -33,7 +33,7 @@
 use nalgebra::{Point2, Vector2};
 use serde::{Deserialize, Serialize};
 
-use crate::contours::ContourPoint;
+use crate::contours::{ContourPoint, rim};
 use crate::imaging::{Fluoroscope, FrameRef};
 use crate::model::{Component, TriMesh};
 use crate::pose::Pose;
@@ -77,6 +77,17 @@ pub struct DetectorParams {
     pub band_px: f64,
     /// Points nearer than this to both predicted boundaries are dropped (pixels).
     pub overlap_margin_px: f64,
+    /// Move assigned points by the rim offset the edge model predicts at the predicted pose
+    /// ([`crate::contours::rim`]); needs predictions.
+    pub rim_correction: bool,
+    /// Attenuation of the femoral component's material for the rim correction (mm⁻¹; CoCr
+    /// by default). 0 turns the correction off for it.
+    pub femoral_mu_per_mm: f64,
+    /// Attenuation of the tibial component's material (mm⁻¹; Ti-6Al-4V by default).
+    pub tibial_mu_per_mm: f64,
+    /// Gaussian σ of the imaging system's blur (focal-spot penumbra ⊕ intensifier/camera),
+    /// pixels, for the rim correction.
+    pub system_blur_px: f64,
 }
 
 impl Default for DetectorParams {
@@ -96,6 +107,10 @@ impl Default for DetectorParams {
             border_margin_px: 6.0,
             band_px: 10.0,
             overlap_margin_px: 3.0,
+            rim_correction: true,
+            femoral_mu_per_mm: crate::synthetic::xray::mu_per_mm::COBALT_CHROMIUM,
+            tibial_mu_per_mm: crate::synthetic::xray::mu_per_mm::TITANIUM,
+            system_blur_px: 0.75,
         }
     }
 }
@@ -221,6 +236,23 @@ impl DetectorParams {
             self.sigma_px,
             (0.5..=8.0).contains(&self.sigma_px),
             "must be 0.5 to 8 px",
+        )?;
+        for (name, value) in [
+            ("femoral_mu_per_mm", self.femoral_mu_per_mm),
+            ("tibial_mu_per_mm", self.tibial_mu_per_mm),
+        ] {
+            check(
+                name,
+                value,
+                (0.0..=100.0).contains(&value),
+                "must be 0 to 100 per mm",
+            )?;
+        }
+        check(
+            "system_blur_px",
+            self.system_blur_px,
+            (0.0..=10.0).contains(&self.system_blur_px),
+            "must be 0 to 10 px",
         )?;
         check(
             "response_gamma",
@@ -366,6 +398,8 @@ pub fn detect_contours<'f>(
 
     // Predicted boundaries, binned for nearest queries, and the region to search.
     let mut predicted: Vec<(Component, PointBins)> = Vec::new();
+    // The predicted boundary points with their normals, for the rim correction.
+    let mut predicted_points: Vec<Vec<ContourPoint>> = Vec::new();
     let band = params.band_px;
     let radius = (3.0 * params.sigma_px).ceil() as usize + 2;
     let mut roi_box = [0usize, w, 0, h];
@@ -383,11 +417,9 @@ pub fn detect_contours<'f>(
                     why: e.to_string(),
                 }
             })?;
-            let pts: Vec<Point2<f64>> = sil
-                .contour_points(scope, ContourPrecision::Subpixel)
-                .iter()
-                .map(|c| c.pixel)
-                .collect();
+            let boundary = sil.contour_points(scope, ContourPrecision::Subpixel);
+            let pts: Vec<Point2<f64>> = boundary.iter().map(|c| c.pixel).collect();
+            predicted_points.push(boundary);
             for q in &pts {
                 b = [b[0].min(q.x), b[1].max(q.x), b[2].min(q.y), b[3].max(q.y)];
             }
@@ -598,6 +630,33 @@ pub fn detect_contours<'f>(
                 Component::Tibial => set.tibial.push(p),
             }
         }
+        if params.rim_correction {
+            for (k, pred) in predictions.iter().enumerate() {
+                let mu = match pred.component {
+                    Component::Femoral => params.femoral_mu_per_mm,
+                    Component::Tibial => params.tibial_mu_per_mm,
+                };
+                let points = match pred.component {
+                    Component::Femoral => &mut set.femoral,
+                    Component::Tibial => &mut set.tibial,
+                };
+                if mu > 0.0 && !points.is_empty() {
+                    let model = rim::EdgeModel {
+                        mu_per_mm: mu,
+                        blur_px: params.system_blur_px,
+                        log_sigma_px: params.sigma_px,
+                    };
+                    correct_rim(
+                        points,
+                        pred,
+                        &predicted[k].1,
+                        &predicted_points[k],
+                        &model,
+                        scope,
+                    );
+                }
+            }
+        }
     }
     stats.accepted = set.femoral.len() + set.tibial.len() + set.unassigned.len();
     set.stats = stats;
@@ -615,6 +674,41 @@ pub fn detect_contours<'f>(
         });
     }
     Ok(set)
+}
+
+/// Predicted boundary points sharing one rim offset (the profile changes slowly along the
+/// boundary; every second point of the ~1 px spaced boundary is computed).
+const RIM_STRIDE: usize = 2;
+
+/// Moves each point by minus the rim offset predicted at its nearest predicted boundary point
+/// (see [`rim`]), along that point's normal.
+fn correct_rim(
+    points: &mut [ContourPoint],
+    prediction: &Prediction,
+    bins: &PointBins,
+    boundary: &[ContourPoint],
+    model: &rim::EdgeModel,
+    scope: &Fluoroscope,
+) {
+    let Some(lengths) =
+        rim::PathLengths::new(prediction.mesh, &prediction.camera_from_model, scope)
+    else {
+        return;
+    };
+    let mut offsets: Vec<Option<Option<f64>>> = vec![None; boundary.len()];
+    for p in points.iter_mut() {
+        let Some(k) = bins.nearest_index(&p.pixel) else {
+            continue;
+        };
+        let k = k - k % RIM_STRIDE;
+        let b = &boundary[k];
+        let delta = *offsets[k]
+            .get_or_insert_with(|| rim::edge_offset_px(&lengths, &b.pixel, &b.normal_px, model));
+        if let Some(delta) = delta {
+            let n = b.normal_px;
+            *p = ContourPoint::from_pixel(scope, p.pixel - delta * n, p.normal_px, p.strength);
+        }
+    }
 }
 
 /// Separable Gaussian smoothing with clamped borders.
@@ -933,6 +1027,18 @@ impl PointBins {
                 }
             }
         }
+    }
+
+    /// Index of the nearest point within one cell ring.
+    fn nearest_index(&self, p: &Point2<f64>) -> Option<usize> {
+        let mut best: Option<(usize, f64)> = None;
+        self.for_each_within_cells(p, 1, &mut |k| {
+            let d = (self.points[k] - p).norm_squared();
+            if best.is_none_or(|(_, b)| d < b) {
+                best = Some((k, d));
+            }
+        });
+        best.map(|(k, _)| k)
     }
 
     /// Distance to the nearest point within one cell ring (∞ if none is that near).

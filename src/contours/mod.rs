@@ -4,6 +4,7 @@
 //! millimetres relative to the principal point (for back-projection, Sec. II-D1).
 
 pub mod detect;
+pub mod rim;
 
 use nalgebra::{Point2, Unit, Vector2, Vector3};
 

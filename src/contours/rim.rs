@@ -1,0 +1,378 @@
+//! Model-based correction of the rim bias of detected contours.
+//!
+//! The LoG zero crossing (Sec. II-C) lies where the blurred transmission changes fastest. On
+//! an opaque edge that is the geometric silhouette, but at a rounded rim the metal path is
+//! short near the silhouette, so the transmission falls gradually and its steepest point lies
+//! inside: measured −0.16 px on the CoCr femoral component and −0.31 px (up to several pixels at
+//! the stem tip) on the titanium tray. Registration then fits a model that is too small, which
+//! the weakly observed depth absorbs (a tibial depth bias of several mm).
+//!
+//! The correction predicts the offset from the *predicted* pose, never the truth: for a point
+//! of the predicted silhouette, the exact metal path length `L(s)` through the mesh is sampled
+//! along its outward normal, the 1-D transmission `exp(−μ·L(s))` (the tissue behind it is
+//! smooth on this scale and cancels) is blurred by the imaging system and the detector's
+//! Gaussian together, and the steepest point of that profile — the 1-D LoG zero crossing — is
+//! the expected edge position `δ` relative to the silhouette. A detected point is moved by `−δ`
+//! along the normal of its nearest predicted point. The attenuation `μ` is the material's
+//! (settable per component: CoCr, titanium) and the blur the system's (settable, or the
+//! synthetic world's); both describe the imaging chain, not the frame being measured.
+
+use nalgebra::{Point2, Point3, Vector2, Vector3};
+
+use crate::contours::ContourPoint;
+use crate::imaging::Fluoroscope;
+use crate::model::TriMesh;
+use crate::pose::Pose;
+
+/// Side of the image tiles the projected triangles are binned into (pixels).
+const TILE_PX: f64 = 8.0;
+/// Sample spacing of the path-length profile along the normal (pixels).
+const STEP_PX: f64 = 0.25;
+/// Half-length of the profile (pixels): the blur's reach plus the largest offset expected.
+const HALF_LENGTH_PX: f64 = 8.0;
+
+/// Exact metal path lengths along the rays through image points, for one mesh at one pose.
+pub struct PathLengths {
+    /// Triangles in the camera frame.
+    triangles: Vec<[Point3<f64>; 3]>,
+    origin: Point2<f64>,
+    tiles_x: usize,
+    tiles_y: usize,
+    start: Vec<u32>,
+    index: Vec<u32>,
+    scope: Fluoroscope,
+}
+
+impl PathLengths {
+    /// Projects and bins the triangles; `None` if a vertex does not project (behind the focus).
+    pub fn new(mesh: &TriMesh, camera_from_model: &Pose, scope: &Fluoroscope) -> Option<Self> {
+        let cam: Vec<Point3<f64>> = mesh
+            .vertices
+            .iter()
+            .map(|v| camera_from_model * v)
+            .collect();
+        let px: Vec<Point2<f64>> = cam
+            .iter()
+            .map(|v| scope.project_to_pixel(v))
+            .collect::<Option<_>>()?;
+        let (mut lo, mut hi) = (
+            Point2::new(f64::INFINITY, f64::INFINITY),
+            Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
+        );
+        for p in &px {
+            lo = Point2::new(lo.x.min(p.x), lo.y.min(p.y));
+            hi = Point2::new(hi.x.max(p.x), hi.y.max(p.y));
+        }
+        if !(lo.x.is_finite() && hi.x.is_finite() && lo.y.is_finite() && hi.y.is_finite()) {
+            return None;
+        }
+        let tiles_x = (((hi.x - lo.x) / TILE_PX).floor() as usize + 1).min(4096);
+        let tiles_y = (((hi.y - lo.y) / TILE_PX).floor() as usize + 1).min(4096);
+        let tile_range = |a: f64, b: f64, origin: f64, n: usize| {
+            let t0 = (((a - origin) / TILE_PX).floor().max(0.0) as usize).min(n - 1);
+            let t1 = (((b - origin) / TILE_PX).floor().max(0.0) as usize).min(n - 1);
+            t0..=t1
+        };
+        let mut count = vec![0u32; tiles_x * tiles_y + 1];
+        let boxes: Vec<[f64; 4]> = mesh
+            .triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|k| px[k as usize]);
+                [
+                    a.x.min(b.x).min(c.x),
+                    a.x.max(b.x).max(c.x),
+                    a.y.min(b.y).min(c.y),
+                    a.y.max(b.y).max(c.y),
+                ]
+            })
+            .collect();
+        for b in &boxes {
+            for ty in tile_range(b[2], b[3], lo.y, tiles_y) {
+                for tx in tile_range(b[0], b[1], lo.x, tiles_x) {
+                    count[ty * tiles_x + tx + 1] += 1;
+                }
+            }
+        }
+        for k in 1..count.len() {
+            count[k] += count[k - 1];
+        }
+        let mut fill = count.clone();
+        let mut index = vec![0u32; count[count.len() - 1] as usize];
+        for (t, b) in boxes.iter().enumerate() {
+            for ty in tile_range(b[2], b[3], lo.y, tiles_y) {
+                for tx in tile_range(b[0], b[1], lo.x, tiles_x) {
+                    let c = ty * tiles_x + tx;
+                    index[fill[c] as usize] = t as u32;
+                    fill[c] += 1;
+                }
+            }
+        }
+        let triangles = mesh
+            .triangles
+            .iter()
+            .map(|t| t.map(|k| cam[k as usize]))
+            .collect();
+        Some(Self {
+            triangles,
+            origin: lo,
+            tiles_x,
+            tiles_y,
+            start: count,
+            index,
+            scope: *scope,
+        })
+    }
+
+    /// Length (mm) of the ray through `pixel` inside the mesh. A ray through an edge or a
+    /// vertex would count a crossing twice; such a ray (entries ≠ exits) is nudged by a
+    /// thousandth of a pixel and traced again.
+    pub fn length_mm(&self, pixel: &Point2<f64>) -> f64 {
+        for k in 0..4 {
+            let p = pixel + Vector2::new(1e-3 * k as f64, 7e-4 * k as f64);
+            if let Some(l) = self.trace(&p) {
+                return l;
+            }
+        }
+        0.0
+    }
+
+    fn trace(&self, pixel: &Point2<f64>) -> Option<f64> {
+        let tx = ((pixel.x - self.origin.x) / TILE_PX).floor();
+        let ty = ((pixel.y - self.origin.y) / TILE_PX).floor();
+        if tx < 0.0 || ty < 0.0 || tx >= self.tiles_x as f64 || ty >= self.tiles_y as f64 {
+            return Some(0.0);
+        }
+        let c = ty as usize * self.tiles_x + tx as usize;
+        let d: Vector3<f64> = self
+            .scope
+            .ray_direction(&self.scope.pixel_to_image_mm(pixel))
+            .into_inner();
+        let (mut length, mut balance) = (0.0, 0i32);
+        for &t in &self.index[self.start[c] as usize..self.start[c + 1] as usize] {
+            let [a, b, cc] = &self.triangles[t as usize];
+            let (e1, e2) = (b - a, cc - a);
+            let p = d.cross(&e2);
+            let det = e1.dot(&p);
+            if det.abs() < 1e-12 {
+                continue;
+            }
+            let inv = 1.0 / det;
+            let s = -a.coords;
+            let u = s.dot(&p) * inv;
+            if !(0.0..=1.0).contains(&u) {
+                continue;
+            }
+            let q = s.cross(&e1);
+            let v = d.dot(&q) * inv;
+            if v < 0.0 || u + v > 1.0 {
+                continue;
+            }
+            let dist = e2.dot(&q) * inv;
+            if dist <= 0.0 {
+                continue;
+            }
+            // Outward normal e1 × e2: leaving the mesh where it points along the ray.
+            if e1.cross(&e2).dot(&d) > 0.0 {
+                length += dist;
+                balance += 1;
+            } else {
+                length -= dist;
+                balance -= 1;
+            }
+        }
+        (balance == 0 && length >= -1e-6).then_some(length.max(0.0))
+    }
+}
+
+/// The imaging chain's part of the edge model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EdgeModel {
+    /// Linear attenuation of the component's material (mm⁻¹).
+    pub mu_per_mm: f64,
+    /// Gaussian σ of the system blur (focal-spot penumbra ⊕ detector), pixels.
+    pub blur_px: f64,
+    /// σ of the detector's LoG Gaussian, pixels.
+    pub log_sigma_px: f64,
+}
+
+/// Expected position (pixels along `normal_px`, + outward) of the detected edge relative to
+/// the silhouette point `pixel`, or `None` when the profile has no edge near it.
+pub fn edge_offset_px(
+    lengths: &PathLengths,
+    pixel: &Point2<f64>,
+    normal_px: &Vector2<f64>,
+    model: &EdgeModel,
+) -> Option<f64> {
+    let n = normal_px.try_normalize(1e-12)?;
+    let count = (2.0 * HALF_LENGTH_PX / STEP_PX).round() as usize;
+    // Samples at half-step offsets, so a step edge at s = 0 falls between two of them and its
+    // blurred gradient peaks exactly at 0 by symmetry.
+    let s_of = |k: usize| -HALF_LENGTH_PX + (k as f64 + 0.5) * STEP_PX;
+    let transmission: Vec<f64> = (0..count)
+        .map(|k| (-model.mu_per_mm * lengths.length_mm(&(pixel + s_of(k) * n))).exp())
+        .collect();
+    let sigma = model.blur_px.hypot(model.log_sigma_px) / STEP_PX;
+    let reach = (3.0 * sigma).ceil() as i64;
+    let kernel: Vec<f64> = (-reach..=reach)
+        .map(|i| (-0.5 * (i as f64 / sigma).powi(2)).exp())
+        .collect();
+    let ksum: f64 = kernel.iter().sum();
+    let smooth: Vec<f64> = (0..count as i64)
+        .map(|k| {
+            kernel
+                .iter()
+                .zip(-reach..=reach)
+                .map(|(w, i)| w * transmission[(k + i).clamp(0, count as i64 - 1) as usize])
+                .sum::<f64>()
+                / ksum
+        })
+        .collect();
+    // Gradient (outward = brighter) away from the clamped ends.
+    let lo = reach as usize + 1;
+    let hi = count.saturating_sub(reach as usize + 1);
+    if hi <= lo + 2 {
+        return None;
+    }
+    let grad: Vec<f64> = (0..count)
+        .map(|k| {
+            if k == 0 || k + 1 >= count {
+                0.0
+            } else {
+                smooth[k + 1] - smooth[k - 1]
+            }
+        })
+        .collect();
+    let peak = grad[lo..hi].iter().copied().fold(0.0, f64::max);
+    if peak <= 0.0 {
+        return None;
+    }
+    // The local maximum of the gradient nearest the silhouette among the strong ones (a thin
+    // strip has a second edge a few pixels in, with the opposite sign; other metal beyond the
+    // rim a weaker one).
+    let mut best: Option<(f64, f64)> = None;
+    for k in lo.max(1)..hi.min(count - 1) {
+        if grad[k] >= 0.25 * peak && grad[k] >= grad[k - 1] && grad[k] > grad[k + 1] {
+            let (a, b, c) = (grad[k - 1], grad[k], grad[k + 1]);
+            let den = a - 2.0 * b + c;
+            let frac = if den.abs() > 1e-300 {
+                (0.5 * (a - c) / den).clamp(-0.5, 0.5)
+            } else {
+                0.0
+            };
+            let s = s_of(k) + frac * STEP_PX;
+            if best.is_none_or(|(bs, _)| s.abs() < bs.abs()) {
+                best = Some((s, b));
+            }
+        }
+    }
+    best.map(|(s, _)| s)
+}
+
+/// Offsets for the predicted silhouette points (every `stride`-th; the others get `None`).
+pub fn predicted_offsets(
+    lengths: &PathLengths,
+    predicted: &[ContourPoint],
+    model: &EdgeModel,
+    stride: usize,
+) -> Vec<Option<f64>> {
+    predicted
+        .iter()
+        .enumerate()
+        .map(|(k, p)| {
+            if k % stride.max(1) == 0 {
+                edge_offset_px(lengths, &p.pixel, &p.normal_px, model)
+            } else {
+                None
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::test_meshes::cuboid;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    fn scope() -> Fluoroscope {
+        Fluoroscope {
+            pixel_pitch_mm: 0.3,
+            width_px: 512,
+            height_px: 512,
+            ..Fluoroscope::paper_simulation()
+        }
+    }
+
+    #[test]
+    fn path_length_through_a_box_is_its_thickness() {
+        let mesh = cuboid(Vector3::new(10.0, 10.0, 4.0));
+        let pose = Pose::from_parts(
+            Translation3::new(0.0, 0.0, -800.0),
+            UnitQuaternion::identity(),
+        );
+        let s = scope();
+        let l = PathLengths::new(&mesh, &pose, &s).expect("projects");
+        let centre = s.image_mm_to_pixel(&Point2::new(0.0, 0.0));
+        // Near-axial ray: 8 mm, stretched by 1/cos of its tiny angle.
+        assert!((l.length_mm(&(centre + Vector2::new(0.3, 0.2))) - 8.0).abs() < 1e-3);
+        assert_eq!(l.length_mm(&(centre + Vector2::new(200.0, 0.0))), 0.0);
+    }
+
+    #[test]
+    fn opaque_edges_have_no_offset_and_thin_rims_are_seen_inside() {
+        let s = scope();
+        let pose = Pose::from_parts(
+            Translation3::new(0.0, 0.0, -800.0),
+            UnitQuaternion::identity(),
+        );
+        let model = EdgeModel {
+            mu_per_mm: 1.0,
+            blur_px: 0.7,
+            log_sigma_px: 1.5,
+        };
+        // A thick box seen along its axis: a step of 10 mm of metal at its side.
+        let thick = cuboid(Vector3::new(10.0, 10.0, 5.0));
+        let l = PathLengths::new(&thick, &pose, &s).expect("projects");
+        let centre = s.image_mm_to_pixel(&Point2::new(0.0, 0.0));
+        let sil =
+            crate::synthetic::silhouette::Silhouette::render(&thick, &pose, &s).expect("renders");
+        let pts = sil.contour_points(&s, crate::synthetic::silhouette::ContourPrecision::Subpixel);
+        let edge = pts
+            .iter()
+            .min_by(|a, b| {
+                (a.pixel - centre)
+                    .norm()
+                    .total_cmp(&(b.pixel - centre).norm())
+            })
+            .expect("has a contour");
+        let d = edge_offset_px(&l, &edge.pixel, &edge.normal_px, &model).expect("an edge");
+        assert!(d.abs() < 0.05, "opaque edge offset {d}");
+        // The same box turned so its side is a wedge: the path grows linearly from the rim,
+        // the transmission falls gradually and the steepest point lies inside.
+        let tilt = Pose::from_parts(
+            Translation3::new(0.0, 0.0, -800.0),
+            UnitQuaternion::from_euler_angles(0.0, 45f64.to_radians(), 0.0),
+        );
+        let thin = cuboid(Vector3::new(10.0, 10.0, 0.5));
+        let l = PathLengths::new(&thin, &tilt, &s).expect("projects");
+        let sil =
+            crate::synthetic::silhouette::Silhouette::render(&thin, &tilt, &s).expect("renders");
+        let pts = sil.contour_points(&s, crate::synthetic::silhouette::ContourPrecision::Subpixel);
+        let side = pts
+            .iter()
+            .filter(|p| p.normal_px.x.abs() > 0.9)
+            .min_by(|a, b| {
+                (a.pixel.y - centre.y)
+                    .abs()
+                    .total_cmp(&(b.pixel.y - centre.y).abs())
+            })
+            .expect("a side point");
+        let weak = EdgeModel {
+            mu_per_mm: 0.1,
+            ..model
+        };
+        let d = edge_offset_px(&l, &side.pixel, &side.normal_px, &weak).expect("an edge");
+        assert!(d < -0.2, "wedge rim offset {d} should lie inside");
+    }
+}
