@@ -76,6 +76,9 @@ enum ExperimentCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Contours and registration on the real JTML frames, scored against the label masks and
+    /// the reference poses.
+    JtmlFrames(cli::register::JtmlFramesArgs),
     /// Evaluation curves of Figs. 4 and 5: RMSD against the error given to each DOF.
     Curves(CurvesArgs),
     /// Synthetic renderer: frame time on one core, and its silhouette edges against the
@@ -239,6 +242,9 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Experiment(ExperimentCommand::ContourCheck(args)) => {
             cli::contours::contour_check_cmd(args)
+        }
+        Command::Experiment(ExperimentCommand::JtmlFrames(args)) => {
+            cli::register::jtml_frames_cmd(args)
         }
         Command::Experiment(ExperimentCommand::FramesCheck(args)) => {
             cli::register::frames_check_cmd(args)

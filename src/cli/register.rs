@@ -222,3 +222,92 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
     }
     Ok(())
 }
+
+/// Options of `experiment jtml-frames`.
+#[derive(Args)]
+pub struct JtmlFramesArgs {
+    /// The jtml-kneel1 data directory.
+    #[arg(long, default_value = "../shared/data/jtml-kneel1")]
+    pub data: PathBuf,
+    /// Metal test ratio (the frames carry a display curve: the tray against dark tissue needs
+    /// more than the default).
+    #[arg(long, default_value_t = 0.8)]
+    pub metal_ratio: f64,
+    /// Turn the model-based rim correction on. Off by default here: these 8-bit frames carry
+    /// an unknown display curve, so their grey levels are not the linear transmission the edge
+    /// model assumes (measured: with it on, no component registers).
+    #[arg(long)]
+    pub rim_correction: bool,
+    /// Attenuation of the femoral material for the rim correction (mm⁻¹).
+    #[arg(long)]
+    pub femoral_mu_per_mm: Option<f64>,
+    /// Attenuation of the tibial material for the rim correction (mm⁻¹).
+    #[arg(long)]
+    pub tibial_mu_per_mm: Option<f64>,
+    /// Robust weights of the registration (real frames keep edges no model explains: bone,
+    /// wires, internal edges).
+    #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::HuberThenTukey)]
+    pub robust: fluorotrack::registration::lm::Robust,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `experiment jtml-frames`.
+pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
+    let d = fluorotrack::contours::detect::DetectorParams::default();
+    let params = fluorotrack::contours::detect::DetectorParams {
+        metal_ratio: args.metal_ratio,
+        rim_correction: args.rim_correction,
+        femoral_mu_per_mm: args.femoral_mu_per_mm.unwrap_or(d.femoral_mu_per_mm),
+        tibial_mu_per_mm: args.tibial_mu_per_mm.unwrap_or(d.tibial_mu_per_mm),
+        ..d
+    };
+    let bar = super::synth::progress_bar(3, "frames");
+    let mut registration = RegistrationParams::default();
+    registration.lm.robust = args.robust;
+    let report = fluorotrack::experiment::jtml_frames::jtml_frames(
+        &args.data,
+        &params,
+        &registration,
+        || bar.inc(1),
+    )
+    .with_context(|| format!("jtml-frames on {}", args.data.display()))?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    println!(
+        "{}: contours at the reference poses (metal ratio {}, rim correction {}), registration ({:?} weights) from reference + 2 mm / 2° / 10 mm depth:",
+        report.data_dir.display(),
+        params.metal_ratio,
+        if params.rim_correction { "on" } else { "off" },
+        args.robust,
+    );
+    for r in &report.results {
+        let fit = match (&r.difference, &r.failure) {
+            (Some(d), _) => format!(
+                "in-plane {:.3} mm, depth {:+.2} mm, rot {:+.2}° {:+.2}° {:+.2}°, RMSD {:.3} mm ({} points)",
+                r.in_plane_mm.unwrap_or(f64::NAN),
+                d[2],
+                d[3],
+                d[4],
+                d[5],
+                r.rmsd_mm.unwrap_or(f64::NAN),
+                r.fit_points
+            ),
+            (None, Some(f)) => format!("not registered: {f}"),
+            (None, None) => String::new(),
+        };
+        println!(
+            "  {} {:<8} {:4} points, label boundary within 2 px {:5.1} %, RMSD at the reference {:.3} mm;  {fit}",
+            r.frame,
+            r.component,
+            r.points,
+            100.0 * r.boundary_found_fraction,
+            r.rmsd_at_reference_mm
+        );
+    }
+    Ok(())
+}

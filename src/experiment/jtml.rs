@@ -219,6 +219,52 @@ pub fn check_silhouettes(data_dir: &Path) -> Result<JtmlSilhouetteReport, JtmlEr
     })
 }
 
+/// The data set's models (femoral, tibial; inward-wound files reversed) and reference poses
+/// (one per frame of [`FRAMES`]).
+pub struct JtmlData {
+    /// Femoral and tibial meshes.
+    pub meshes: [TriMesh; 2],
+    /// Femoral and tibial reference poses, one per frame.
+    pub poses: [Vec<crate::pose::Pose>; 2],
+}
+
+/// Loads the models and reference poses of a `jtml-kneel1` directory.
+pub fn load(data_dir: &Path) -> Result<JtmlData, JtmlError> {
+    let one = |(_, stl, jts): (&str, &str, &str)| -> Result<(TriMesh, Vec<crate::pose::Pose>), JtmlError> {
+        let mesh = load_model(&data_dir.join(stl))?.0;
+        let pose_path = data_dir.join(jts);
+        let poses = read_euler312(&pose_path)?;
+        if poses.len() < FRAMES.len() {
+            return Err(JtmlError::PoseCount {
+                path: pose_path,
+                rows: poses.len(),
+                frames: FRAMES.len(),
+            });
+        }
+        Ok((mesh, poses))
+    };
+    let (femoral, femoral_poses) = one(COMPONENTS[0])?;
+    let (tibial, tibial_poses) = one(COMPONENTS[1])?;
+    Ok(JtmlData {
+        meshes: [femoral, tibial],
+        poses: [femoral_poses, tibial_poses],
+    })
+}
+
+/// The boundary pixels of a label mask (inside, with a 4-neighbour outside), as pixel centres.
+pub fn read_label_boundary(
+    path: &Path,
+    w: u32,
+    h: u32,
+) -> Result<Vec<nalgebra::Point2<f64>>, JtmlError> {
+    let mask = read_label(path, w, h)?;
+    Ok(boundary(&mask, w as usize, h as usize)
+        .pixels
+        .iter()
+        .map(|&(i, j)| nalgebra::Point2::new(i as f64 + 0.5, j as f64 + 0.5))
+        .collect())
+}
+
 /// Reads an STL model in mm and validates it, reversing the winding first if the file's
 /// triangles wind clockwise seen from outside (negative enclosed volume).
 ///

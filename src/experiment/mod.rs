@@ -6,6 +6,7 @@ pub mod contour_check;
 pub mod curves;
 pub mod frames_check;
 pub mod jtml;
+pub mod jtml_frames;
 pub mod paper_sim;
 pub mod render_check;
 pub mod stats;

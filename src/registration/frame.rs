@@ -244,7 +244,7 @@ pub fn align_in_plane(
     let Ok(sil) = Silhouette::render(mesh, start, scope) else {
         return *start;
     };
-    let predicted = sil.contour_points(scope, ContourPrecision::Pixel);
+    let predicted = sil.contour_points(scope, ContourPrecision::Subpixel);
     if predicted.is_empty() || edges.is_empty() {
         return *start;
     }
@@ -374,5 +374,46 @@ fn chamfer(g: &mut [f32], w: usize, h: usize) {
             }
             g[j * w + i] = v;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::test_meshes::cuboid;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    fn scope() -> Fluoroscope {
+        Fluoroscope {
+            pixel_pitch_mm: 0.3,
+            width_px: 512,
+            height_px: 512,
+            ..Fluoroscope::paper_simulation()
+        }
+    }
+
+    #[test]
+    fn recentring_recovers_a_large_in_plane_shift_and_keeps_a_good_start() {
+        let s = scope();
+        let mesh = cuboid(Vector3::new(12.0, 7.0, 5.0));
+        let rotation = UnitQuaternion::from_euler_angles(0.3, 0.2, 0.5);
+        let truth = Pose::from_parts(Translation3::new(3.0, -2.0, -800.0), rotation);
+        let edges = Silhouette::render(&mesh, &truth, &s)
+            .expect("renders")
+            .contour_points(&s, ContourPrecision::Subpixel);
+        // 7 mm and −5 mm at 800 mm are ~30 px and ~21 px on the image.
+        let mut start = truth;
+        start.translation.vector += Vector3::new(7.0, -5.0, 0.0);
+        let aligned = align_in_plane(&edges, &mesh, &start, &s);
+        let px = |p: &Pose| {
+            s.project_to_pixel(&(p * mesh.volume_centroid()))
+                .expect("projects")
+        };
+        let error_px = (px(&aligned) - px(&truth)).norm();
+        assert!(error_px < 1.0, "re-centred start is {error_px:.2} px off");
+        let kept = align_in_plane(&edges, &mesh, &truth, &s);
+        assert!((px(&kept) - px(&truth)).norm() < 1.0);
+        // No edges: the start is returned unchanged.
+        assert_eq!(align_in_plane(&[], &mesh, &start, &s), start);
     }
 }
