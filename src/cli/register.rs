@@ -149,6 +149,13 @@ pub struct FramesCheckArgs {
     /// Frames of the synthetic chair rise.
     #[arg(long, default_value_t = 29)]
     pub frames: usize,
+    /// Register with the tracking settings (`RegistrationParams::tracking()`: no coarse
+    /// stage, no restarts, no global confirmation), as the streaming tracker does.
+    #[arg(long)]
+    pub tracking: bool,
+    /// Also print one line per frame and component (errors, points, why a fit was refused).
+    #[arg(long)]
+    pub per_frame: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -157,7 +164,12 @@ pub struct FramesCheckArgs {
 /// Runs `experiment frames-check`.
 pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
     let bar = super::synth::progress_bar(args.frames as u64, "registering");
-    let report = fluorotrack::experiment::frames_check::frames_check(args.frames, || bar.inc(1))?;
+    let options = fluorotrack::experiment::frames_check::FramesCheckOptions {
+        frames: args.frames,
+        tracking: args.tracking,
+    };
+    let report = fluorotrack::experiment::frames_check::frames_check(&options, || bar.inc(1))
+        .context("frames-check")?;
     bar.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -165,9 +177,33 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
     }
     println!(
         "end to end on {} synthetic frames (distortion calibrated from the grid frame: fit {:.3} px RMS), \
-         start = previous frame's truth + 2 mm / 2° per axis; {:.0} ms per frame (median, both components):",
-        report.frames, report.distortion_fit_rms_px, report.frame_ms.median
+         start = previous frame's truth + 2 mm / 2° per axis, {} registration settings; {:.0} ms per frame (median, both components):",
+        report.frames, report.distortion_fit_rms_px, report.registration, report.frame_ms.median
     );
+    if args.per_frame {
+        for r in &report.rows {
+            match (&r.error, &r.failure) {
+                (Some(e), _) => println!(
+                    "  frame {:2} {:<8} {:4} points  RMSD {:.3} mm  error x {:+.3} y {:+.3} z {:+.3} mm, rot {:+.3}° {:+.3}° {:+.3}°",
+                    r.frame,
+                    r.component,
+                    r.points,
+                    r.rmsd_mm.unwrap_or(f64::NAN),
+                    e[0],
+                    e[1],
+                    e[2],
+                    e[3],
+                    e[4],
+                    e[5]
+                ),
+                (None, Some(f)) => println!(
+                    "  frame {:2} {:<8} {:4} points  not registered: {f}",
+                    r.frame, r.component, r.points
+                ),
+                (None, None) => {}
+            }
+        }
+    }
     for c in &report.components {
         println!(
             "  {:<8} {} registered, {} failed, {:.0} points/frame: depth RMSE {:.3} mm (bias {:+.3}), \
@@ -182,6 +218,95 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
             c.rotation_rmse_deg[0],
             c.rotation_rmse_deg[1],
             c.rotation_rmse_deg[2]
+        );
+    }
+    Ok(())
+}
+
+/// Options of `experiment jtml-frames`.
+#[derive(Args)]
+pub struct JtmlFramesArgs {
+    /// The jtml-kneel1 data directory.
+    #[arg(long, default_value = "../shared/data/jtml-kneel1")]
+    pub data: PathBuf,
+    /// Metal test ratio (the frames carry a display curve: the tray against dark tissue needs
+    /// more than the default).
+    #[arg(long, default_value_t = 0.8)]
+    pub metal_ratio: f64,
+    /// Turn the model-based rim correction on. Off by default here: these 8-bit frames carry
+    /// an unknown display curve, so their grey levels are not the linear transmission the edge
+    /// model assumes (measured: with it on, no component registers).
+    #[arg(long)]
+    pub rim_correction: bool,
+    /// Attenuation of the femoral material for the rim correction (mm⁻¹).
+    #[arg(long)]
+    pub femoral_mu_per_mm: Option<f64>,
+    /// Attenuation of the tibial material for the rim correction (mm⁻¹).
+    #[arg(long)]
+    pub tibial_mu_per_mm: Option<f64>,
+    /// Robust weights of the registration (real frames keep edges no model explains: bone,
+    /// wires, internal edges).
+    #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::HuberThenTukey)]
+    pub robust: fluorotrack::registration::lm::Robust,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `experiment jtml-frames`.
+pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
+    let d = fluorotrack::contours::detect::DetectorParams::default();
+    let params = fluorotrack::contours::detect::DetectorParams {
+        metal_ratio: args.metal_ratio,
+        rim_correction: args.rim_correction,
+        femoral_mu_per_mm: args.femoral_mu_per_mm.unwrap_or(d.femoral_mu_per_mm),
+        tibial_mu_per_mm: args.tibial_mu_per_mm.unwrap_or(d.tibial_mu_per_mm),
+        ..d
+    };
+    let bar = super::synth::progress_bar(3, "frames");
+    let mut registration = RegistrationParams::default();
+    registration.lm.robust = args.robust;
+    let report = fluorotrack::experiment::jtml_frames::jtml_frames(
+        &args.data,
+        &params,
+        &registration,
+        || bar.inc(1),
+    )
+    .with_context(|| format!("jtml-frames on {}", args.data.display()))?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    println!(
+        "{}: contours at the reference poses (metal ratio {}, rim correction {}), registration ({:?} weights) from reference + 2 mm / 2° / 10 mm depth:",
+        report.data_dir.display(),
+        params.metal_ratio,
+        if params.rim_correction { "on" } else { "off" },
+        args.robust,
+    );
+    for r in &report.results {
+        let fit = match (&r.difference, &r.failure) {
+            (Some(d), _) => format!(
+                "in-plane {:.3} mm, depth {:+.2} mm, rot {:+.2}° {:+.2}° {:+.2}°, RMSD {:.3} mm ({} points)",
+                r.in_plane_mm.unwrap_or(f64::NAN),
+                d[2],
+                d[3],
+                d[4],
+                d[5],
+                r.rmsd_mm.unwrap_or(f64::NAN),
+                r.fit_points
+            ),
+            (None, Some(f)) => format!("not registered: {f}"),
+            (None, None) => String::new(),
+        };
+        println!(
+            "  {} {:<8} {:4} points, label boundary within 2 px {:5.1} %, RMSD at the reference {:.3} mm;  {fit}",
+            r.frame,
+            r.component,
+            r.points,
+            100.0 * r.boundary_found_fraction,
+            r.rmsd_at_reference_mm
         );
     }
     Ok(())
