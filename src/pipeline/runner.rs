@@ -53,11 +53,22 @@ pub struct LoopContext {
     pub topics: Topics,
     /// Set to end the loop (SIGTERM in a process, the session ending in threads).
     pub stop: Arc<AtomicBool>,
+    /// File to create once the stage's ports exist (processes: the supervisor starts the
+    /// capture only when every stage is ready, so no first frame meets a missing subscriber).
+    pub ready_file: Option<std::path::PathBuf>,
 }
 
 impl LoopContext {
     fn stopped(&self) -> bool {
         self.stop.load(Ordering::Relaxed)
+    }
+
+    fn ready(&self) {
+        if let Some(p) = &self.ready_file
+            && let Err(e) = std::fs::write(p, b"ready")
+        {
+            tracing::warn!("cannot write {}: {e}", p.display());
+        }
     }
 }
 
@@ -96,6 +107,7 @@ pub fn run_capture(
         .subscriber::<ProgressHeader, u8>(&ctx.topics.progress, me)
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
+    ctx.ready();
     let live = source.is_live();
     let mut published = 0u64;
     let mut recorded = 0u64;
@@ -242,6 +254,7 @@ pub fn run_correction(
         .publisher::<FrameHeader, u16>(&ctx.topics.corrected)
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
+    ctx.ready();
     loop {
         let mut ended = false;
         while let Some(r) = sub
@@ -299,6 +312,7 @@ pub fn run_contours(
         .publisher::<ContourHeader, ContourPointWire>(&ctx.topics.contours)
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
+    ctx.ready();
     let mut last_sent: Option<u64> = None;
     let mut waiting_since: Option<Instant> = None;
     loop {
@@ -376,6 +390,7 @@ pub fn run_registration(
         .publisher::<PoseHeader, RayWire>(ctx.topics.conventional_of(component))
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
+    ctx.ready();
     loop {
         let mut ended = false;
         while let Some(r) = sub
@@ -419,6 +434,7 @@ pub fn run_depth(bus: &Bus, ctx: &LoopContext, stage: &DepthStage) -> Result<(),
         .publisher::<PoseHeader, RayWire>(ctx.topics.refined_of(component))
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
+    ctx.ready();
     loop {
         let mut ended = false;
         while let Some(r) = sub
@@ -487,6 +503,7 @@ pub fn run_recorder(
         .publisher::<ProgressHeader, u8>(&ctx.topics.progress)
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
+    ctx.ready();
     let mut last_flush = Instant::now();
     loop {
         while let Some(r) = raw

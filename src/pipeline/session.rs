@@ -612,6 +612,7 @@ pub fn run_in_process(
     let ctx = LoopContext {
         topics: plan.topics(),
         stop: stop.clone(),
+        ready_file: None,
     };
     // Every stage is built before any runs, so a setup error stops nothing half-way.
     let correction = plan.correction_stage()?;
@@ -689,6 +690,11 @@ pub fn run_in_process(
     })
 }
 
+/// The file a stage process creates once its ports exist.
+pub fn ready_file(dir: &Path, stage: StageId) -> PathBuf {
+    dir.join(format!("ready-{}", stage.name()))
+}
+
 /// The body of `fluorotrack stage NAME --session DIR`: one stage as a process on the
 /// session's iceoryx2 domain, until the end of the stream has passed or SIGTERM/SIGINT.
 pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(), SessionError> {
@@ -702,6 +708,7 @@ pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(),
     let ctx = LoopContext {
         topics: plan.topics(),
         stop: stop.clone(),
+        ready_file: Some(ready_file(dir, stage)),
     };
     let t = &plan.config.tracking;
     match stage {

@@ -17,11 +17,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use super::messages::StageId;
-use super::session::{SessionError, SessionPlan};
+use super::session::{SessionError, SessionPlan, ready_file};
 use super::transport::ipc::{cleanup_dead_nodes, session_config};
 
 /// How often the supervisor looks at its children (a `waitpid(WNOHANG)` per child).
 const WATCH_INTERVAL: Duration = Duration::from_millis(20);
+
+/// How long the stages get to open their ports at start.
+const STARTUP_TIMEOUT: Duration = Duration::from_secs(120);
 
 /// How long the stages get to finish after the end of the stream before they are killed.
 const SHUTDOWN_GRACE: Duration = Duration::from_secs(20);
@@ -178,10 +181,39 @@ pub fn supervise(
                 return Err(e);
             }
         }
-        // Give the downstream stages a moment to open their ports (they reap nothing and
-        // need no more; a late subscriber would only miss the first frames).
+        // The capture starts only when every other stage has its ports: a frame sent before
+        // a subscriber exists would be lost, and the next stage would wait for it.
         if s == StageId::Correction {
-            std::thread::sleep(Duration::from_millis(300));
+            let deadline = Instant::now() + STARTUP_TIMEOUT;
+            loop {
+                let missing: Vec<&str> = order
+                    .iter()
+                    .filter(|&&x| x != StageId::Capture)
+                    .filter(|&&x| !ready_file(&plan.dir, x).exists())
+                    .map(|x| x.name())
+                    .collect();
+                if missing.is_empty() {
+                    break;
+                }
+                let died = children.iter_mut().find_map(|c| match c.child.try_wait() {
+                    Ok(Some(st)) => Some(format!(
+                        "stage {} exited during start-up ({st})",
+                        c.stage.name()
+                    )),
+                    _ => None,
+                });
+                if died.is_some() || Instant::now() > deadline {
+                    kill_all(&mut children);
+                    return Err(SessionError::Setup(died.unwrap_or_else(|| {
+                        format!(
+                            "stages not ready after {} s: {}",
+                            STARTUP_TIMEOUT.as_secs(),
+                            missing.join(", ")
+                        )
+                    })));
+                }
+                std::thread::sleep(WATCH_INTERVAL);
+            }
         }
     }
     let mut stop_sent = false;
