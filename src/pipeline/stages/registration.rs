@@ -73,6 +73,7 @@ impl RegistrationStage {
     /// frames predicted from a tracked pose, and `recover_params` (a cold-start schedule with
     /// coarse stages and restarts) for the first frame and after a lost track, whose start
     /// can be several millimetres and degrees off.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         component: Component,
         scope: Fluoroscope,

@@ -19,12 +19,14 @@ use crate::pipeline::services::{SUBSCRIBER_BUFFER, TopicSpec};
 
 type Message<H, E> = Arc<(H, Vec<E>)>;
 type Pair<H, E> = (Sender<Message<H, E>>, Receiver<Message<H, E>>);
+type ChannelMap = HashMap<(String, StageId), Box<dyn Any + Send>>;
+type WakeMap = HashMap<StageId, (Sender<()>, Receiver<()>)>;
 
 /// The wiring of one in-process session (cheap to clone; share one per session).
 #[derive(Clone, Default)]
 pub struct LocalBus {
-    channels: Arc<Mutex<HashMap<(String, StageId), Box<dyn Any + Send>>>>,
-    wakes: Arc<Mutex<HashMap<StageId, (Sender<()>, Receiver<()>)>>>,
+    channels: Arc<Mutex<ChannelMap>>,
+    wakes: Arc<Mutex<WakeMap>>,
 }
 
 impl LocalBus {

@@ -126,7 +126,7 @@ pub enum Inbox {
     /// Threads in one process.
     Local(local::LocalInbox),
     /// Processes over iceoryx2.
-    Ipc(ipc::IpcInbox),
+    Ipc(Box<ipc::IpcInbox>),
 }
 
 impl Inbox {
@@ -176,7 +176,7 @@ impl Bus {
     pub fn inbox(&self, stage: StageId) -> Result<Inbox, TransportError> {
         match self {
             Bus::Local(b) => b.inbox(stage).map(Inbox::Local),
-            Bus::Ipc(b) => b.inbox(stage).map(Inbox::Ipc),
+            Bus::Ipc(b) => b.inbox(stage).map(|i| Inbox::Ipc(Box::new(i))),
         }
     }
 }
