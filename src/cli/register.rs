@@ -156,6 +156,9 @@ pub struct FramesCheckArgs {
     /// Also print one line per frame and component (errors, points, why a fit was refused).
     #[arg(long)]
     pub per_frame: bool,
+    /// Robust weights of the registration.
+    #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::None)]
+    pub robust: fluorotrack::registration::lm::Robust,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -167,6 +170,7 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
     let options = fluorotrack::experiment::frames_check::FramesCheckOptions {
         frames: args.frames,
         tracking: args.tracking,
+        robust: args.robust,
     };
     let report = fluorotrack::experiment::frames_check::frames_check(&options, || bar.inc(1))
         .context("frames-check")?;
@@ -177,8 +181,12 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
     }
     println!(
         "end to end on {} synthetic frames (distortion calibrated from the grid frame: fit {:.3} px RMS), \
-         start = previous frame's truth + 2 mm / 2° per axis, {} registration settings; {:.0} ms per frame (median, both components):",
-        report.frames, report.distortion_fit_rms_px, report.registration, report.frame_ms.median
+         start = previous frame's truth + 2 mm / 2° per axis, {} registration settings ({:?} weights); {:.0} ms per frame (median, both components):",
+        report.frames,
+        report.distortion_fit_rms_px,
+        report.registration,
+        report.robust,
+        report.frame_ms.median
     );
     if args.per_frame {
         for r in &report.rows {

@@ -190,6 +190,9 @@ pub struct DetectionStats {
     pub outside_band: usize,
     /// Dropped where the two predicted boundaries are both near.
     pub overlap: usize,
+    /// Dropped because the edge model predicts no visible edge near the silhouette there
+    /// (rim correction).
+    pub faint_rim: usize,
     /// Kept.
     pub accepted: usize,
 }
@@ -646,7 +649,7 @@ pub fn detect_contours<'f>(
                         blur_px: params.system_blur_px,
                         log_sigma_px: params.sigma_px,
                     };
-                    correct_rim(
+                    stats.faint_rim += correct_rim(
                         points,
                         pred,
                         &predicted[k].1,
@@ -681,34 +684,42 @@ pub fn detect_contours<'f>(
 const RIM_STRIDE: usize = 2;
 
 /// Moves each point by minus the rim offset predicted at its nearest predicted boundary point
-/// (see [`rim`]), along that point's normal.
+/// (see [`rim`]), along that point's normal, and drops the points whose predicted boundary
+/// shows no edge near the silhouette (metal too thin there, e.g. a titanium stem tip: what
+/// was detected lies pixels inside and would pull the model in). Returns how many it dropped.
 fn correct_rim(
-    points: &mut [ContourPoint],
+    points: &mut Vec<ContourPoint>,
     prediction: &Prediction,
     bins: &PointBins,
     boundary: &[ContourPoint],
     model: &rim::EdgeModel,
     scope: &Fluoroscope,
-) {
+) -> usize {
     let Some(lengths) =
         rim::PathLengths::new(prediction.mesh, &prediction.camera_from_model, scope)
     else {
-        return;
+        return 0;
     };
     let mut offsets: Vec<Option<Option<f64>>> = vec![None; boundary.len()];
-    for p in points.iter_mut() {
+    let before = points.len();
+    points.retain_mut(|p| {
         let Some(k) = bins.nearest_index(&p.pixel) else {
-            continue;
+            return true;
         };
         let k = k - k % RIM_STRIDE;
         let b = &boundary[k];
         let delta = *offsets[k]
             .get_or_insert_with(|| rim::edge_offset_px(&lengths, &b.pixel, &b.normal_px, model));
-        if let Some(delta) = delta {
-            let n = b.normal_px;
-            *p = ContourPoint::from_pixel(scope, p.pixel - delta * n, p.normal_px, p.strength);
+        match delta {
+            Some(delta) => {
+                let n = b.normal_px;
+                *p = ContourPoint::from_pixel(scope, p.pixel - delta * n, p.normal_px, p.strength);
+                true
+            }
+            None => false,
         }
-    }
+    });
+    before - points.len()
 }
 
 /// Separable Gaussian smoothing with clamped borders.

@@ -91,6 +91,8 @@ pub struct FramesCheckOptions {
     /// Register with [`RegistrationParams::tracking`] (what the streaming tracker uses) instead
     /// of the default (cold-start) schedule.
     pub tracking: bool,
+    /// Robust weights of the registration.
+    pub robust: crate::registration::lm::Robust,
 }
 
 /// What `experiment frames-check` prints.
@@ -102,6 +104,8 @@ pub struct FramesCheckReport {
     pub distortion_fit_rms_px: f64,
     /// Registration settings: `default` or `tracking`.
     pub registration: String,
+    /// Robust weights used.
+    pub robust: crate::registration::lm::Robust,
     /// Per component.
     pub components: Vec<ComponentResult>,
     /// Per frame and component.
@@ -150,11 +154,12 @@ pub fn frames_check(
     let map_params = DistanceMapParams::default();
     let femoral_map = DistanceMap::build(world.femoral_mesh(), &map_params)?;
     let tibial_map = DistanceMap::build(world.tibial_mesh(), &map_params)?;
-    let registration = if options.tracking {
+    let mut registration = if options.tracking {
         RegistrationParams::tracking()
     } else {
         RegistrationParams::default()
     };
+    registration.lm.robust = options.robust;
     let mut rows = Vec::new();
     let mut stats = [ErrorStats::default(), ErrorStats::default()];
     let mut failed = [0usize; 2];
@@ -256,6 +261,7 @@ pub fn frames_check(
             "default"
         }
         .to_string(),
+        robust: options.robust,
         components,
         rows,
         frame_ms: Summary::of(&frame_ms),

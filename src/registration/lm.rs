@@ -179,6 +179,18 @@ impl LmOutcome {
 /// Damping beyond which no step can be taken any more (it would only shrink towards zero).
 const MAX_DAMPING: f64 = 1e12;
 
+/// Iterations over which the cost must fall by at least [`STALL_RELATIVE_DECREASE`]; else the
+/// stage has stalled. Eq. (1) is piecewise smooth (ray minima switch basins, kinks between
+/// cells) and robust weights are re-fitted after every step, so near its minimum the cost
+/// dithers at the 10⁻⁷ level: each step is accepted or refused on noise, never small enough
+/// for the step or decrease tolerances, and the solve used to run into its iteration limit
+/// at a fit that was already final (measured: tibial tray, RMSD 0.13–0.4 mm, ~100 iterations of
+/// 10⁻⁵–10⁻³ mm steps). A weakly observed depth crawling below this rate is left to the depth
+/// refinement (Sec. II-D2), which is what it is for.
+const STALL_WINDOW: usize = 10;
+/// See [`STALL_WINDOW`].
+const STALL_RELATIVE_DECREASE: f64 = 1e-5;
+
 /// Robust scale: 1.4826 × median absolute deviation from the median.
 fn robust_sigma(r: &[f64], floor: f64) -> f64 {
     if r.is_empty() {
@@ -321,8 +333,18 @@ pub fn solve(
             break;
         }};
     }
+    let mut window = (iterations, f, coarse, phase);
     while iterations < params.max_iterations {
         iterations += 1;
+        if window.2 != coarse || window.3 != phase {
+            window = (iterations, f, coarse, phase);
+        } else if iterations >= window.0 + STALL_WINDOW {
+            if window.1 - f < STALL_RELATIVE_DECREASE * window.1.abs() {
+                window = (iterations, f, coarse, phase);
+                next_stage_or_stop!(Termination::SmallDecrease);
+            }
+            window = (iterations, f, coarse, phase);
+        }
         let max_diag = (0..6).map(|k| a[(k, k)]).fold(0.0f64, f64::max);
         if !(max_diag > 0.0 && max_diag.is_finite()) {
             termination = Termination::Singular;
