@@ -252,9 +252,9 @@ pub struct JtmlFramesArgs {
     /// Attenuation of the tibial material for the rim correction (mm⁻¹).
     #[arg(long)]
     pub tibial_mu_per_mm: Option<f64>,
-    /// Robust weights of the registration (real frames keep edges no model explains: bone,
-    /// wires, internal edges).
-    #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::HuberThenTukey)]
+    /// Robust weights of the registration (measured on these frames: Huber→Tukey registers 2
+    /// of 6 components, plain least squares 4).
+    #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::None)]
     pub robust: fluorotrack::registration::lm::Robust,
     /// Print one JSON object instead of a table.
     #[arg(long)]

@@ -2,10 +2,11 @@
 //! component fitted (Sec. II-D), then contours detected again in a narrow band around the
 //! first result and the fit repeated from there.
 //!
-//! Between frames at 7.5 fps the femur can turn by 7°, which moves its silhouette by 20 px
-//! or more: a band narrow enough to keep neighbouring edges out would miss half the contour
-//! around a start that far off, and a partial contour can pull the fit away. So the first pass
-//! uses a wide band, and the second, narrow one sees the whole silhouette close to where the
+//! Between frames at 7.5 fps the femur can turn by 7° and the leg move by 10 mm, which moves
+//! the silhouette by 20–40 px: a band narrow enough to keep neighbouring edges out would miss
+//! half the contour around a start that far off, and a partial contour can pull the fit away.
+//! So each start is first re-centred in the image plane on the edges of a very wide band
+//! ([`align_in_plane`]), the first pass uses a wider band (15 px) around it, and the second, narrow one sees the whole silhouette close to where the
 //! first fit put it. A first fit whose narrow refit fails is not reported (its own
 //! neighbourhood does not support it), and a first-pass failure is final: a narrow band
 //! around a start too far off sees only part of the contour, and its fit can slip (measured:
@@ -26,8 +27,12 @@ use crate::synthetic::silhouette::{ContourPrecision, Silhouette};
 /// Fewest contour points a component needs to be registered.
 pub const MIN_POINTS: usize = 30;
 
-/// Half-width of the first pass's band (pixels).
-pub const WIDE_BAND_PX: f64 = 30.0;
+/// Half-width of the first pass's band (pixels). The starts are re-centred first
+/// ([`align_in_plane`]), so this only has to cover what a 2°/2 mm start error and the motion
+/// between frames do to the silhouette's shape; wider, real frames bring bone and wire edges
+/// into the first fit (measured on the JTML frames: 30 px → no component registered from the
+/// reference pose itself).
+pub const WIDE_BAND_PX: f64 = 15.0;
 
 /// A component to register: its model, distance map and start pose.
 #[derive(Debug, Clone, Copy)]
