@@ -137,6 +137,19 @@ pub struct FrameSourceArgs {
     /// frames with a display curve need more than the default, e.g. 0.6).
     #[arg(long)]
     pub metal_ratio: Option<f64>,
+    /// Turn off the model-based rim correction (e.g. for frames whose grey levels are not
+    /// linear in transmission after `--response-gamma`).
+    #[arg(long)]
+    pub no_rim_correction: bool,
+    /// Attenuation of the femoral material for the rim correction (mm⁻¹; CoCr 1.12).
+    #[arg(long)]
+    pub femoral_mu_per_mm: Option<f64>,
+    /// Attenuation of the tibial material for the rim correction (mm⁻¹; Ti-6Al-4V 0.34).
+    #[arg(long)]
+    pub tibial_mu_per_mm: Option<f64>,
+    /// Gaussian σ of the imaging system's blur for the rim correction (pixels).
+    #[arg(long)]
+    pub system_blur_px: Option<f64>,
 }
 
 impl FrameSourceArgs {
@@ -156,10 +169,16 @@ impl FrameSourceArgs {
             (&mut p.sigma_px, self.sigma_px),
             (&mut p.band_px, self.band_px),
             (&mut p.metal_ratio, self.metal_ratio),
+            (&mut p.femoral_mu_per_mm, self.femoral_mu_per_mm),
+            (&mut p.tibial_mu_per_mm, self.tibial_mu_per_mm),
+            (&mut p.system_blur_px, self.system_blur_px),
         ] {
             if let Some(v) = value {
                 *target = v;
             }
+        }
+        if self.no_rim_correction {
+            p.rim_correction = false;
         }
         Ok(input)
     }

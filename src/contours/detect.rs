@@ -680,8 +680,8 @@ pub fn detect_contours<'f>(
 }
 
 /// Predicted boundary points sharing one rim offset (the profile changes slowly along the
-/// boundary; every second point of the ~1 px spaced boundary is computed).
-const RIM_STRIDE: usize = 2;
+/// boundary; every third point of the ~1 px spaced boundary is computed).
+const RIM_STRIDE: usize = 3;
 
 /// Moves each point by minus the rim offset predicted at its nearest predicted boundary point
 /// (see [`rim`]), along that point's normal, and drops the points whose predicted boundary

@@ -25,16 +25,29 @@ use crate::model::TriMesh;
 use crate::pose::Pose;
 
 /// Side of the image tiles the projected triangles are binned into (pixels).
-const TILE_PX: f64 = 8.0;
+const TILE_PX: f64 = 4.0;
 /// Sample spacing of the path-length profile along the normal (pixels).
 const STEP_PX: f64 = 0.25;
 /// Half-length of the profile (pixels): the blur's reach plus the largest offset expected.
 const HALF_LENGTH_PX: f64 = 8.0;
 
+/// A triangle as the path-length tracer uses it: the ray through a pixel hits it exactly when
+/// the pixel lies in its projection (a pinhole maps the triangle onto the image), and then at
+/// distance `k / (n·d)` along the unit ray direction `d`.
+struct ProjectedTriangle {
+    /// Projected vertices (pixels).
+    a: Point2<f64>,
+    b: Point2<f64>,
+    c: Point2<f64>,
+    /// Outward (unnormalised) normal in the camera frame and `n·vertex`.
+    n: Vector3<f64>,
+    k: f64,
+}
+
 /// Exact metal path lengths along the rays through image points, for one mesh at one pose.
 pub struct PathLengths {
-    /// Triangles in the camera frame.
-    triangles: Vec<[Point3<f64>; 3]>,
+    /// Per triangle: its projection (pixels) and its plane in the camera frame.
+    triangles: Vec<ProjectedTriangle>,
     origin: Point2<f64>,
     tiles_x: usize,
     tiles_y: usize,
@@ -111,7 +124,17 @@ impl PathLengths {
         let triangles = mesh
             .triangles
             .iter()
-            .map(|t| t.map(|k| cam[k as usize]))
+            .map(|t| {
+                let [ia, ib, ic] = t.map(|k| k as usize);
+                let n = (cam[ib] - cam[ia]).cross(&(cam[ic] - cam[ia]));
+                ProjectedTriangle {
+                    a: px[ia],
+                    b: px[ib],
+                    c: px[ic],
+                    n,
+                    k: n.dot(&cam[ia].coords),
+                }
+            })
             .collect();
         Some(Self {
             triangles,
@@ -149,31 +172,31 @@ impl PathLengths {
             .ray_direction(&self.scope.pixel_to_image_mm(pixel))
             .into_inner();
         let (mut length, mut balance) = (0.0, 0i32);
+        let edge = |p: &Point2<f64>, q: &Point2<f64>| {
+            (q.x - p.x) * (pixel.y - p.y) - (q.y - p.y) * (pixel.x - p.x)
+        };
         for &t in &self.index[self.start[c] as usize..self.start[c + 1] as usize] {
-            let [a, b, cc] = &self.triangles[t as usize];
-            let (e1, e2) = (b - a, cc - a);
-            let p = d.cross(&e2);
-            let det = e1.dot(&p);
-            if det.abs() < 1e-12 {
+            let tri = &self.triangles[t as usize];
+            let (e0, e1, e2) = (
+                edge(&tri.a, &tri.b),
+                edge(&tri.b, &tri.c),
+                edge(&tri.c, &tri.a),
+            );
+            let inside =
+                (e0 >= 0.0 && e1 >= 0.0 && e2 >= 0.0) || (e0 <= 0.0 && e1 <= 0.0 && e2 <= 0.0);
+            if !inside {
                 continue;
             }
-            let inv = 1.0 / det;
-            let s = -a.coords;
-            let u = s.dot(&p) * inv;
-            if !(0.0..=1.0).contains(&u) {
+            let nd = tri.n.dot(&d);
+            if nd.abs() < 1e-12 {
                 continue;
             }
-            let q = s.cross(&e1);
-            let v = d.dot(&q) * inv;
-            if v < 0.0 || u + v > 1.0 {
-                continue;
-            }
-            let dist = e2.dot(&q) * inv;
+            let dist = tri.k / nd;
             if dist <= 0.0 {
                 continue;
             }
-            // Outward normal e1 × e2: leaving the mesh where it points along the ray.
-            if e1.cross(&e2).dot(&d) > 0.0 {
+            // Outward normal along the ray: the ray leaves the mesh there.
+            if nd > 0.0 {
                 length += dist;
                 balance += 1;
             } else {
@@ -209,9 +232,22 @@ pub fn edge_offset_px(
     // Samples at half-step offsets, so a step edge at s = 0 falls between two of them and its
     // blurred gradient peaks exactly at 0 by symmetry.
     let s_of = |k: usize| -HALF_LENGTH_PX + (k as f64 + 0.5) * STEP_PX;
-    let transmission: Vec<f64> = (0..count)
-        .map(|k| (-model.mu_per_mm * lengths.length_mm(&(pixel + s_of(k) * n))).exp())
+    // Path lengths traced finely (every sample) from 2 px inside to 1 px outside, where the
+    // rim's square-root profile lives, and every fourth sample beyond, where the path changes
+    // slowly; linear in between. A third of the rays of a uniform trace.
+    let fine = |k: usize| (-2.0..=1.0).contains(&s_of(k));
+    let traced: Vec<(usize, f64)> = (0..count)
+        .filter(|&k| fine(k) || k % 4 == 0 || k + 1 == count)
+        .map(|k| (k, lengths.length_mm(&(pixel + s_of(k) * n))))
         .collect();
+    let mut path = vec![0.0; count];
+    for pair in traced.windows(2) {
+        let ((k0, l0), (k1, l1)) = (pair[0], pair[1]);
+        for (k, value) in path.iter_mut().enumerate().take(k1 + 1).skip(k0) {
+            *value = l0 + (l1 - l0) * (k - k0) as f64 / (k1 - k0) as f64;
+        }
+    }
+    let transmission: Vec<f64> = path.iter().map(|l| (-model.mu_per_mm * l).exp()).collect();
     let sigma = model.blur_px.hypot(model.log_sigma_px) / STEP_PX;
     let reach = (3.0 * sigma).ceil() as i64;
     let kernel: Vec<f64> = (-reach..=reach)
