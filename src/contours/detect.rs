@@ -649,14 +649,8 @@ pub fn detect_contours<'f>(
                         blur_px: params.system_blur_px,
                         log_sigma_px: params.sigma_px,
                     };
-                    stats.faint_rim += correct_rim(
-                        points,
-                        pred,
-                        &predicted[k].1,
-                        &predicted_points[k],
-                        &model,
-                        scope,
-                    );
+                    stats.faint_rim +=
+                        correct_rim(points, pred, &predicted_points[k], &model, scope);
                 }
             }
         }
@@ -679,9 +673,12 @@ pub fn detect_contours<'f>(
     Ok(set)
 }
 
-/// Predicted boundary points sharing one rim offset (the profile changes slowly along the
-/// boundary; every third point of the ~1 px spaced boundary is computed).
-const RIM_STRIDE: usize = 3;
+/// Cell side (pixels) of the grid that thins the predicted boundary for the rim correction:
+/// one boundary point per cell carries the offset for the detected points nearest to it (the
+/// profile changes slowly along the boundary). The boundary list is in scan order, so
+/// neighbours in the list can lie on opposite sides of the silhouette: the thinning must be
+/// spatial.
+const RIM_CELL_PX: f64 = 2.5;
 
 /// Moves each point by minus the rim offset predicted at its nearest predicted boundary point
 /// (see [`rim`]), along that point's normal, and drops the points whose predicted boundary
@@ -690,7 +687,6 @@ const RIM_STRIDE: usize = 3;
 fn correct_rim(
     points: &mut Vec<ContourPoint>,
     prediction: &Prediction,
-    bins: &PointBins,
     boundary: &[ContourPoint],
     model: &rim::EdgeModel,
     scope: &Fluoroscope,
@@ -700,14 +696,24 @@ fn correct_rim(
     else {
         return 0;
     };
-    let mut offsets: Vec<Option<Option<f64>>> = vec![None; boundary.len()];
+    let mut seen = std::collections::HashSet::new();
+    let thinned: Vec<&ContourPoint> = boundary
+        .iter()
+        .filter(|b| {
+            seen.insert((
+                (b.pixel.x / RIM_CELL_PX).floor() as i64,
+                (b.pixel.y / RIM_CELL_PX).floor() as i64,
+            ))
+        })
+        .collect();
+    let bins = PointBins::new(thinned.iter().map(|b| b.pixel).collect(), 4.0 * RIM_CELL_PX);
+    let mut offsets: Vec<Option<Option<f64>>> = vec![None; thinned.len()];
     let before = points.len();
     points.retain_mut(|p| {
         let Some(k) = bins.nearest_index(&p.pixel) else {
             return true;
         };
-        let k = k - k % RIM_STRIDE;
-        let b = &boundary[k];
+        let b = thinned[k];
         let delta = *offsets[k]
             .get_or_insert_with(|| rim::edge_offset_px(&lengths, &b.pixel, &b.normal_px, model));
         match delta {
@@ -1225,5 +1231,54 @@ mod tests {
             ..params()
         };
         assert!(detect_contours(&frame, &scope(), &bad, &[]).is_err());
+    }
+
+    #[test]
+    fn rim_correction_removes_most_of_the_bias_of_a_thin_tilted_plate() {
+        // A 2 mm titanium plate turned 45° about the image's vertical axis: at its left and
+        // right ends the path grows from 0 over ~3 px, so the visible edge lies inside.
+        let mesh = cuboid(Vector3::new(20.0, 15.0, 1.0));
+        let pose = Pose::from_parts(
+            Translation3::new(2.0, -1.0, -850.0),
+            UnitQuaternion::from_euler_angles(0.0, 45f64.to_radians(), 0.2),
+        );
+        let mu = crate::synthetic::xray::mu_per_mm::TITANIUM;
+        let settings = XraySettings {
+            noise: false,
+            ..XraySettings::default()
+        };
+        let mut r = XrayRenderer::new(scope(), settings, DistortionModel::identity(256.0)).unwrap();
+        let scene = XrayScene {
+            meshes: vec![SceneMesh {
+                name: "plate",
+                mesh: &mesh,
+                camera_from_model: pose,
+                mu_per_mm: mu,
+            }],
+            uniform_optical_depth: 2.0,
+            ..XrayScene::default()
+        };
+        let frame = r.render(&scene, &mut Rng::seed_from_u64(5)).unwrap();
+        let prediction = [Prediction {
+            component: Component::Tibial,
+            mesh: &mesh,
+            camera_from_model: pose,
+        }];
+        let bias = |rim_correction: bool| {
+            let p = DetectorParams {
+                rim_correction,
+                tibial_mu_per_mm: mu,
+                metal_ratio: 0.8,
+                ..params()
+            };
+            let set = detect_contours(&frame, &scope(), &p, &prediction).unwrap();
+            assert!(set.tibial.len() > 100, "{:?}", set.stats);
+            let d = distances(&set.tibial, &mesh, &pose);
+            d.iter().sum::<f64>() / d.len() as f64
+        };
+        let (off, on) = (bias(false), bias(true));
+        eprintln!("tilted plate: bias {off:+.3} px without, {on:+.3} px with the rim correction");
+        assert!(off < -0.15, "the plate's rims should be seen inside: {off}");
+        assert!(on.abs() < 0.5 * off.abs(), "{on} vs {off}");
     }
 }

@@ -29,7 +29,7 @@ const TILE_PX: f64 = 4.0;
 /// Sample spacing of the path-length profile along the normal (pixels).
 const STEP_PX: f64 = 0.25;
 /// Half-length of the profile (pixels): the blur's reach plus the largest offset expected.
-const HALF_LENGTH_PX: f64 = 8.0;
+const HALF_LENGTH_PX: f64 = 12.0;
 
 /// A triangle as the path-length tracer uses it: the ray through a pixel hits it exactly when
 /// the pixel lies in its projection (a pinhole maps the triangle onto the image), and then at
@@ -235,7 +235,7 @@ pub fn edge_offset_px(
     // Path lengths traced finely (every sample) from 2 px inside to 1 px outside, where the
     // rim's square-root profile lives, and every fourth sample beyond, where the path changes
     // slowly; linear in between. A third of the rays of a uniform trace.
-    let fine = |k: usize| (-2.0..=1.0).contains(&s_of(k));
+    let fine = |k: usize| (-4.0..=1.0).contains(&s_of(k));
     let traced: Vec<(usize, f64)> = (0..count)
         .filter(|&k| fine(k) || k % 4 == 0 || k + 1 == count)
         .map(|k| (k, lengths.length_mm(&(pixel + s_of(k) * n))))
