@@ -159,6 +159,9 @@ pub struct FramesCheckArgs {
     /// Robust weights of the registration.
     #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::None)]
     pub robust: fluorotrack::registration::lm::Robust,
+    /// Detect contours without the rim correction.
+    #[arg(long)]
+    pub no_rim_correction: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -171,6 +174,7 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
         frames: args.frames,
         tracking: args.tracking,
         robust: args.robust,
+        rim_correction: !args.no_rim_correction,
     };
     let report = fluorotrack::experiment::frames_check::frames_check(&options, || bar.inc(1))
         .context("frames-check")?;
@@ -241,11 +245,11 @@ pub struct JtmlFramesArgs {
     /// more than the default).
     #[arg(long, default_value_t = 0.8)]
     pub metal_ratio: f64,
-    /// Turn the model-based rim correction on. Off by default here: these 8-bit frames carry
-    /// an unknown display curve, so their grey levels are not the linear transmission the edge
-    /// model assumes (measured: with it on, no component registers).
+    /// Turn the model-based rim correction off (these 8-bit frames carry an unknown display
+    /// curve, so the edge model only approximates them; measured: the tibial fits are closer
+    /// to the reference with it).
     #[arg(long)]
-    pub rim_correction: bool,
+    pub no_rim_correction: bool,
     /// Attenuation of the femoral material for the rim correction (mm⁻¹).
     #[arg(long)]
     pub femoral_mu_per_mm: Option<f64>,
@@ -266,7 +270,7 @@ pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
     let d = fluorotrack::contours::detect::DetectorParams::default();
     let params = fluorotrack::contours::detect::DetectorParams {
         metal_ratio: args.metal_ratio,
-        rim_correction: args.rim_correction,
+        rim_correction: !args.no_rim_correction,
         femoral_mu_per_mm: args.femoral_mu_per_mm.unwrap_or(d.femoral_mu_per_mm),
         tibial_mu_per_mm: args.tibial_mu_per_mm.unwrap_or(d.tibial_mu_per_mm),
         ..d

@@ -93,6 +93,8 @@ pub struct FramesCheckOptions {
     pub tracking: bool,
     /// Robust weights of the registration.
     pub robust: crate::registration::lm::Robust,
+    /// Correct the contours' rim bias ([`crate::contours::rim`]).
+    pub rim_correction: bool,
 }
 
 /// What `experiment frames-check` prints.
@@ -149,6 +151,7 @@ pub fn frames_check(
     let params = DetectorParams {
         response_gamma: settings.xray.gamma,
         offset_dn: settings.xray.offset_dn,
+        rim_correction: options.rim_correction,
         ..DetectorParams::default()
     };
     let map_params = DistanceMapParams::default();
