@@ -156,6 +156,12 @@ pub struct FramesCheckArgs {
     /// Also print one line per frame and component (errors, points, why a fit was refused).
     #[arg(long)]
     pub per_frame: bool,
+    /// Robust weights of the registration.
+    #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::None)]
+    pub robust: fluorotrack::registration::lm::Robust,
+    /// Detect contours without the rim correction.
+    #[arg(long)]
+    pub no_rim_correction: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -167,6 +173,8 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
     let options = fluorotrack::experiment::frames_check::FramesCheckOptions {
         frames: args.frames,
         tracking: args.tracking,
+        robust: args.robust,
+        rim_correction: !args.no_rim_correction,
     };
     let report = fluorotrack::experiment::frames_check::frames_check(&options, || bar.inc(1))
         .context("frames-check")?;
@@ -177,8 +185,12 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
     }
     println!(
         "end to end on {} synthetic frames (distortion calibrated from the grid frame: fit {:.3} px RMS), \
-         start = previous frame's truth + 2 mm / 2° per axis, {} registration settings; {:.0} ms per frame (median, both components):",
-        report.frames, report.distortion_fit_rms_px, report.registration, report.frame_ms.median
+         start = previous frame's truth + 2 mm / 2° per axis, {} registration settings ({:?} weights); {:.0} ms per frame (median, both components):",
+        report.frames,
+        report.distortion_fit_rms_px,
+        report.registration,
+        report.robust,
+        report.frame_ms.median
     );
     if args.per_frame {
         for r in &report.rows {
@@ -233,20 +245,20 @@ pub struct JtmlFramesArgs {
     /// more than the default).
     #[arg(long, default_value_t = 0.8)]
     pub metal_ratio: f64,
-    /// Turn the model-based rim correction on. Off by default here: these 8-bit frames carry
-    /// an unknown display curve, so their grey levels are not the linear transmission the edge
-    /// model assumes (measured: with it on, no component registers).
+    /// Turn the model-based rim correction off (these 8-bit frames carry an unknown display
+    /// curve, so the edge model only approximates them; measured: the tibial fits are closer
+    /// to the reference with it).
     #[arg(long)]
-    pub rim_correction: bool,
+    pub no_rim_correction: bool,
     /// Attenuation of the femoral material for the rim correction (mm⁻¹).
     #[arg(long)]
     pub femoral_mu_per_mm: Option<f64>,
     /// Attenuation of the tibial material for the rim correction (mm⁻¹).
     #[arg(long)]
     pub tibial_mu_per_mm: Option<f64>,
-    /// Robust weights of the registration (real frames keep edges no model explains: bone,
-    /// wires, internal edges).
-    #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::HuberThenTukey)]
+    /// Robust weights of the registration (measured on these frames: Huber→Tukey registers 2
+    /// of 6 components, plain least squares 4).
+    #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::None)]
     pub robust: fluorotrack::registration::lm::Robust,
     /// Print one JSON object instead of a table.
     #[arg(long)]
@@ -258,7 +270,7 @@ pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
     let d = fluorotrack::contours::detect::DetectorParams::default();
     let params = fluorotrack::contours::detect::DetectorParams {
         metal_ratio: args.metal_ratio,
-        rim_correction: args.rim_correction,
+        rim_correction: !args.no_rim_correction,
         femoral_mu_per_mm: args.femoral_mu_per_mm.unwrap_or(d.femoral_mu_per_mm),
         tibial_mu_per_mm: args.tibial_mu_per_mm.unwrap_or(d.tibial_mu_per_mm),
         ..d
