@@ -19,7 +19,7 @@ use super::stages::depth::DepthStage;
 use super::stages::predictor::Predictor;
 use super::stages::recorder::RecorderStage;
 use super::stages::registration::RegistrationStage;
-use super::transport::{Bus, TransportError};
+use super::transport::{Bus, Element, Header, Inbox, Subscriber, TransportError};
 
 /// How long an idle loop sleeps before looking at its stop flag again.
 const IDLE_WAIT: Duration = Duration::from_millis(200);
@@ -76,6 +76,30 @@ fn tr(stage: StageId) -> impl Fn(TransportError) -> StageError {
     move |source| StageError::Transport {
         stage: stage.name(),
         source,
+    }
+}
+
+/// The loop of a stage with one input: drains `sub`, hands each message to `handle` (which
+/// publishes the result and says whether the message was the end of the stream), and sleeps
+/// in the inbox when there is nothing to do.
+fn single_input_loop<H: Header, E: Element>(
+    ctx: &LoopContext,
+    me: StageId,
+    sub: &mut Subscriber<H, E>,
+    inbox: &mut Inbox,
+    mut handle: impl FnMut(&H, &[E]) -> Result<bool, TransportError>,
+) -> Result<(), StageError> {
+    let e = tr(me);
+    ctx.ready();
+    loop {
+        let mut ended = false;
+        while let Some(r) = sub.try_recv(&mut handle).map_err(&e)? {
+            ended |= r.map_err(&e)?;
+        }
+        if ended || ctx.stopped() {
+            return Ok(());
+        }
+        inbox.wait(IDLE_WAIT).map_err(&e)?;
     }
 }
 
@@ -254,37 +278,24 @@ pub fn run_correction(
         .publisher::<FrameHeader, u16>(&ctx.topics.corrected)
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
-    ctx.ready();
-    loop {
-        let mut ended = false;
-        while let Some(r) = sub
-            .try_recv(|h, pixels| -> Result<bool, TransportError> {
-                if h.status() == Status::End {
-                    corrected.send(h, &[])?;
-                    return Ok(true);
-                }
-                let t = Instant::now();
-                if stage.check(h, pixels).is_ok() {
-                    corrected.send_with(stage.output_len(), |out| {
-                        let mut out_header = stage.process(h, pixels, out);
-                        out_header.stamps.set(me, elapsed_ns(t));
-                        out_header
-                    })?;
-                } else {
-                    let skipped = stage.process(h, pixels, &mut []);
-                    corrected.send(&skipped, &[])?;
-                }
-                Ok(false)
-            })
-            .map_err(&e)?
-        {
-            ended |= r.map_err(&e)?;
+    single_input_loop(ctx, me, &mut sub, &mut inbox, |h, pixels| {
+        if h.status() == Status::End {
+            corrected.send(h, &[])?;
+            return Ok(true);
         }
-        if ended || ctx.stopped() {
-            return Ok(());
+        let t = Instant::now();
+        if stage.check(h, pixels).is_ok() {
+            corrected.send_with(stage.output_len(), |out| {
+                let mut out_header = stage.process(h, pixels, out);
+                out_header.stamps.set(me, elapsed_ns(t));
+                out_header
+            })?;
+        } else {
+            let skipped = stage.process(h, pixels, &mut []);
+            corrected.send(&skipped, &[])?;
         }
-        inbox.wait(IDLE_WAIT).map_err(&e)?;
-    }
+        Ok(false)
+    })
 }
 
 /// Contours: waits until both components have reported on the previous frame it sent (the
@@ -390,36 +401,23 @@ pub fn run_registration(
         .publisher::<PoseHeader, RayWire>(ctx.topics.conventional_of(component))
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
-    ctx.ready();
-    loop {
-        let mut ended = false;
-        while let Some(r) = sub
-            .try_recv(|h, points| -> Result<bool, TransportError> {
-                if h.status() == Status::End {
-                    let end = PoseHeader {
-                        frame_index: h.frame_index,
-                        component: super::messages::component_index(component) as u32,
-                        status: Status::End as u32,
-                        ..Default::default()
-                    };
-                    out.send(&end, &[])?;
-                    return Ok(true);
-                }
-                let t = Instant::now();
-                let (mut header, rays) = stage.process(h, points);
-                header.stamps.set(me, elapsed_ns(t));
-                out.send(&header, &rays)?;
-                Ok(false)
-            })
-            .map_err(&e)?
-        {
-            ended |= r.map_err(&e)?;
+    single_input_loop(ctx, me, &mut sub, &mut inbox, |h, points| {
+        if h.status() == Status::End {
+            let end = PoseHeader {
+                frame_index: h.frame_index,
+                component: super::messages::component_index(component) as u32,
+                status: Status::End as u32,
+                ..Default::default()
+            };
+            out.send(&end, &[])?;
+            return Ok(true);
         }
-        if ended || ctx.stopped() {
-            return Ok(());
-        }
-        inbox.wait(IDLE_WAIT).map_err(&e)?;
-    }
+        let t = Instant::now();
+        let (mut header, rays) = stage.process(h, points);
+        header.stamps.set(me, elapsed_ns(t));
+        out.send(&header, &rays)?;
+        Ok(false)
+    })
 }
 
 /// Depth refinement of one component: conventional pose → refined pose.
@@ -434,30 +432,17 @@ pub fn run_depth(bus: &Bus, ctx: &LoopContext, stage: &DepthStage) -> Result<(),
         .publisher::<PoseHeader, RayWire>(ctx.topics.refined_of(component))
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
-    ctx.ready();
-    loop {
-        let mut ended = false;
-        while let Some(r) = sub
-            .try_recv(|h, rays| -> Result<bool, TransportError> {
-                if h.status() == Status::End {
-                    out.send(h, &[])?;
-                    return Ok(true);
-                }
-                let t = Instant::now();
-                let mut refined = stage.process(h, rays);
-                refined.stamps.set(me, elapsed_ns(t));
-                out.send(&refined, &[])?;
-                Ok(false)
-            })
-            .map_err(&e)?
-        {
-            ended |= r.map_err(&e)?;
+    single_input_loop(ctx, me, &mut sub, &mut inbox, |h, rays| {
+        if h.status() == Status::End {
+            out.send(h, &[])?;
+            return Ok(true);
         }
-        if ended || ctx.stopped() {
-            return Ok(());
-        }
-        inbox.wait(IDLE_WAIT).map_err(&e)?;
-    }
+        let t = Instant::now();
+        let mut refined = stage.process(h, rays);
+        refined.stamps.set(me, elapsed_ns(t));
+        out.send(&refined, &[])?;
+        Ok(false)
+    })
 }
 
 /// Recorder: writes raw (and corrected) frames as they come, assembles each frame's results,
