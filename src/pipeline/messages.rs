@@ -319,8 +319,9 @@ pub struct PredictionWire {
     pub recovering: u32,
     /// Contour points of this component in the payload.
     pub points: u32,
-    /// Alignment padding.
-    pub _pad: u32,
+    /// 1 when the contour stage re-centred `start` on the frame's edges (the prediction was
+    /// uncertain: first frame, a gap, a lost track); `start` is then the re-centred pose.
+    pub recentred: u32,
 }
 
 /// Header of the contour message of one frame.

@@ -17,7 +17,7 @@ use crate::model::Component;
 /// Frames the capture stage lets into the pipeline before the recorder has finished the
 /// oldest: enough to keep correction busy while contours wait for the previous frame's
 /// poses, few enough that a frame's latency is its own processing.
-pub const MAX_IN_FLIGHT: u64 = 3;
+pub const MAX_IN_FLIGHT: u64 = 5;
 
 /// Samples a subscriber may queue (one more than the frames in flight).
 pub const SUBSCRIBER_BUFFER: usize = MAX_IN_FLIGHT as usize + 1;

@@ -23,7 +23,7 @@ use super::stages::correction::CorrectionStage;
 use super::stages::depth::DepthStage;
 use super::stages::predictor::Predictor;
 use super::stages::recorder::{RecorderStage, RecorderTotals};
-use super::stages::registration::{DivergenceLimits, RegistrationStage};
+use super::stages::registration::{DivergenceLimits, RegistrationStage, Schedules};
 use super::transport::Bus;
 use super::transport::local::LocalBus;
 use crate::contours::detect::DetectorParams;
@@ -106,6 +106,12 @@ pub struct TrackingParams {
     pub recover_band_px: f64,
     /// Constant-velocity prediction from the last two poses (else the last pose).
     pub constant_velocity: bool,
+    /// Re-centre an uncertain prediction (first frame, after a gap or a lost track) in the
+    /// image plane on the frame's edges before detecting in the band around it.
+    pub recentre: bool,
+    /// LM iterations of a fit that recovers a lost track (from the last good pose,
+    /// re-centred): bounded so that one recovery cannot stall a live stream.
+    pub recover_iterations: usize,
     /// Fewest contour points to register a component.
     pub min_points: usize,
     /// LM iterations per fit while tracking.
@@ -124,6 +130,8 @@ impl Default for TrackingParams {
             band_px: 15.0,
             recover_band_px: 30.0,
             constant_velocity: true,
+            recentre: true,
+            recover_iterations: 120,
             min_points: 30,
             max_iterations: 60,
             result_timeout_ms: 1500,
@@ -487,29 +495,40 @@ impl SessionPlan {
         ];
         let t = &self.config.tracking;
         Ok((
-            ContourStage::new(self.scope, self.detector, meshes, t.recover_band_px),
+            ContourStage::new(
+                self.scope,
+                self.detector,
+                meshes,
+                t.recover_band_px,
+                t.recentre,
+            ),
             Predictor::new(initial, t.constant_velocity),
         ))
     }
 
-    fn registration_params(&self) -> (RegistrationParams, RegistrationParams) {
+    fn registration_schedules(&self) -> Schedules {
+        let t = &self.config.tracking;
         let mut tracking = RegistrationParams::tracking();
-        tracking.lm.max_iterations = self.config.tracking.max_iterations;
-        (tracking, RegistrationParams::default())
+        tracking.lm.max_iterations = t.max_iterations;
+        let mut recovery = tracking;
+        recovery.lm.max_iterations = t.recover_iterations;
+        Schedules {
+            tracking,
+            recovery,
+            cold: RegistrationParams::default(),
+        }
     }
 
     /// The registration stage of a component.
     pub fn registration_stage(&self, c: Component) -> Result<RegistrationStage, SessionError> {
         let mesh = self.mesh(c)?;
         let map = self.map(&mesh)?;
-        let (tracking, cold) = self.registration_params();
         Ok(RegistrationStage::new(
             c,
             self.scope,
             mesh,
             map,
-            tracking,
-            cold,
+            self.registration_schedules(),
             self.config.tracking.divergence,
             self.config.tracking.min_points,
         ))
@@ -519,7 +538,7 @@ impl SessionPlan {
     pub fn depth_stage(&self, c: Component) -> Result<DepthStage, SessionError> {
         let mesh = self.mesh(c)?;
         let map = self.map(&mesh)?;
-        let (tracking, _) = self.registration_params();
+        let tracking = self.registration_schedules().tracking;
         Ok(DepthStage::new(
             c,
             self.scope,

@@ -5,7 +5,13 @@
 //! renders the latest passed instant and counts the skipped ones as dropped. The frame is
 //! rendered before its instant and handed over at it. Unpaced, it delivers every frame as
 //! fast as asked, identically on every run.
+//!
+//! Paced, the frames of one trial cycle are rendered once, before the clock starts, and a run
+//! longer than the trial repeats them (same noise every cycle). A real camera costs the
+//! tracker no CPU; rendering a 1024² frame takes ~90 ms, two thirds of a core at 7.5 fps on
+//! the 2-core target machine, and would compete with the stages it is meant to feed.
 
+use crate::imaging::GrayFrame;
 use crate::pipeline::capture::{
     CaptureError, CaptureItem, CapturedFrame, DetectorResponse, FrameSource, FrameTruth, GridShot,
     OpenOptions, SourceContext, sleep_until,
@@ -28,6 +34,8 @@ pub(super) struct SyntheticSource {
     dropped: u64,
     context: SourceContext,
     description: String,
+    /// Paced: the pre-rendered trial cycle (filled on the first request).
+    cycle: Vec<GrayFrame>,
 }
 
 impl SyntheticSource {
@@ -120,7 +128,31 @@ impl SyntheticSource {
             dropped: 0,
             context,
             description,
+            cycle: Vec::new(),
         })
+    }
+
+    /// Frame `k`: rendered now (unpaced) or taken from the pre-rendered cycle (paced).
+    fn frame(&mut self, k: u64) -> Result<GrayFrame, CaptureError> {
+        if !self.paced {
+            return Ok(self.world.render_repeating(k)?);
+        }
+        let trial = self.world.truth().len() as u64;
+        let i = (k % trial) as usize;
+        match self.cycle.get(i) {
+            Some(f) => Ok(f.clone()),
+            None => Ok(self.world.render_repeating(k)?),
+        }
+    }
+
+    /// Renders the frames of one cycle (or of the whole run, if shorter).
+    fn prerender(&mut self) -> Result<(), CaptureError> {
+        let n = (self.world.truth().len() as u64).min(self.total);
+        tracing::info!("synthetic capture: rendering {n} frames before the clock starts");
+        self.cycle = (0..n)
+            .map(|k| self.world.render_repeating(k))
+            .collect::<Result<_, _>>()?;
+        Ok(())
     }
 
     fn instant_ns(&self, start_ns: u64, k: u64) -> u64 {
@@ -132,6 +164,9 @@ impl FrameSource for SyntheticSource {
     fn next_item(&mut self) -> Result<Option<CaptureItem>, CaptureError> {
         if self.options.stop.is_stopped() {
             return Ok(None);
+        }
+        if self.paced && self.start_ns.is_none() && self.cycle.is_empty() {
+            self.prerender()?;
         }
         let clock = std::sync::Arc::clone(&self.options.clock);
         let start_ns = *self.start_ns.get_or_insert_with(|| clock.now_ns());
@@ -153,7 +188,7 @@ impl FrameSource for SyntheticSource {
         if k >= self.total {
             return Ok(None);
         }
-        let frame = self.world.render_repeating(k)?;
+        let frame = self.frame(k)?;
         if self.paced && !sleep_until(&*clock, self.instant_ns(start_ns, k), &self.options.stop) {
             return Ok(None);
         }

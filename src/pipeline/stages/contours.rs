@@ -1,12 +1,16 @@
 //! Contour stage: corrected frame + warm-start predictions → contour points of both
 //! components (Sec. II-C, automated: `contours::detect`).
 
+use crate::contours::ContourPoint;
 use crate::contours::detect::{DetectorParams, Prediction, detect_contours};
 use crate::imaging::{Fluoroscope, FrameRef};
 use crate::model::TriMesh;
 use crate::pipeline::messages::{
-    COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PredictionWire, Reason, Status,
+    COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseWire, PredictionWire, Reason,
+    Status,
 };
+use crate::pose::Pose;
+use crate::registration::frame::{ALIGN_BAND_PX, align_in_plane};
 
 /// The contour stage.
 pub struct ContourStage {
@@ -14,22 +18,92 @@ pub struct ContourStage {
     params: DetectorParams,
     meshes: [TriMesh; 2],
     recover_band_px: f64,
+    recentre: bool,
+}
+
+/// Whether a prediction may be far from where the component is: the configured start pose,
+/// a step over dropped or failed frames, or the last good pose of a lost track. The chair
+/// rise moves a component by up to 12 mm (about 30 px) per frame at 7.5 fps and a
+/// constant-velocity step misses by up to 8 mm over one frame but 19 mm over two (measured on
+/// the synthetic trial's truth), past what a band that keeps neighbouring edges out covers.
+pub fn uncertain(p: &PredictionWire, frame_index: u64) -> bool {
+    p.recovering != 0 || p.from_frame == u64::MAX || frame_index > p.from_frame.saturating_add(1)
 }
 
 impl ContourStage {
     /// A stage detecting with `params` (its `band_px` while tracking) and `recover_band_px`
-    /// around a prediction from a lost track.
+    /// around a prediction from a lost track; with `recentre`, [`uncertain`] predictions are
+    /// re-centred on the frame's edges first ([`align_in_plane`]).
     pub fn new(
         scope: Fluoroscope,
         params: DetectorParams,
         meshes: [TriMesh; 2],
         recover_band_px: f64,
+        recentre: bool,
     ) -> Self {
         Self {
             scope,
             params,
             meshes,
             recover_band_px,
+            recentre,
+        }
+    }
+
+    fn predictions<'a>(&'a self, starts: &[Pose]) -> Vec<Prediction<'a>> {
+        COMPONENTS
+            .iter()
+            .zip(&self.meshes)
+            .zip(starts)
+            .map(|((&component, mesh), pose)| Prediction {
+                component,
+                mesh,
+                camera_from_model: *pose,
+            })
+            .collect()
+    }
+
+    /// Moves the uncertain starts parallel to the image plane onto the edges of a wide band
+    /// around all predictions (the registration then fits all six DOF from there). A wide
+    /// detection that fails leaves the starts as they were: the narrow one reports why.
+    fn recentre(
+        &self,
+        view: FrameRef<'_>,
+        frame_index: u64,
+        predictions: &mut [PredictionWire; 2],
+        starts: &mut [Pose],
+    ) {
+        let which: Vec<usize> = (0..2)
+            .filter(|&i| uncertain(&predictions[i], frame_index))
+            .collect();
+        if which.is_empty() {
+            return;
+        }
+        let search = DetectorParams {
+            band_px: self.params.band_px.max(ALIGN_BAND_PX),
+            ..self.params
+        };
+        let set = match detect_contours(view, &self.scope, &search, &self.predictions(starts)) {
+            Ok(set) => set,
+            Err(e) => {
+                tracing::debug!("frame {frame_index}: no re-centring, wide detection failed: {e}");
+                return;
+            }
+        };
+        let edges: Vec<ContourPoint> = set
+            .femoral
+            .iter()
+            .chain(&set.tibial)
+            .chain(&set.unassigned)
+            .copied()
+            .collect();
+        for i in which {
+            let moved = align_in_plane(&edges, &self.meshes[i], &starts[i], &self.scope);
+            if moved != starts[i] {
+                starts[i] = moved;
+                predictions[i].start = PoseWire::from(&moved);
+                predictions[i].recentred = 1;
+            }
         }
     }
 
@@ -80,23 +154,21 @@ impl ContourStage {
             },
             ..self.params
         };
-        let preds: Vec<Prediction> = COMPONENTS
-            .iter()
-            .zip(&self.meshes)
-            .zip(&starts)
-            .map(|((&component, mesh), pose)| Prediction {
-                component,
-                mesh,
-                camera_from_model: *pose,
-            })
-            .collect();
         let view = FrameRef {
             width: frame.width,
             height: frame.height,
             bits: frame.bits as u8,
             pixels,
         };
-        match detect_contours(view, &self.scope, &params, &preds) {
+        if self.recentre {
+            self.recentre(
+                view,
+                frame.frame_index,
+                &mut header.predictions,
+                &mut starts,
+            );
+        }
+        match detect_contours(view, &self.scope, &params, &self.predictions(&starts)) {
             Ok(set) => {
                 let mut points = Vec::new();
                 for (i, c) in COMPONENTS.into_iter().enumerate() {

@@ -92,7 +92,7 @@ impl Predictor {
                 constant_velocity: 0,
                 recovering: lost as u32,
                 points: 0,
-                _pad: 0,
+                recentred: 0,
             };
         };
         let mut start = last.pose;
@@ -117,7 +117,7 @@ impl Predictor {
             constant_velocity: cv as u32,
             recovering: lost as u32,
             points: 0,
-            _pad: 0,
+            recentred: 0,
         }
     }
 }

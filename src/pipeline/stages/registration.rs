@@ -48,6 +48,20 @@ impl DivergenceLimits {
     }
 }
 
+/// The registration settings of the three situations a frame can be in.
+#[derive(Debug, Clone, Copy)]
+pub struct Schedules {
+    /// Predicted from a tracked pose: a short warm LM.
+    pub tracking: RegistrationParams,
+    /// Recovering a lost track from the last good pose (re-centred by the contour stage):
+    /// the warm LM with more iterations and fresh ray searches, bounded so that a live
+    /// stream is not stalled by it; a failure is retried on the next frame.
+    pub recovery: RegistrationParams,
+    /// The very first frame, from the configured pose, which may be several millimetres
+    /// and degrees off: the cold schedule with coarse stages and restarts (once per session).
+    pub cold: RegistrationParams,
+}
+
 /// Previous frame's rays, for ray-search hints.
 struct Previous {
     frame_index: u64,
@@ -61,26 +75,21 @@ pub struct RegistrationStage {
     scope: Fluoroscope,
     mesh: TriMesh,
     map: DistanceMap,
-    params: RegistrationParams,
-    recover_params: RegistrationParams,
+    schedules: Schedules,
     limits: DivergenceLimits,
     min_points: usize,
     previous: Option<Previous>,
 }
 
 impl RegistrationStage {
-    /// A stage for `component` (its mesh and distance map) with tracking `params` for
-    /// frames predicted from a tracked pose, and `recover_params` (a cold-start schedule with
-    /// coarse stages and restarts) for the first frame and after a lost track, whose start
-    /// can be several millimetres and degrees off.
-    #[allow(clippy::too_many_arguments)]
+    /// A stage for `component` (its mesh and distance map) with the [`Schedules`] of
+    /// tracked, recovering and first frames.
     pub fn new(
         component: Component,
         scope: Fluoroscope,
         mesh: TriMesh,
         map: DistanceMap,
-        params: RegistrationParams,
-        recover_params: RegistrationParams,
+        schedules: Schedules,
         limits: DivergenceLimits,
         min_points: usize,
     ) -> Self {
@@ -89,8 +98,7 @@ impl RegistrationStage {
             scope,
             mesh,
             map,
-            params,
-            recover_params,
+            schedules,
             limits,
             min_points,
             previous: None,
@@ -166,22 +174,14 @@ impl RegistrationStage {
                 let prev = RayCost::new(&self.map, &self.scope, &p.points);
                 cost.hints_from_nearest(&prev, &p.lambdas)
             });
-        let cold = prediction.recovering != 0 || prediction.from_frame == u64::MAX;
-        let result = register_warm(
-            &mut cost,
-            &start,
-            if cold {
-                Hints::Global
-            } else {
-                Hints::Sparse(hints.as_deref())
-            },
-            Method::Conventional,
-            if cold {
-                &self.recover_params
-            } else {
-                &self.params
-            },
-        );
+        let (params, hints) = if prediction.recovering != 0 {
+            (&self.schedules.recovery, Hints::Global)
+        } else if prediction.from_frame == u64::MAX {
+            (&self.schedules.cold, Hints::Global)
+        } else {
+            (&self.schedules.tracking, Hints::Sparse(hints.as_deref()))
+        };
+        let result = register_warm(&mut cost, &start, hints, Method::Conventional, params);
         match result {
             Ok(r) => {
                 // Depth is the poorly observed DOF a conventional fit may get wrong by
