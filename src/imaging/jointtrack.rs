@@ -4,7 +4,9 @@
 //! point x and y offsets from the image centre (mm, x right, y up), pixel pitch (mm).
 //! `JT_EULER_312` holds one comma-separated row per frame after the tag and a column-header
 //! line: `x_tran, y_tran, z_tran` (mm), `z_rot, x_rot, y_rot` (degrees), rotation
-//! `Rz·Rx·Ry` mapping model to camera (see [`crate::pose`]).
+//! `Rz·Rx·Ry` mapping model to camera (see [`crate::pose`]). Row k is frame k; a frame
+//! without a pose is the row `NOT_OPTIMIZED,0,0,0,0,0` ([`NOT_OPTIMIZED`]), the marker
+//! JointTrack Auto writes and skips on load without shifting the frames after it.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -209,8 +211,43 @@ pub fn write_calibration_toml(path: &Path, f: &Fluoroscope) -> Result<(), JointT
     write_atomically(path, &text)
 }
 
-/// Parses `JT_EULER_312` text into one pose per row.
+/// First field of a `JT_EULER_312` row for a frame without a pose (JointTrack Auto's
+/// marker: the row keeps its place, so row k stays frame k).
+pub const NOT_OPTIMIZED: &str = "NOT_OPTIMIZED";
+
+/// Parses `JT_EULER_312` text into one pose per row; a `NOT_OPTIMIZED` row is an error
+/// naming its line (use [`parse_euler312_rows`] where frames may lack a pose).
 pub fn parse_euler312(text: &str, path: &Path) -> Result<Vec<Pose>, JointTrackError> {
+    let rows = parse_rows(text, path)?;
+    rows.into_iter()
+        .map(|(line, pose)| {
+            pose.ok_or_else(|| {
+                parse_err(
+                    path,
+                    line,
+                    format!("{NOT_OPTIMIZED} row: this frame has no pose"),
+                )
+            })
+        })
+        .collect()
+}
+
+/// Parses `JT_EULER_312` text into one entry per row (frame), `None` for a
+/// `NOT_OPTIMIZED` row.
+pub fn parse_euler312_rows(text: &str, path: &Path) -> Result<Vec<Option<Pose>>, JointTrackError> {
+    Ok(parse_rows(text, path)?
+        .into_iter()
+        .map(|(_, pose)| pose)
+        .collect())
+}
+
+/// Reads a `JT_EULER_312` file whose rows may be `NOT_OPTIMIZED`.
+pub fn read_euler312_rows(path: &Path) -> Result<Vec<Option<Pose>>, JointTrackError> {
+    parse_euler312_rows(&read_text(path)?, path)
+}
+
+/// Rows with their 1-based line numbers.
+fn parse_rows(text: &str, path: &Path) -> Result<Vec<(usize, Option<Pose>)>, JointTrackError> {
     let mut lines = text
         .lines()
         .enumerate()
@@ -233,6 +270,15 @@ pub fn parse_euler312(text: &str, path: &Path) -> Result<Vec<Pose>, JointTrackEr
         if fields.first().is_some_and(|f| f.starts_with("x_tran")) {
             continue; // column header
         }
+        // JointTrack Auto writes `NOT_OPTIMIZED,\t0,\t0,\t0,\t0,\t0,` (a trailing comma).
+        let fields: Vec<&str> = match fields.split_last() {
+            Some((last, rest)) if last.is_empty() && rest.len() == 6 => rest.to_vec(),
+            _ => fields,
+        };
+        if fields.first() == Some(&NOT_OPTIMIZED) {
+            poses.push((n, None));
+            continue;
+        }
         if fields.len() != 6 {
             return Err(parse_err(
                 path,
@@ -253,11 +299,14 @@ pub fn parse_euler312(text: &str, path: &Path) -> Result<Vec<Pose>, JointTrackEr
                     parse_err(path, n, format!("column {}: {f:?} is not a number", k + 1))
                 })?;
         }
-        poses.push(pose_from_euler312(
-            Vector3::new(v[0], v[1], v[2]),
-            v[3].to_radians(),
-            v[4].to_radians(),
-            v[5].to_radians(),
+        poses.push((
+            n,
+            Some(pose_from_euler312(
+                Vector3::new(v[0], v[1], v[2]),
+                v[3].to_radians(),
+                v[4].to_radians(),
+                v[5].to_radians(),
+            )),
         ));
     }
     if poses.is_empty() {
@@ -273,10 +322,25 @@ pub fn read_euler312(path: &Path) -> Result<Vec<Pose>, JointTrackError> {
 
 /// Formats poses as `JT_EULER_312` text, one row per pose.
 pub fn format_euler312(poses: &[Pose]) -> String {
+    let rows: Vec<Option<Pose>> = poses.iter().copied().map(Some).collect();
+    format_euler312_rows(&rows)
+}
+
+/// Formats one row per frame as `JT_EULER_312` text; a frame without a pose (`None`) is a
+/// `NOT_OPTIMIZED` row, so later rows keep their frame.
+pub fn format_euler312_rows(rows: &[Option<Pose>]) -> String {
     let mut s = String::from(
         "JT_EULER_312\n          x_tran,          y_tran,          z_tran,                   z_rot,           x_rot,           y_rot\n",
     );
-    for p in poses {
+    for row in rows {
+        let Some(p) = row else {
+            let _ = writeln!(
+                s,
+                "{NOT_OPTIMIZED:>16},{:>16},{:>16},{:>24},{:>16},{:>16}",
+                0, 0, 0, 0, 0
+            );
+            continue;
+        };
         let (t, z, x, y) = euler312_from_pose(p);
         let _ = writeln!(
             s,
@@ -295,6 +359,11 @@ pub fn format_euler312(poses: &[Pose]) -> String {
 /// Writes a `JT_EULER_312` file.
 pub fn write_euler312(path: &Path, poses: &[Pose]) -> Result<(), JointTrackError> {
     write_atomically(path, &format_euler312(poses))
+}
+
+/// Writes a `JT_EULER_312` file with one row per frame, `NOT_OPTIMIZED` where `None`.
+pub fn write_euler312_rows(path: &Path, rows: &[Option<Pose>]) -> Result<(), JointTrackError> {
+    write_atomically(path, &format_euler312_rows(rows))
 }
 
 #[cfg(test)]
@@ -321,6 +390,48 @@ mod tests {
         let p = parse_euler312(FEM, Path::new("fem.jts")).unwrap();
         let back = parse_euler312(&format_euler312(&p), Path::new("x.jts")).unwrap();
         for (a, b) in p.iter().zip(&back) {
+            assert!((a.translation.vector - b.translation.vector).norm() < 1e-5);
+            assert!(a.rotation.angle_to(&b.rotation) < 1e-7);
+        }
+    }
+
+    #[test]
+    fn not_optimized_rows_keep_the_frames_after_them_in_place() {
+        // JointTrack Auto's own form of the marker (tabs, trailing comma) and ours.
+        let text = format!(
+            "{}NOT_OPTIMIZED,\t0,\t0,\t0,\t0,\t0,\n{}",
+            &FEM[..FEM.find("        18.52191").unwrap()],
+            &FEM[FEM.find("        18.52191").unwrap()..]
+        );
+        let rows = parse_euler312_rows(&text, Path::new("gap.jts")).unwrap();
+        assert_eq!(rows.len(), 3);
+        assert!(rows[0].is_none());
+        let first = rows[1].unwrap();
+        assert!((first.translation.vector.x - 18.52191).abs() < 1e-9);
+        // Strict readers (start poses) refuse the gap and name its line.
+        let e = parse_euler312(&text, Path::new("gap.jts"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("gap.jts:3:") && e.contains("NOT_OPTIMIZED"),
+            "{e}"
+        );
+
+        let written = format_euler312_rows(&[rows[1], None, rows[2]]);
+        assert_eq!(written.lines().count(), 5);
+        assert!(
+            written
+                .lines()
+                .nth(3)
+                .unwrap()
+                .trim_start()
+                .starts_with("NOT_OPTIMIZED,")
+        );
+        let back = parse_euler312_rows(&written, Path::new("w.jts")).unwrap();
+        assert_eq!(back.len(), 3);
+        assert!(back[1].is_none());
+        for (a, b) in [(rows[1], back[0]), (rows[2], back[2])] {
+            let (a, b) = (a.unwrap(), b.unwrap());
             assert!((a.translation.vector - b.translation.vector).norm() < 1e-5);
             assert!(a.rotation.angle_to(&b.rotation) < 1e-7);
         }
