@@ -53,6 +53,9 @@ enum Command {
     Run(cli::run::RunArgs),
     /// Re-track a recorded session.
     Replay(cli::run::ReplayArgs),
+    /// Track a folder of lab frames (JT_INTCALIB, STLs, JT_EULER_312 start poses) through the
+    /// pipeline; write the MCAP and one JT_EULER_312 row per frame and component.
+    Track(cli::track::TrackArgs),
     /// One pipeline stage as a process (started by `run`).
     Stage(cli::run::StageArgs),
     /// Built-in implant models.
@@ -268,6 +271,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Evaluate(args) => cli::evaluate::evaluate_cmd(args),
         Command::Run(args) => cli::run::run_cmd(args),
         Command::Replay(args) => cli::run::replay_cmd(args),
+        Command::Track(args) => cli::track::track_cmd(args),
         Command::Stage(args) => cli::run::stage_cmd(args),
         Command::Implants(ImplantsCommand::Export { dir }) => export_cmd(&dir),
         Command::CheckModel {

@@ -6,3 +6,4 @@ pub mod evaluate;
 pub mod register;
 pub mod run;
 pub mod synth;
+pub mod track;

@@ -74,7 +74,7 @@ pub struct StageArgs {
     pub resume: bool,
 }
 
-fn refuse_existing(out: &Path, force: bool) -> Result<()> {
+pub(super) fn refuse_existing(out: &Path, force: bool) -> Result<()> {
     if out.exists() && !force {
         bail!("{} exists; pass --force to replace it", out.display());
     }
@@ -157,7 +157,7 @@ fn run_session(
     Ok(())
 }
 
-fn out_stem(out: &Path) -> String {
+pub(super) fn out_stem(out: &Path) -> String {
     out.file_stem()
         .map(|s| {
             s.to_string_lossy()
