@@ -205,10 +205,17 @@ struct ScannedFrame {
     size_px: Option<(u32, u32)>,
 }
 
+/// What [`scan_frames`] found.
+struct Scan {
+    frames: Vec<ScannedFrame>,
+    /// The calibration's frame size (JointTrack files carry none: the first frame's).
+    scope: Option<(u32, u32)>,
+}
+
 /// Opens the source the way the pipeline will and reads every item once: the files in the
 /// adapter's order, and every one that cannot be read or has another size. Side files
 /// (calibration, models, start poses) are checked by the same open.
-fn scan_frames(capture: &CaptureConfig) -> Result<(Vec<ScannedFrame>, Option<(u32, u32)>)> {
+fn scan_frames(capture: &CaptureConfig) -> Result<Scan> {
     let mut source =
         open_source(capture, &OpenOptions::default()).context("opening the image sequence")?;
     let scope = source
@@ -243,7 +250,7 @@ fn scan_frames(capture: &CaptureConfig) -> Result<(Vec<ScannedFrame>, Option<(u3
         });
     }
     bar.finish_and_clear();
-    Ok((frames, scope))
+    Ok(Scan { frames, scope })
 }
 
 /// The meshes as the pipeline takes them (mm, outward-wound), written as binary STL into
@@ -368,7 +375,10 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
     // Start poses come from the pose files the flags name, never from the config.
     config.initial = Default::default();
 
-    let (frames, scope_size) = scan_frames(&config.capture)?;
+    let Scan {
+        frames,
+        scope: scope_size,
+    } = scan_frames(&config.capture)?;
     let bad: Vec<&ScannedFrame> = frames.iter().filter(|f| f.problem.is_some()).collect();
     if !bad.is_empty() && !args.skip_unreadable {
         let list: Vec<String> = bad

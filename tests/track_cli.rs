@@ -1,0 +1,312 @@
+//! `fluorotrack track --images …` on a short synthetic image sequence (written by
+//! `fluorotrack synth --images`): the JTS files hold one row per frame near the truth,
+//! threads and processes write the same rows, an unreadable frame keeps its row as
+//! `NOT_OPTIMIZED`, and bad inputs are refused with an error naming the file.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use fluorotrack::imaging::jointtrack::{read_euler312, read_euler312_rows};
+use fluorotrack::pipeline::capture::CaptureConfig;
+use fluorotrack::pipeline::session::{DistortionSource, PipelineConfig};
+use fluorotrack::pose::Pose;
+use fluorotrack::recording::track::TrackedRecording;
+
+const FRAMES: usize = 3;
+
+fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_fluorotrack")
+}
+
+fn fluorotrack(dir: &Path, args: &[&str]) -> Output {
+    Command::new(bin())
+        .args(args)
+        .env("FLUOROTRACK_RUNTIME_DIR", dir.join("runtime"))
+        .env("FLUOROTRACK_CACHE_DIR", dir.join("cache"))
+        .output()
+        .expect("fluorotrack runs")
+}
+
+fn ok(out: Output, what: &str) -> Output {
+    assert!(
+        out.status.success(),
+        "{what} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn failed(out: &Output, what: &str) -> String {
+    assert!(!out.status.success(), "{what} should have failed");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+const JTS_HEADER: &str = "JT_EULER_312\n          x_tran,          y_tran,          z_tran,                   z_rot,           x_rot,           y_rot\n";
+
+/// A synthetic sequence, start poses a few mm / degrees from its first frame (what a manual
+/// alignment gives: the values of configs/chair_rise_live.toml), and a run config for
+/// synthetic 12-bit frames (the shipped one is for 8-bit lab frames) with the distortion
+/// calibrated from the session's grid frame.
+struct Fixture {
+    dir: tempfile::TempDir,
+    images: PathBuf,
+}
+
+impl Fixture {
+    fn new() -> Self {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let images = dir.path().join("seq");
+        ok(
+            fluorotrack(
+                dir.path(),
+                &[
+                    "synth",
+                    "--images",
+                    images.to_str().unwrap(),
+                    "--frames",
+                    &FRAMES.to_string(),
+                ],
+            ),
+            "synth --images",
+        );
+        std::fs::write(
+            dir.path().join("init_fem.jts"),
+            format!("{JTS_HEADER}-15.0,49.0,-842.0,-3.0,1.5,-93.0\n"),
+        )
+        .unwrap();
+        std::fs::write(
+            dir.path().join("init_tib.jts"),
+            format!("{JTS_HEADER}-15.0,7.0,-842.0,-93.0,2.0,-87.0\n"),
+        )
+        .unwrap();
+        let shipped = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/image_sequence.toml"),
+        )
+        .unwrap();
+        let synthetic = shipped
+            .replace("metal_ratio = 0.8", "")
+            .replace("distortion = \"none\"", "distortion = \"grid\"");
+        assert_ne!(synthetic, shipped);
+        std::fs::write(dir.path().join("synthetic.toml"), synthetic).unwrap();
+        Self { dir, images }
+    }
+
+    fn path(&self, name: &str) -> PathBuf {
+        self.dir.path().join(name)
+    }
+
+    /// `track` on `images` with the fixture's files, writing `NAME.mcap` and `NAME/`; `extra`
+    /// adds flags or replaces the fixture's.
+    fn track(&self, images: &Path, name: &str, extra: &[&str]) -> Output {
+        let s = |p: PathBuf| p.to_str().unwrap().to_owned();
+        let mut args = vec![
+            "track".to_owned(),
+            "--images".to_owned(),
+            s(images.to_path_buf()),
+            "--calibration".to_owned(),
+            s(self.images.join("calibration.txt")),
+            "--femoral".to_owned(),
+            s(self.images.join("femoral.stl")),
+            "--tibial".to_owned(),
+            s(self.images.join("tibial.stl")),
+            "--init-femoral".to_owned(),
+            s(self.path("init_fem.jts")),
+            "--init-tibial".to_owned(),
+            s(self.path("init_tib.jts")),
+            "--out".to_owned(),
+            s(self.path(&format!("{name}.mcap"))),
+            "--jts-dir".to_owned(),
+            s(self.path(name)),
+            "--config".to_owned(),
+            s(self.path("synthetic.toml")),
+        ];
+        // A flag the fixture already gives takes the value in `extra` instead.
+        let mut i = 0;
+        while i < extra.len() {
+            match args.iter().position(|a| a == extra[i]) {
+                Some(at) if i + 1 < extra.len() => {
+                    args[at + 1] = extra[i + 1].to_owned();
+                    i += 2;
+                }
+                _ => {
+                    args.push(extra[i].to_owned());
+                    i += 1;
+                }
+            }
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        fluorotrack(self.dir.path(), &args)
+    }
+
+    fn truth(&self, file: &str) -> Vec<Pose> {
+        read_euler312(&self.images.join(file)).expect("truth")
+    }
+}
+
+fn errors(tracked: &Pose, truth: &Pose) -> (f64, f64, f64) {
+    let d = tracked.translation.vector - truth.translation.vector;
+    (
+        d.x.hypot(d.y),
+        d.z.abs(),
+        tracked.rotation.angle_to(&truth.rotation).to_degrees(),
+    )
+}
+
+#[test]
+fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
+    let f = Fixture::new();
+    let out = ok(
+        f.track(&f.images, "threads", &["--in-process", "--json"]),
+        "track --in-process",
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&out.stdout).expect("--json prints JSON");
+    assert_eq!(summary["frames"], FRAMES);
+    ok(f.track(&f.images, "processes", &[]), "track (processes)");
+
+    for (file, truth, max) in [
+        // (in-plane mm, depth mm, rotation °): the femoral component is tracked to the
+        // synthetic figures of the README; the tibial depth is the known weak DOF.
+        ("femoral.jts", "fem.jts", (0.3, 2.5, 0.5)),
+        ("tibial.jts", "tib.jts", (0.5, 8.0, 2.0)),
+    ] {
+        let truth = f.truth(truth);
+        let rows = read_euler312_rows(&f.path("threads").join(file)).expect("JTS reads back");
+        assert_eq!(rows.len(), FRAMES, "{file}: one row per frame");
+        let tracked: Vec<(usize, Pose)> = rows
+            .iter()
+            .enumerate()
+            .filter_map(|(k, p)| p.map(|p| (k, p)))
+            .collect();
+        assert!(
+            tracked.len() + 1 >= FRAMES,
+            "{file}: only {} of {FRAMES} frames tracked",
+            tracked.len()
+        );
+        for (k, p) in tracked {
+            let (in_plane, depth, rot) = errors(&p, &truth[k]);
+            assert!(
+                in_plane < max.0 && depth < max.1 && rot < max.2,
+                "{file} frame {k}: in-plane {in_plane:.3} mm, depth {depth:.3} mm, rotation {rot:.3}°"
+            );
+        }
+        // Same frames, same stage code: processes write the same file.
+        assert_eq!(
+            std::fs::read_to_string(f.path("threads").join(file)).unwrap(),
+            std::fs::read_to_string(f.path("processes").join(file)).unwrap(),
+            "{file}: threads and processes differ"
+        );
+    }
+    let femoral_rows = read_euler312_rows(&f.path("threads/femoral.jts")).unwrap();
+    assert!(
+        femoral_rows.iter().all(Option::is_some),
+        "femoral lost a frame"
+    );
+    let rec = TrackedRecording::open(&f.path("threads.mcap")).expect("recording opens");
+    assert_eq!(rec.frames().unwrap().len(), FRAMES);
+}
+
+#[test]
+fn unreadable_frames_are_refused_or_kept_as_not_optimized_rows() {
+    let f = Fixture::new();
+    // The middle frame of the session is damaged (frames.csv still lists it).
+    let broken = f.images.join("frame_0001.tif");
+    std::fs::write(&broken, b"II*\0 not really a TIFF").unwrap();
+    let err = failed(&f.track(&f.images, "refused", &["--in-process"]), "track");
+    assert!(
+        err.contains("frame_0001.tif") && err.contains("--skip-unreadable"),
+        "{err}"
+    );
+    assert!(!f.path("refused.mcap").exists());
+    assert!(!f.path("refused").exists());
+
+    ok(
+        f.track(&f.images, "skipped", &["--in-process", "--skip-unreadable"]),
+        "track --skip-unreadable",
+    );
+    let rows = read_euler312_rows(&f.path("skipped/femoral.jts")).unwrap();
+    assert_eq!(rows.len(), FRAMES, "the damaged frame keeps its row");
+    assert!(rows[0].is_some());
+    assert!(rows[1].is_none(), "the damaged frame has no pose");
+    let text = std::fs::read_to_string(f.path("skipped/tibial.jts")).unwrap();
+    assert!(
+        text.lines()
+            .nth(3)
+            .unwrap()
+            .trim_start()
+            .starts_with("NOT_OPTIMIZED,"),
+        "{text}"
+    );
+}
+
+#[test]
+fn bad_inputs_are_refused_with_an_error_naming_the_file() {
+    let f = Fixture::new();
+    // A calibration for frames of another size.
+    let small = f.path("calibration_512.toml");
+    std::fs::write(
+        &small,
+        "[fluoroscope]\nprincipal_distance_mm = 1050.0\nprincipal_offset_x_mm = 0.0\n\
+         principal_offset_y_mm = 0.0\npixel_pitch_mm = 0.6\nwidth_px = 512\nheight_px = 512\n",
+    )
+    .unwrap();
+    let err = failed(
+        &f.track(
+            &f.images,
+            "size",
+            &["--in-process", "--calibration", small.to_str().unwrap()],
+        ),
+        "track with a 512² calibration",
+    );
+    assert!(
+        err.contains("calibration_512.toml")
+            && err.contains("512×512")
+            && err.contains("1024×1024"),
+        "{err}"
+    );
+    // A model that is not there.
+    let err = failed(
+        &f.track(
+            &f.images,
+            "nostl",
+            &["--in-process", "--femoral", "/nonexistent/fem.stl"],
+        ),
+        "track without the femoral STL",
+    );
+    assert!(err.contains("/nonexistent/fem.stl"), "{err}");
+    // A folder without frames.
+    let empty = f.path("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let err = failed(&f.track(&empty, "empty", &["--in-process"]), "empty folder");
+    assert!(err.contains("empty") && err.contains("no frames"), "{err}");
+    // Existing outputs are kept unless --force.
+    let dir = f.path("existing");
+    std::fs::create_dir(&dir).unwrap();
+    std::fs::write(dir.join("tibial.jts"), "keep me").unwrap();
+    let err = failed(
+        &f.track(&f.images, "existing", &["--in-process"]),
+        "existing",
+    );
+    assert!(
+        err.contains("tibial.jts") && err.contains("--force"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(dir.join("tibial.jts")).unwrap(),
+        "keep me"
+    );
+}
+
+#[test]
+fn the_image_sequence_config_loads_as_the_lab_case() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/image_sequence.toml");
+    let config = PipelineConfig::load(&path).expect("configs/image_sequence.toml loads");
+    assert!(matches!(config.capture, CaptureConfig::Images { .. }));
+    // Lab frames are stored corrected; start poses come from the pose files, not the config.
+    assert_eq!(config.distortion, DistortionSource::None);
+    assert!(config.initial.femoral.is_none() && config.initial.femoral_jts.is_none());
+    // Replayed with back-pressure: no frame waits less than its poses need.
+    assert!(config.tracking.result_timeout_ms >= 60_000);
+    assert!(config.tracking.stall_timeout_ms >= 60_000);
+    assert!((config.detector.metal_ratio - 0.8).abs() < 1e-12);
+}
