@@ -651,6 +651,14 @@ fn print_summary(s: &TrackSummary) {
         );
     }
     for r in &s.reference {
+        if r.frames_compared == 0 {
+            println!(
+                "{} vs {}: no frame with both a tracked pose and a reference row",
+                r.component,
+                r.reference.display()
+            );
+            continue;
+        }
         println!(
             "{} vs {} ({} frames): in-plane RMSE {:.2} mm, depth RMSE {:.2} mm (mean {:+.2}, + = farther), \
              rotation RMSE z {:.2}° x {:.2}° y {:.2}°, largest rotation difference {:.2}°",
