@@ -39,6 +39,7 @@ use crate::pose::{Pose, pose_from_euler312};
 use crate::recording::track::{TrackSessionInfo, TrackWriter};
 use crate::registration::RegistrationParams;
 use crate::registration::distance_map::{DistanceMap, DistanceMapParams};
+use crate::registration::lm::Robust;
 
 /// Why a session could not be set up or run. Every variant names the file or setting.
 #[derive(Debug, thiserror::Error)]
@@ -112,6 +113,13 @@ pub struct TrackingParams {
     /// LM iterations of a fit that recovers a lost track (from the last good pose,
     /// re-centred): bounded so that one recovery cannot stall a live stream.
     pub recover_iterations: usize,
+    /// Robust weights of the tracking and recovery fits. Huber then Tukey by default: the
+    /// paper erased spurious edges by hand, an automatic detector leaves a few percent of
+    /// them (bone edges beside a stem, a tray's inner plate edge), each pixels off, and in
+    /// plain least squares they pull the poorly observed tibial depth by several mm (measured:
+    /// frames-check-style fits of the mid-rise tibia 5.9 → 1.3 mm). The first frame's cold
+    /// fit stays plain least squares (robust weights with its restarts do not converge).
+    pub robust: Robust,
     /// Fewest contour points to register a component.
     pub min_points: usize,
     /// LM iterations per fit while tracking.
@@ -132,6 +140,7 @@ impl Default for TrackingParams {
             constant_velocity: true,
             recentre: true,
             recover_iterations: 120,
+            robust: Robust::HuberThenTukey,
             min_points: 30,
             max_iterations: 60,
             result_timeout_ms: 1500,
@@ -510,6 +519,7 @@ impl SessionPlan {
         let t = &self.config.tracking;
         let mut tracking = RegistrationParams::tracking();
         tracking.lm.max_iterations = t.max_iterations;
+        tracking.lm.robust = t.robust;
         let mut recovery = tracking;
         recovery.lm.max_iterations = t.recover_iterations;
         Schedules {
