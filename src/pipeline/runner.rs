@@ -305,7 +305,7 @@ pub fn run_correction(
 pub fn run_contours(
     bus: &Bus,
     ctx: &LoopContext,
-    stage: &ContourStage,
+    stage: &mut ContourStage,
     predictor: &mut Predictor,
     result_timeout: Duration,
 ) -> Result<(), StageError> {

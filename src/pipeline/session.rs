@@ -645,7 +645,7 @@ pub fn run_in_process(
     };
     // Every stage is built before any runs, so a setup error stops nothing half-way.
     let correction = plan.correction_stage()?;
-    let (contours, mut predictor) = plan.contour_stage()?;
+    let (mut contours, mut predictor) = plan.contour_stage()?;
     let mut regs = COMPONENTS
         .iter()
         .map(|&c| plan.registration_stage(c))
@@ -666,7 +666,7 @@ pub fn run_in_process(
         let mut handles = Vec::new();
         handles.push(s.spawn(move || run_correction(bus, ctx, &correction).map(|_| 0)));
         handles.push(s.spawn(move || {
-            run_contours(bus, ctx, &contours, &mut predictor, result_timeout).map(|_| 0)
+            run_contours(bus, ctx, &mut contours, &mut predictor, result_timeout).map(|_| 0)
         }));
         for r in regs.iter_mut() {
             handles.push(s.spawn(move || run_registration(bus, ctx, r).map(|_| 0)));
@@ -755,11 +755,11 @@ pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(),
         }
         StageId::Correction => run_correction(&bus, &ctx, &plan.correction_stage()?)?,
         StageId::Contours => {
-            let (stage, mut predictor) = plan.contour_stage()?;
+            let (mut stage, mut predictor) = plan.contour_stage()?;
             run_contours(
                 &bus,
                 &ctx,
-                &stage,
+                &mut stage,
                 &mut predictor,
                 Duration::from_millis(t.result_timeout_ms),
             )?

@@ -19,7 +19,14 @@ pub struct ContourStage {
     meshes: [TriMesh; 2],
     recover_band_px: f64,
     recentre: bool,
+    /// Points each component had on the last frame it was detected on (0: none yet).
+    last_points: [usize; 2],
 }
+
+/// A component whose contour has shrunk below this fraction of the last frame's was predicted
+/// off its silhouette (a constant-velocity step overshoots by up to 8 mm, ~25 px, where the
+/// chair rise stops): its start is re-centred and the frame detected again.
+const SHRUNK_FRACTION: f64 = 0.6;
 
 /// Whether a prediction may be far from where the component is: the configured start pose,
 /// a step over dropped or failed frames, or the last good pose of a lost track. The chair
@@ -47,6 +54,7 @@ impl ContourStage {
             meshes,
             recover_band_px,
             recentre,
+            last_points: [0; 2],
         }
     }
 
@@ -63,19 +71,17 @@ impl ContourStage {
             .collect()
     }
 
-    /// Moves the uncertain starts parallel to the image plane onto the edges of a wide band
-    /// around all predictions (the registration then fits all six DOF from there). A wide
-    /// detection that fails leaves the starts as they were: the narrow one reports why.
+    /// Moves the starts of components `which` parallel to the image plane onto the edges of a
+    /// wide band around all predictions (the registration then fits all six DOF from there).
+    /// A wide detection that fails leaves the starts as they were: the narrow one reports why.
     fn recentre(
         &self,
         view: FrameRef<'_>,
         frame_index: u64,
+        which: &[usize],
         predictions: &mut [PredictionWire; 2],
         starts: &mut [Pose],
     ) {
-        let which: Vec<usize> = (0..2)
-            .filter(|&i| uncertain(&predictions[i], frame_index))
-            .collect();
         if which.is_empty() {
             return;
         }
@@ -97,7 +103,7 @@ impl ContourStage {
             .chain(&set.unassigned)
             .copied()
             .collect();
-        for i in which {
+        for &i in which {
             let moved = align_in_plane(&edges, &self.meshes[i], &starts[i], &self.scope);
             if moved != starts[i] {
                 starts[i] = moved;
@@ -111,7 +117,7 @@ impl ContourStage {
     /// skipped frame, a detector error (e.g. a prediction outside the image) or an empty set
     /// gives a message without points and the reason; tracking goes on with the next frame.
     pub fn process(
-        &self,
+        &mut self,
         frame: &FrameHeader,
         pixels: &[u16],
         predictions: [PredictionWire; 2],
@@ -160,20 +166,40 @@ impl ContourStage {
             bits: frame.bits as u8,
             pixels,
         };
+        let k = frame.frame_index;
         if self.recentre {
-            self.recentre(
-                view,
-                frame.frame_index,
-                &mut header.predictions,
-                &mut starts,
-            );
+            let which: Vec<usize> = (0..2)
+                .filter(|&i| uncertain(&header.predictions[i], k))
+                .collect();
+            self.recentre(view, k, &which, &mut header.predictions, &mut starts);
         }
-        match detect_contours(view, &self.scope, &params, &self.predictions(&starts)) {
+        let mut detected = detect_contours(view, &self.scope, &params, &self.predictions(&starts));
+        if self.recentre
+            && let Ok(set) = &detected
+        {
+            let shrunk: Vec<usize> = (0..2)
+                .filter(|&i| {
+                    header.predictions[i].recentred == 0
+                        && (set.of(COMPONENTS[i]).len() as f64)
+                            < SHRUNK_FRACTION * self.last_points[i] as f64
+                })
+                .collect();
+            if !shrunk.is_empty() {
+                tracing::debug!("frame {k}: contour of {shrunk:?} shrank, re-centring");
+                self.recentre(view, k, &shrunk, &mut header.predictions, &mut starts);
+                if shrunk.iter().any(|&i| header.predictions[i].recentred != 0) {
+                    detected =
+                        detect_contours(view, &self.scope, &params, &self.predictions(&starts));
+                }
+            }
+        }
+        match detected {
             Ok(set) => {
                 let mut points = Vec::new();
                 for (i, c) in COMPONENTS.into_iter().enumerate() {
                     let of = set.of(c);
                     header.predictions[i].points = of.len() as u32;
+                    self.last_points[i] = of.len();
                     points.extend(of.iter().map(|p| ContourPointWire::new(p, c)));
                 }
                 if let Some(why) = &set.empty_reason {
