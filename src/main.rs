@@ -55,6 +55,9 @@ enum Command {
     Replay(cli::run::ReplayArgs),
     /// One pipeline stage as a process (started by `run`).
     Stage(cli::run::StageArgs),
+    /// Soak test: the multi-process pipeline on a live synthetic stream for a set time;
+    /// frames, latency, memory of every process, depth accuracy.
+    Soak(cli::soak::SoakArgs),
     /// Built-in implant models.
     #[command(subcommand)]
     Implants(ImplantsCommand),
@@ -269,6 +272,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Run(args) => cli::run::run_cmd(args),
         Command::Replay(args) => cli::run::replay_cmd(args),
         Command::Stage(args) => cli::run::stage_cmd(args),
+        Command::Soak(args) => cli::soak::soak_cmd(args),
         Command::Implants(ImplantsCommand::Export { dir }) => export_cmd(&dir),
         Command::CheckModel {
             stl,

@@ -5,4 +5,5 @@ pub mod contours;
 pub mod evaluate;
 pub mod register;
 pub mod run;
+pub mod soak;
 pub mod synth;

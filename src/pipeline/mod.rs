@@ -16,6 +16,7 @@ pub mod messages;
 pub mod runner;
 pub mod services;
 pub mod session;
+pub mod soak;
 pub mod stages;
 pub mod supervisor;
 pub mod transport;

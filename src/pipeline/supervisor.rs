@@ -141,6 +141,28 @@ pub fn runtime_root() -> PathBuf {
         .unwrap_or_else(|| std::env::temp_dir().join("fluorotrack"))
 }
 
+/// What a caller of [`supervise_with`] is told while the session runs (`fluorotrack soak`
+/// samples the stages' memory at these moments). Every method runs on the supervisor's
+/// thread between two looks at the children, so it must return quickly.
+pub trait SupervisorObserver {
+    /// A stage process was started (at start-up, or as a restart: a new pid).
+    fn started(&mut self, _stage: StageId, _pid: u32) {}
+    /// Every stage, the capture included, has its ports: the stream is about to flow.
+    fn ready(&mut self) {}
+    /// Called once, just before the supervisor ends the stream at the capture stage because
+    /// `stop` was set, or when the capture stage has ended the stream by itself.
+    fn stopping(&mut self) {}
+}
+
+/// Adapts an `on_start` callback to a [`SupervisorObserver`].
+struct OnStart<F>(F);
+
+impl<F: FnMut(StageId, u32)> SupervisorObserver for OnStart<F> {
+    fn started(&mut self, stage: StageId, pid: u32) {
+        (self.0)(stage, pid)
+    }
+}
+
 /// Runs the session's stages as processes until the recorder has finished the file (the
 /// source ended, or `stop` was set and the end travelled through), restarting any stage that
 /// dies. `on_start` is told each stage's pid (tests kill one).
@@ -148,7 +170,17 @@ pub fn supervise(
     plan: &SessionPlan,
     exe: &Path,
     stop: Arc<AtomicBool>,
-    mut on_start: impl FnMut(StageId, u32),
+    on_start: impl FnMut(StageId, u32),
+) -> Result<SupervisorReport, SessionError> {
+    supervise_with(plan, exe, stop, &mut OnStart(on_start))
+}
+
+/// [`supervise`], telling `observer` about starts, readiness and the end of the stream.
+pub fn supervise_with(
+    plan: &SessionPlan,
+    exe: &Path,
+    stop: Arc<AtomicBool>,
+    observer: &mut dyn SupervisorObserver,
 ) -> Result<SupervisorReport, SessionError> {
     let started = Instant::now();
     let mut report = SupervisorReport::default();
@@ -173,7 +205,7 @@ pub fn supervise(
     for &s in &order {
         match spawn(exe, s, &plan.dir, false) {
             Ok(p) => {
-                on_start(s, p.child.id());
+                observer.started(s, p.child.id());
                 children.push(p);
             }
             Err(e) => {
@@ -217,9 +249,19 @@ pub fn supervise(
         }
     }
     let mut stop_sent = false;
+    let mut ready_told = false;
+    let mut stopping_told = false;
     let mut stream_done_at: Option<Instant> = None;
     loop {
+        if !ready_told && ready_file(&plan.dir, StageId::Capture).exists() {
+            ready_told = true;
+            observer.ready();
+        }
         if stop.load(Ordering::Relaxed) && !stop_sent {
+            if !stopping_told {
+                stopping_told = true;
+                observer.stopping();
+            }
             if let Some(c) = children.iter().find(|c| c.stage == StageId::Capture) {
                 signal(c.child.id(), libc::SIGTERM);
             }
@@ -247,6 +289,10 @@ pub fn supervise(
                 }
                 if stage == StageId::Capture {
                     stream_done_at.get_or_insert_with(Instant::now);
+                    if !stopping_told {
+                        stopping_told = true;
+                        observer.stopping();
+                    }
                 }
                 children.remove(i);
                 continue;
@@ -257,7 +303,7 @@ pub fn supervise(
             let resume = stage == StageId::Recorder;
             match spawn(exe, stage, &plan.dir, resume) {
                 Ok(p) => {
-                    on_start(stage, p.child.id());
+                    observer.started(stage, p.child.id());
                     children[i] = p;
                     report.restarts.push(Restart {
                         stage: stage.name(),
