@@ -1,0 +1,364 @@
+//! `kill -9` of one stage process mid-run (issue 5, item 10's figure): the supervisor restarts
+//! it within 1 s, tracking resumes, the MCAP stays valid (our reader and the official Python
+//! one) and says which frames were lost. One test per stage: the tibial registration, the
+//! contour stage, and the recorder (which salvages its own file on restart).
+//!
+//! The test drives the binary (`fluorotrack run --json`) with its own runtime and cache
+//! directories, finds the stage by its command line (`stage NAME --session DIR`, DIR inside
+//! the test's runtime directory) and kills it. A guard kills the supervisor and every stage
+//! of the test's session when the test ends, passing or not.
+//!
+//! The stream is the synthetic chair rise without pacing (the capture waits for the
+//! pipeline): what happens to the frames around the kill then depends on the kill alone, not
+//! on how busy the machine is, which a live stream on two shared cores would make it.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use fluorotrack::recording::track::{RecordedFrame, TrackedRecording};
+
+/// Frames of the stream: enough that the pipeline runs for several seconds after the kill.
+const FRAMES: u64 = 30;
+
+/// A stage the test kills stays stopped this long first (SIGSTOP, then SIGKILL), so that it
+/// surely dies holding frames (its input queue fills while it is stopped).
+const HOLD: Duration = Duration::from_millis(400);
+
+/// Generous bounds for a loaded 2-core machine; a healthy run takes ~15 s.
+const START_TIMEOUT: Duration = Duration::from_secs(180);
+const RUN_TIMEOUT: Duration = Duration::from_secs(240);
+
+fn config_text() -> String {
+    format!(
+        r#"
+side = "right"
+distortion = "grid"
+[capture]
+adapter = "synthetic"
+paced = false
+frames = {FRAMES}
+[initial.femoral]
+translation_mm = [-15.0, 49.0, -842.0]
+euler312_deg = [-3.0, 1.5, -93.0]
+[initial.tibial]
+translation_mm = [-15.0, 7.0, -842.0]
+euler312_deg = [-93.0, 2.0, -87.0]
+[tracking]
+# Short waits: the frames of a killed stage never come, and the test should not sit out
+# the defaults for each.
+result_timeout_ms = 1000
+stall_timeout_ms = 2000
+"#
+    )
+}
+
+/// The supervisor (`fluorotrack run`) of one test and everything it started.
+struct Session {
+    child: Child,
+    runtime: PathBuf,
+    stdout: Option<std::thread::JoinHandle<String>>,
+    stderr_file: PathBuf,
+}
+
+impl Session {
+    fn start(dir: &Path, out: &Path) -> Self {
+        use std::os::unix::process::CommandExt;
+        let config = dir.join("run.toml");
+        std::fs::write(&config, config_text()).expect("config written");
+        let runtime = dir.join("runtime");
+        // The distance maps are shared by the tests of this file (built once).
+        let cache = Path::new(env!("CARGO_TARGET_TMPDIR")).join("stage_restart_cache");
+        let stderr_file = dir.join("stderr.txt");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_fluorotrack"))
+            .args(["run", "--json", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(out)
+            .env("FLUOROTRACK_RUNTIME_DIR", &runtime)
+            .env("FLUOROTRACK_CACHE_DIR", &cache)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(&stderr_file).expect("stderr file"))
+            .process_group(0)
+            .spawn()
+            .expect("fluorotrack run starts");
+        let mut pipe = child.stdout.take().expect("stdout piped");
+        let stdout = std::thread::spawn(move || {
+            let mut s = String::new();
+            let _ = pipe.read_to_string(&mut s);
+            s
+        });
+        Self {
+            child,
+            runtime,
+            stdout: Some(stdout),
+            stderr_file,
+        }
+    }
+
+    fn stderr(&self) -> String {
+        std::fs::read_to_string(&self.stderr_file).unwrap_or_default()
+    }
+
+    /// The pid of stage `name` of this session, if it runs (not a zombie).
+    fn stage_pid(&self, name: &str) -> Option<u32> {
+        session_processes(&self.runtime)
+            .into_iter()
+            .find(|(_, args)| stage_name(args) == Some(name))
+            .map(|(pid, _)| pid)
+    }
+
+    /// Waits for the supervisor to exit; its JSON summary.
+    fn wait(&mut self) -> serde_json::Value {
+        let deadline = Instant::now() + RUN_TIMEOUT;
+        let status = loop {
+            if let Some(st) = self.child.try_wait().expect("waiting for the run") {
+                break st;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "the run did not finish within {RUN_TIMEOUT:?}:\n{}",
+                self.stderr()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        let stdout = self
+            .stdout
+            .take()
+            .and_then(|h| h.join().ok())
+            .unwrap_or_default();
+        assert!(status.success(), "fluorotrack run failed:\n{}", self.stderr());
+        // stdout is the JSON summary, then a `recording: …` line.
+        serde_json::Deserializer::from_str(&stdout)
+            .into_iter::<serde_json::Value>()
+            .next()
+            .and_then(Result::ok)
+            .unwrap_or_else(|| panic!("no JSON summary in:\n{stdout}"))
+    }
+}
+
+impl Drop for Session {
+    fn drop(&mut self) {
+        // SAFETY: kill(2) on process groups and pids this test started; a gone process only
+        // gives ESRCH.
+        unsafe {
+            libc::kill(-(self.child.id() as i32), libc::SIGKILL);
+        }
+        let _ = self.child.wait();
+        // The stages run in process groups of their own: find them by their session.
+        for (pid, _) in session_processes(&self.runtime) {
+            unsafe {
+                libc::kill(-(pid as i32), libc::SIGKILL);
+                libc::kill(pid as i32, libc::SIGKILL);
+            }
+        }
+    }
+}
+
+/// Processes whose command line is `… stage NAME --session DIR` with DIR under `runtime`.
+fn session_processes(runtime: &Path) -> Vec<(u32, Vec<String>)> {
+    let runtime = runtime.to_string_lossy().into_owned();
+    let Ok(entries) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    entries
+        .flatten()
+        .filter_map(|e| {
+            let pid: u32 = e.file_name().to_str()?.parse().ok()?;
+            let raw = std::fs::read(e.path().join("cmdline")).ok()?;
+            let args: Vec<String> = raw
+                .split(|&b| b == 0)
+                .filter(|a| !a.is_empty())
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect();
+            let session = args.iter().position(|a| a == "--session")?;
+            args.get(session + 1)
+                .filter(|d| d.starts_with(&runtime))?;
+            // A zombie has an empty cmdline and is skipped above; a stopped one is still ours.
+            Some((pid, args))
+        })
+        .collect()
+}
+
+fn stage_name(args: &[String]) -> Option<&str> {
+    let i = args.iter().position(|a| a == "stage")?;
+    args.get(i + 1).map(String::as_str)
+}
+
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) on a stage process of this test's session.
+    unsafe {
+        libc::kill(pid as i32, sig);
+    }
+}
+
+fn python_check(file: &Path) -> serde_json::Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/mcap_check.py");
+    let out = Command::new("python3")
+        .arg(script)
+        .arg(file)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "the official MCAP reader refused {}:\n{}{}",
+        file.display(),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("mcap_check.py prints JSON")
+}
+
+fn tracked(f: &RecordedFrame) -> bool {
+    f.femoral.refined.is_some() && f.tibial.refined.is_some()
+}
+
+fn is_lost(f: &RecordedFrame) -> bool {
+    [&f.femoral, &f.tibial].iter().any(|c| {
+        c.failure
+            .as_deref()
+            .is_some_and(fluorotrack::pipeline::soak::is_lost_failure)
+    })
+}
+
+struct Outcome {
+    summary: serde_json::Value,
+    frames: Vec<RecordedFrame>,
+    python: serde_json::Value,
+    _dir: tempfile::TempDir,
+}
+
+/// Runs a session, kills stage `name` once the stream has run for `after`, and checks what
+/// every kill must give: a restart within 1 s, a valid recording, no process left.
+fn kill_mid_run(name: &str, after: Duration) -> Outcome {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let out = dir.path().join("killed.mcap");
+    let mut session = Session::start(dir.path(), &out);
+    let deadline = Instant::now() + START_TIMEOUT;
+    // The capture stage starts last, once every other stage has its ports: the stream flows.
+    while session.stage_pid("capture").is_none() {
+        assert!(
+            session.child.try_wait().ok().flatten().is_none(),
+            "the run ended before its stream started:\n{}",
+            session.stderr()
+        );
+        assert!(
+            Instant::now() < deadline,
+            "no capture stage after {START_TIMEOUT:?}:\n{}",
+            session.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(after);
+    let victim = session
+        .stage_pid(name)
+        .unwrap_or_else(|| panic!("no {name} stage process:\n{}", session.stderr()));
+    signal(victim, libc::SIGSTOP);
+    std::thread::sleep(HOLD);
+    signal(victim, libc::SIGKILL);
+    let summary = session.wait();
+    drop(session);
+
+    let restarts = summary["supervisor"]["restarts"]
+        .as_array()
+        .expect("restarts in the summary");
+    let mine: Vec<_> = restarts.iter().filter(|r| r["stage"] == name).collect();
+    assert_eq!(mine.len(), 1, "restarts: {restarts:?}");
+    assert!(mine[0]["exit"].as_str().unwrap_or("").contains('9'), "{mine:?}");
+    let restart_ms = mine[0]["restart_ms"].as_f64().expect("restart_ms");
+    assert!(restart_ms <= 1000.0, "restart took {restart_ms} ms");
+    assert_eq!(summary["supervisor"]["recorder_finished"], true);
+
+    let python = python_check(&out);
+    let frames = TrackedRecording::open(&out)
+        .expect("the recording opens")
+        .frames()
+        .expect("its frames decode");
+    let left = session_processes(&dir.path().join("runtime"));
+    assert!(left.is_empty(), "processes left behind: {left:?}");
+    Outcome {
+        summary,
+        frames,
+        python,
+        _dir: dir,
+    }
+}
+
+/// A stage in the middle of the pipeline: its frames are lost, named in `/diagnostics` and
+/// `/log`, and the frames after them are tracked again.
+fn check_lost_and_resumed(o: &Outcome, name: &str) {
+    let lost: Vec<u64> = o
+        .frames
+        .iter()
+        .filter(|f| is_lost(f))
+        .map(|f| f.frame_index)
+        .collect();
+    assert!(!lost.is_empty(), "no frame recorded as lost after killing {name}");
+    let total = o.frames.last().map_or(0, |f| f.diagnostics.lost_frames_total);
+    assert_eq!(total, lost.len() as u64, "lost frames {lost:?}");
+    for f in o.frames.iter().filter(|f| is_lost(f)) {
+        assert!(
+            f.diagnostics
+                .note
+                .as_deref()
+                .is_some_and(|n| n.contains("lost")),
+            "frame {}: {:?}",
+            f.frame_index,
+            f.diagnostics.note
+        );
+    }
+    // The recorder's log names the first lost frame.
+    let log = &o.python["topics"]["/log"];
+    assert!(log["count"].as_u64().unwrap_or(0) >= lost.len() as u64, "{log}");
+    let first_log = log["first"]["message"].as_str().unwrap_or("");
+    assert!(
+        first_log.contains(&format!("frame {}", lost[0])),
+        "first log line {first_log:?}, lost {lost:?}"
+    );
+    let last_lost = *lost.last().unwrap_or(&0);
+    let after: Vec<&RecordedFrame> = o
+        .frames
+        .iter()
+        .filter(|f| f.frame_index > last_lost)
+        .collect();
+    let tracked_after = after.iter().filter(|f| tracked(f)).count();
+    assert!(
+        tracked_after >= 3 && tracked_after * 10 >= after.len() * 8,
+        "after the lost frames {lost:?}: {tracked_after} of {} frames tracked",
+        after.len()
+    );
+    // Nothing was dropped: the unpaced capture waits for the pipeline.
+    assert_eq!(o.summary["evaluation"]["pipeline"]["dropped_frames_total"], 0);
+}
+
+#[test]
+fn killing_the_tibial_registration_loses_a_few_frames_and_tracking_resumes() {
+    let o = kill_mid_run("registration-tibial", Duration::from_millis(1500));
+    check_lost_and_resumed(&o, "registration-tibial");
+}
+
+#[test]
+fn killing_the_contour_stage_loses_a_few_frames_and_tracking_resumes() {
+    let o = kill_mid_run("contours", Duration::from_millis(1500));
+    check_lost_and_resumed(&o, "contours");
+}
+
+#[test]
+fn a_killed_recorder_salvages_its_file_and_records_the_rest() {
+    // Past the first flush (once a second), so the killed recorder's file holds frames.
+    let o = kill_mid_run("recorder", Duration::from_millis(2500));
+    let indices: Vec<u64> = o.frames.iter().map(|f| f.frame_index).collect();
+    // Frames from before the kill survived the salvage, in order, each once.
+    assert_eq!(indices.first(), Some(&0), "{indices:?}");
+    assert!(indices.windows(2).all(|w| w[0] < w[1]), "{indices:?}");
+    // And the resumed recorder recorded the end of the stream, tracked.
+    assert_eq!(indices.last(), Some(&(FRAMES - 1)), "{indices:?}");
+    let tail_tracked = o.frames.iter().rev().take(3).all(tracked);
+    assert!(tail_tracked, "the last frames are not tracked");
+    let raw = o.python["topics"]["/fluoro/raw"]["count"]
+        .as_u64()
+        .unwrap_or(0);
+    assert!(raw >= 3, "{raw} raw frames");
+}
