@@ -567,7 +567,7 @@ impl SessionPlan {
             start_time_ns: 0,
             annotate_outlines: self.config.recording.outlines,
         };
-        let (writer, last) = if resume {
+        if resume {
             let (w, report) = TrackWriter::create_resuming(&self.out, &info).map_err(setup)?;
             if !report.salvaged_files.is_empty() {
                 tracing::warn!(
@@ -577,11 +577,15 @@ impl SessionPlan {
                     report.salvaged_files
                 );
             }
-            (w, report.frame_indices.last().copied())
+            Ok(RecorderStage::resuming(
+                w,
+                self.config.side,
+                &report.frame_indices,
+            ))
         } else {
-            (TrackWriter::create(&self.out, &info).map_err(setup)?, None)
-        };
-        Ok(RecorderStage::new(writer, self.config.side, last))
+            let writer = TrackWriter::create(&self.out, &info).map_err(setup)?;
+            Ok(RecorderStage::new(writer, self.config.side, None))
+        }
     }
 
     /// Opens the capture source.

@@ -441,11 +441,16 @@ mod tests {
         let r = book.report();
         let by = |n: &str| r.iter().find(|x| x.process == n).unwrap().clone();
         let c = by("contours");
-        assert_eq!((c.start.unwrap().rss_kib, c.end.unwrap().rss_kib), (1000, 1040));
+        assert_eq!(
+            (c.start.unwrap().rss_kib, c.end.unwrap().rss_kib),
+            (1000, 1040)
+        );
         assert_eq!(c.peak_kib, 1300);
         assert!((c.growth_pct.unwrap() - 4.0).abs() < 1e-9);
         assert_eq!(c.warm.unwrap().rss_kib, 1020);
-        assert!((c.growth_after_warmup_pct.unwrap() - (1040.0 / 1020.0 - 1.0) * 100.0).abs() < 1e-9);
+        assert!(
+            (c.growth_after_warmup_pct.unwrap() - (1040.0 / 1020.0 - 1.0) * 100.0).abs() < 1e-9
+        );
         let rec = by("recorder");
         assert_eq!(rec.pids, vec![20, 21]);
         assert_eq!(rec.restarts, 1);

@@ -5,7 +5,7 @@
 //! later frame has completed (every stage handles frames in order, so an older frame that is
 //! still incomplete then will never complete).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 
 use nalgebra::Point2;
@@ -31,6 +31,17 @@ struct Pending {
     conventional: [Option<PoseHeader>; 2],
     refined: [Option<PoseHeader>; 2],
     contour_header: Option<ContourHeader>,
+}
+
+impl Pending {
+    /// A frame whose raw frame went to a recorder that died still gets its capture time
+    /// (every message carries it), so it is written at its place in time.
+    fn times_from(&mut self, capture_time_ns: u64, captured_mono_ns: u64) {
+        if self.capture_time_ns == 0 {
+            self.capture_time_ns = capture_time_ns;
+            self.captured_mono_ns = captured_mono_ns;
+        }
+    }
 }
 
 /// Totals of a recorded session.
@@ -59,6 +70,9 @@ pub struct RecorderStage {
     refined_ended: [bool; 2],
     totals: RecorderTotals,
     latencies_ns: Vec<u64>,
+    /// Last frame of the salvaged file of a restarted recorder, until the first frame after
+    /// it is written (the frames in between died with the old recorder).
+    resumed_after: Option<u64>,
 }
 
 impl RecorderStage {
@@ -74,7 +88,19 @@ impl RecorderStage {
             refined_ended: [false; 2],
             totals: RecorderTotals::default(),
             latencies_ns: Vec::new(),
+            resumed_after: None,
         }
+    }
+
+    /// A restarted recorder whose earlier file held the frames `salvaged`: they
+    /// count as recorded (the capture stage's credits continue), and the frames between the
+    /// last of them and the first this recorder writes are recorded as lost.
+    pub fn resuming(writer: TrackWriter, side: Side, salvaged: &BTreeSet<u64>) -> Self {
+        let last = salvaged.last().copied();
+        let mut r = Self::new(writer, side, last);
+        r.totals.frames_recorded = salvaged.len() as u64;
+        r.resumed_after = last;
+        r
     }
 
     fn writer(&mut self) -> Result<&mut TrackWriter, RecordingError> {
@@ -151,6 +177,7 @@ impl RecorderStage {
             return;
         }
         let p = self.pending.entry(h.frame_index).or_default();
+        p.times_from(h.capture_time_ns, h.captured_mono_ns);
         for q in points {
             if let Some(v) = p.contour_pixels.get_mut(q.component as usize) {
                 v.push(Point2::new(q.pixel[0], q.pixel[1]));
@@ -165,6 +192,7 @@ impl RecorderStage {
             return;
         }
         let p = self.pending.entry(h.frame_index).or_default();
+        p.times_from(h.capture_time_ns, h.captured_mono_ns);
         p.conventional[component_index(h.component())] = Some(*h);
     }
 
@@ -178,6 +206,7 @@ impl RecorderStage {
             return;
         }
         let p = self.pending.entry(h.frame_index).or_default();
+        p.times_from(h.capture_time_ns, h.captured_mono_ns);
         p.refined[component_index(h.component())] = Some(*h);
     }
 
@@ -250,6 +279,23 @@ impl RecorderStage {
     }
 
     fn write_frame(&mut self, k: u64, p: Pending) -> Result<ProgressHeader, RecordingError> {
+        let gap = match self.resumed_after.take() {
+            Some(w) if k > w + 1 => Some((w + 1, k - 1)),
+            _ => None,
+        };
+        if let Some((a, b)) = gap {
+            // Frames the old recorder took but never flushed (in a live session some of them
+            // may have been capture drops: the recorder cannot tell which).
+            let n = b - a + 1;
+            self.totals.frames_lost += n;
+            self.totals.frames_recorded += n;
+            self.writer()?.write_log(
+                p.capture_time_ns,
+                LogLevel::Warning,
+                "pipeline",
+                &format!("frames {a}–{b} lost: the recorder restarted before writing them"),
+            )?;
+        }
         let complete = p.refined.iter().all(Option::is_some);
         let mut stamps = p.contour_header.map(|c| c.stamps).unwrap_or_default();
         let mut components: Vec<ComponentResult> = Vec::with_capacity(2);
@@ -319,7 +365,11 @@ impl RecorderStage {
             .filter(|(_, pr)| pr.recovering != 0)
             .map(|(c, _)| c.name())
             .collect();
-        let note = if lost {
+        let note = if let Some((a, b)) = gap {
+            Some(format!(
+                "frames {a}–{b} lost: the recorder restarted before writing them"
+            ))
+        } else if lost {
             Some("frame lost in the pipeline (a stage stopped or restarted)".to_owned())
         } else if !recovering.is_empty() {
             Some(format!(
