@@ -250,7 +250,6 @@ fn is_lost(f: &RecordedFrame) -> bool {
 }
 
 struct Outcome {
-    summary: serde_json::Value,
     frames: Vec<RecordedFrame>,
     python: serde_json::Value,
     _dir: tempfile::TempDir,
@@ -309,7 +308,6 @@ fn kill_mid_run(name: &str, after: Duration) -> Outcome {
     let left = session_processes(&dir.path().join("runtime"));
     assert!(left.is_empty(), "processes left behind: {left:?}");
     Outcome {
-        summary,
         frames,
         python,
         _dir: dir,
