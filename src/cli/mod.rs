@@ -5,5 +5,6 @@ pub mod contours;
 pub mod evaluate;
 pub mod register;
 pub mod run;
+pub mod soak;
 pub mod synth;
 pub mod track;
