@@ -278,20 +278,30 @@ impl SyntheticWorld {
             .map_err(|source| WorldError::Frame { frame: k, source })
     }
 
-    /// Renders frame `k` of a run that repeats the trial: the pose of trial frame
-    /// `k mod frames`, the noise of stream `k`, so every frame of a long live run is distinct
-    /// while `k < frames` gives exactly [`Self::render_frame`]'s frame.
-    pub fn render_repeating(&mut self, k: u64) -> Result<GrayFrame, WorldError> {
+    /// The trial frame shown at frame `k` of a run longer than the trial: the patient rises,
+    /// then sits back down the same way (forwards, then backwards, without repeating the
+    /// turning frames), so a long run is one continuous motion, as a lab's repeated
+    /// sit-to-stand trials are, rather than a jump from standing back to seated every cycle.
+    pub fn trial_index(&self, k: u64) -> usize {
         let n = self.truth.len() as u64;
-        let t = &self.truth[(k % n) as usize];
+        if n <= 1 {
+            return 0;
+        }
+        let i = k % (2 * n - 2);
+        (if i < n { i } else { 2 * n - 2 - i }) as usize
+    }
+
+    /// Renders frame `k` of a run that repeats the trial: the pose of trial frame
+    /// [`Self::trial_index`]`(k)`, the noise of stream `k`, so every frame of a long live run
+    /// is distinct while `k < frames` gives exactly [`Self::render_frame`]'s frame.
+    pub fn render_repeating(&mut self, k: u64) -> Result<GrayFrame, WorldError> {
+        let i = self.trial_index(k);
+        let t = &self.truth[i];
         let mut rng = self.noise_stream(k);
         let scene = scene(&self.femoral, &self.tibial, t, self.settings.anatomy);
         self.renderer
             .render(&scene, &mut rng)
-            .map_err(|source| WorldError::Frame {
-                frame: (k % n) as usize,
-                source,
-            })
+            .map_err(|source| WorldError::Frame { frame: i, source })
     }
 
     /// The bead-grid and calibration-cage phantoms in this world's field.

@@ -7,7 +7,8 @@
 //! fast as asked, identically on every run.
 //!
 //! Paced, the frames of one trial cycle are rendered once, before the clock starts, and a run
-//! longer than the trial repeats them (same noise every cycle). A real camera costs the
+//! longer than the trial shows them forwards and backwards (the patient sits back down; same
+//! noise every cycle). A real camera costs the
 //! tracker no CPU; rendering a 1024² frame takes ~90 ms, two thirds of a core at 7.5 fps on
 //! the 2-core target machine, and would compete with the stages it is meant to feed.
 
@@ -107,7 +108,11 @@ impl SyntheticSource {
         };
         let description = format!(
             "synthetic: chair rise, {total} frames ({trial}-frame trial{}) at {fps} fps, {}×{}, seed {}, {}",
-            if total > trial { ", repeated" } else { "" },
+            if total > trial {
+                ", rising and sitting back down in turn"
+            } else {
+                ""
+            },
             settings.fluoroscope.width_px,
             settings.fluoroscope.height_px,
             settings.seed,
@@ -137,8 +142,7 @@ impl SyntheticSource {
         if !self.paced {
             return Ok(self.world.render_repeating(k)?);
         }
-        let trial = self.world.truth().len() as u64;
-        let i = (k % trial) as usize;
+        let i = self.world.trial_index(k);
         match self.cycle.get(i) {
             Some(f) => Ok(f.clone()),
             None => Ok(self.world.render_repeating(k)?),
@@ -193,8 +197,7 @@ impl FrameSource for SyntheticSource {
             return Ok(None);
         }
         self.next_k += 1;
-        let trial = self.world.truth().len() as u64;
-        let t = self.world.truth()[(k % trial) as usize];
+        let t = self.world.truth()[self.world.trial_index(k)];
         Ok(Some(CaptureItem::Frame(CapturedFrame {
             frame_index: k,
             // The world's clock, continued past the trial (k ≤ MAX_FRAMES fits in usize).
