@@ -12,6 +12,8 @@
 //! around a start too far off sees only part of the contour, and its fit can slip (measured:
 //! a 54° tibial slip when such a fallback was allowed).
 
+use nalgebra::{Point2, Vector2};
+
 use crate::contours::ContourPoint;
 use crate::contours::detect::{
     ContourError, ContourSet, DetectorParams, Prediction, detect_contours,
@@ -246,40 +248,129 @@ pub fn align_in_plane(
     start: &Pose,
     scope: &Fluoroscope,
 ) -> Pose {
+    aligned_in_plane(edges, mesh, start, scope, &[0.0], &AlignSearch::SHIFTS)
+        .map_or(*start, |(pose, _)| pose)
+}
+
+/// How far and how coarsely [`align_in_plane_rotating`] searches.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AlignSearch {
+    /// Largest shift tried (pixels, each axis).
+    pub max_shift_px: i32,
+    /// Step of the coarse shift grid (pixels); the best coarse shift is refined at 1 px.
+    pub coarse_step_px: i32,
+    /// Distance at which a predicted point counts as unmatched (pixels): at least about the
+    /// coarse step, so that the coarse grid still sees the basin.
+    pub cap_px: f32,
+    /// Largest turn tried either way (degrees) and its step.
+    pub max_turn_deg: f64,
+    /// Step of the turns (degrees).
+    pub turn_step_deg: f64,
+}
+
+impl AlignSearch {
+    /// [`align_in_plane`]'s search: shifts only, ±[`ALIGN_MAX_SHIFT_PX`].
+    pub const SHIFTS: Self = Self {
+        max_shift_px: ALIGN_MAX_SHIFT_PX,
+        coarse_step_px: 4,
+        cap_px: ALIGN_CAP_PX,
+        max_turn_deg: 0.0,
+        turn_step_deg: 0.0,
+    };
+}
+
+/// [`align_in_plane`] that also searches turns of the start about the ray from the focus
+/// through the model's centroid (±`max_deg` in `step_deg` steps) and keeps the pose whose
+/// turned and shifted silhouette matches the edges best. For recovering a track lost over
+/// several frames of a chair rise, in which the flexion turns a lateral silhouette by up to 7°
+/// per frame in the image plane: a shift alone does not bring such a start into the fit's
+/// basin. A turn about that ray turns the silhouette about the centroid's image point, so the
+/// silhouette is drawn once and its points turned.
+pub fn align_in_plane_rotating(
+    edges: &[ContourPoint],
+    mesh: &TriMesh,
+    start: &Pose,
+    scope: &Fluoroscope,
+    search: &AlignSearch,
+) -> Pose {
+    let steps = if search.turn_step_deg > 0.0 && search.max_turn_deg.is_finite() {
+        (search.max_turn_deg / search.turn_step_deg)
+            .floor()
+            .clamp(0.0, 90.0) as i64
+    } else {
+        0
+    };
+    let angles: Vec<f64> = (-steps..=steps)
+        .map(|k| (k as f64 * search.turn_step_deg).to_radians())
+        .collect();
+    aligned_in_plane(edges, mesh, start, scope, &angles, search).map_or(*start, |(pose, _)| pose)
+}
+
+/// The best of the start turned by each of `angles_rad` (image plane, about the centroid's
+/// image point) and shifted, with its mean truncated chamfer score (pixels, lower is better),
+/// or `None` when the start's silhouette cannot be drawn or there is nothing to match.
+fn aligned_in_plane(
+    edges: &[ContourPoint],
+    mesh: &TriMesh,
+    start: &Pose,
+    scope: &Fluoroscope,
+    angles_rad: &[f64],
+    search: &AlignSearch,
+) -> Option<(Pose, f32)> {
+    let (max_shift, step, cap) = (
+        search.max_shift_px.clamp(1, 1024),
+        search.coarse_step_px.clamp(1, 64),
+        search.cap_px.max(1.0),
+    );
     let Ok(sil) = Silhouette::render(mesh, start, scope) else {
-        return *start;
+        return None;
     };
     let predicted = sil.contour_points(scope, ContourPrecision::Subpixel);
     if predicted.is_empty() || edges.is_empty() {
-        return *start;
+        return None;
     }
+    let centroid = start * mesh.volume_centroid();
+    let pivot = scope.project_to_pixel(&centroid)?;
     // At most ~300 predicted points: the score only has to rank shifts.
     let stride = predicted.len().div_ceil(300).max(1);
-    let predicted: Vec<&ContourPoint> = predicted.iter().step_by(stride).collect();
+    let turned: Vec<Vec<(Point2<f64>, Vector2<f64>)>> = angles_rad
+        .iter()
+        .map(|&a| {
+            let r = nalgebra::Rotation2::new(a);
+            predicted
+                .iter()
+                .step_by(stride)
+                .map(|p| (pivot + r * (p.pixel - pivot), r * p.normal_px))
+                .collect()
+        })
+        .collect();
     // Distance images of the edges, one per quantised normal direction (8 sectors; a point
     // matches edges of its own and the neighbouring sectors), on the grid of the region the
-    // shifted silhouette can reach.
+    // turned and shifted silhouettes can reach.
     let (mut x0, mut x1, mut y0, mut y1) = (
         f64::INFINITY,
         f64::NEG_INFINITY,
         f64::INFINITY,
         f64::NEG_INFINITY,
     );
-    for p in &predicted {
-        x0 = x0.min(p.pixel.x);
-        x1 = x1.max(p.pixel.x);
-        y0 = y0.min(p.pixel.y);
-        y1 = y1.max(p.pixel.y);
+    for (p, _) in turned.iter().flatten() {
+        x0 = x0.min(p.x);
+        x1 = x1.max(p.x);
+        y0 = y0.min(p.y);
+        y1 = y1.max(p.y);
     }
-    let pad = ALIGN_MAX_SHIFT_PX as f64 + 2.0;
+    let pad = max_shift as f64 + 2.0;
     let (gx0, gy0) = ((x0 - pad).floor(), (y0 - pad).floor());
     let gw = ((x1 + pad).ceil() - gx0) as usize + 1;
     let gh = ((y1 + pad).ceil() - gy0) as usize + 1;
-    let sector = |n: &nalgebra::Vector2<f64>| -> usize {
+    if gw.saturating_mul(gh) > 16 << 20 {
+        return None;
+    }
+    let sector = |n: &Vector2<f64>| -> usize {
         let a = n.y.atan2(n.x);
         ((a / std::f64::consts::FRAC_PI_4).round() as i64).rem_euclid(8) as usize
     };
-    let mut grids: Vec<Vec<f32>> = vec![vec![ALIGN_CAP_PX; gw * gh]; 8];
+    let mut grids: Vec<Vec<f32>> = vec![vec![cap; gw * gh]; 8];
     for e in edges {
         let (i, j) = ((e.pixel.x - gx0).floor(), (e.pixel.y - gy0).floor());
         if i < 0.0 || j < 0.0 || i >= gw as f64 || j >= gh as f64 {
@@ -293,51 +384,86 @@ pub fn align_in_plane(
     for g in &mut grids {
         chamfer(g, gw, gh);
     }
-    let score = |du: i32, dv: i32| -> f32 {
-        predicted
+    // (mean score, angle index, du, dv)
+    let mut best: Option<(f32, usize, i32, i32)> = None;
+    let mut zero_score = None;
+    for (ai, points) in turned.iter().enumerate() {
+        let keyed: Vec<(i64, i64, usize)> = points
             .iter()
-            .map(|p| {
-                let i = (p.pixel.x - gx0).floor() as i64 + du as i64;
-                let j = (p.pixel.y - gy0).floor() as i64 + dv as i64;
-                if i < 0 || j < 0 || i >= gw as i64 || j >= gh as i64 {
-                    return ALIGN_CAP_PX;
-                }
-                grids[sector(&p.normal_px)][j as usize * gw + i as usize]
+            .map(|(p, n)| {
+                (
+                    (p.x - gx0).floor() as i64,
+                    (p.y - gy0).floor() as i64,
+                    sector(n),
+                )
             })
-            .sum()
-    };
-    let mut best = (score(0, 0), 0, 0);
-    let zero = best.0;
-    for dv in (-ALIGN_MAX_SHIFT_PX..=ALIGN_MAX_SHIFT_PX).step_by(4) {
-        for du in (-ALIGN_MAX_SHIFT_PX..=ALIGN_MAX_SHIFT_PX).step_by(4) {
-            let s = score(du, dv);
-            if s < best.0 {
-                best = (s, du, dv);
+            .collect();
+        let score = |du: i32, dv: i32| -> f32 {
+            let total: f32 = keyed
+                .iter()
+                .map(|&(i0, j0, s)| {
+                    let (i, j) = (i0 + du as i64, j0 + dv as i64);
+                    if i < 0 || j < 0 || i >= gw as i64 || j >= gh as i64 {
+                        return cap;
+                    }
+                    grids[s][j as usize * gw + i as usize]
+                })
+                .sum();
+            total / keyed.len().max(1) as f32
+        };
+        if angles_rad[ai] == 0.0 {
+            zero_score = Some(score(0, 0));
+        }
+        let mut local = (score(0, 0), 0, 0);
+        for dv in (-max_shift..=max_shift).step_by(step as usize) {
+            for du in (-max_shift..=max_shift).step_by(step as usize) {
+                let s = score(du, dv);
+                if s < local.0 {
+                    local = (s, du, dv);
+                }
             }
         }
-    }
-    let (_, cu, cv) = best;
-    for dv in cv - 3..=cv + 3 {
-        for du in cu - 3..=cu + 3 {
-            let s = score(du, dv);
-            if s < best.0 {
-                best = (s, du, dv);
+        let (_, cu, cv) = local;
+        let r = step - 1;
+        for dv in cv - r..=cv + r {
+            for du in cu - r..=cu + r {
+                let s = score(du, dv);
+                if s < local.0 {
+                    local = (s, du, dv);
+                }
             }
         }
+        if best.is_none_or(|b| local.0 < b.0) {
+            best = Some((local.0, ai, local.1, local.2));
+        }
     }
-    let (s, du, dv) = best;
-    if s >= zero || (du == 0 && dv == 0) {
-        return *start;
+    let (s, ai, du, dv) = best?;
+    let angle = angles_rad[ai];
+    if zero_score.is_some_and(|z| s >= z) || (du == 0 && dv == 0 && angle == 0.0) {
+        return Some((*start, zero_score.unwrap_or(s)));
     }
+    // A turn by `angle` in the image (u right, v down) about the centroid's image point is a
+    // turn about the ray to the centroid, which points away from the focus (camera z < 0).
+    let axis = centroid.coords.normalize();
+    let mut moved = crate::pose::apply_camera_increment(
+        start,
+        &centroid,
+        &(axis * angle),
+        &nalgebra::Vector3::zeros(),
+    );
     // Parallel to the image plane at the centroid's depth: a pixel is pitch·|z|/PD there
     // (camera y is up, rows grow down).
-    let c = start * mesh.volume_centroid();
-    let mm_per_px = scope.pixel_pitch_mm * (-c.z) / scope.principal_distance_mm;
-    tracing::debug!(du, dv, score = s, zero_score = zero, "in-plane re-centring");
-    let mut moved = *start;
+    let mm_per_px = scope.pixel_pitch_mm * (-centroid.z) / scope.principal_distance_mm;
+    tracing::debug!(
+        du,
+        dv,
+        angle_deg = angle.to_degrees(),
+        score = s,
+        "in-plane re-centring"
+    );
     moved.translation.vector +=
         nalgebra::Vector3::new(du as f64 * mm_per_px, -(dv as f64) * mm_per_px, 0.0);
-    moved
+    Some((moved, s))
 }
 
 /// Two-pass chamfer distance transform in place (steps 1 and √2 pixels; cells start at 0 on

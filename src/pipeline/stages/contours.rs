@@ -10,7 +10,9 @@ use crate::pipeline::messages::{
     Status,
 };
 use crate::pose::Pose;
-use crate::registration::frame::{ALIGN_BAND_PX, align_in_plane};
+use crate::registration::frame::{
+    ALIGN_BAND_PX, AlignSearch, align_in_plane, align_in_plane_rotating,
+};
 
 /// The contour stage.
 pub struct ContourStage {
@@ -27,6 +29,18 @@ pub struct ContourStage {
 /// off its silhouette (a constant-velocity step overshoots by up to 8 mm, ~25 px, where the
 /// chair rise stops): its start is re-centred and the frame detected again.
 const SHRUNK_FRACTION: f64 = 0.6;
+
+/// The re-centring search for a lost track or one predicted across more than two frames: the
+/// chair rise moves a component by up to 12 mm (~30 px) and flexes the knee by up to 7° per
+/// frame, so a few missed frames put the silhouette up to ~200 px away and turned by tens of
+/// degrees. The edges are then taken from the whole frame.
+const RECOVER_SEARCH: AlignSearch = AlignSearch {
+    max_shift_px: 192,
+    coarse_step_px: 8,
+    cap_px: 12.0,
+    max_turn_deg: 30.0,
+    turn_step_deg: 5.0,
+};
 
 /// Whether a prediction may be far from where the component is: the configured start pose,
 /// a step over dropped or failed frames, or the last good pose of a lost track. The chair
@@ -85,11 +99,22 @@ impl ContourStage {
         if which.is_empty() {
             return;
         }
+        let lost = |p: &PredictionWire| {
+            p.recovering != 0
+                || (p.from_frame != u64::MAX && frame_index > p.from_frame.saturating_add(2))
+        };
+        let any_lost = which.iter().any(|&i| lost(&predictions[i]));
         let search = DetectorParams {
             band_px: self.params.band_px.max(ALIGN_BAND_PX),
             ..self.params
         };
-        let set = match detect_contours(view, &self.scope, &search, &self.predictions(starts)) {
+        // A lost component may be anywhere: the whole frame's edges (no predictions).
+        let around = if any_lost {
+            detect_contours(view, &self.scope, &search, &[])
+        } else {
+            detect_contours(view, &self.scope, &search, &self.predictions(starts))
+        };
+        let set = match around {
             Ok(set) => set,
             Err(e) => {
                 tracing::debug!("frame {frame_index}: no re-centring, wide detection failed: {e}");
@@ -104,7 +129,17 @@ impl ContourStage {
             .copied()
             .collect();
         for &i in which {
-            let moved = align_in_plane(&edges, &self.meshes[i], &starts[i], &self.scope);
+            let moved = if lost(&predictions[i]) {
+                align_in_plane_rotating(
+                    &edges,
+                    &self.meshes[i],
+                    &starts[i],
+                    &self.scope,
+                    &RECOVER_SEARCH,
+                )
+            } else {
+                align_in_plane(&edges, &self.meshes[i], &starts[i], &self.scope)
+            };
             if moved != starts[i] {
                 starts[i] = moved;
                 predictions[i].start = PoseWire::from(&moved);
