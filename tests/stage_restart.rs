@@ -375,7 +375,6 @@ fn killing_the_tibial_registration_loses_a_few_frames_and_tracking_resumes() {
 }
 
 #[test]
-#[ignore = "tracking does not resume yet: after the 5 frames in flight are lost with the contour stage, the recovery from the last good pose fails on every later frame (RMSD 1.2-2 mm); run with --ignored"]
 fn killing_the_contour_stage_loses_a_few_frames_and_tracking_resumes() {
     let o = kill_mid_run("contours", Duration::from_millis(1000));
     check_lost_and_resumed(&o, "contours");

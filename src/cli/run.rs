@@ -69,7 +69,8 @@ pub struct StageArgs {
     /// Session directory written by the supervisor.
     #[arg(long)]
     pub session: PathBuf,
-    /// Recorder only: salvage the file of a recorder that died.
+    /// A restart mid-session: the recorder salvages the file of the recorder that died, the
+    /// contour stage waits for the last poses before its first frame.
     #[arg(long)]
     pub resume: bool,
 }

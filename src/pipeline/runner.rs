@@ -88,6 +88,7 @@ fn single_input_loop<H: Header, E: Element>(
     sub: &mut Subscriber<H, E>,
     inbox: &mut Inbox,
     mut handle: impl FnMut(&H, &[E]) -> Result<bool, TransportError>,
+    mut idle: impl FnMut() -> Result<(), TransportError>,
 ) -> Result<(), StageError> {
     let e = tr(me);
     ctx.ready();
@@ -99,8 +100,15 @@ fn single_input_loop<H: Header, E: Element>(
         if ended || ctx.stopped() {
             return Ok(());
         }
-        inbox.wait(IDLE_WAIT).map_err(&e)?;
+        if !inbox.wait(IDLE_WAIT).map_err(&e)? {
+            idle().map_err(&e)?;
+        }
     }
+}
+
+/// Nothing to do while idle.
+fn no_idle_work() -> Result<(), TransportError> {
+    Ok(())
 }
 
 fn elapsed_ns(t: Instant) -> u64 {
@@ -278,29 +286,37 @@ pub fn run_correction(
         .publisher::<FrameHeader, u16>(&ctx.topics.corrected)
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
-    single_input_loop(ctx, me, &mut sub, &mut inbox, |h, pixels| {
-        if h.status() == Status::End {
-            corrected.send(h, &[])?;
-            return Ok(true);
-        }
-        let t = Instant::now();
-        if stage.check(h, pixels).is_ok() {
-            corrected.send_with(stage.output_len(), |out| {
-                let mut out_header = stage.process(h, pixels, out);
-                out_header.stamps.set(me, elapsed_ns(t));
-                out_header
-            })?;
-        } else {
-            let skipped = stage.process(h, pixels, &mut []);
-            corrected.send(&skipped, &[])?;
-        }
-        Ok(false)
-    })
+    single_input_loop(
+        ctx,
+        me,
+        &mut sub,
+        &mut inbox,
+        |h, pixels| {
+            if h.status() == Status::End {
+                corrected.send(h, &[])?;
+                return Ok(true);
+            }
+            let t = Instant::now();
+            if stage.check(h, pixels).is_ok() {
+                corrected.send_with(stage.output_len(), |out| {
+                    let mut out_header = stage.process(h, pixels, out);
+                    out_header.stamps.set(me, elapsed_ns(t));
+                    out_header
+                })?;
+            } else {
+                let skipped = stage.process(h, pixels, &mut []);
+                corrected.send(&skipped, &[])?;
+            }
+            Ok(false)
+        },
+        no_idle_work,
+    )
 }
 
 /// Contours: waits until both components have reported on the previous frame it sent (the
 /// warm start of this frame depends on them; at most `result_timeout`, after which it goes on
-/// with what it has), then detects around the predictions. Refined poses arrive on the
+/// with what it has), then detects around the predictions. `restarted` (a stage restarted
+/// mid-session) first waits, as long, for the last poses. Refined poses arrive on the
 /// feedback topics (with history, so a restarted stage resumes from the last poses).
 pub fn run_contours(
     bus: &Bus,
@@ -308,6 +324,7 @@ pub fn run_contours(
     stage: &mut ContourStage,
     predictor: &mut Predictor,
     result_timeout: Duration,
+    restarted: bool,
 ) -> Result<(), StageError> {
     let me = StageId::Contours;
     let e = tr(me);
@@ -324,6 +341,31 @@ pub fn run_contours(
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
     ctx.ready();
+    if restarted {
+        // A stage restarted mid-session starts from the last poses (the refined-pose
+        // history, handed over by the depth stages when they see this subscriber), not from
+        // the configured first-frame pose, which may be many frames of motion away.
+        let since = Instant::now();
+        while !predictor.has_results_for(0) && since.elapsed() < result_timeout && !ctx.stopped() {
+            for sub in feedback.iter_mut() {
+                while let Some(h) = sub.try_recv(|h, _| *h).map_err(&e)? {
+                    predictor.observe(&h);
+                }
+            }
+            if !predictor.has_results_for(0) {
+                inbox.wait(Duration::from_millis(20)).map_err(&e)?;
+            }
+        }
+        tracing::info!(
+            "contours: restarted, {} the last poses after {:.0} ms",
+            if predictor.has_results_for(0) {
+                "resuming from"
+            } else {
+                "without"
+            },
+            since.elapsed().as_secs_f64() * 1e3
+        );
+    }
     let mut last_sent: Option<u64> = None;
     let mut waiting_since: Option<Instant> = None;
     loop {
@@ -342,6 +384,9 @@ pub fn run_contours(
                         "contours: no poses for frame {k} after {:.1} s; going on from the last poses",
                         result_timeout.as_secs_f64()
                     );
+                    // Said once: the wait is over until the next frame is sent.
+                    last_sent = None;
+                    waiting_since = None;
                     true
                 } else {
                     false
@@ -401,23 +446,30 @@ pub fn run_registration(
         .publisher::<PoseHeader, RayWire>(ctx.topics.conventional_of(component))
         .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
-    single_input_loop(ctx, me, &mut sub, &mut inbox, |h, points| {
-        if h.status() == Status::End {
-            let end = PoseHeader {
-                frame_index: h.frame_index,
-                component: super::messages::component_index(component) as u32,
-                status: Status::End as u32,
-                ..Default::default()
-            };
-            out.send(&end, &[])?;
-            return Ok(true);
-        }
-        let t = Instant::now();
-        let (mut header, rays) = stage.process(h, points);
-        header.stamps.set(me, elapsed_ns(t));
-        out.send(&header, &rays)?;
-        Ok(false)
-    })
+    single_input_loop(
+        ctx,
+        me,
+        &mut sub,
+        &mut inbox,
+        |h, points| {
+            if h.status() == Status::End {
+                let end = PoseHeader {
+                    frame_index: h.frame_index,
+                    component: super::messages::component_index(component) as u32,
+                    status: Status::End as u32,
+                    ..Default::default()
+                };
+                out.send(&end, &[])?;
+                return Ok(true);
+            }
+            let t = Instant::now();
+            let (mut header, rays) = stage.process(h, points);
+            header.stamps.set(me, elapsed_ns(t));
+            out.send(&header, &rays)?;
+            Ok(false)
+        },
+        no_idle_work,
+    )
 }
 
 /// Depth refinement of one component: conventional pose → refined pose.
@@ -428,21 +480,31 @@ pub fn run_depth(bus: &Bus, ctx: &LoopContext, stage: &DepthStage) -> Result<(),
     let mut sub = bus
         .subscriber::<PoseHeader, RayWire>(ctx.topics.conventional_of(component), me)
         .map_err(&e)?;
-    let mut out = bus
-        .publisher::<PoseHeader, RayWire>(ctx.topics.refined_of(component))
-        .map_err(&e)?;
+    let out = std::cell::RefCell::new(
+        bus.publisher::<PoseHeader, RayWire>(ctx.topics.refined_of(component))
+            .map_err(&e)?,
+    );
     let mut inbox = bus.inbox(me).map_err(&e)?;
-    single_input_loop(ctx, me, &mut sub, &mut inbox, |h, rays| {
-        if h.status() == Status::End {
-            out.send(h, &[])?;
-            return Ok(true);
-        }
-        let t = Instant::now();
-        let mut refined = stage.process(h, rays);
-        refined.stamps.set(me, elapsed_ns(t));
-        out.send(&refined, &[])?;
-        Ok(false)
-    })
+    single_input_loop(
+        ctx,
+        me,
+        &mut sub,
+        &mut inbox,
+        |h, rays| {
+            if h.status() == Status::End {
+                out.borrow_mut().send(h, &[])?;
+                return Ok(true);
+            }
+            let t = Instant::now();
+            let mut refined = stage.process(h, rays);
+            refined.stamps.set(me, elapsed_ns(t));
+            out.borrow_mut().send(&refined, &[])?;
+            Ok(false)
+        },
+        // A restarted contour stage waits for these poses (its warm start) before it sends
+        // anything this stage could answer.
+        || out.borrow().update_connections(),
+    )
 }
 
 /// Recorder: writes raw (and corrected) frames as they come, assembles each frame's results,

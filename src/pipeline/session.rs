@@ -670,7 +670,15 @@ pub fn run_in_process(
         let mut handles = Vec::new();
         handles.push(s.spawn(move || run_correction(bus, ctx, &correction).map(|_| 0)));
         handles.push(s.spawn(move || {
-            run_contours(bus, ctx, &mut contours, &mut predictor, result_timeout).map(|_| 0)
+            run_contours(
+                bus,
+                ctx,
+                &mut contours,
+                &mut predictor,
+                result_timeout,
+                false,
+            )
+            .map(|_| 0)
         }));
         for r in regs.iter_mut() {
             handles.push(s.spawn(move || run_registration(bus, ctx, r).map(|_| 0)));
@@ -766,6 +774,7 @@ pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(),
                 &mut stage,
                 &mut predictor,
                 Duration::from_millis(t.result_timeout_ms),
+                resume,
             )?
         }
         StageId::RegistrationFemoral | StageId::RegistrationTibial => {

@@ -300,8 +300,9 @@ pub fn supervise_with(
             let noticed = Instant::now();
             let exit = format!("{status}");
             tracing::warn!("stage {} died ({exit}); restarting it", stage.name());
-            let resume = stage == StageId::Recorder;
-            match spawn(exe, stage, &plan.dir, resume) {
+            // A restart: the recorder salvages its file, the contour stage waits for the
+            // last poses.
+            match spawn(exe, stage, &plan.dir, true) {
                 Ok(p) => {
                     observer.started(stage, p.child.id());
                     children[i] = p;

@@ -234,6 +234,13 @@ pub struct IpcPublisher<H: Header, E: Element> {
 }
 
 impl<H: Header, E: Element> IpcPublisher<H, E> {
+    pub(super) fn update_connections(&self) -> Result<(), TransportError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.publisher
+            .update_connections()
+            .map_err(|e| ipc_err(format!("connecting subscribers of {}", self.topic), e))
+    }
+
     pub(super) fn send_with(
         &mut self,
         len: usize,

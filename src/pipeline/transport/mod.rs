@@ -100,6 +100,20 @@ impl<H: Header, E: Element> Publisher<H, E> {
     }
 }
 
+impl<H: Header, E: Element> Publisher<H, E> {
+    /// Connects subscribers that appeared since the last send and hands them the topic's
+    /// history (shared memory only: iceoryx2 does that on a send or here). A publisher that
+    /// sends only in reply to its input calls this while idle, so a restarted downstream
+    /// stage gets the last poses without waiting for the next frame, which cannot come
+    /// before it has them.
+    pub fn update_connections(&self) -> Result<(), TransportError> {
+        match self {
+            Publisher::Local(_) => Ok(()),
+            Publisher::Ipc(p) => p.update_connections(),
+        }
+    }
+}
+
 /// Receives `(header, payload)` messages of one topic.
 pub enum Subscriber<H: Header, E: Element> {
     /// Threads in one process.
