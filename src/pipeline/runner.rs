@@ -598,6 +598,12 @@ pub fn run_recorder(
             last_flush = Instant::now();
         }
         if recorder.stream_ended() || ctx.stopped() {
+            if !recorder.stream_ended() {
+                let (raw_end, refined_end) = recorder.ends_seen();
+                tracing::warn!(
+                    "recorder: stopped before the end of the stream (end seen on raw frames: {raw_end}, refined poses: {refined_end:?})"
+                );
+            }
             let p = recorder.finish_pending().map_err(|x| fail(x.to_string()))?;
             progress.send(&p, &[]).map_err(&e)?;
             return Ok(());

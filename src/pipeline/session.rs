@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -795,8 +795,29 @@ pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(),
         }
         StageId::Recorder => {
             let mut rec = plan.recorder_stage(resume)?;
-            run_recorder(&bus, &ctx, &mut rec, plan.config.recording.corrected)?
+            run_recorder(&bus, &ctx, &mut rec, plan.config.recording.corrected)?;
+            return Ok(());
         }
     }
+    // iceoryx2 drops what a subscriber has not yet received when its publisher goes away
+    // (iceoryx2 issues #39, #337): a stage that has passed the end of the stream on stays,
+    // ports open, until the supervisor ends it once the recorder has finished (or, should
+    // the supervisor be gone, for at most `LINGER_MAX`).
+    if let Err(e) = std::fs::write(ended_file(dir, stage), b"ended") {
+        tracing::warn!("{}: cannot mark the end of its stream: {e}", stage.name());
+    }
+    let since = Instant::now();
+    while !stop.load(Ordering::Relaxed) && since.elapsed() < LINGER_MAX {
+        std::thread::sleep(Duration::from_millis(20));
+    }
     Ok(())
+}
+
+/// Longest a stage process stays after the end of its stream, waiting to be told to exit.
+const LINGER_MAX: Duration = Duration::from_secs(60);
+
+/// The file a stage process creates once it has passed the end of the stream on (the
+/// capture's tells the supervisor the stream is over).
+pub fn ended_file(dir: &Path, stage: StageId) -> PathBuf {
+    dir.join(format!("ended-{}", stage.name()))
 }

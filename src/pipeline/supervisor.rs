@@ -17,7 +17,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use super::messages::StageId;
-use super::session::{SessionError, SessionPlan, ready_file};
+use super::session::{SessionError, SessionPlan, ended_file, ready_file};
 use super::transport::ipc::{cleanup_dead_nodes, session_config};
 
 /// How often the supervisor looks at its children (a `waitpid(WNOHANG)` per child).
@@ -266,6 +266,13 @@ pub fn supervise_with(
                 signal(c.child.id(), libc::SIGTERM);
             }
             stop_sent = true;
+        }
+        if stream_done_at.is_none() && ended_file(&plan.dir, StageId::Capture).exists() {
+            stream_done_at = Some(Instant::now());
+            if !stopping_told {
+                stopping_told = true;
+                observer.stopping();
+            }
         }
         let mut i = 0;
         while i < children.len() {

@@ -210,6 +210,11 @@ impl RecorderStage {
         p.refined[component_index(h.component())] = Some(*h);
     }
 
+    /// Which ends of the stream have arrived: raw frames, refined poses (femoral, tibial).
+    pub fn ends_seen(&self) -> (bool, [bool; 2]) {
+        (self.raw_ended, self.refined_ended)
+    }
+
     /// Whether the end of the stream has come through every branch.
     pub fn stream_ended(&self) -> bool {
         self.raw_ended && self.refined_ended.iter().all(|&e| e)

@@ -181,6 +181,7 @@ impl IpcBus {
             .collect::<Result<Vec<_>, _>>()?;
         Ok(IpcPublisher {
             topic: topic.name.clone(),
+            subscribers: topic.subscribers.len(),
             max_len: topic.max_len,
             publisher,
             notifiers,
@@ -227,6 +228,8 @@ impl IpcBus {
 /// See [`super::Publisher`].
 pub struct IpcPublisher<H: Header, E: Element> {
     topic: String,
+    /// Subscribers the topic is meant to reach (a send reaching fewer is logged).
+    subscribers: usize,
     max_len: usize,
     publisher: Publisher<ipc::Service, [E], H>,
     notifiers: Vec<Notifier<ipc::Service>>,
@@ -259,9 +262,16 @@ impl<H: Header, E: Element> IpcPublisher<H, E> {
             .map_err(|e| ipc_err(format!("loaning a sample on {}", self.topic), e))?;
         let header = fill(sample.payload_mut());
         *sample.user_header_mut() = header;
-        sample
+        let delivered = sample
             .send()
             .map_err(|e| ipc_err(format!("sending on {}", self.topic), e))?;
+        if delivered < self.subscribers {
+            tracing::debug!(
+                "{}: delivered to {delivered} of {} subscribers",
+                self.topic,
+                self.subscribers
+            );
+        }
         for n in &self.notifiers {
             // A stage that is down is restarted by the supervisor and drains its queue then.
             if let Err(e) = n.notify() {
@@ -299,9 +309,12 @@ pub struct IpcInbox {
 impl IpcInbox {
     pub(super) fn wait(&mut self, timeout: Duration) -> Result<bool, TransportError> {
         let mut woken = false;
-        self.listener
-            .timed_wait(|_| woken = true, timeout)
-            .map_err(|e| ipc_err("waiting for work", e))?;
+        match self.listener.timed_wait(|_| woken = true, timeout) {
+            Ok(_) => {}
+            // SIGTERM/SIGINT: the stage's stop flag is set, its loop ends cleanly next.
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => return Ok(false),
+            Err(e) => return Err(ipc_err("waiting for work", e)),
+        }
         // Collapse a burst of wakes into one round of draining.
         let _ = self.listener.try_wait(|_| woken = true);
         Ok(woken)
