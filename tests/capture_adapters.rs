@@ -97,7 +97,8 @@ fn png_bytes(frame: &GrayFrame) -> Result<Vec<u8>, Box<dyn Error>> {
 }
 
 #[test]
-fn synthetic_unpaced_repeats_the_trial_with_fresh_noise_and_carries_truth() -> TestResult {
+fn synthetic_unpaced_plays_the_trial_forwards_then_back_with_fresh_noise_and_carries_truth()
+-> TestResult {
     let mut source = open_source(&synthetic(Some(5), false), &OpenOptions::default())?;
     assert!(!source.is_live());
     assert!(
@@ -123,16 +124,21 @@ fn synthetic_unpaced_repeats_the_trial_with_fresh_noise_and_carries_truth() -> T
         assert_eq!(f.frame_index, k as u64);
         assert_eq!(f.capture_time_ns, world.capture_time_ns(k));
         let truth = f.truth.ok_or("no truth")?;
-        let t = world.truth()[k % 3];
+        // A 3-frame trial, rising then sitting back down: 0, 1, 2, 1, 0.
+        let t = world.truth()[[0, 1, 2, 1, 0][k]];
+        assert_eq!(world.trial_index(k as u64), [0, 1, 2, 1, 0][k]);
         assert_eq!(truth.camera_from_femoral, t.camera_from_femoral);
         assert_eq!(truth.camera_from_tibial, t.camera_from_tibial);
     }
-    // Inside the trial: exactly the world's frames; past it, same pose, new noise.
+    // Inside the trial: exactly the world's frames; past it, the same poses backwards with
+    // new noise.
     for (k, f) in frames.iter().take(3).enumerate() {
         assert_eq!(f.frame, world.render_frame(k)?);
     }
-    assert_eq!(frames[3].truth, frames[0].truth);
-    assert_ne!(frames[3].frame, frames[0].frame);
+    assert_eq!(frames[3].truth, frames[1].truth);
+    assert_ne!(frames[3].frame, frames[1].frame);
+    assert_eq!(frames[4].truth, frames[0].truth);
+    assert_ne!(frames[4].frame, frames[0].frame);
     assert_eq!(source.dropped(), 0);
     Ok(())
 }
