@@ -111,6 +111,32 @@ fn no_idle_work() -> Result<(), TransportError> {
     Ok(())
 }
 
+/// One subscriber per component on the topics `topic_of` names.
+fn per_component<'t>(
+    bus: &Bus,
+    me: StageId,
+    topic_of: impl Fn(crate::model::Component) -> &'t super::services::TopicSpec,
+) -> Result<Vec<Subscriber<PoseHeader, RayWire>>, StageError> {
+    COMPONENTS
+        .iter()
+        .map(|&c| bus.subscriber::<PoseHeader, RayWire>(topic_of(c), me))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(tr(me))
+}
+
+/// Hands every refined pose that has arrived to the predictor.
+fn observe_feedback(
+    feedback: &mut [Subscriber<PoseHeader, RayWire>],
+    predictor: &mut Predictor,
+) -> Result<(), TransportError> {
+    for sub in feedback.iter_mut() {
+        while let Some(h) = sub.try_recv(|h, _| *h)? {
+            predictor.observe(&h);
+        }
+    }
+    Ok(())
+}
+
 fn elapsed_ns(t: Instant) -> u64 {
     t.elapsed().as_nanos() as u64
 }
@@ -331,11 +357,7 @@ pub fn run_contours(
     let mut frames = bus
         .subscriber::<FrameHeader, u16>(&ctx.topics.corrected, me)
         .map_err(&e)?;
-    let mut feedback = COMPONENTS
-        .iter()
-        .map(|&c| bus.subscriber::<PoseHeader, RayWire>(ctx.topics.refined_of(c), me))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(&e)?;
+    let mut feedback = per_component(bus, me, |c| ctx.topics.refined_of(c))?;
     let mut out = bus
         .publisher::<ContourHeader, ContourPointWire>(&ctx.topics.contours)
         .map_err(&e)?;
@@ -369,11 +391,7 @@ pub fn run_contours(
     let mut last_sent: Option<u64> = None;
     let mut waiting_since: Option<Instant> = None;
     loop {
-        for sub in feedback.iter_mut() {
-            while let Some(h) = sub.try_recv(|h, _| *h).map_err(&e)? {
-                predictor.observe(&h);
-            }
-        }
+        observe_feedback(&mut feedback, predictor).map_err(&e)?;
         let ready = match last_sent {
             None => true,
             Some(k) if predictor.has_results_for(k) => true,
@@ -536,16 +554,8 @@ pub fn run_recorder(
     let mut contours = bus
         .subscriber::<ContourHeader, ContourPointWire>(&ctx.topics.contours, me)
         .map_err(&e)?;
-    let mut conventional = COMPONENTS
-        .iter()
-        .map(|&c| bus.subscriber::<PoseHeader, RayWire>(ctx.topics.conventional_of(c), me))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(&e)?;
-    let mut refined = COMPONENTS
-        .iter()
-        .map(|&c| bus.subscriber::<PoseHeader, RayWire>(ctx.topics.refined_of(c), me))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(&e)?;
+    let mut conventional = per_component(bus, me, |c| ctx.topics.conventional_of(c))?;
+    let mut refined = per_component(bus, me, |c| ctx.topics.refined_of(c))?;
     let mut progress = bus
         .publisher::<ProgressHeader, u8>(&ctx.topics.progress)
         .map_err(&e)?;
