@@ -209,12 +209,32 @@ impl RegistrationParams {
 
     /// Whether a fit leaves more misfit than contour noise explains (see [`RestartParams`]).
     pub fn fit_is_suspect(&self, ev: &Evaluation) -> bool {
+        self.fit_is_suspect_weighted(ev, &[])
+    }
+
+    /// [`Self::fit_is_suspect`] over the points the robust `weights` keep as inliers
+    /// (weight ≥ 0.5; all points when `weights` is empty or all ones): a robust fit has set
+    /// its outliers aside, and judging it by them would send every fit with a few spurious
+    /// contour points through the restarts to the iteration limit.
+    pub fn fit_is_suspect_weighted(&self, ev: &Evaluation, weights: &[f64]) -> bool {
         let noise = self.contour_noise_mm.max(0.0);
         let floor = (noise * noise + MAP_ERROR_MM * MAP_ERROR_MM).sqrt();
-        if ev.rmsd_mm() > self.restarts.rmsd_factor * floor {
+        let inlier = |i: usize| weights.get(i).copied().unwrap_or(1.0) >= 0.5;
+        let mut a: Vec<f64> = ev
+            .residuals
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| inlier(i))
+            .map(|(_, r)| r.abs())
+            .collect();
+        let rmsd = if weights.is_empty() {
+            ev.rmsd_mm()
+        } else {
+            inlier_rmsd(ev, weights)
+        };
+        if rmsd > self.restarts.rmsd_factor * floor {
             return true;
         }
-        let mut a: Vec<f64> = ev.residuals.iter().map(|r| r.abs()).collect();
         if a.is_empty() {
             return false;
         }
@@ -690,6 +710,18 @@ fn lm_with_restarts(
         return lm::solve(cost, start, hints, lmp);
     }
     let r = &params.restarts;
+    let robust = lmp.robust != lm::Robust::None;
+    // A robust fit is judged and ranked by its inliers.
+    let suspect = |o: &lm::LmOutcome| {
+        params.fit_is_suspect_weighted(&o.evaluation, if robust { &o.weights } else { &[] })
+    };
+    let score = |o: &lm::LmOutcome| {
+        if robust {
+            inlier_rmsd(&o.evaluation, &o.weights)
+        } else {
+            o.rmsd_mm
+        }
+    };
     let centroid = cost.map().centroid_model();
     let mut sub = cost.subset(coarse_step(cost));
     let mut extra = (0usize, 0usize);
@@ -741,7 +773,7 @@ fn lm_with_restarts(
     extra.0 += best.iterations;
     extra.1 += best.evaluations;
     for round in 0..r.max_rounds {
-        if !params.fit_is_suspect(&best.evaluation) {
+        if !suspect(&best) {
             break;
         }
         if round == 0 && !lmp.final_global_check {
@@ -750,7 +782,7 @@ fn lm_with_restarts(
             best = confirmed(cost, best, lmp);
             extra.0 += best.iterations;
             extra.1 += best.evaluations;
-            if !params.fit_is_suspect(&best.evaluation) {
+            if !suspect(&best) {
                 break;
             }
         }
@@ -798,10 +830,10 @@ fn lm_with_restarts(
                 best_mm = best.rmsd_mm,
                 "restart"
             );
-            if out.rmsd_mm < best.rmsd_mm {
+            if score(&out) < score(&best) {
                 best = out;
                 improved = true;
-                if !params.fit_is_suspect(&best.evaluation) {
+                if !suspect(&best) {
                     break;
                 }
             }
