@@ -547,4 +547,47 @@ mod tests {
         // No edges: the start is returned unchanged.
         assert_eq!(align_in_plane(&[], &mesh, &start, &s), start);
     }
+
+    #[test]
+    fn recovery_search_finds_a_far_and_turned_silhouette_that_shifts_alone_miss() {
+        let s = scope();
+        let mesh = cuboid(Vector3::new(20.0, 6.0, 5.0));
+        let truth = Pose::from_parts(
+            Translation3::new(3.0, -2.0, -800.0),
+            UnitQuaternion::from_euler_angles(0.1, 0.1, 0.4),
+        );
+        let edges = Silhouette::render(&mesh, &truth, &s)
+            .expect("renders")
+            .contour_points(&s, ContourPrecision::Subpixel);
+        // 30 mm at 800 mm is ~125 px; turned by 20° about the ray through the centroid.
+        let c = truth * mesh.volume_centroid();
+        let mut start = crate::pose::apply_camera_increment(
+            &truth,
+            &c,
+            &(c.coords.normalize() * 20f64.to_radians()),
+            &Vector3::zeros(),
+        );
+        start.translation.vector += Vector3::new(-30.0, 12.0, 0.0);
+        let search = AlignSearch {
+            max_shift_px: 192,
+            coarse_step_px: 8,
+            cap_px: 12.0,
+            max_turn_deg: 30.0,
+            turn_step_deg: 5.0,
+        };
+        let found = align_in_plane_rotating(&edges, &mesh, &start, &s, &search);
+        let px = |p: &Pose| {
+            s.project_to_pixel(&(p * mesh.volume_centroid()))
+                .expect("projects")
+        };
+        let error_px = (px(&found) - px(&truth)).norm();
+        let turn_deg = found.rotation.angle_to(&truth.rotation).to_degrees();
+        assert!(
+            error_px < 2.0 && turn_deg < 1.0,
+            "{error_px:.2} px, {turn_deg:.2}° off"
+        );
+        // Shifts alone (±64 px, no turn) cannot reach it.
+        let shifted = align_in_plane(&edges, &mesh, &start, &s);
+        assert!((px(&shifted) - px(&truth)).norm() > 10.0);
+    }
 }

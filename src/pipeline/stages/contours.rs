@@ -250,3 +250,30 @@ impl ContourStage {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn prediction(from_frame: u64, recovering: u32) -> PredictionWire {
+        PredictionWire {
+            from_frame,
+            recovering,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_prediction_is_uncertain_on_the_first_frame_across_a_gap_and_after_a_lost_track() {
+        assert!(
+            !uncertain(&prediction(9, 0), 10),
+            "the previous frame's pose"
+        );
+        assert!(uncertain(&prediction(8, 0), 10), "a dropped frame between");
+        assert!(
+            uncertain(&prediction(u64::MAX, 0), 0),
+            "the configured pose"
+        );
+        assert!(uncertain(&prediction(9, 1), 10), "a lost track");
+    }
+}
