@@ -21,6 +21,9 @@ use super::stages::recorder::RecorderStage;
 use super::stages::registration::RegistrationStage;
 use super::transport::{Bus, Element, Header, Inbox, Subscriber, TransportError};
 
+/// Longest a restarted contour stage waits for the last refined poses.
+const RESTART_HISTORY_WAIT: Duration = Duration::from_secs(5);
+
 /// How long an idle loop sleeps before looking at its stop flag again.
 const IDLE_WAIT: Duration = Duration::from_millis(200);
 
@@ -368,12 +371,11 @@ pub fn run_contours(
         // history, handed over by the depth stages when they see this subscriber), not from
         // the configured first-frame pose, which may be many frames of motion away.
         let since = Instant::now();
-        while !predictor.has_results_for(0) && since.elapsed() < result_timeout && !ctx.stopped() {
-            for sub in feedback.iter_mut() {
-                while let Some(h) = sub.try_recv(|h, _| *h).map_err(&e)? {
-                    predictor.observe(&h);
-                }
-            }
+        // The wait ends as soon as the poses arrive; on a loaded machine the depth stages may
+        // take a while to notice the new subscriber.
+        let patience = result_timeout.max(RESTART_HISTORY_WAIT);
+        while !predictor.has_results_for(0) && since.elapsed() < patience && !ctx.stopped() {
+            observe_feedback(&mut feedback, predictor).map_err(&e)?;
             if !predictor.has_results_for(0) {
                 inbox.wait(Duration::from_millis(20)).map_err(&e)?;
             }
@@ -387,6 +389,7 @@ pub fn run_contours(
             },
             since.elapsed().as_secs_f64() * 1e3
         );
+        predictor.assume_lost();
     }
     let mut last_sent: Option<u64> = None;
     let mut waiting_since: Option<Instant> = None;

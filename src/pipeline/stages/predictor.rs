@@ -74,6 +74,18 @@ impl Predictor {
         }
     }
 
+    /// Treats every component without a result as lost: a stage restarted mid-session that
+    /// did not get the last poses must search for the components (re-centring on the whole
+    /// frame, the bounded recovery fit) rather than start from the configured first-frame
+    /// pose as if the session were beginning.
+    pub fn assume_lost(&mut self) {
+        for t in &mut self.tracks {
+            if t.last_result.is_none() {
+                t.last_result = Some((0, false));
+            }
+        }
+    }
+
     /// Whether both components have reported a result for `frame_index` (or later).
     pub fn has_results_for(&self, frame_index: u64) -> bool {
         self.tracks
@@ -194,5 +206,17 @@ mod tests {
         // Old or repeated results change nothing.
         p.observe(&msg(Component::Tibial, 1, Some(pose_at(5.0))));
         assert_eq!(p.predict(Component::Tibial, 3), pred);
+    }
+
+    #[test]
+    fn a_restart_without_the_last_poses_searches_instead_of_starting_over() {
+        let mut p = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
+        p.observe(&msg(Component::Tibial, 4, Some(pose_at(4.0))));
+        p.assume_lost();
+        let f = p.predict(Component::Femoral, 9);
+        assert_eq!((f.recovering, f.from_frame), (1, u64::MAX));
+        // A component that has its last pose keeps tracking from it.
+        let t = p.predict(Component::Tibial, 5);
+        assert_eq!((t.recovering, t.from_frame), (0, 4));
     }
 }
