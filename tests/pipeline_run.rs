@@ -2,6 +2,8 @@
 //! processes over iceoryx2 give a valid recording the official Python reader opens, and a
 //! replay of one recording twice gives bit-identical poses.
 
+mod support;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -47,23 +49,6 @@ fn run(dir: &Path, args: &[&str]) -> std::process::Output {
     out
 }
 
-fn python_check(file: &Path) {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/mcap_check.py");
-    let out = Command::new("python3")
-        .arg(script)
-        .arg(file)
-        .args(["--expect", "/fluoro/raw=4", "--expect", "/diagnostics=4"])
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "the official MCAP reader refused {}:\n{}{}",
-        file.display(),
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
 fn poses(file: &Path) -> Vec<(u64, [f64; 7])> {
     let rec = TrackedRecording::open(file).expect("recording opens");
     let mut v = Vec::new();
@@ -106,7 +91,7 @@ fn threads_and_processes_track_a_short_stream_into_a_valid_recording() {
         &["run", "--config", c, "--out", processes.to_str().unwrap()],
     );
     for f in [&threads, &processes] {
-        python_check(f);
+        support::official_reader(f, &[("/fluoro/raw", 4), ("/diagnostics", 4)]);
         let rec = TrackedRecording::open(f).unwrap();
         assert_eq!(rec.frames().unwrap().len(), 4, "{}", f.display());
         // The femoral component is tracked on every frame of the short stream.

@@ -5,9 +5,9 @@
 //! Needs `python3` with `mcap` and `mcap-protobuf-support` (`.ci/run` installs them). This test
 //! fails, never skips, when they are missing: a silently skipped cross-check checks nothing.
 
+mod support;
+
 use std::collections::BTreeMap;
-use std::path::Path;
-use std::process::Command;
 
 use fluorotrack::pose::pose_from_euler312;
 use fluorotrack::recording::{GrayFrame, SessionWriter, topics};
@@ -15,33 +15,6 @@ use nalgebra::Vector3;
 use serde_json::Value;
 
 const FRAMES: u64 = 4;
-
-fn run_checker(file: &Path, expect: &[(&str, u64)]) -> Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/mcap_check.py");
-    let mut cmd = Command::new("python3");
-    cmd.arg(&script).arg(file);
-    for (topic, n) in expect {
-        cmd.arg("--expect").arg(format!("{topic}={n}"));
-    }
-    let out = match cmd.output() {
-        Ok(out) => out,
-        Err(e) => panic!(
-            "cannot run python3 ({e}); the test suite needs Python 3 with `mcap` and \
-             `mcap-protobuf-support` (see .ci/run)"
-        ),
-    };
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "mcap_check.py failed ({}):\nstdout:\n{stdout}\nstderr:\n{stderr}",
-        out.status
-    );
-    match serde_json::from_str(&stdout) {
-        Ok(v) => v,
-        Err(e) => panic!("mcap_check.py printed no JSON ({e}):\n{stdout}\n{stderr}"),
-    }
-}
 
 #[test]
 fn the_official_python_reader_validates_and_decodes_our_sessions() {
@@ -87,7 +60,7 @@ fn the_official_python_reader_validates_and_decodes_our_sessions() {
         .expect("attach");
     w.finish().expect("finish");
 
-    let report = run_checker(
+    let report = support::official_reader(
         &path,
         &[
             (topics::RAW_FRAMES, FRAMES),
@@ -177,12 +150,7 @@ fn the_python_checker_rejects_a_corrupt_file() {
     std::fs::write(&path, &bytes).expect("write");
     assert!(fluorotrack::recording::SessionReader::open(&path).is_err());
 
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/mcap_check.py");
-    let out = Command::new("python3")
-        .arg(&script)
-        .arg(&path)
-        .output()
-        .expect("python3 runs (needed by the test suite, see .ci/run)");
+    let out = support::run_mcap_check(&path, &[]);
     assert_eq!(
         out.status.code(),
         Some(1),

@@ -13,6 +13,8 @@
 //! 7.5 fps the capture also drops every frame that arrives while the stage restarts (12 in a
 //! trial run), and the tracker does not find the knee again after such a gap yet.
 
+mod support;
+
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -215,28 +217,6 @@ fn signal(pid: u32, sig: i32) {
     }
 }
 
-fn python_check(file: &Path) -> serde_json::Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/mcap_check.py");
-    let out = Command::new("python3")
-        .arg(script)
-        .arg(file)
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "the official MCAP reader refused {}:\n{}{}",
-        file.display(),
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    // Python's json writes NaN for a missing RMSD; JSON has no NaN.
-    let text = String::from_utf8_lossy(&out.stdout)
-        .replace("-Infinity", "null")
-        .replace("Infinity", "null")
-        .replace("NaN", "null");
-    serde_json::from_str(&text).expect("mcap_check.py prints JSON")
-}
-
 fn tracked(f: &RecordedFrame) -> bool {
     f.femoral.refined.is_some() && f.tibial.refined.is_some()
 }
@@ -300,7 +280,7 @@ fn kill_mid_run(name: &str, after: Duration) -> Outcome {
     assert!(restart_ms <= 1000.0, "restart took {restart_ms} ms");
     assert_eq!(summary["supervisor"]["recorder_finished"], true);
 
-    let python = python_check(&out);
+    let python = support::official_reader(&out, &[]);
     let frames = TrackedRecording::open(&out)
         .expect("the recording opens")
         .frames()

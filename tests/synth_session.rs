@@ -2,6 +2,8 @@
 //! the frames and truth of the synthetic world, open with our reader and the official Python
 //! MCAP reader, and bad options end in a clear error with nothing left behind.
 
+mod support;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -194,31 +196,16 @@ fn recording_and_image_sequence_hold_the_world_exactly() {
     }
 
     // The official Python reader: CRCs, every message decoded against its schema, counts.
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/mcap_check.py");
-    let check = Command::new("python3")
-        .arg(&script)
-        .arg(dir.path().join("s.mcap"))
-        .args(["--expect", &format!("{}=3", topics::RAW_FRAMES)])
-        .args([
-            "--expect",
-            &format!("{}=3", topics::GROUND_TRUTH_FEMORAL_POSE),
-        ])
-        .args([
-            "--expect",
-            &format!("{}=3", topics::GROUND_TRUTH_TIBIAL_POSE),
-        ])
-        .args(["--expect", &format!("{}=1", topics::CALIBRATION_BEAD_GRID)])
-        .args(["--expect", &format!("{}=1", topics::CALIBRATION_CAGE)])
-        .output();
-    match check {
-        Ok(o) => assert!(
-            o.status.success(),
-            "python mcap check failed:\n{}\n{}",
-            String::from_utf8_lossy(&o.stdout),
-            String::from_utf8_lossy(&o.stderr)
-        ),
-        Err(e) => panic!("cannot run python3 (needed, see .ci/run): {e}"),
-    }
+    support::official_reader(
+        &dir.path().join("s.mcap"),
+        &[
+            (topics::RAW_FRAMES, 3),
+            (topics::GROUND_TRUTH_FEMORAL_POSE, 3),
+            (topics::GROUND_TRUTH_TIBIAL_POSE, 3),
+            (topics::CALIBRATION_BEAD_GRID, 1),
+            (topics::CALIBRATION_CAGE, 1),
+        ],
+    );
 }
 
 #[test]

@@ -3,6 +3,8 @@
 //! the official Python MCAP reader, come out byte-identical from identical calls, survive a
 //! crash after a flush (salvage), and bad files must give errors that name them.
 
+mod support;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -192,23 +194,8 @@ fn write_session(path: &Path, raw: bool, outlines: bool) -> PathBuf {
 }
 
 fn python_check(file: &Path, expect: &[(&str, usize)]) -> Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/mcap_check.py");
-    let mut cmd = Command::new("python3");
-    cmd.arg(&script).arg(file);
-    for (topic, n) in expect {
-        cmd.arg("--expect").arg(format!("{topic}={n}"));
-    }
-    let out = match cmd.output() {
-        Ok(o) => o,
-        Err(e) => panic!("cannot run python3 ({e}); see .ci/run"),
-    };
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "mcap_check.py failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    ok(serde_json::from_str(&stdout))
+    let expect: Vec<(&str, u64)> = expect.iter().map(|&(t, n)| (t, n as u64)).collect();
+    support::official_reader(file, &expect)
 }
 
 /// Message counts of a complete session of `FRAMES` frames (one tibial failure).
