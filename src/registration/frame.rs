@@ -370,20 +370,15 @@ fn aligned_in_plane(
         let a = n.y.atan2(n.x);
         ((a / std::f64::consts::FRAC_PI_4).round() as i64).rem_euclid(8) as usize
     };
-    let mut grids: Vec<Vec<f32>> = vec![vec![cap; gw * gh]; 8];
+    let mut grid = SectorDistances::new(gw, gh, cap);
     for e in edges {
         let (i, j) = ((e.pixel.x - gx0).floor(), (e.pixel.y - gy0).floor());
         if i < 0.0 || j < 0.0 || i >= gw as f64 || j >= gh as f64 {
             continue;
         }
-        let s = sector(&e.normal_px);
-        for ds in [7, 0, 1] {
-            grids[(s + ds) % 8][j as usize * gw + i as usize] = 0.0;
-        }
+        grid.mark(i as usize, j as usize, sector(&e.normal_px));
     }
-    for g in &mut grids {
-        chamfer(g, gw, gh);
-    }
+    grid.chamfer();
     // (mean score, angle index, du, dv)
     let mut best: Option<(f32, usize, i32, i32)> = None;
     let mut zero_score = None;
@@ -398,38 +393,44 @@ fn aligned_in_plane(
                 )
             })
             .collect();
-        let score = |du: i32, dv: i32| -> f32 {
-            let total: f32 = keyed
+        let score_of = |points: &[(i64, i64, usize)], du: i32, dv: i32| -> f32 {
+            let total: u32 = points
                 .iter()
-                .map(|&(i0, j0, s)| {
-                    let (i, j) = (i0 + du as i64, j0 + dv as i64);
-                    if i < 0 || j < 0 || i >= gw as i64 || j >= gh as i64 {
-                        return cap;
-                    }
-                    grids[s][j as usize * gw + i as usize]
-                })
+                .map(|&(i0, j0, s)| grid.at(i0 + du as i64, j0 + dv as i64, s))
                 .sum();
-            total / keyed.len().max(1) as f32
+            grid.to_px(total) / points.len().max(1) as f32
         };
+        let score = |du, dv| score_of(&keyed, du, dv);
         if angles_rad[ai] == 0.0 {
             zero_score = Some(score(0, 0));
         }
-        let mut local = (score(0, 0), 0, 0);
+        // The coarse grid only has to find the basins: every few points do (a whole-frame
+        // search tries ~6500 shifts per turn), and the best few basins are refined with all.
+        let sparse: Vec<(i64, i64, usize)> = keyed
+            .iter()
+            .step_by(keyed.len().div_ceil(COARSE_POINTS).max(1))
+            .copied()
+            .collect();
+        let mut basins: Vec<(f32, i32, i32)> = Vec::with_capacity(COARSE_BASINS + 1);
         for dv in (-max_shift..=max_shift).step_by(step as usize) {
             for du in (-max_shift..=max_shift).step_by(step as usize) {
-                let s = score(du, dv);
-                if s < local.0 {
-                    local = (s, du, dv);
+                let s = score_of(&sparse, du, dv);
+                if basins.len() < COARSE_BASINS || s < basins[basins.len() - 1].0 {
+                    let at = basins.partition_point(|b| b.0 <= s);
+                    basins.insert(at, (s, du, dv));
+                    basins.truncate(COARSE_BASINS);
                 }
             }
         }
-        let (_, cu, cv) = local;
+        let mut local = (score(0, 0), 0, 0);
         let r = step - 1;
-        for dv in cv - r..=cv + r {
-            for du in cu - r..=cu + r {
-                let s = score(du, dv);
-                if s < local.0 {
-                    local = (s, du, dv);
+        for &(_, cu, cv) in &basins {
+            for dv in cv - r..=cv + r {
+                for du in cu - r..=cu + r {
+                    let s = score(du, dv);
+                    if s < local.0 {
+                        local = (s, du, dv);
+                    }
                 }
             }
         }
@@ -466,44 +467,112 @@ fn aligned_in_plane(
     Some((moved, s))
 }
 
-/// Two-pass chamfer distance transform in place (steps 1 and √2 pixels; cells start at 0 on
-/// an edge and at the cap elsewhere).
-fn chamfer(g: &mut [f32], w: usize, h: usize) {
-    let (a, b) = (1.0f32, std::f32::consts::SQRT_2);
-    for j in 0..h {
-        for i in 0..w {
-            let mut v = g[j * w + i];
-            if i > 0 {
-                v = v.min(g[j * w + i - 1] + a);
-            }
-            if j > 0 {
-                v = v.min(g[(j - 1) * w + i] + a);
-                if i > 0 {
-                    v = v.min(g[(j - 1) * w + i - 1] + b);
-                }
-                if i + 1 < w {
-                    v = v.min(g[(j - 1) * w + i + 1] + b);
-                }
-            }
-            g[j * w + i] = v;
+/// Truncated chamfer distances to the edges of each of 8 normal directions, on one grid.
+///
+/// The 8 sectors of a cell lie side by side (and in fixed point, 1/16 px, capped), so the
+/// transform's passes update all 8 at once: its row sweeps are a chain of dependent
+/// min-and-add steps, and 8 separate grids would walk that chain 8 times. The whole-frame
+/// recovery search covers ~1000² cells; 8 separate float grids took ~170 ms there.
+struct SectorDistances {
+    w: usize,
+    h: usize,
+    cap: u8,
+    cells: Vec<[u8; 8]>,
+}
+
+/// Predicted points scored on the coarse shift grid of the re-centring search.
+const COARSE_POINTS: usize = 100;
+
+/// Best coarse shifts per turn refined at 1 px.
+const COARSE_BASINS: usize = 3;
+
+/// Fixed-point steps of [`SectorDistances`] per pixel.
+const SECTOR_SCALE: f32 = 16.0;
+
+impl SectorDistances {
+    /// A `w × h` grid with every distance at `cap_px` (at most 14 px: the transform's
+    /// diagonal step must not overflow a byte).
+    fn new(w: usize, h: usize, cap_px: f32) -> Self {
+        let cap = (cap_px.min(14.0) * SECTOR_SCALE).round() as u8;
+        Self {
+            w,
+            h,
+            cap,
+            cells: vec![[cap; 8]; w * h],
         }
     }
-    for j in (0..h).rev() {
-        for i in (0..w).rev() {
-            let mut v = g[j * w + i];
-            if i + 1 < w {
-                v = v.min(g[j * w + i + 1] + a);
+
+    /// An edge of normal sector `s` at cell (i, j): it matches points of its own and the two
+    /// neighbouring sectors.
+    fn mark(&mut self, i: usize, j: usize, s: usize) {
+        let c = &mut self.cells[j * self.w + i];
+        for ds in [7, 0, 1] {
+            c[(s + ds) % 8] = 0;
+        }
+    }
+
+    /// Distance of sector `s` at cell (i, j), fixed point; the cap outside the grid.
+    fn at(&self, i: i64, j: i64, s: usize) -> u32 {
+        if i < 0 || j < 0 || i >= self.w as i64 || j >= self.h as i64 {
+            return u32::from(self.cap);
+        }
+        u32::from(self.cells[j as usize * self.w + i as usize][s])
+    }
+
+    /// A sum of fixed-point distances in pixels.
+    fn to_px(&self, total: u32) -> f32 {
+        total as f32 / SECTOR_SCALE
+    }
+
+    /// Two-pass chamfer distance transform in place (steps 1 and √2 pixels), truncated at the
+    /// cap.
+    fn chamfer(&mut self) {
+        let (a, b) = (
+            SECTOR_SCALE as u8,
+            (SECTOR_SCALE * std::f32::consts::SQRT_2).round() as u8,
+        );
+        let (w, h) = (self.w, self.h);
+        let relax = |v: &mut [u8; 8], n: &[u8; 8], step: u8| {
+            for (x, y) in v.iter_mut().zip(n) {
+                *x = (*x).min(y.saturating_add(step));
             }
-            if j + 1 < h {
-                v = v.min(g[(j + 1) * w + i] + a);
-                if i + 1 < w {
-                    v = v.min(g[(j + 1) * w + i + 1] + b);
+        };
+        let g = &mut self.cells;
+        for j in 0..h {
+            for i in 0..w {
+                let mut v = g[j * w + i];
+                if j > 0 {
+                    relax(&mut v, &g[(j - 1) * w + i], a);
+                    if i > 0 {
+                        relax(&mut v, &g[(j - 1) * w + i - 1], b);
+                    }
+                    if i + 1 < w {
+                        relax(&mut v, &g[(j - 1) * w + i + 1], b);
+                    }
                 }
                 if i > 0 {
-                    v = v.min(g[(j + 1) * w + i - 1] + b);
+                    relax(&mut v, &g[j * w + i - 1], a);
                 }
+                g[j * w + i] = v;
             }
-            g[j * w + i] = v;
+        }
+        for j in (0..h).rev() {
+            for i in (0..w).rev() {
+                let mut v = g[j * w + i];
+                if j + 1 < h {
+                    relax(&mut v, &g[(j + 1) * w + i], a);
+                    if i + 1 < w {
+                        relax(&mut v, &g[(j + 1) * w + i + 1], b);
+                    }
+                    if i > 0 {
+                        relax(&mut v, &g[(j + 1) * w + i - 1], b);
+                    }
+                }
+                if i + 1 < w {
+                    relax(&mut v, &g[j * w + i + 1], a);
+                }
+                g[j * w + i] = v;
+            }
         }
     }
 }
@@ -512,6 +581,21 @@ fn chamfer(g: &mut [f32], w: usize, h: usize) {
 mod tests {
     use super::*;
     use crate::model::test_meshes::cuboid;
+
+    #[test]
+    fn sector_distances_are_chamfer_distances_to_the_edges_of_neighbouring_normals() {
+        let mut g = SectorDistances::new(40, 30, 6.0);
+        g.mark(10, 10, 2);
+        g.chamfer();
+        let px = |i, j, s| g.to_px(g.at(i, j, s));
+        assert_eq!(px(10, 10, 2), 0.0);
+        assert_eq!(px(10, 10, 1), 0.0, "a neighbouring sector matches");
+        assert_eq!(px(10, 10, 4), 6.0, "an opposite normal does not");
+        assert_eq!(px(13, 10, 2), 3.0);
+        assert!((px(12, 12, 3) - 2.0 * std::f32::consts::SQRT_2).abs() < 0.05);
+        assert_eq!(px(10, 25, 2), 6.0, "capped");
+        assert_eq!(px(-1, 10, 2), 6.0, "outside the grid");
+    }
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
     fn scope() -> Fluoroscope {
