@@ -80,6 +80,14 @@ impl Component {
             Component::Tibial => "tibial",
         }
     }
+
+    /// The other component of the knee.
+    pub fn partner(self) -> Component {
+        match self {
+            Component::Femoral => Component::Tibial,
+            Component::Tibial => Component::Femoral,
+        }
+    }
 }
 
 /// Triangle winding of a model file.

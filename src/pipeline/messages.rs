@@ -315,13 +315,27 @@ pub struct PredictionWire {
     pub from_frame: u64,
     /// 1 when a constant-velocity step from the last two good poses was applied.
     pub constant_velocity: u32,
-    /// 1 when the track was lost and the start is the last good pose (no velocity).
+    /// 0 while tracking; otherwise the track was lost and the start (no velocity) is its
+    /// last good pose (1, `predictor::RECOVER_FROM_LAST`) or its partner's newer pose and the
+    /// last knee pose between them (2, `predictor::RECOVER_FROM_PARTNER`).
     pub recovering: u32,
     /// Contour points of this component in the payload.
     pub points: u32,
     /// 1 when the contour stage re-centred `start` on the frame's edges (the prediction was
     /// uncertain: first frame, a gap, a lost track); `start` is then the re-centred pose.
     pub recentred: u32,
+}
+
+impl PredictionWire {
+    /// Whether the component has to be searched for on frame `frame_index`: its track was
+    /// lost, or its last good pose is more than two frames old (a chair rise moves a component
+    /// by up to 12 mm and turns the femur by up to 7° per frame, and a constant-velocity step
+    /// is not extrapolated that far). Its depth may then have changed by more than a frame's
+    /// motion too.
+    pub fn needs_search(&self, frame_index: u64) -> bool {
+        self.recovering != 0
+            || (self.from_frame != u64::MAX && frame_index > self.from_frame.saturating_add(2))
+    }
 }
 
 /// Header of the contour message of one frame.

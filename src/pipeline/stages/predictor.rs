@@ -3,9 +3,13 @@
 //! Frame k starts from a constant-velocity step from the refined poses of frames k−1 and
 //! k−2 when both were tracked, from k−1 alone when only it was, and from the last good pose
 //! (no velocity, wider search band) once the track was lost: a failed frame's pose is never
-//! carried forward. The first frame starts from the configured initial pose.
+//! carried forward. A lost component whose partner has been tracked since is moved with the
+//! partner: its own last orientation, placed so that the knee's joint centre sits where the
+//! partner now puts it (the knee flexes, it does not come apart; during a chair rise the knee
+//! travels ~75 mm while the shank turns by ~10°). The first frame starts from the configured
+//! initial pose.
 
-use nalgebra::{Translation3, UnitQuaternion};
+use nalgebra::{Point3, Translation3, UnitQuaternion};
 
 use crate::model::Component;
 use crate::pipeline::messages::{PoseHeader, PoseWire, PredictionWire, Status, component_index};
@@ -34,7 +38,19 @@ struct Track {
 pub struct Predictor {
     tracks: [Track; 2],
     constant_velocity: bool,
+    /// The knee's joint centre in femoral coordinates (the femoral component's centroid:
+    /// the condyles, which the flexion axis passes through).
+    joint_in_femoral: Point3<f64>,
+    /// The joint centre in tibial coordinates on the newest frame both components were
+    /// tracked on.
+    joint_in_tibial: Option<Point3<f64>>,
 }
+
+/// [`PredictionWire::recovering`]: the lost track starts from its own last good pose.
+pub const RECOVER_FROM_LAST: u32 = 1;
+/// [`PredictionWire::recovering`]: the lost track starts from its own last orientation at the
+/// joint centre its partner's newer pose gives.
+pub const RECOVER_FROM_PARTNER: u32 = 2;
 
 impl Predictor {
     /// Starts from `initial` poses (femoral, tibial).
@@ -47,7 +63,16 @@ impl Predictor {
         Self {
             tracks: [track(initial[0]), track(initial[1])],
             constant_velocity,
+            joint_in_femoral: Point3::origin(),
+            joint_in_tibial: None,
         }
+    }
+
+    /// Takes the knee's joint centre at `joint_in_femoral` (femoral coordinates; the
+    /// component's centroid) instead of the femoral origin.
+    pub fn with_joint_centre(mut self, joint_in_femoral: Point3<f64>) -> Self {
+        self.joint_in_femoral = joint_in_femoral;
+        self
     }
 
     /// Takes a refined-pose message into account (out of order and repeated messages are
@@ -57,7 +82,8 @@ impl Predictor {
         if status == Status::End {
             return;
         }
-        let t = &mut self.tracks[component_index(msg.component())];
+        let ci = component_index(msg.component());
+        let t = &mut self.tracks[ci];
         if t.last_result.is_some_and(|(k, _)| k >= msg.frame_index) {
             return;
         }
@@ -71,7 +97,34 @@ impl Predictor {
             if t.good.len() > 2 {
                 t.good.remove(0);
             }
+            let partner = self.tracks[1 - ci].good.last().copied();
+            if let Some(other) = partner.filter(|o| o.frame_index == msg.frame_index) {
+                let [femoral, tibial] = if ci == 0 {
+                    [pose, other.pose]
+                } else {
+                    [other.pose, pose]
+                };
+                self.joint_in_tibial = Some(tibial.inverse() * (femoral * self.joint_in_femoral));
+            }
         }
+    }
+
+    /// A lost component's start from its partner, if the partner has a good pose newer than
+    /// `last`, this component's last good one: `last`'s orientation, moved so that the joint
+    /// centre lands where the partner's pose puts it.
+    fn carried_by_partner(&self, ci: usize, last: &Pose, last_frame: u64) -> Option<Pose> {
+        let joint_in_tibial = self.joint_in_tibial?;
+        let partner = self.tracks[1 - ci].good.last()?;
+        if partner.frame_index <= last_frame {
+            return None;
+        }
+        let (joint_in_camera, joint_in_own) = if ci == 0 {
+            (partner.pose * joint_in_tibial, self.joint_in_femoral)
+        } else {
+            (partner.pose * self.joint_in_femoral, joint_in_tibial)
+        };
+        let t = joint_in_camera.coords - last.rotation * joint_in_own.coords;
+        Some(Pose::from_parts(Translation3::from(t), last.rotation))
     }
 
     /// Treats every component without a result as lost: a stage restarted mid-session that
@@ -95,18 +148,29 @@ impl Predictor {
 
     /// The start pose of `component` for frame `frame_index`.
     pub fn predict(&self, component: Component, frame_index: u64) -> PredictionWire {
-        let t = &self.tracks[component_index(component)];
+        let ci = component_index(component);
+        let t = &self.tracks[ci];
         let lost = t.last_result.is_some_and(|(_, good)| !good);
         let Some(last) = t.good.last().copied() else {
             return PredictionWire {
                 start: PoseWire::from(&t.initial),
                 from_frame: u64::MAX,
                 constant_velocity: 0,
-                recovering: lost as u32,
+                recovering: if lost { RECOVER_FROM_LAST } else { 0 },
                 points: 0,
                 recentred: 0,
             };
         };
+        if lost && let Some(start) = self.carried_by_partner(ci, &last.pose, last.frame_index) {
+            return PredictionWire {
+                start: PoseWire::from(&start),
+                from_frame: last.frame_index,
+                constant_velocity: 0,
+                recovering: RECOVER_FROM_PARTNER,
+                points: 0,
+                recentred: 0,
+            };
+        }
         let mut start = last.pose;
         let mut cv = false;
         if self.constant_velocity
@@ -127,7 +191,7 @@ impl Predictor {
             start: PoseWire::from(&start),
             from_frame: last.frame_index,
             constant_velocity: cv as u32,
-            recovering: lost as u32,
+            recovering: if lost { RECOVER_FROM_LAST } else { 0 },
             points: 0,
             recentred: 0,
         }
@@ -206,6 +270,41 @@ mod tests {
         // Old or repeated results change nothing.
         p.observe(&msg(Component::Tibial, 1, Some(pose_at(5.0))));
         assert_eq!(p.predict(Component::Tibial, 3), pred);
+    }
+
+    #[test]
+    fn a_lost_component_moves_with_its_tracked_partner_keeping_its_own_orientation() {
+        let joint = Point3::new(0.0, 0.0, 0.0);
+        let mut p = Predictor::new([pose_at(0.0), pose_at(0.0)], true).with_joint_centre(joint);
+        let femoral = Pose::from_parts(
+            Translation3::new(0.0, 40.0, -900.0),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 0.3)),
+        );
+        let tibial = pose_at(0.0);
+        p.observe(&msg(Component::Femoral, 0, Some(femoral)));
+        p.observe(&msg(Component::Tibial, 0, Some(tibial)));
+        // The femur is lost on frame 1; the tibia moves on 30 mm and turns.
+        p.observe(&msg(Component::Femoral, 1, None));
+        let moved = Pose::from_parts(
+            Translation3::new(30.0, -5.0, -900.0),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, -0.2)),
+        );
+        p.observe(&msg(Component::Tibial, 1, Some(moved)));
+        let f = p.predict(Component::Femoral, 2);
+        assert_eq!(f.recovering, RECOVER_FROM_PARTNER);
+        let start = f.start.to_pose().unwrap();
+        // The joint centre sits where the tibia now carries it; the femur keeps its own turn.
+        let want = moved * (tibial.inverse() * (femoral * joint));
+        assert!((start * joint - want).norm() < 1e-9);
+        assert!(start.rotation.angle_to(&femoral.rotation) < 1e-12);
+        // Without a newer partner pose the lost track starts from its own last pose.
+        let mut q = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
+        q.observe(&msg(Component::Femoral, 0, Some(femoral)));
+        q.observe(&msg(Component::Femoral, 1, None));
+        assert_eq!(
+            q.predict(Component::Femoral, 2).recovering,
+            RECOVER_FROM_LAST
+        );
     }
 
     #[test]

@@ -16,6 +16,7 @@ use crate::pipeline::messages::{
     COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseHeader, ProgressHeader, StageId,
     Status, component_index, monotonic_ns,
 };
+use crate::pipeline::stages::predictor::RECOVER_FROM_PARTNER;
 use crate::recording::RecordingError;
 use crate::recording::track::{
     ComponentResult, FrameDiagnostics, FrameResult, LogLevel, TrackWriter,
@@ -364,11 +365,21 @@ impl RecorderStage {
         if complete && !skipped {
             self.latencies_ns.push(latency);
         }
-        let recovering: Vec<&str> = COMPONENTS
+        let recovering: Vec<String> = COMPONENTS
             .iter()
             .zip(p.contour_header.iter().flat_map(|c| c.predictions))
             .filter(|(_, pr)| pr.recovering != 0)
-            .map(|(c, _)| c.name())
+            .map(|(c, pr)| {
+                if pr.recovering == RECOVER_FROM_PARTNER {
+                    format!(
+                        "{}: from the {} pose and the last knee pose",
+                        c.name(),
+                        c.partner().name()
+                    )
+                } else {
+                    format!("{}: from its last good pose", c.name())
+                }
+            })
             .collect();
         let note = if let Some((a, b)) = gap {
             Some(format!(
@@ -378,8 +389,8 @@ impl RecorderStage {
             Some("frame lost in the pipeline (a stage stopped or restarted)".to_owned())
         } else if !recovering.is_empty() {
             Some(format!(
-                "warm start re-initialised from the last good pose ({} track lost)",
-                recovering.join(", ")
+                "track lost, warm start re-initialised ({})",
+                recovering.join("; ")
             ))
         } else {
             None
