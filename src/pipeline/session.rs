@@ -503,6 +503,7 @@ impl SessionPlan {
             unwire(&self.initial[1]).ok_or_else(|| setup("tibial start pose is not rigid"))?,
         ];
         let t = &self.config.tracking;
+        let joint = meshes[0].volume_centroid();
         Ok((
             ContourStage::new(
                 self.scope,
@@ -511,7 +512,7 @@ impl SessionPlan {
                 t.recover_band_px,
                 t.recentre,
             ),
-            Predictor::new(initial, t.constant_velocity),
+            Predictor::new(initial, t.constant_velocity).with_joint_centre(joint),
         ))
     }
 

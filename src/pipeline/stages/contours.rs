@@ -2,7 +2,9 @@
 //! components (Sec. II-C, automated: `contours::detect`).
 
 use crate::contours::ContourPoint;
-use crate::contours::detect::{DetectorParams, Prediction, detect_contours};
+use crate::contours::detect::{
+    ContourError, ContourSet, DetectorParams, Prediction, detect_contours,
+};
 use crate::imaging::{Fluoroscope, FrameRef};
 use crate::model::TriMesh;
 use crate::pipeline::messages::{
@@ -30,17 +32,27 @@ pub struct ContourStage {
 /// chair rise stops): its start is re-centred and the frame detected again.
 const SHRUNK_FRACTION: f64 = 0.6;
 
-/// The re-centring search for a lost track or one predicted across more than two frames: the
-/// chair rise moves a component by up to 12 mm (~30 px) and flexes the knee by up to 7° per
-/// frame, so a few missed frames put the silhouette up to ~200 px away and turned by tens of
-/// degrees. The edges are then taken from the whole frame.
-const RECOVER_SEARCH: AlignSearch = AlignSearch {
-    max_shift_px: 192,
-    coarse_step_px: 8,
-    cap_px: 12.0,
-    max_turn_deg: 30.0,
-    turn_step_deg: 5.0,
-};
+/// The re-centring search for a lost track or one predicted across more than two frames,
+/// per component: the chair rise moves a component by up to 12 mm (~30 px) per frame and
+/// over the rise by ~75 mm (~300 px); the thigh turns from horizontal to upright (the femoral
+/// silhouette by ~90° in the image plane) while the shank leans forward and back by ~10–30°.
+/// The edges are then taken from the whole frame.
+const RECOVER_SEARCH: [AlignSearch; 2] = [
+    AlignSearch {
+        max_shift_px: 320,
+        coarse_step_px: 8,
+        cap_px: 12.0,
+        max_turn_deg: 90.0,
+        turn_step_deg: 5.0,
+    },
+    AlignSearch {
+        max_shift_px: 320,
+        coarse_step_px: 8,
+        cap_px: 12.0,
+        max_turn_deg: 30.0,
+        turn_step_deg: 5.0,
+    },
+];
 
 /// Whether a prediction may be far from where the component is: the configured start pose,
 /// a step over dropped or failed frames, or the last good pose of a lost track. The chair
@@ -85,6 +97,58 @@ impl ContourStage {
             .collect()
     }
 
+    /// `start`, or, if component `i`'s centroid projects off the image (a lost track that went
+    /// on moving with its partner, or a start predicted out of view), `start` moved parallel
+    /// to the image plane so that it projects to the image centre: the search around it then
+    /// covers the middle of the frame.
+    fn in_view(&self, i: usize, start: &Pose) -> Pose {
+        let centroid = start * self.meshes[i].volume_centroid();
+        let (w, h) = (self.scope.width_px as f64, self.scope.height_px as f64);
+        let inside = self
+            .scope
+            .project_to_pixel(&centroid)
+            .is_some_and(|p| p.x >= 0.0 && p.y >= 0.0 && p.x < w && p.y < h);
+        if inside || centroid.z >= 0.0 {
+            return *start;
+        }
+        let centre_mm = self
+            .scope
+            .pixel_to_image_mm(&nalgebra::Point2::new(0.5 * w, 0.5 * h));
+        // The point at the centroid's depth on the ray through the image centre.
+        let s = -centroid.z / self.scope.principal_distance_mm;
+        let mut moved = *start;
+        moved.translation.vector.x += centre_mm.x * s - centroid.x;
+        moved.translation.vector.y += centre_mm.y * s - centroid.y;
+        moved
+    }
+
+    /// Detects around `starts`; a prediction that cannot be used (its silhouette off the
+    /// image) drops that component for this frame, with the reason, instead of the frame.
+    fn detect(
+        &self,
+        view: FrameRef<'_>,
+        params: &DetectorParams,
+        starts: &[Pose],
+    ) -> Result<ContourSet, ContourError> {
+        let all = self.predictions(starts);
+        match detect_contours(view, &self.scope, params, &all) {
+            Err(ContourError::Prediction { component, why }) => {
+                let usable: Vec<Prediction<'_>> = all
+                    .into_iter()
+                    .filter(|p| p.component.name() != component)
+                    .collect();
+                let mut set = detect_contours(view, &self.scope, params, &usable)?;
+                let dropped = format!("the predicted {component} silhouette is unusable: {why}");
+                set.empty_reason = Some(match set.empty_reason.take() {
+                    Some(r) => format!("{dropped}; {r}"),
+                    None => dropped,
+                });
+                Ok(set)
+            }
+            other => other,
+        }
+    }
+
     /// Moves the starts of components `which` parallel to the image plane onto the edges of a
     /// wide band around all predictions (the registration then fits all six DOF from there).
     /// A wide detection that fails leaves the starts as they were: the narrow one reports why.
@@ -99,10 +163,7 @@ impl ContourStage {
         if which.is_empty() {
             return;
         }
-        let lost = |p: &PredictionWire| {
-            p.recovering != 0
-                || (p.from_frame != u64::MAX && frame_index > p.from_frame.saturating_add(2))
-        };
+        let lost = |p: &PredictionWire| p.needs_search(frame_index);
         let any_lost = which.iter().any(|&i| lost(&predictions[i]));
         let search = DetectorParams {
             band_px: self.params.band_px.max(ALIGN_BAND_PX),
@@ -130,12 +191,13 @@ impl ContourStage {
             .collect();
         for &i in which {
             let moved = if lost(&predictions[i]) {
+                let from = self.in_view(i, &starts[i]);
                 align_in_plane_rotating(
                     &edges,
                     &self.meshes[i],
-                    &starts[i],
+                    &from,
                     &self.scope,
-                    &RECOVER_SEARCH,
+                    &RECOVER_SEARCH[i],
                 )
             } else {
                 align_in_plane(&edges, &self.meshes[i], &starts[i], &self.scope)
@@ -208,7 +270,7 @@ impl ContourStage {
                 .collect();
             self.recentre(view, k, &which, &mut header.predictions, &mut starts);
         }
-        let mut detected = detect_contours(view, &self.scope, &params, &self.predictions(&starts));
+        let mut detected = self.detect(view, &params, &starts);
         if self.recentre
             && let Ok(set) = &detected
         {
@@ -223,8 +285,7 @@ impl ContourStage {
                 tracing::debug!("frame {k}: contour of {shrunk:?} shrank, re-centring");
                 self.recentre(view, k, &shrunk, &mut header.predictions, &mut starts);
                 if shrunk.iter().any(|&i| header.predictions[i].recentred != 0) {
-                    detected =
-                        detect_contours(view, &self.scope, &params, &self.predictions(&starts));
+                    detected = self.detect(view, &params, &starts);
                 }
             }
         }

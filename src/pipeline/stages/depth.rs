@@ -78,7 +78,14 @@ impl DepthStage {
             &self.params,
         ) {
             Ok(r) => {
-                if let Some(why) = self.limits.check(&start, &r.pose) {
+                // A component searched for after a lost track or a gap may have moved in
+                // depth by more than a frame's motion since its start's depth was measured:
+                // then only the in-plane motion and the turn are held to the limits.
+                let mut judged = r.pose;
+                if conventional.start.needs_search(conventional.frame_index) {
+                    judged.translation.vector.z = start.translation.vector.z;
+                }
+                if let Some(why) = self.limits.check(&start, &judged) {
                     h.status = Status::Failed as u32;
                     h.reason = Reason::new(&format!("depth refinement {why}"));
                     return h;

@@ -12,6 +12,13 @@ use crate::pose::Pose;
 use crate::registration::cost::{Hints, RayCost};
 use crate::registration::distance_map::DistanceMap;
 use crate::registration::{Method, RegistrationParams, register_warm};
+use crate::synthetic::silhouette::{ContourPrecision, Silhouette};
+
+/// Fraction of the fitted silhouette's outline (pixels) the contour points must cover when the
+/// component was searched for: a search that settled on the wrong edges gives a fit with a
+/// low RMSD on a few hundred points of a ~1000-pixel outline (measured 5–41 %), while right
+/// fits cover 65–100 % even with the other component's overlap taken out.
+const MIN_SEARCH_COVERAGE: f64 = 0.5;
 
 /// When a result counts as diverged from its start (the track is then lost, not moved).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -110,6 +117,22 @@ impl RegistrationStage {
         self.component
     }
 
+    /// Why `points` contour points are too few for the silhouette of `pose`, if they are.
+    fn uncovered(&self, pose: &Pose, points: usize) -> Option<String> {
+        let outline_px = Silhouette::render(&self.mesh, pose, &self.scope)
+            .ok()?
+            .contour_points(&self.scope, ContourPrecision::Pixel)
+            .len();
+        let coverage = points as f64 / outline_px.max(1) as f64;
+        (coverage < MIN_SEARCH_COVERAGE).then(|| {
+            format!(
+                "the {points} contour points cover {:.0} % of the fitted silhouette's {outline_px}-pixel outline (need {:.0} %): the search found other edges",
+                coverage * 100.0,
+                MIN_SEARCH_COVERAGE * 100.0
+            )
+        })
+    }
+
     /// Fits the conventional pose of the frame's points of this component from its
     /// prediction. Returns the pose message and its rays (empty without a pose).
     pub fn process(
@@ -189,6 +212,12 @@ impl RegistrationStage {
                 let mut in_plane = r.pose;
                 in_plane.translation.vector.z = start.translation.vector.z;
                 if let Some(why) = self.limits.check(&start, &in_plane) {
+                    self.previous = None;
+                    return fail(header, Status::Failed, why);
+                }
+                if prediction.needs_search(contours.frame_index)
+                    && let Some(why) = self.uncovered(&r.pose, mine.len())
+                {
                     self.previous = None;
                     return fail(header, Status::Failed, why);
                 }

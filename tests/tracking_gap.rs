@@ -1,0 +1,158 @@
+//! The stages of the streaming tracker, driven in one thread without a transport, across a
+//! gap in the stream: frames the pipeline lost while a stage restarted (issue 5, item 10). The
+//! chair rise moves the knee by up to 12 mm and turns the thigh by up to 7° per frame, so
+//! after a few missed frames the last poses are tens of millimetres and degrees off: the
+//! contour stage must search for the components, and a search that settles on the wrong
+//! edges must give no pose rather than a wrong one.
+
+use fluorotrack::model::Component;
+use fluorotrack::pipeline::messages::{COMPONENTS, FrameHeader, Status};
+use fluorotrack::pipeline::session::{PipelineConfig, SessionPlan, prepare};
+use fluorotrack::pose::PoseError;
+use fluorotrack::synthetic::world::{SynthSettings, SyntheticWorld};
+
+const FRAMES: usize = 29;
+
+const CONFIG: &str = r#"
+side = "right"
+distortion = "grid"
+[capture]
+adapter = "synthetic"
+paced = false
+frames = 29
+[initial.femoral]
+translation_mm = [-15.0, 49.0, -842.0]
+euler312_deg = [-3.0, 1.5, -93.0]
+[initial.tibial]
+translation_mm = [-15.0, 7.0, -842.0]
+euler312_deg = [-93.0, 2.0, -87.0]
+"#;
+
+/// What happened to one component on one frame.
+#[derive(Debug)]
+struct Row {
+    frame: u64,
+    component: Component,
+    /// Pose error (x, y, z mm; rotations deg) when a pose was accepted.
+    error: Option<[f64; 6]>,
+    reason: String,
+}
+
+fn plan(dir: &std::path::Path) -> SessionPlan {
+    let config: PipelineConfig = toml::from_str(CONFIG).expect("config parses");
+    // Distance maps of the built-in models: built once per test binary run.
+    let cache = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("tracking_gap_cache");
+    // SAFETY: set before any thread of this test reads the environment; every test of this
+    // file sets the same value.
+    unsafe { std::env::set_var("FLUOROTRACK_CACHE_DIR", &cache) };
+    prepare(&config, CONFIG, &dir.join("unused.mcap"), dir).expect("session prepared")
+}
+
+/// Runs the stages over the synthetic chair rise without the frames in `lost`.
+fn track_without(lost: std::ops::RangeInclusive<u64>) -> Vec<Row> {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let plan = plan(dir.path());
+    let correction = plan.correction_stage().expect("correction stage");
+    let (mut contours, mut predictor) = plan.contour_stage().expect("contour stage");
+    let mut registrations: Vec<_> = COMPONENTS
+        .iter()
+        .map(|&c| plan.registration_stage(c).expect("registration stage"))
+        .collect();
+    let depths: Vec<_> = COMPONENTS
+        .iter()
+        .map(|&c| plan.depth_stage(c).expect("depth stage"))
+        .collect();
+    let mut world = SyntheticWorld::new(SynthSettings {
+        frames: FRAMES,
+        ..SynthSettings::default()
+    })
+    .expect("synthetic world");
+    let mut corrected = vec![0u16; correction.output_len()];
+    let mut rows = Vec::new();
+    for k in (0..FRAMES as u64).filter(|k| !lost.contains(k)) {
+        let raw = world.render_frame(k as usize).expect("frame renders");
+        let truth = world.truth()[k as usize];
+        let header = FrameHeader {
+            frame_index: k,
+            width: raw.width,
+            height: raw.height,
+            bits: raw.bits as u32,
+            status: Status::Ok as u32,
+            ..Default::default()
+        };
+        let header = correction.process(&header, &raw.pixels, &mut corrected);
+        let predictions = COMPONENTS.map(|c| predictor.predict(c, k));
+        let (contour_header, points) = contours.process(&header, &corrected, predictions);
+        for (i, &c) in COMPONENTS.iter().enumerate() {
+            let (conventional, rays) = registrations[i].process(&contour_header, &points);
+            let refined = depths[i].process(&conventional, &rays);
+            let truth = match c {
+                Component::Femoral => truth.camera_from_femoral,
+                Component::Tibial => truth.camera_from_tibial,
+            };
+            let error = (refined.status() == Status::Ok)
+                .then(|| refined.pose.to_pose())
+                .flatten()
+                .map(|p| PoseError::between(&p, &truth).as_mm_deg());
+            rows.push(Row {
+                frame: k,
+                component: c,
+                error,
+                reason: refined.reason.as_str().to_owned(),
+            });
+            predictor.observe(&refined);
+        }
+    }
+    rows
+}
+
+/// Every accepted pose is near the truth (no silently wrong pose: the wrong matches seen while
+/// this was built were 30–60 mm and 20–90° off), and both components are tracked again from
+/// frame `back_by` on. The first pose after a long gap may still be a few millimetres off in
+/// depth and turned out of plane with it (the poorly observed DOF, Sec. II-D2, from a start
+/// tens of millimetres away); the next frames converge.
+fn check(rows: &[Row], back_by: u64) {
+    for r in rows {
+        if let Some(e) = r.error {
+            // Camera axes: x, y in the image plane, z along the beam (depth).
+            let in_plane = e[0].hypot(e[1]);
+            let out_of_plane = e[3].abs().max(e[4].abs());
+            assert!(
+                in_plane < 1.0 && e[2].abs() < 10.0 && out_of_plane < 5.0 && e[5].abs() < 1.0,
+                "frame {} {:?}: accepted a pose {e:.2?} off",
+                r.frame,
+                r.component
+            );
+        }
+    }
+    let missed: Vec<String> = rows
+        .iter()
+        .filter(|r| r.frame >= back_by && r.error.is_none())
+        .map(|r| format!("frame {} {:?}: {}", r.frame, r.component, r.reason))
+        .collect();
+    assert!(
+        missed.is_empty(),
+        "not tracked after the gap:\n{}",
+        missed.join("\n")
+    );
+}
+
+#[test]
+fn after_five_lost_frames_of_the_rise_both_components_are_found_again_at_once() {
+    // The fastest part of the rise: the knee travels ~55 mm and the thigh turns ~18°.
+    let rows = track_without(3..=7);
+    check(&rows, 8);
+}
+
+#[test]
+fn after_twelve_lost_frames_the_thigh_turned_by_60_degrees_is_found_again_at_once() {
+    // What a live stream loses while a stage restarts (~1.6 s at 7.5 fps).
+    let rows = track_without(3..=14);
+    check(&rows, 15);
+}
+
+#[test]
+fn after_most_of_the_rise_lost_the_components_are_found_again_within_a_frame() {
+    let rows = track_without(1..=20);
+    check(&rows, 22);
+}
