@@ -152,7 +152,7 @@ fn after_twelve_lost_frames_the_thigh_turned_by_60_degrees_is_found_again_at_onc
 }
 
 #[test]
-fn after_most_of_the_rise_lost_the_components_are_found_again_within_a_frame() {
+fn after_most_of_the_rise_lost_the_components_are_found_again_at_once() {
     let rows = track_without(1..=20);
-    check(&rows, 22);
+    check(&rows, 21);
 }
