@@ -22,9 +22,10 @@ use std::time::{Duration, Instant};
 
 use fluorotrack::recording::track::{RecordedFrame, TrackedRecording};
 
-/// Frames of the stream (3.9 s at 7.5 fps): one trial (the repeat jumps from standing back
-/// to seated).
-const FRAMES: u64 = 29;
+/// Frames of the stream: the 29-frame trial rise and the sit back down. Unpaced, a release
+/// build tracks ~15 frames a second, so the stream still runs when the recorder is killed
+/// 2 s in (with the rise alone it had ended by then).
+const FRAMES: u64 = 58;
 
 /// One session at a time: three sessions of eight processes on two cores would stall each
 /// other past the tracking timeouts.

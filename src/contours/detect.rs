@@ -522,6 +522,11 @@ pub fn detect_contours<'f>(
 
     // 5. Border-connected dark regions (field stop, shutters) on a coarse grid.
     let outside = OutsideField::find(&smooth, w, h);
+    // 7 (first part). With predictions, only crossings near a predicted boundary can be kept:
+    // a mask of the band spares the metal and border tests (a dozen interpolated samples per
+    // crossing) the rest of the region, where most crossings are background noise.
+    let in_band = (!predicted_points.is_empty())
+        .then(|| band_mask(&predicted_points, [x0, y0, roi_w, roi_h], band));
 
     // 3. Zero crossings, 4. metal test, 5. border.
     let mut stats = DetectionStats::default();
@@ -544,6 +549,10 @@ pub fn detect_contours<'f>(
                     continue;
                 }
                 stats.crossings += 1;
+                if in_band.as_ref().is_some_and(|m| !m[j * roi_w + i]) {
+                    stats.outside_band += 1;
+                    continue;
+                }
                 let pixel = Point2::new(
                     (x0 + i) as f64 + 0.5 + t as f64 * di as f64,
                     (y0 + j) as f64 + 0.5 + t as f64 * dj as f64,
@@ -673,12 +682,67 @@ pub fn detect_contours<'f>(
     Ok(set)
 }
 
+/// Which cells of the region `[x0, y0, w, h]` (pixels) lie within `band_px` of a predicted
+/// boundary point, with a margin of two pixels (a crossing's cell and its sub-pixel position
+/// differ by up to a pixel; the exact distance is tested later): a chamfer distance transform
+/// from the boundary points' cells.
+fn band_mask(boundaries: &[Vec<ContourPoint>], region: [usize; 4], band_px: f64) -> Vec<bool> {
+    let [x0, y0, w, h] = region;
+    let reach = (band_px + 2.0) as f32;
+    let cap = reach + 2.0;
+    let mut d = vec![cap; w * h];
+    for p in boundaries.iter().flatten() {
+        let (i, j) = (p.pixel.x.floor() - x0 as f64, p.pixel.y.floor() - y0 as f64);
+        if i >= 0.0 && j >= 0.0 && (i as usize) < w && (j as usize) < h {
+            d[j as usize * w + i as usize] = 0.0;
+        }
+    }
+    let (a, b) = (1.0f32, std::f32::consts::SQRT_2);
+    for j in 0..h {
+        for i in 0..w {
+            let mut v = d[j * w + i];
+            if j > 0 {
+                v = v.min(d[(j - 1) * w + i] + a);
+                if i > 0 {
+                    v = v.min(d[(j - 1) * w + i - 1] + b);
+                }
+                if i + 1 < w {
+                    v = v.min(d[(j - 1) * w + i + 1] + b);
+                }
+            }
+            if i > 0 {
+                v = v.min(d[j * w + i - 1] + a);
+            }
+            d[j * w + i] = v;
+        }
+    }
+    for j in (0..h).rev() {
+        for i in (0..w).rev() {
+            let mut v = d[j * w + i];
+            if j + 1 < h {
+                v = v.min(d[(j + 1) * w + i] + a);
+                if i + 1 < w {
+                    v = v.min(d[(j + 1) * w + i + 1] + b);
+                }
+                if i > 0 {
+                    v = v.min(d[(j + 1) * w + i - 1] + b);
+                }
+            }
+            if i + 1 < w {
+                v = v.min(d[j * w + i + 1] + a);
+            }
+            d[j * w + i] = v;
+        }
+    }
+    d.into_iter().map(|v| v <= reach).collect()
+}
+
 /// Cell side (pixels) of the grid that thins the predicted boundary for the rim correction:
 /// one boundary point per cell carries the offset for the detected points nearest to it (the
 /// profile changes slowly along the boundary). The boundary list is in scan order, so
 /// neighbours in the list can lie on opposite sides of the silhouette: the thinning must be
 /// spatial.
-const RIM_CELL_PX: f64 = 2.5;
+const RIM_CELL_PX: f64 = 5.0;
 
 /// Moves each point by minus the rim offset predicted at its nearest predicted boundary point
 /// (see [`rim`]), along that point's normal, and drops the points whose predicted boundary

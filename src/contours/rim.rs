@@ -237,7 +237,7 @@ pub fn edge_offset_px(
     // slowly; linear in between. A third of the rays of a uniform trace.
     let fine = |k: usize| (-4.0..=1.0).contains(&s_of(k));
     let traced: Vec<(usize, f64)> = (0..count)
-        .filter(|&k| fine(k) || k % 4 == 0 || k + 1 == count)
+        .filter(|&k| fine(k) || k % 8 == 0 || k + 1 == count)
         .map(|k| (k, lengths.length_mm(&(pixel + s_of(k) * n))))
         .collect();
     let mut path = vec![0.0; count];

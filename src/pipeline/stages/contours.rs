@@ -165,8 +165,10 @@ impl ContourStage {
         }
         let lost = |p: &PredictionWire| p.needs_search(frame_index);
         let any_lost = which.iter().any(|&i| lost(&predictions[i]));
+        // The wide detection only places the starts (to a pixel): no rim correction.
         let search = DetectorParams {
             band_px: self.params.band_px.max(ALIGN_BAND_PX),
+            rim_correction: false,
             ..self.params
         };
         // A lost component may be anywhere: the whole frame's edges (no predictions).
