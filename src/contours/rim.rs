@@ -232,9 +232,10 @@ pub fn edge_offset_px(
     // Samples at half-step offsets, so a step edge at s = 0 falls between two of them and its
     // blurred gradient peaks exactly at 0 by symmetry.
     let s_of = |k: usize| -HALF_LENGTH_PX + (k as f64 + 0.5) * STEP_PX;
-    // Path lengths traced finely (every sample) from 2 px inside to 1 px outside, where the
-    // rim's square-root profile lives, and every fourth sample beyond, where the path changes
-    // slowly; linear in between. A third of the rays of a uniform trace.
+    // Path lengths traced finely (every sample) from 4 px inside to 1 px outside, where the
+    // rim's square-root profile lives, and every eighth sample (2 px) beyond, where the path
+    // changes slowly; linear in between. A quarter of the rays of a uniform trace; every
+    // fourth sample beyond gave the same offsets to 0.001 px on the synthetic rise.
     let fine = |k: usize| (-4.0..=1.0).contains(&s_of(k));
     let traced: Vec<(usize, f64)> = (0..count)
         .filter(|&k| fine(k) || k % 8 == 0 || k + 1 == count)
