@@ -316,8 +316,8 @@ pub struct PredictionWire {
     /// 1 when a constant-velocity step from the last two good poses was applied.
     pub constant_velocity: u32,
     /// 0 while tracking; otherwise the track was lost and the start (no velocity) is its
-    /// last good pose (1, `predictor::RECOVER_FROM_LAST`) or its partner's newer pose and the
-    /// last knee pose between them (2, `predictor::RECOVER_FROM_PARTNER`).
+    /// last good pose (1, `predictor::RECOVER_FROM_LAST`) or its last orientation at the
+    /// joint centre its partner's newer pose gives (2, `predictor::RECOVER_FROM_PARTNER`).
     pub recovering: u32,
     /// Contour points of this component in the payload.
     pub points: u32,
