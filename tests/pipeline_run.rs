@@ -14,19 +14,8 @@ fn bin() -> &'static str {
     env!("CARGO_BIN_EXE_fluorotrack")
 }
 
-const CONFIG: &str = r#"
-side = "right"
-distortion = "grid"
-[capture]
-adapter = "synthetic"
-paced = false
-frames = 4
-[initial.femoral]
-translation_mm = [-15.0, 49.0, -842.0]
-euler312_deg = [-3.0, 1.5, -93.0]
-[initial.tibial]
-translation_mm = [-15.0, 7.0, -842.0]
-euler312_deg = [-93.0, 2.0, -87.0]
+/// Timeouts long enough for any machine, and the model outlines recorded.
+const CONFIG_REST: &str = r#"
 [tracking]
 result_timeout_ms = 600000
 stall_timeout_ms = 600000
@@ -65,7 +54,8 @@ fn poses(file: &Path) -> Vec<(u64, [f64; 7])> {
 fn setup() -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().expect("temp dir");
     let config = dir.path().join("run.toml");
-    std::fs::write(&config, CONFIG).expect("config written");
+    let text = support::unpaced_synthetic_config(4, CONFIG_REST);
+    std::fs::write(&config, text).expect("config written");
     (dir, config)
 }
 

@@ -40,25 +40,14 @@ const START_TIMEOUT: Duration = Duration::from_secs(180);
 const RUN_TIMEOUT: Duration = Duration::from_secs(240);
 
 fn config_text() -> String {
-    format!(
+    support::unpaced_synthetic_config(
+        FRAMES,
         r#"
-side = "right"
-distortion = "grid"
-[capture]
-adapter = "synthetic"
-paced = false
-frames = {FRAMES}
-[initial.femoral]
-translation_mm = [-15.0, 49.0, -842.0]
-euler312_deg = [-3.0, 1.5, -93.0]
-[initial.tibial]
-translation_mm = [-15.0, 7.0, -842.0]
-euler312_deg = [-93.0, 2.0, -87.0]
 [tracking]
 # The contour stage waits this long for a killed stage's poses before it goes on.
 result_timeout_ms = 1500
 stall_timeout_ms = 4000
-"#
+"#,
     )
 }
 

@@ -5,6 +5,8 @@
 //! contour stage must search for the components, and a search that settles on the wrong
 //! edges must give no pose rather than a wrong one.
 
+mod support;
+
 use fluorotrack::model::Component;
 use fluorotrack::pipeline::messages::{COMPONENTS, FrameHeader, Status};
 use fluorotrack::pipeline::session::{PipelineConfig, SessionPlan, prepare};
@@ -12,21 +14,6 @@ use fluorotrack::pose::PoseError;
 use fluorotrack::synthetic::world::{SynthSettings, SyntheticWorld};
 
 const FRAMES: usize = 29;
-
-const CONFIG: &str = r#"
-side = "right"
-distortion = "grid"
-[capture]
-adapter = "synthetic"
-paced = false
-frames = 29
-[initial.femoral]
-translation_mm = [-15.0, 49.0, -842.0]
-euler312_deg = [-3.0, 1.5, -93.0]
-[initial.tibial]
-translation_mm = [-15.0, 7.0, -842.0]
-euler312_deg = [-93.0, 2.0, -87.0]
-"#;
 
 /// What happened to one component on one frame.
 #[derive(Debug)]
@@ -39,13 +26,14 @@ struct Row {
 }
 
 fn plan(dir: &std::path::Path) -> SessionPlan {
-    let config: PipelineConfig = toml::from_str(CONFIG).expect("config parses");
+    let text = support::unpaced_synthetic_config(FRAMES as u64, "");
+    let config: PipelineConfig = toml::from_str(&text).expect("config parses");
     // Distance maps of the built-in models: built once per test binary run.
     let cache = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("tracking_gap_cache");
     // SAFETY: set before any thread of this test reads the environment; every test of this
     // file sets the same value.
     unsafe { std::env::set_var("FLUOROTRACK_CACHE_DIR", &cache) };
-    prepare(&config, CONFIG, &dir.join("unused.mcap"), dir).expect("session prepared")
+    prepare(&config, &text, &dir.join("unused.mcap"), dir).expect("session prepared")
 }
 
 /// Runs the stages over the synthetic chair rise without the frames in `lost`.

@@ -1,7 +1,32 @@
 //! Helpers shared by the integration tests.
 
+// Each test binary that includes this module uses only some of its helpers.
+#![allow(dead_code)]
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+
+/// A run config for `frames` frames of the built-in synthetic chair rise, unpaced (the
+/// capture waits for the pipeline, so the results do not depend on the machine's speed), with
+/// the right knee's start poses near frame 0's truth; `rest` adds sections (`[tracking]`, …).
+pub fn unpaced_synthetic_config(frames: u64, rest: &str) -> String {
+    format!(
+        r#"
+side = "right"
+distortion = "grid"
+[capture]
+adapter = "synthetic"
+paced = false
+frames = {frames}
+[initial.femoral]
+translation_mm = [-15.0, 49.0, -842.0]
+euler312_deg = [-3.0, 1.5, -93.0]
+[initial.tibial]
+translation_mm = [-15.0, 7.0, -842.0]
+euler312_deg = [-93.0, 2.0, -87.0]
+{rest}"#
+    )
+}
 
 /// `tests/support/mcap_check.py`: the official Python `mcap` reader, validating CRCs and
 /// decoding every message as a viewer would.
