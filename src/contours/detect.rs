@@ -697,43 +697,15 @@ fn band_mask(boundaries: &[Vec<ContourPoint>], region: [usize; 4], band_px: f64)
             d[j as usize * w + i as usize] = 0.0;
         }
     }
-    let (a, b) = (1.0f32, std::f32::consts::SQRT_2);
-    for j in 0..h {
-        for i in 0..w {
-            let mut v = d[j * w + i];
-            if j > 0 {
-                v = v.min(d[(j - 1) * w + i] + a);
-                if i > 0 {
-                    v = v.min(d[(j - 1) * w + i - 1] + b);
-                }
-                if i + 1 < w {
-                    v = v.min(d[(j - 1) * w + i + 1] + b);
-                }
-            }
-            if i > 0 {
-                v = v.min(d[j * w + i - 1] + a);
-            }
-            d[j * w + i] = v;
-        }
-    }
-    for j in (0..h).rev() {
-        for i in (0..w).rev() {
-            let mut v = d[j * w + i];
-            if j + 1 < h {
-                v = v.min(d[(j + 1) * w + i] + a);
-                if i + 1 < w {
-                    v = v.min(d[(j + 1) * w + i + 1] + b);
-                }
-                if i > 0 {
-                    v = v.min(d[(j + 1) * w + i - 1] + b);
-                }
-            }
-            if i + 1 < w {
-                v = v.min(d[j * w + i + 1] + a);
-            }
-            d[j * w + i] = v;
-        }
-    }
+    crate::imaging::chamfer::chamfer(&mut d, w, h, |v, n, diagonal| {
+        *v = v.min(
+            n + if diagonal {
+                std::f32::consts::SQRT_2
+            } else {
+                1.0
+            },
+        );
+    });
     d.into_iter().map(|v| v <= reach).collect()
 }
 

@@ -12,6 +12,7 @@
 //!   downwards, so `u = W/2 + (x + offset_x)/pitch` and `v = H/2 - (y + offset_y)/pitch`.
 
 pub mod calibration;
+pub mod chamfer;
 pub mod correction;
 pub mod distortion;
 pub mod jointtrack;

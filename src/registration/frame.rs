@@ -531,49 +531,12 @@ impl SectorDistances {
             SECTOR_SCALE as u8,
             (SECTOR_SCALE * std::f32::consts::SQRT_2).round() as u8,
         );
-        let (w, h) = (self.w, self.h);
-        let relax = |v: &mut [u8; 8], n: &[u8; 8], step: u8| {
+        crate::imaging::chamfer::chamfer(&mut self.cells, self.w, self.h, |v, n, diagonal| {
+            let step = if diagonal { b } else { a };
             for (x, y) in v.iter_mut().zip(n) {
                 *x = (*x).min(y.saturating_add(step));
             }
-        };
-        let g = &mut self.cells;
-        for j in 0..h {
-            for i in 0..w {
-                let mut v = g[j * w + i];
-                if j > 0 {
-                    relax(&mut v, &g[(j - 1) * w + i], a);
-                    if i > 0 {
-                        relax(&mut v, &g[(j - 1) * w + i - 1], b);
-                    }
-                    if i + 1 < w {
-                        relax(&mut v, &g[(j - 1) * w + i + 1], b);
-                    }
-                }
-                if i > 0 {
-                    relax(&mut v, &g[j * w + i - 1], a);
-                }
-                g[j * w + i] = v;
-            }
-        }
-        for j in (0..h).rev() {
-            for i in (0..w).rev() {
-                let mut v = g[j * w + i];
-                if j + 1 < h {
-                    relax(&mut v, &g[(j + 1) * w + i], a);
-                    if i + 1 < w {
-                        relax(&mut v, &g[(j + 1) * w + i + 1], b);
-                    }
-                    if i > 0 {
-                        relax(&mut v, &g[(j + 1) * w + i - 1], b);
-                    }
-                }
-                if i + 1 < w {
-                    relax(&mut v, &g[j * w + i + 1], a);
-                }
-                g[j * w + i] = v;
-            }
-        }
+        });
     }
 }
 
