@@ -29,6 +29,10 @@
 //!    `band_px` of a predicted silhouette boundary are kept, each is assigned to the component
 //!    whose predicted boundary is nearer, and points within `overlap_margin_px` of both (where
 //!    the two silhouettes touch or overlap) are dropped.
+//! 8. **Edge corrections** (`rim_correction`, [`rim`]): the zero crossing of a step on a
+//!    sloping background is moved by `σ²·∂ₙ ln T`, read from the image beyond each point; with
+//!    predictions, assigned points are also moved back by the rim offset of the predicted
+//!    metal profile and by the curvature shift `σ²κ/2` of the predicted silhouette.
 
 use nalgebra::{Point2, Vector2};
 use serde::{Deserialize, Serialize};
@@ -77,8 +81,10 @@ pub struct DetectorParams {
     pub band_px: f64,
     /// Points nearer than this to both predicted boundaries are dropped (pixels).
     pub overlap_margin_px: f64,
-    /// Move assigned points by the rim offset the edge model predicts at the predicted pose
-    /// ([`crate::contours::rim`]); needs predictions.
+    /// Correct the points for where the LoG puts an edge that is not a straight step on a
+    /// flat background ([`crate::contours::rim`]): every point for the slope of the background
+    /// beyond it, and, with predictions, assigned points for the rim profile and the curvature
+    /// of the predicted silhouette.
     pub rim_correction: bool,
     /// Attenuation of the femoral component's material for the rim correction (mm⁻¹; CoCr
     /// by default). 0 turns the correction off for it.
@@ -532,6 +538,12 @@ pub fn detect_contours<'f>(
     let mut stats = DetectionStats::default();
     let mut points: Vec<ContourPoint> = Vec::new();
     let margin = params.border_margin_px.max(radius as f64);
+    let background = params.rim_correction.then(|| {
+        rim::BackgroundSlope::new(rim::crossing_sigma_px(
+            params.sigma_px,
+            params.system_blur_px,
+        ))
+    });
     for j in 1..roi_h.saturating_sub(2) {
         for i in 1..roi_w.saturating_sub(2) {
             let lp = lap[j * roi_w + i];
@@ -587,6 +599,16 @@ pub fn detect_contours<'f>(
                     stats.near_border += 1;
                     continue;
                 }
+                // The background's slope shifts the crossing (see `rim`): undone here, from
+                // the image, so that points found without predictions are corrected too.
+                let pixel = match &background {
+                    Some(b) => {
+                        let near = smooth.sample(&(pixel + b.near_px * n)) as f64;
+                        let far = smooth.sample(&(pixel + b.far_px() * n)) as f64;
+                        pixel - b.offset_px(near, far) * n
+                    }
+                    None => pixel,
+                };
                 points.push(ContourPoint::from_pixel(scope, pixel, n, g as f64));
             }
         }
@@ -652,7 +674,7 @@ pub fn detect_contours<'f>(
                     Component::Femoral => &mut set.femoral,
                     Component::Tibial => &mut set.tibial,
                 };
-                if mu > 0.0 && !points.is_empty() {
+                if !points.is_empty() {
                     let model = rim::EdgeModel {
                         mu_per_mm: mu,
                         blur_px: params.system_blur_px,
@@ -716,8 +738,10 @@ fn band_mask(boundaries: &[Vec<ContourPoint>], region: [usize; 4], band_px: f64)
 /// spatial.
 const RIM_CELL_PX: f64 = 5.0;
 
-/// Moves each point by minus the rim offset predicted at its nearest predicted boundary point
-/// (see [`rim`]), along that point's normal, and drops the points whose predicted boundary
+/// Moves each point by minus the offset of the detected edge predicted at its nearest
+/// predicted boundary point, along that point's normal: the rim offset of the metal's profile
+/// (see [`rim`]; `model.mu_per_mm` = 0 leaves it out) plus the curvature offset of the LoG
+/// zero crossing ([`rim::curvature_offset_px`]). Drops the points whose predicted boundary
 /// shows no edge near the silhouette (metal too thin there, e.g. a titanium stem tip: what
 /// was detected lies pixels inside and would pull the model in). Returns how many it dropped.
 fn correct_rim(
@@ -727,10 +751,31 @@ fn correct_rim(
     model: &rim::EdgeModel,
     scope: &Fluoroscope,
 ) -> usize {
-    let Some(lengths) =
-        rim::PathLengths::new(prediction.mesh, &prediction.camera_from_model, scope)
-    else {
-        return 0;
+    let lengths = if model.mu_per_mm > 0.0 {
+        match rim::PathLengths::new(prediction.mesh, &prediction.camera_from_model, scope) {
+            Some(lengths) => Some(lengths),
+            None => return 0,
+        }
+    } else {
+        None
+    };
+    let sigma_px = rim::crossing_sigma_px(model.log_sigma_px, model.blur_px);
+    let reach_px = rim::curvature_reach_px(sigma_px);
+    let boundary_bins = PointBins::new(boundary.iter().map(|b| b.pixel).collect(), reach_px);
+    let offset_at = |b: &ContourPoint| -> Option<f64> {
+        let rim_px = match &lengths {
+            Some(lengths) => rim::edge_offset_px(lengths, &b.pixel, &b.normal_px, model)?,
+            None => 0.0,
+        };
+        let mut near = Vec::new();
+        boundary_bins.for_each_near(&b.pixel, |k| {
+            if (boundary[k].pixel - b.pixel).norm_squared() <= reach_px * reach_px {
+                near.push(&boundary[k]);
+            }
+        });
+        let curvature_px = rim::curvature_per_px(&b.pixel, &b.normal_px, near)
+            .map_or(0.0, |kappa| rim::curvature_offset_px(kappa, sigma_px));
+        Some(rim_px + curvature_px)
     };
     let mut seen = std::collections::HashSet::new();
     let thinned: Vec<&ContourPoint> = boundary
@@ -750,8 +795,7 @@ fn correct_rim(
             return true;
         };
         let b = thinned[k];
-        let delta = *offsets[k]
-            .get_or_insert_with(|| rim::edge_offset_px(&lengths, &b.pixel, &b.normal_px, model));
+        let delta = *offsets[k].get_or_insert_with(|| offset_at(b));
         match delta {
             Some(delta) => {
                 let n = b.normal_px;
@@ -1267,6 +1311,123 @@ mod tests {
             ..params()
         };
         assert!(detect_contours(&frame, &scope(), &bad, &[]).is_err());
+    }
+
+    /// Mean signed offset (pixels, + outward) of the points whose normal is within 37° of
+    /// `direction`.
+    fn offset_along(
+        points: &[ContourPoint],
+        mesh: &TriMesh,
+        pose: &Pose,
+        direction: Vector2<f64>,
+    ) -> f64 {
+        let facing: Vec<ContourPoint> = points
+            .iter()
+            .filter(|p| p.normal_px.dot(&direction) > 0.8)
+            .copied()
+            .collect();
+        let d = distances(&facing, mesh, pose);
+        assert!(d.len() > 20, "{} points facing {direction:?}", d.len());
+        d.iter().sum::<f64>() / d.len() as f64
+    }
+
+    #[test]
+    fn a_sloping_background_does_not_move_the_edges() {
+        // The box frame with tissue whose optical depth falls to the right (transmission
+        // × e^{β·x}): the right edge's crossing moves out by σ²β, the left one's in.
+        let (mut frame, mesh, pose) = box_frame(false);
+        let p = params();
+        let full = frame.max_value() as f64;
+        let beta = 0.02;
+        for (k, v) in frame.pixels.iter_mut().enumerate() {
+            let x = (k % frame.width as usize) as f64 + 0.5 - 256.0;
+            let linear = ((*v as f64 - p.offset_dn).max(0.0) / full).powf(1.0 / p.response_gamma);
+            let sloped = (linear * (beta * x).exp()).min(1.0);
+            *v = (p.offset_dn + full * sloped.powf(p.response_gamma)).round() as u16;
+        }
+        let prediction = [Prediction {
+            component: Component::Femoral,
+            mesh: &mesh,
+            camera_from_model: pose,
+        }];
+        let spread = |rim_correction: bool| {
+            let q = DetectorParams {
+                rim_correction,
+                ..p
+            };
+            let set = detect_contours(&frame, &scope(), &q, &prediction).unwrap();
+            // The box is turned by 0.4 rad: the sides facing ±x are 0.4 rad off it.
+            let right = Vector2::new(1.0, 0.0);
+            let r = offset_along(&set.femoral, &mesh, &pose, right);
+            let l = offset_along(&set.femoral, &mesh, &pose, -right);
+            eprintln!("rim correction {rim_correction}: right edge {r:+.4} px, left {l:+.4} px");
+            r - l
+        };
+        let sigma2 = p.sigma_px.powi(2) + p.system_blur_px.powi(2);
+        let expected = 2.0 * sigma2 * beta * 0.4f64.cos();
+        let raw = spread(false);
+        assert!(
+            (raw - expected).abs() < 0.3 * expected,
+            "uncorrected {raw:+.4} px, expected {expected:+.4}"
+        );
+        let corrected = spread(true);
+        // What is left is the box's own rim (its side walls seen obliquely, modelled for the
+        // wrong attenuation here): a few hundredths of a pixel.
+        assert!(
+            corrected.abs() < 0.25 * expected,
+            "corrected {corrected:+.4} px"
+        );
+    }
+
+    #[test]
+    fn the_curvature_shift_of_a_round_silhouette_is_corrected() {
+        // An opaque ball: a round silhouette of radius ~16 px, whose LoG zero crossing lies
+        // σ²/(2R) ≈ 0.09 px outside it; the rim itself is sharp (attenuation 3/mm).
+        let mesh = crate::model::test_meshes::uv_sphere(8.0, 96, 192);
+        let pose = Pose::translation(4.0, -3.0, -850.0) * Pose::identity();
+        let settings = XraySettings {
+            noise: false,
+            ..XraySettings::default()
+        };
+        let mut r = XrayRenderer::new(scope(), settings, DistortionModel::identity(256.0)).unwrap();
+        let scene = XrayScene {
+            meshes: vec![SceneMesh {
+                name: "ball",
+                mesh: &mesh,
+                camera_from_model: pose,
+                mu_per_mm: 3.0,
+            }],
+            uniform_optical_depth: 2.0,
+            ..XrayScene::default()
+        };
+        let frame = r.render(&scene, &mut Rng::seed_from_u64(3)).unwrap();
+        let prediction = [Prediction {
+            component: Component::Femoral,
+            mesh: &mesh,
+            camera_from_model: pose,
+        }];
+        let bias = |rim_correction: bool| {
+            let q = DetectorParams {
+                rim_correction,
+                femoral_mu_per_mm: 3.0,
+                ..params()
+            };
+            let set = detect_contours(&frame, &scope(), &q, &prediction).unwrap();
+            let d = distances(&set.femoral, &mesh, &pose);
+            let mean = d.iter().sum::<f64>() / d.len() as f64;
+            eprintln!(
+                "rim correction {rim_correction}: {} points, bias {mean:+.4} px",
+                d.len()
+            );
+            mean
+        };
+        let raw = bias(false);
+        assert!(
+            raw > 0.05,
+            "uncorrected bias {raw:+.4} px should lie outside"
+        );
+        let corrected = bias(true);
+        assert!(corrected.abs() < 0.02, "corrected bias {corrected:+.4} px");
     }
 
     #[test]

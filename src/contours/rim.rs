@@ -1,4 +1,9 @@
-//! Model-based correction of the rim bias of detected contours.
+//! Model-based correction of where the detector puts an edge that is not a straight, sharp
+//! step on a flat background: the rim profile, the curvature of the silhouette
+//! ([`curvature_offset_px`]) and the slope of the tissue behind it ([`BackgroundSlope`]).
+//! Each moves the LoG zero crossing by a fraction of a pixel in a pattern that scales the
+//! silhouette, which the weakly observed depth absorbs; together they took the femoral depth
+//! bias on the synthetic rise from +0.5 mm to +0.07 mm (without distortion).
 //!
 //! The LoG zero crossing (Sec. II-C) lies where the blurred transmission changes fastest. On
 //! an opaque edge that is the geometric silhouette, but at a rounded rim the metal path is
@@ -306,6 +311,119 @@ pub fn edge_offset_px(
     best.map(|(s, _)| s)
 }
 
+/// The σ that places the detector's zero crossings (pixels): the LoG's Gaussian `log_sigma_px`,
+/// the system blur `blur_px`, and what the discrete detector adds on a pixel grid — the
+/// 3-point second difference is the second derivative seen through a triangle of variance
+/// 1/6 px², and the detector pixel integrates over a box of variance 1/12 px².
+pub fn crossing_sigma_px(log_sigma_px: f64, blur_px: f64) -> f64 {
+    (log_sigma_px * log_sigma_px + blur_px * blur_px + 1.0 / 6.0 + 1.0 / 12.0).sqrt()
+}
+
+/// Where the background slope is read, beyond an edge: from this many σ (LoG and system
+/// blur together) outward, past the blurred step (its tail there, 0.1 % of the step, reads as
+/// a slope that moves the point by < 0.002 px)…
+const BACKGROUND_NEAR_SIGMAS: f64 = 3.0;
+/// …over this baseline (pixels): long enough that the frame's noise in the slope moves a
+/// point by ~0.01 px at the default dose, short enough to stay on the tissue next to the edge.
+const BACKGROUND_BASELINE_PX: f64 = 4.0;
+/// Largest background correction (pixels): a slope read across another edge (the other
+/// component a few pixels away, a cortex) is not a background and is not followed further.
+const MAX_BACKGROUND_PX: f64 = 0.5;
+
+/// The shift of an edge's LoG zero crossing by the slope of the background transmission `T`
+/// beyond it. The frame is a product (Beer–Lambert): metal step × tissue, so near the edge
+/// the linearised image is `T(x)·(τ + (1 − τ)·H(x))` for any metal transmission `τ`, and the
+/// second derivative of its blur with σ, `(1 − τ)·(T′(0)·G(x) + T(0)·G′(x))` to first order,
+/// vanishes at `x = σ²·∂ₙ ln T`: outward where the tissue grows brighter away from the
+/// implant. `ln T` (minus the optical depth) is what varies smoothly, so its slope is read. Around the femoral component
+/// (bone and soft tissue) this moved the edges by up to 0.1 px, a scale-like pattern that the
+/// weakly observed depth absorbed (0.3–0.4 mm too near the focus on the synthetic rise).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BackgroundSlope {
+    /// σ of the LoG and the system blur together (pixels).
+    pub sigma_px: f64,
+    /// Distance beyond the edge of the nearer sample (pixels).
+    pub near_px: f64,
+}
+
+impl BackgroundSlope {
+    /// For a total blur `sigma_px` (the LoG's σ ⊕ the system's).
+    pub fn new(sigma_px: f64) -> Self {
+        Self {
+            sigma_px,
+            near_px: BACKGROUND_NEAR_SIGMAS * sigma_px,
+        }
+    }
+
+    /// Distance beyond the edge of the farther sample (pixels).
+    pub fn far_px(&self) -> f64 {
+        self.near_px + BACKGROUND_BASELINE_PX
+    }
+
+    /// Offset (pixels along the outward normal) of the zero crossing, from the linearised,
+    /// smoothed image `near` and `far` (at [`Self::near_px`] and [`Self::far_px`] outward).
+    pub fn offset_px(&self, near: f64, far: f64) -> f64 {
+        if !(near > 0.0 && far > 0.0) {
+            return 0.0;
+        }
+        let slope_per_px = (far / near).ln() / BACKGROUND_BASELINE_PX;
+        (self.sigma_px * self.sigma_px * slope_per_px).clamp(-MAX_BACKGROUND_PX, MAX_BACKGROUND_PX)
+    }
+}
+
+/// Neighbours of a boundary point used to measure its curvature: within this many σ of the
+/// LoG and system blur together (the scale over which the zero crossing averages the edge).
+const CURVATURE_REACH_SIGMAS: f64 = 2.0;
+
+/// Radius of curvature below which the circle model of [`curvature_offset_px`] is not
+/// extended, in σ: at sharper corners the edge is no longer locally a circle.
+const MIN_RADIUS_SIGMAS: f64 = 2.0;
+
+/// Signed curvature (1/pixels) of a boundary at `pixel` with outward `normal_px`, from
+/// `neighbours` on the same boundary within a few pixels: positive where the boundary bends
+/// away from its normal (convex metal), negative in a notch. Least squares of the parabola
+/// `h = −κ·u²/2`, with `u` along the tangent and `h` along the normal; neighbours facing the
+/// other way (the far side of a thin strip) are left out. `None` without enough of them.
+pub fn curvature_per_px<'a>(
+    pixel: &Point2<f64>,
+    normal_px: &Vector2<f64>,
+    neighbours: impl IntoIterator<Item = &'a ContourPoint>,
+) -> Option<f64> {
+    let n = normal_px.try_normalize(1e-12)?;
+    let t = Vector2::new(-n.y, n.x);
+    let (mut hu2, mut u4, mut count) = (0.0, 0.0, 0usize);
+    for q in neighbours {
+        if q.normal_px.dot(&n) < 0.5 * q.normal_px.norm() {
+            continue;
+        }
+        let d = q.pixel - pixel;
+        let (u, h) = (d.dot(&t), d.dot(&n));
+        hu2 += h * u * u;
+        u4 += u.powi(4);
+        count += 1;
+    }
+    (count >= 4 && u4 > 1e-9).then(|| -2.0 * hu2 / u4)
+}
+
+/// Offset (pixels along the outward normal) of the LoG zero crossing from a curved edge of
+/// signed curvature `curvature_per_px`, blurred with `sigma_px` in all (LoG and system blur
+/// together). For a disk of radius `R` the zero crossing lies where the flux of the Gaussian's
+/// gradient through the circle vanishes, `r·I₁(rR/σ²) = R·I₀(rR/σ²)`, i.e. at
+/// `r − R ≈ σ²/(2R)` away from the centre of curvature (Berzins 1984): outward on convex metal,
+/// inward in a notch. On the femoral component this shift, 0.05–0.2 px where the condyles
+/// curve, reads as a 0.05 % larger silhouette and put the model 0.5 mm too near the focus.
+/// Corners sharper than [`MIN_RADIUS_SIGMAS`] σ get the offset of that radius.
+pub fn curvature_offset_px(curvature_per_px: f64, sigma_px: f64) -> f64 {
+    let max_curvature = 1.0 / (MIN_RADIUS_SIGMAS * sigma_px);
+    0.5 * sigma_px * sigma_px * curvature_per_px.clamp(-max_curvature, max_curvature)
+}
+
+/// Radius (pixels) within which [`curvature_per_px`] takes its neighbours, for a total blur
+/// `sigma_px`.
+pub fn curvature_reach_px(sigma_px: f64) -> f64 {
+    CURVATURE_REACH_SIGMAS * sigma_px
+}
+
 /// Offsets for the predicted silhouette points (every `stride`-th; the others get `None`).
 pub fn predicted_offsets(
     lengths: &PathLengths,
@@ -411,5 +529,140 @@ mod tests {
         };
         let d = edge_offset_px(&l, &side.pixel, &side.normal_px, &weak).expect("an edge");
         assert!(d < -0.2, "wedge rim offset {d} should lie inside");
+    }
+
+    /// `∫₀^π e^{a·cos θ}·cos(kθ) dθ / π`: the modified Bessel function `I_k(a)`, by the
+    /// trapezoid rule (exponentially accurate for a periodic integrand).
+    fn bessel_i(k: f64, a: f64) -> f64 {
+        let n = 2000;
+        (0..n)
+            .map(|j| {
+                let theta = std::f64::consts::PI * (j as f64 + 0.5) / n as f64;
+                (a * theta.cos()).exp() * (k * theta).cos()
+            })
+            .sum::<f64>()
+            / n as f64
+    }
+
+    #[test]
+    fn the_curvature_offset_is_where_the_log_of_a_blurred_disk_crosses_zero() {
+        // Exact: the LoG of a disk of radius R vanishes at r with r·I₁(rR/σ²) = R·I₀(rR/σ²)
+        // (bisection with the integrals above; e^{-a} scaling keeps them finite).
+        let sigma = 1.7;
+        for radius in [6.0, 10.0, 30.0] {
+            let f = |r: f64| {
+                let a = r * radius / (sigma * sigma);
+                r * bessel_i(1.0, a) - radius * bessel_i(0.0, a)
+            };
+            let (mut lo, mut hi) = (radius, radius + 2.0);
+            assert!(f(lo) < 0.0 && f(hi) > 0.0);
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if f(mid) < 0.0 { lo = mid } else { hi = mid }
+            }
+            let exact = lo - radius;
+            let convex = curvature_offset_px(1.0 / radius, sigma);
+            let notch = curvature_offset_px(-1.0 / radius, sigma);
+            assert!(convex > 0.0 && (notch + convex).abs() < 1e-12);
+            // First order in σ/R: within 10 % from R = 3.5 σ on.
+            assert!(
+                (convex - exact).abs() < 0.1 * exact,
+                "R {radius}: exact {exact:.4} px, model {convex:.4} px"
+            );
+        }
+        // Sharper than 2σ: capped.
+        assert_eq!(
+            curvature_offset_px(10.0, sigma),
+            curvature_offset_px(1.0 / (2.0 * sigma), sigma)
+        );
+    }
+
+    #[test]
+    fn curvature_is_measured_on_both_sides_and_the_far_side_of_a_strip_is_ignored() {
+        let radius = 25.0;
+        let circle = |outward: f64| -> Vec<ContourPoint> {
+            (0..400)
+                .map(|k| {
+                    let t = std::f64::consts::TAU * k as f64 / 400.0;
+                    let u = Vector2::new(t.cos(), t.sin());
+                    ContourPoint {
+                        pixel: Point2::new(100.0, 100.0) + radius * u,
+                        image_mm: Point2::origin(),
+                        normal_px: outward * u,
+                        strength: 1.0,
+                    }
+                })
+                .collect()
+        };
+        let disk = circle(1.0);
+        let hole = circle(-1.0);
+        let near = |pts: &[ContourPoint], p: &ContourPoint| -> Vec<ContourPoint> {
+            pts.iter()
+                .filter(|q| (q.pixel - p.pixel).norm() < 3.4)
+                .copied()
+                .collect()
+        };
+        let k_disk = curvature_per_px(&disk[0].pixel, &disk[0].normal_px, &near(&disk, &disk[0]))
+            .expect("enough neighbours");
+        let k_hole = curvature_per_px(&hole[0].pixel, &hole[0].normal_px, &near(&hole, &hole[0]))
+            .expect("enough neighbours");
+        assert!((k_disk - 1.0 / radius).abs() < 1e-3, "{k_disk}");
+        assert!((k_hole + 1.0 / radius).abs() < 1e-3, "{k_hole}");
+        // A strip 2 px wide: the facing edge's points do not bend the estimate.
+        let mut strip = near(&disk, &disk[0]);
+        strip.extend(near(&hole, &hole[0]).into_iter().map(|mut q| {
+            q.pixel -= 2.0 * q.normal_px;
+            q
+        }));
+        let k_strip = curvature_per_px(&disk[0].pixel, &disk[0].normal_px, &strip).expect("enough");
+        assert!((k_strip - 1.0 / radius).abs() < 1e-3, "{k_strip}");
+    }
+
+    #[test]
+    fn the_background_offset_is_where_the_log_of_an_edge_on_a_slope_crosses_zero() {
+        // 1-D: tissue of linearly growing optical depth, T0·e^{g·x}, times a metal step
+        // τ + (1 − τ)·H(x), blurred with σ, second difference on a fine grid; its zero crossing
+        // against the model from two samples beyond the edge.
+        let (sigma, t0, tau) = (1.65, 0.4, 0.05);
+        let model = BackgroundSlope::new(sigma);
+        for g in [-0.01, 0.004, 0.02] {
+            let h = 0.01;
+            let xs: Vec<f64> = (-3000..=3000).map(|k| k as f64 * h).collect();
+            let image = |x: f64| t0 * (g * x).exp() * if x >= 0.0 { 1.0 } else { tau };
+            let blurred: Vec<f64> = xs
+                .iter()
+                .map(|&x| {
+                    (-800..800)
+                        .map(|k| {
+                            // Mid-point samples: the step at 0 falls between two.
+                            let u = (k as f64 + 0.5) * h;
+                            (-0.5 * (u / sigma).powi(2)).exp() * image(x - u)
+                        })
+                        .sum::<f64>()
+                })
+                .collect();
+            let second: Vec<f64> = (1..xs.len() - 1)
+                .map(|k| blurred[k + 1] - 2.0 * blurred[k] + blurred[k - 1])
+                .collect();
+            let crossing = (2700..3300)
+                .find(|&k| {
+                    second[k] > 0.0 && second[k + 1] <= 0.0
+                        || second[k] < 0.0 && second[k + 1] >= 0.0
+                })
+                .map(|k| xs[k + 1] + h * second[k] / (second[k] - second[k + 1]))
+                .expect("a zero crossing near the edge");
+            let sample = |x: f64| {
+                let k = ((x - xs[0]) / h).round() as usize;
+                let norm = (-800..800)
+                    .map(|j| (-0.5 * ((j as f64 + 0.5) * h / sigma).powi(2)).exp())
+                    .sum::<f64>();
+                blurred[k] / norm
+            };
+            let predicted = model.offset_px(sample(model.near_px), sample(model.far_px()));
+            assert!(
+                (predicted - crossing).abs() < 0.05 * crossing.abs() + 2e-3,
+                "g {g}: zero crossing {crossing:+.4} px, model {predicted:+.4} px"
+            );
+        }
     }
 }
