@@ -419,14 +419,17 @@ pub fn detect_contours<'f>(
             f64::INFINITY,
             f64::NEG_INFINITY,
         ];
-        for p in predictions {
-            let sil = Silhouette::render(p.mesh, &p.camera_from_model, scope).map_err(|e| {
-                ContourError::Prediction {
+        // One silhouette per component, each on its own core (~2.5 ms each on the rise).
+        let boundaries = per_component(predictions, |p| {
+            Silhouette::render(p.mesh, &p.camera_from_model, scope)
+                .map(|sil| sil.contour_points(scope, ContourPrecision::Subpixel))
+                .map_err(|e| ContourError::Prediction {
                     component: p.component.name(),
                     why: e.to_string(),
-                }
-            })?;
-            let boundary = sil.contour_points(scope, ContourPrecision::Subpixel);
+                })
+        });
+        for (p, boundary) in predictions.iter().zip(boundaries) {
+            let boundary = boundary?;
             let pts: Vec<Point2<f64>> = boundary.iter().map(|c| c.pixel).collect();
             predicted_points.push(boundary);
             for q in &pts {
@@ -665,23 +668,38 @@ pub fn detect_contours<'f>(
             }
         }
         if params.rim_correction {
-            for (k, pred) in predictions.iter().enumerate() {
-                let mu = match pred.component {
-                    Component::Femoral => params.femoral_mu_per_mm,
-                    Component::Tibial => params.tibial_mu_per_mm,
-                };
-                let points = match pred.component {
-                    Component::Femoral => &mut set.femoral,
-                    Component::Tibial => &mut set.tibial,
-                };
-                if !points.is_empty() {
-                    let model = rim::EdgeModel {
-                        mu_per_mm: mu,
-                        blur_px: params.system_blur_px,
-                        log_sigma_px: params.sigma_px,
+            // Each component's points are corrected on their own core (~3.5 ms each).
+            let mut work: Vec<(&Prediction, &[ContourPoint], Vec<ContourPoint>)> = predictions
+                .iter()
+                .zip(&predicted_points)
+                .map(|(pred, boundary)| {
+                    let points = match pred.component {
+                        Component::Femoral => std::mem::take(&mut set.femoral),
+                        Component::Tibial => std::mem::take(&mut set.tibial),
                     };
-                    stats.faint_rim +=
-                        correct_rim(points, pred, &predicted_points[k], &model, scope);
+                    (pred, boundary.as_slice(), points)
+                })
+                .collect();
+            let dropped = per_component_mut(&mut work, |(pred, boundary, points)| {
+                let model = rim::EdgeModel {
+                    mu_per_mm: match pred.component {
+                        Component::Femoral => params.femoral_mu_per_mm,
+                        Component::Tibial => params.tibial_mu_per_mm,
+                    },
+                    blur_px: params.system_blur_px,
+                    log_sigma_px: params.sigma_px,
+                };
+                if points.is_empty() {
+                    0
+                } else {
+                    correct_rim(points, pred, boundary, &model, scope)
+                }
+            });
+            stats.faint_rim += dropped.iter().sum::<usize>();
+            for (pred, _, points) in work {
+                match pred.component {
+                    Component::Femoral => set.femoral.extend(points),
+                    Component::Tibial => set.tibial.extend(points),
                 }
             }
         }
@@ -702,6 +720,47 @@ pub fn detect_contours<'f>(
         });
     }
     Ok(set)
+}
+
+/// `f` of every item, the first on this thread and each other on its own scoped thread: the
+/// detector's per-component work (two components, two cores), in order.
+fn per_component<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    match items {
+        [] => Vec::new(),
+        [only] => vec![f(only)],
+        [first, rest @ ..] => std::thread::scope(|s| {
+            let f = &f;
+            let others: Vec<_> = rest.iter().map(|item| s.spawn(move || f(item))).collect();
+            let mut out = vec![f(first)];
+            // A panic in `f` is a bug, not input: re-raised here as on one thread.
+            out.extend(others.into_iter().map(|h| match h.join() {
+                Ok(r) => r,
+                Err(panic) => std::panic::resume_unwind(panic),
+            }));
+            out
+        }),
+    }
+}
+
+/// [`per_component`] over mutable items.
+fn per_component_mut<T: Send, R: Send>(items: &mut [T], f: impl Fn(&mut T) -> R + Sync) -> Vec<R> {
+    match items {
+        [] => Vec::new(),
+        [only] => vec![f(only)],
+        [first, rest @ ..] => std::thread::scope(|s| {
+            let f = &f;
+            let others: Vec<_> = rest
+                .iter_mut()
+                .map(|item| s.spawn(move || f(item)))
+                .collect();
+            let mut out = vec![f(first)];
+            out.extend(others.into_iter().map(|h| match h.join() {
+                Ok(r) => r,
+                Err(panic) => std::panic::resume_unwind(panic),
+            }));
+            out
+        }),
+    }
 }
 
 /// Which cells of the region `[x0, y0, w, h]` (pixels) lie within `band_px` of a predicted
