@@ -20,8 +20,10 @@ use crate::pose::Pose;
 /// small enough that a reader seeking to one frame decompresses little (a 1024² frame is 2 MiB).
 const CHUNK_SIZE_BYTES: u64 = 4 << 20;
 
-/// zstd level: 3 is zstd's default, fast enough for 15 MiB/s of 12-bit frames on one core.
-const ZSTD_LEVEL: u32 = 3;
+/// zstd level 1: on the synthetic rise's 12-bit frames it writes a file 4 % larger than level 3
+/// (zstd's default) for 40 % less of the recorder's CPU (13 ms per frame instead of 22, on a
+/// 2-core machine that also runs the seven other stages; measured replaying 120 frames).
+const ZSTD_LEVEL: u32 = 1;
 
 /// Output buffer in front of the file.
 const FILE_BUFFER_BYTES: usize = 1 << 20;
