@@ -123,6 +123,41 @@ fn replaying_a_recording_twice_gives_bit_identical_poses() {
 }
 
 #[test]
+fn replaying_a_very_short_recording_loses_no_frame() {
+    // A 2-frame replay is over before the recorder has read its first frame: the capture
+    // must keep its frames deliverable until the recorder has finished (it used to exit,
+    // and about one run in three the recorder never saw the frames and waited 20 s).
+    let (dir, config) = setup();
+    let input = dir.path().join("two.mcap");
+    run(
+        dir.path(),
+        &["synth", "--frames", "2", "--out", input.to_str().unwrap()],
+    );
+    let c = config.to_str().unwrap();
+    for k in 0..5 {
+        let out = dir.path().join(format!("replay{k}.mcap"));
+        run(
+            dir.path(),
+            &[
+                "replay",
+                input.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+                "--config",
+                c,
+            ],
+        );
+        let rec = TrackedRecording::open(&out).expect("recording opens");
+        assert_eq!(rec.frames().unwrap().len(), 2, "run {k}: frames recorded");
+        assert_eq!(
+            rec.refined_poses(Component::Femoral).unwrap().len(),
+            2,
+            "run {k}: femoral poses"
+        );
+    }
+}
+
+#[test]
 fn bad_configs_and_busy_outputs_are_refused_with_the_reason() {
     let (dir, _) = setup();
     let bad = dir.path().join("bad.toml");

@@ -144,6 +144,44 @@ fn elapsed_ns(t: Instant) -> u64 {
     t.elapsed().as_nanos() as u64
 }
 
+/// How long a stopping capture (Ctrl-C, SIGTERM) waits for the recorder to finish.
+const STOP_LINGER: Duration = Duration::from_secs(1);
+
+/// Keeps the capture's publisher alive after the end of the stream until the recorder has
+/// finished the file (its last progress message), at most `stall_timeout` (the recorder may
+/// have died): frames the recorder has not taken from its queue yet are gone once their
+/// publisher is. Replaying a 2-frame recording hung about one run in three without this — the
+/// capture had sent both frames and exited before the recorder read them, and the recorder
+/// waited for them until the supervisor gave up after 20 s.
+fn linger_until_recorded(
+    ctx: &LoopContext,
+    progress: &mut Subscriber<ProgressHeader, u8>,
+    inbox: &mut Inbox,
+    stall_timeout: Duration,
+) -> Result<(), TransportError> {
+    let since = Instant::now();
+    loop {
+        while let Some(p) = progress.try_recv(|h, _| *h)? {
+            if p.finished != 0 {
+                return Ok(());
+            }
+        }
+        let limit = if ctx.stopped() {
+            STOP_LINGER
+        } else {
+            stall_timeout
+        };
+        if since.elapsed() > limit {
+            tracing::debug!(
+                "capture: the recorder has not finished {:.1} s after the end of the stream",
+                since.elapsed().as_secs_f64()
+            );
+            return Ok(());
+        }
+        inbox.wait(Duration::from_millis(50))?;
+    }
+}
+
 /// Capture: pulls items from the source and publishes them as raw frames, keeping at most
 /// [`MAX_IN_FLIGHT`] frames between capture and recorder. A live source is never blocked:
 /// a frame that finds the pipeline full is dropped and counted. A replay source waits for
@@ -297,6 +335,7 @@ pub fn run_capture(
         published += 1;
     }
     raw.send(&end_header(last_index + 1), &[]).map_err(&e)?;
+    linger_until_recorded(ctx, &mut progress, &mut inbox, stall_timeout).map_err(&e)?;
     Ok(published)
 }
 
