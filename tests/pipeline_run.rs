@@ -38,6 +38,21 @@ fn run(dir: &Path, args: &[&str]) -> std::process::Output {
     out
 }
 
+/// Replays `input` into `out` with the test config, through the processes.
+fn replay(dir: &Path, input: &Path, out: &Path, config: &Path) {
+    run(
+        dir,
+        &[
+            "replay",
+            input.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+        ],
+    );
+}
+
 fn poses(file: &Path) -> Vec<(u64, [f64; 7])> {
     let rec = TrackedRecording::open(file).expect("recording opens");
     let mut v = Vec::new();
@@ -103,19 +118,8 @@ fn replaying_a_recording_twice_gives_bit_identical_poses() {
     let input = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/sample_chair_rise.mcap");
     let a = dir.path().join("a.mcap");
     let b = dir.path().join("b.mcap");
-    let c = config.to_str().unwrap();
     for out in [&a, &b] {
-        run(
-            dir.path(),
-            &[
-                "replay",
-                input.to_str().unwrap(),
-                "--out",
-                out.to_str().unwrap(),
-                "--config",
-                c,
-            ],
-        );
+        replay(dir.path(), &input, out, &config);
     }
     let (pa, pb) = (poses(&a), poses(&b));
     assert!(!pa.is_empty());
@@ -133,20 +137,9 @@ fn replaying_a_very_short_recording_loses_no_frame() {
         dir.path(),
         &["synth", "--frames", "2", "--out", input.to_str().unwrap()],
     );
-    let c = config.to_str().unwrap();
     for k in 0..5 {
         let out = dir.path().join(format!("replay{k}.mcap"));
-        run(
-            dir.path(),
-            &[
-                "replay",
-                input.to_str().unwrap(),
-                "--out",
-                out.to_str().unwrap(),
-                "--config",
-                c,
-            ],
-        );
+        replay(dir.path(), &input, &out, &config);
         let rec = TrackedRecording::open(&out).expect("recording opens");
         assert_eq!(rec.frames().unwrap().len(), 2, "run {k}: frames recorded");
         assert_eq!(

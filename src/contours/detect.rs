@@ -725,24 +725,12 @@ pub fn detect_contours<'f>(
 /// `f` of every item, the first on this thread and each other on its own scoped thread: the
 /// detector's per-component work (two components, two cores), in order.
 fn per_component<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
-    match items {
-        [] => Vec::new(),
-        [only] => vec![f(only)],
-        [first, rest @ ..] => std::thread::scope(|s| {
-            let f = &f;
-            let others: Vec<_> = rest.iter().map(|item| s.spawn(move || f(item))).collect();
-            let mut out = vec![f(first)];
-            // A panic in `f` is a bug, not input: re-raised here as on one thread.
-            out.extend(others.into_iter().map(|h| match h.join() {
-                Ok(r) => r,
-                Err(panic) => std::panic::resume_unwind(panic),
-            }));
-            out
-        }),
-    }
+    let mut refs: Vec<&T> = items.iter().collect();
+    per_component_mut(&mut refs, |item| f(item))
 }
 
-/// [`per_component`] over mutable items.
+/// `f` of every item, the first on this thread and each other on its own scoped thread, over
+/// mutable items ([`per_component`] lends it shared ones).
 fn per_component_mut<T: Send, R: Send>(items: &mut [T], f: impl Fn(&mut T) -> R + Sync) -> Vec<R> {
     match items {
         [] => Vec::new(),
@@ -754,6 +742,7 @@ fn per_component_mut<T: Send, R: Send>(items: &mut [T], f: impl Fn(&mut T) -> R 
                 .map(|item| s.spawn(move || f(item)))
                 .collect();
             let mut out = vec![f(first)];
+            // A panic in `f` is a bug, not input: re-raised here as on one thread.
             out.extend(others.into_iter().map(|h| match h.join() {
                 Ok(r) => r,
                 Err(panic) => std::panic::resume_unwind(panic),
@@ -1226,13 +1215,9 @@ mod tests {
         }
     }
 
-    /// A metal box on a soft-tissue slab, rendered noise-free or at the default dose.
-    fn box_frame(noise: bool) -> (GrayFrame, TriMesh, Pose) {
-        let mesh = cuboid(Vector3::new(25.0, 18.0, 10.0));
-        let pose = Pose::from_parts(
-            Translation3::new(3.0, -2.0, -850.0),
-            UnitQuaternion::from_euler_angles(0.0, 0.0, 0.4),
-        );
+    /// One mesh of attenuation `mu_per_mm` on a soft-tissue slab, rendered noise-free or at
+    /// the default dose.
+    fn render_one(mesh: &TriMesh, pose: Pose, mu_per_mm: f64, noise: bool, seed: u64) -> GrayFrame {
         let settings = XraySettings {
             noise,
             ..XraySettings::default()
@@ -1240,15 +1225,25 @@ mod tests {
         let mut r = XrayRenderer::new(scope(), settings, DistortionModel::identity(256.0)).unwrap();
         let scene = XrayScene {
             meshes: vec![SceneMesh {
-                name: "box",
-                mesh: &mesh,
+                name: "test object",
+                mesh,
                 camera_from_model: pose,
-                mu_per_mm: 1.0,
+                mu_per_mm,
             }],
             uniform_optical_depth: 2.0,
             ..XrayScene::default()
         };
-        let frame = r.render(&scene, &mut Rng::seed_from_u64(3)).unwrap();
+        r.render(&scene, &mut Rng::seed_from_u64(seed)).unwrap()
+    }
+
+    /// A metal box on a soft-tissue slab, rendered noise-free or at the default dose.
+    fn box_frame(noise: bool) -> (GrayFrame, TriMesh, Pose) {
+        let mesh = cuboid(Vector3::new(25.0, 18.0, 10.0));
+        let pose = Pose::from_parts(
+            Translation3::new(3.0, -2.0, -850.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 0.4),
+        );
+        let frame = render_one(&mesh, pose, 1.0, noise, 3);
         (frame, mesh, pose)
     }
 
@@ -1444,22 +1439,7 @@ mod tests {
         // σ²/(2R) ≈ 0.09 px outside it; the rim itself is sharp (attenuation 3/mm).
         let mesh = crate::model::test_meshes::uv_sphere(8.0, 96, 192);
         let pose = Pose::translation(4.0, -3.0, -850.0) * Pose::identity();
-        let settings = XraySettings {
-            noise: false,
-            ..XraySettings::default()
-        };
-        let mut r = XrayRenderer::new(scope(), settings, DistortionModel::identity(256.0)).unwrap();
-        let scene = XrayScene {
-            meshes: vec![SceneMesh {
-                name: "ball",
-                mesh: &mesh,
-                camera_from_model: pose,
-                mu_per_mm: 3.0,
-            }],
-            uniform_optical_depth: 2.0,
-            ..XrayScene::default()
-        };
-        let frame = r.render(&scene, &mut Rng::seed_from_u64(3)).unwrap();
+        let frame = render_one(&mesh, pose, 3.0, false, 3);
         let prediction = [Prediction {
             component: Component::Femoral,
             mesh: &mesh,
@@ -1499,22 +1479,7 @@ mod tests {
             UnitQuaternion::from_euler_angles(0.0, 45f64.to_radians(), 0.2),
         );
         let mu = crate::synthetic::xray::mu_per_mm::TITANIUM;
-        let settings = XraySettings {
-            noise: false,
-            ..XraySettings::default()
-        };
-        let mut r = XrayRenderer::new(scope(), settings, DistortionModel::identity(256.0)).unwrap();
-        let scene = XrayScene {
-            meshes: vec![SceneMesh {
-                name: "plate",
-                mesh: &mesh,
-                camera_from_model: pose,
-                mu_per_mm: mu,
-            }],
-            uniform_optical_depth: 2.0,
-            ..XrayScene::default()
-        };
-        let frame = r.render(&scene, &mut Rng::seed_from_u64(5)).unwrap();
+        let frame = render_one(&mesh, pose, mu, false, 5);
         let prediction = [Prediction {
             component: Component::Tibial,
             mesh: &mesh,
