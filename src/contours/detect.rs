@@ -24,7 +24,9 @@
 //! 6. **Chains.** Points within 1.5 px are linked; chains shorter than `min_chain_points`, and
 //!    chains of only weak crossings (between `hysteresis_low` × threshold and the threshold),
 //!    are dropped as noise. Points with another edge a few pixels further out along their
-//!    normal are internal (one metal thickness against another) and dropped.
+//!    normal are internal (one metal thickness against another) and dropped, as are points
+//!    whose image brightens again by `internal_rise` within 15 px beyond their bright side (a
+//!    thinner part of the metal whose own outer edge is too faint to be found).
 //! 7. **Prediction band and assignment** (when warm-start poses are given): only points within
 //!    `band_px` of a predicted silhouette boundary are kept, each is assigned to the component
 //!    whose predicted boundary is nearer, and points within `overlap_margin_px` of both (where
@@ -69,6 +71,13 @@ pub struct DetectorParams {
     /// its median level (0 = off, the default: the level depends on how much open field the
     /// searched region holds, and internal edges are caught by the shadow test instead).
     pub bright_fraction: f64,
+    /// A point whose image, within [`INTERNAL_RISE_SAMPLES_PX`] beyond its bright side, gets
+    /// brighter than this multiple of the bright side is internal: the bright side is still
+    /// metal, a thinner part of it (a tray's plate seen obliquely, 8 px wide on the synthetic
+    /// rise), whose own outer edge is too faint to be found and shadow the point. Silhouette
+    /// points stay below 1.8 (tissue beyond a silhouette brightens by < 1.4 in 99 % of them);
+    /// those internal edges reach 1.9–2.6. 0 turns the test off.
+    pub internal_rise: f64,
     /// Shortest chain kept (points).
     pub min_chain_points: usize,
     /// How far out along its normal a point looks for another edge that would make it an
@@ -108,6 +117,7 @@ impl Default for DetectorParams {
             metal_ratio: 0.45,
             side_px: 3.0,
             bright_fraction: 0.0,
+            internal_rise: 2.0,
             min_chain_points: 12,
             shadow_px: 10.0,
             border_margin_px: 6.0,
@@ -190,7 +200,7 @@ pub struct DetectionStats {
     pub near_border: usize,
     /// Dropped in short chains.
     pub short_chains: usize,
-    /// Dropped as internal edges (another edge further out along the normal).
+    /// Dropped as internal edges (another edge, or thinner metal, further out along the normal).
     pub internal: usize,
     /// Dropped outside the prediction band.
     pub outside_band: usize,
@@ -316,6 +326,12 @@ impl DetectorParams {
             self.border_margin_px,
             (0.0..=100.0).contains(&self.border_margin_px),
             "must be 0 to 100 px",
+        )?;
+        check(
+            "internal_rise",
+            self.internal_rise,
+            self.internal_rise == 0.0 || self.internal_rise >= 1.0,
+            "must be 0 (off) or at least 1",
         )?;
         check(
             "shadow_px",
@@ -594,6 +610,17 @@ pub fn detect_contours<'f>(
                     stats.not_metal += 1;
                     continue;
                 }
+                // A thinner metal step beyond (see `internal_rise`): internal.
+                if params.internal_rise > 0.0 {
+                    let beyond = INTERNAL_RISE_SAMPLES_PX
+                        .iter()
+                        .map(|&k| smooth.sample(&(pixel + k * n)) as f64)
+                        .fold(f64::NEG_INFINITY, f64::max);
+                    if beyond > params.internal_rise * bright {
+                        stats.internal += 1;
+                        continue;
+                    }
+                }
                 let near_image_border = pixel.x < margin
                     || pixel.y < margin
                     || pixel.x > w as f64 - margin
@@ -630,7 +657,7 @@ pub fn detect_contours<'f>(
     // plate) have another edge of the same polarity a few pixels further out along their
     // normal; a silhouette edge has none.
     let shadowed = shadowed(&points, params.shadow_px);
-    stats.internal = shadowed.iter().filter(|&&x| x).count();
+    stats.internal += shadowed.iter().filter(|&&x| x).count();
     let points: Vec<ContourPoint> = points
         .into_iter()
         .zip(shadowed)
@@ -778,6 +805,10 @@ fn band_mask(boundaries: &[Vec<ContourPoint>], region: [usize; 4], band_px: f64)
     });
     d.into_iter().map(|v| v <= reach).collect()
 }
+
+/// Where the internal-edge test looks beyond a point's bright side (pixels along the normal):
+/// past the metal test's `side_px`, across a thin part of the metal to the tissue beyond.
+pub const INTERNAL_RISE_SAMPLES_PX: [f64; 4] = [6.0, 9.0, 12.0, 15.0];
 
 /// Cell side (pixels) of the grid that thins the predicted boundary for the rim correction:
 /// one boundary point per cell carries the offset for the detected points nearest to it (the
@@ -1467,6 +1498,59 @@ mod tests {
         );
         let corrected = bias(true);
         assert!(corrected.abs() < 0.02, "corrected bias {corrected:+.4} px");
+    }
+
+    #[test]
+    fn an_edge_onto_thinner_metal_is_internal_even_when_the_thin_part_has_no_edge() {
+        // Linear frame: tissue 1.0; a thick block (0.15) with an 8 px strip of thin metal
+        // (0.47) on its right, whose own edge onto tissue is too weak for the metal test. A
+        // little noise gives the gradient threshold a noise level to scale from.
+        let (w, h) = (320usize, 320usize);
+        let mut rng = Rng::seed_from_u64(7);
+        let mut pixels = vec![0u16; w * h];
+        for j in 0..h {
+            for i in 0..w {
+                let inside = (80..240).contains(&j);
+                let v = match i {
+                    80..160 if inside => 0.15,
+                    160..168 if inside => 0.47,
+                    _ => 1.0,
+                };
+                pixels[j * w + i] = ((v + 0.002 * rng.normal()) * 4000.0f64).round() as u16;
+            }
+        }
+        let frame = GrayFrame {
+            width: w as u32,
+            height: h as u32,
+            bits: 12,
+            pixels,
+        };
+        let scope = Fluoroscope {
+            width_px: w as u32,
+            height_px: h as u32,
+            ..scope()
+        };
+        let near = |points: &[ContourPoint], x: f64| {
+            points
+                .iter()
+                .filter(|p| (p.pixel.x - x).abs() < 2.0 && (100.0..220.0).contains(&p.pixel.y))
+                .count()
+        };
+        let detect = |internal_rise: f64| {
+            let p = DetectorParams {
+                internal_rise,
+                ..DetectorParams::default()
+            };
+            detect_contours(&frame, &scope, &p, &[]).unwrap().unassigned
+        };
+        let off = detect(0.0);
+        let on = detect(DetectorParams::default().internal_rise);
+        // The block's left side (onto tissue) is kept either way.
+        assert!(near(&off, 80.0) > 100 && near(&on, 80.0) == near(&off, 80.0));
+        // Its right side (onto the thin strip) passes the metal test, and only the rise
+        // test finds it internal.
+        assert!(near(&off, 160.0) > 100, "{}", near(&off, 160.0));
+        assert_eq!(near(&on, 160.0), 0);
     }
 
     #[test]
