@@ -5,6 +5,7 @@
 
 pub mod detect;
 pub mod rim;
+pub mod support;
 
 use nalgebra::{Point2, Unit, Vector2, Vector3};
 
