@@ -70,7 +70,9 @@ fn track_without(lost: std::ops::RangeInclusive<u64>) -> Vec<Row> {
         };
         let header = correction.process(&header, &raw.pixels, &mut corrected);
         let predictions = COMPONENTS.map(|c| predictor.predict(c, k));
-        let (contour_header, points) = contours.process(&header, &corrected, predictions);
+        let alternatives = COMPONENTS.map(|c| predictor.alternatives(c, k));
+        let (contour_header, points) =
+            contours.process(&header, &corrected, predictions, &alternatives);
         for (i, &c) in COMPONENTS.iter().enumerate() {
             let (conventional, rays) = registrations[i].process(&contour_header, &points);
             let refined = depths[i].process(&conventional, &rays);
@@ -143,4 +145,63 @@ fn after_twelve_lost_frames_the_thigh_turned_by_60_degrees_is_found_again_at_onc
 fn after_most_of_the_rise_lost_the_components_are_found_again_at_once() {
     let rows = track_without(1..=20);
     check(&rows, 21);
+}
+
+/// A tracked component starts from whichever motion model's pose lies on its silhouette: with
+/// the predictor's own start 8 mm off (a missed stop) and the true pose among the
+/// alternatives, the contour stage takes the true pose, says so in `chosen`, and finds the
+/// whole outline; with the predictor's start on the silhouette it keeps it.
+#[test]
+fn the_contour_stage_starts_from_the_alternative_on_the_silhouette() {
+    use fluorotrack::pipeline::messages::{PoseWire, PredictionWire};
+    use nalgebra::Translation3;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let plan = plan(dir.path());
+    let correction = plan.correction_stage().expect("correction stage");
+    let (mut contours, _) = plan.contour_stage().expect("contour stage");
+    let mut world = SyntheticWorld::new(SynthSettings {
+        frames: FRAMES,
+        ..SynthSettings::default()
+    })
+    .expect("synthetic world");
+    let k = 12u64;
+    let raw = world.render_frame(k as usize).expect("frame renders");
+    let truth = world.truth()[k as usize];
+    let header = FrameHeader {
+        frame_index: k,
+        width: raw.width,
+        height: raw.height,
+        bits: raw.bits as u32,
+        status: Status::Ok as u32,
+        ..Default::default()
+    };
+    let mut corrected = vec![0u16; correction.output_len()];
+    let header = correction.process(&header, &raw.pixels, &mut corrected);
+    let truths = [truth.camera_from_femoral, truth.camera_from_tibial];
+    let tracked = |start: &fluorotrack::pose::Pose| PredictionWire {
+        start: PoseWire::from(start),
+        from_frame: k - 1,
+        constant_velocity: 1,
+        ..Default::default()
+    };
+    let off = |p: &fluorotrack::pose::Pose, mm: f64| Translation3::new(mm, 0.0, 0.0) * p;
+    // The predictor's start 8 mm off; alternatives 25 mm off and exact.
+    let predictions = truths.map(|t| tracked(&off(&t, 8.0)));
+    let alternatives = truths.map(|t| vec![off(&t, -25.0), t]);
+    let (chosen, _) = contours.process(&header, &corrected, predictions, &alternatives);
+    // On the exact pose the same frame again: the predictor's start is kept.
+    let predictions = truths.map(|t| tracked(&t));
+    let alternatives = truths.map(|t| vec![off(&t, 8.0), off(&t, -8.0)]);
+    let (kept, _) = contours.process(&header, &corrected, predictions, &alternatives);
+    for (i, t) in truths.iter().enumerate() {
+        let p = chosen.predictions[i];
+        assert_eq!(p.chosen, 2, "component {i}: the exact alternative");
+        assert_eq!(p.start, PoseWire::from(t));
+        assert_eq!(kept.predictions[i].chosen, 0, "component {i}: kept");
+        let (found, all) = (p.points, kept.predictions[i].points);
+        assert!(
+            found as f64 > 0.95 * all as f64,
+            "component {i}: {found} points from the chosen start, {all} from the exact one"
+        );
+    }
 }

@@ -324,6 +324,11 @@ pub struct PredictionWire {
     /// 1 when the contour stage re-centred `start` on the frame's edges (the prediction was
     /// uncertain: first frame, a gap, a lost track); `start` is then the re-centred pose.
     pub recentred: u32,
+    /// Which start the contour stage took for a tracked component, by edge support: 0 the
+    /// predictor's, k ≥ 1 its k-th alternative (1 the last pose, 2 half the step, 3 a
+    /// constant-acceleration step); `start` is then the chosen pose (before any
+    /// re-centring).
+    pub chosen: u32,
 }
 
 impl PredictionWire {

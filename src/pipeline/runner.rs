@@ -467,7 +467,8 @@ pub fn run_contours(
                     }
                     let t = Instant::now();
                     let predictions = COMPONENTS.map(|c| predictor.predict(c, h.frame_index));
-                    let (mut header, points) = stage.process(h, pixels, predictions);
+                    let alternatives = COMPONENTS.map(|c| predictor.alternatives(c, h.frame_index));
+                    let (mut header, points) = stage.process(h, pixels, predictions, &alternatives);
                     header.stamps.set(me, elapsed_ns(t));
                     out.send(&header, &points)?;
                     Ok((h.frame_index, false))

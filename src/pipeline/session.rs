@@ -105,7 +105,9 @@ pub struct TrackingParams {
     pub band_px: f64,
     /// Search band around the prediction after a lost track (pixels).
     pub recover_band_px: f64,
-    /// Constant-velocity prediction from the last two poses (else the last pose).
+    /// Constant-velocity prediction from the last two poses (else the last pose), and with
+    /// it the alternative starts the contour stage chooses from by edge support (the last
+    /// pose, half the step, constant acceleration from the last three poses).
     pub constant_velocity: bool,
     /// Re-centre an uncertain prediction (first frame, after a gap or a lost track) in the
     /// image plane on the frame's edges before detecting in the band around it.

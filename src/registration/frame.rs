@@ -12,7 +12,7 @@
 //! around a start too far off sees only part of the contour, and its fit can slip (measured:
 //! a 54° tibial slip when such a fallback was allowed).
 
-use nalgebra::{Point2, Vector2};
+use nalgebra::{Point2, Point3, Vector2};
 
 use crate::contours::ContourPoint;
 use crate::contours::detect::{
@@ -446,15 +446,12 @@ fn aligned_in_plane(
     // A turn by `angle` in the image (u right, v down) about the centroid's image point is a
     // turn about the ray to the centroid, which points away from the focus (camera z < 0).
     let axis = centroid.coords.normalize();
-    let mut moved = crate::pose::apply_camera_increment(
+    let moved = crate::pose::apply_camera_increment(
         start,
         &centroid,
         &(axis * angle),
         &nalgebra::Vector3::zeros(),
     );
-    // Parallel to the image plane at the centroid's depth: a pixel is pitch·|z|/PD there
-    // (camera y is up, rows grow down).
-    let mm_per_px = scope.pixel_pitch_mm * (-centroid.z) / scope.principal_distance_mm;
     tracing::debug!(
         du,
         dv,
@@ -462,9 +459,24 @@ fn aligned_in_plane(
         score = s,
         "in-plane re-centring"
     );
+    let shift_px = Vector2::new(du as f64, dv as f64);
+    Some((shifted_in_plane(&moved, &centroid, &shift_px, scope), s))
+}
+
+/// `pose` moved parallel to the image plane so that the image of `point_in_camera` (and of
+/// everything at its depth) moves by `shift_px` (columns right, rows down): at that depth a
+/// pixel is pitch·|z|/PD, and camera y is up.
+fn shifted_in_plane(
+    pose: &Pose,
+    point_in_camera: &Point3<f64>,
+    shift_px: &Vector2<f64>,
+    scope: &Fluoroscope,
+) -> Pose {
+    let mm_per_px = scope.pixel_pitch_mm * (-point_in_camera.z) / scope.principal_distance_mm;
+    let mut moved = *pose;
     moved.translation.vector +=
-        nalgebra::Vector3::new(du as f64 * mm_per_px, -(dv as f64) * mm_per_px, 0.0);
-    Some((moved, s))
+        nalgebra::Vector3::new(shift_px.x * mm_per_px, -shift_px.y * mm_per_px, 0.0);
+    moved
 }
 
 /// Truncated chamfer distances to the edges of each of 8 normal directions, on one grid.

@@ -5,6 +5,7 @@ use crate::contours::ContourPoint;
 use crate::contours::detect::{
     ContourError, ContourSet, DetectorParams, Prediction, detect_contours,
 };
+use crate::contours::support::OutlineEdges;
 use crate::imaging::{Fluoroscope, FrameRef};
 use crate::model::TriMesh;
 use crate::pipeline::messages::{
@@ -25,7 +26,16 @@ pub struct ContourStage {
     recentre: bool,
     /// Points each component had on the last frame it was detected on (0: none yet).
     last_points: [usize; 2],
+    /// The meshes' edges, for scoring warm starts by edge support.
+    outlines: [OutlineEdges; 2],
+    /// Edge support of each component's chosen start on the last frame it was chosen on.
+    last_support: [Option<f64>; 2],
 }
+
+/// A chosen start whose edge support is below this fraction of the last frame's is off its
+/// silhouette: every motion model missed (a turn, a jerk). Measured on the synthetic rise:
+/// starts within ~5 px keep ≥ 0.75 of the true pose's support, starts 10–30 px off ≤ 0.25.
+const LOW_SUPPORT_FRACTION: f64 = 0.6;
 
 /// A component whose contour has shrunk below this fraction of the last frame's was predicted
 /// off its silhouette (a constant-velocity step overshoots by up to 8 mm, ~25 px, where the
@@ -77,11 +87,62 @@ impl ContourStage {
         Self {
             scope,
             params,
-            meshes,
             recover_band_px,
             recentre,
             last_points: [0; 2],
+            outlines: [OutlineEdges::new(&meshes[0]), OutlineEdges::new(&meshes[1])],
+            last_support: [None; 2],
+            meshes,
         }
+    }
+
+    /// Chooses component `i`'s start among the predictor's (`start`) and its `alternatives`
+    /// by edge support ([`OutlineEdges::support`]), recorded in `prediction.chosen`; `true`
+    /// if even the best lies well below the last frame's support: every motion model missed
+    /// (a turn, a jerk), and the start needs re-centring.
+    fn choose_start(
+        &mut self,
+        view: FrameRef<'_>,
+        frame_index: u64,
+        i: usize,
+        alternatives: &[Pose],
+        prediction: &mut PredictionWire,
+        start: &mut Pose,
+    ) -> bool {
+        let mesh = &self.meshes[i];
+        let outlines = &self.outlines[i];
+        let scored = std::iter::once(*start)
+            .chain(alternatives.iter().copied())
+            .enumerate()
+            .filter_map(|(k, pose)| {
+                let support = outlines.support(mesh, &pose, &self.scope, view)?;
+                Some((k, pose, support))
+            })
+            // Ties keep the earlier (the predictor's own start first).
+            .fold(None, |best: Option<(usize, Pose, f64)>, c| match best {
+                Some(b) if b.2 >= c.2 => Some(b),
+                _ => Some(c),
+            });
+        let Some((k, pose, support)) = scored else {
+            return false;
+        };
+        if k != 0 {
+            *start = pose;
+            prediction.start = PoseWire::from(&pose);
+        }
+        prediction.chosen = k as u32;
+        let low = self.last_support[i].is_some_and(|r| support < LOW_SUPPORT_FRACTION * r);
+        if low {
+            tracing::debug!(
+                "frame {frame_index}: {} start off its silhouette (edge support {support:.3}, last frame {:.3})",
+                COMPONENTS[i].name(),
+                self.last_support[i].unwrap_or(0.0)
+            );
+        } else {
+            // A start off its silhouette is no reference for the next frame.
+            self.last_support[i] = Some(support);
+        }
+        low
     }
 
     fn predictions<'a>(&'a self, starts: &[Pose]) -> Vec<Prediction<'a>> {
@@ -212,14 +273,18 @@ impl ContourStage {
         }
     }
 
-    /// Detects the contours of a corrected frame around `predictions` (femoral, tibial). A
-    /// skipped frame, a detector error (e.g. a prediction outside the image) or an empty set
-    /// gives a message without points and the reason; tracking goes on with the next frame.
+    /// Detects the contours of a corrected frame around `predictions` (femoral, tibial),
+    /// each tracked component from whichever of its prediction and `alternatives`
+    /// ([`crate::pipeline::stages::predictor::Predictor::alternatives`]) lies best on the
+    /// frame's edges. A skipped frame, a detector error (e.g. a prediction outside the image)
+    /// or an empty set gives a message without points and the reason; tracking goes on with
+    /// the next frame.
     pub fn process(
         &mut self,
         frame: &FrameHeader,
         pixels: &[u16],
         predictions: [PredictionWire; 2],
+        alternatives: &[Vec<Pose>; 2],
     ) -> (ContourHeader, Vec<ContourPointWire>) {
         let mut header = ContourHeader {
             frame_index: frame.frame_index,
@@ -266,10 +331,26 @@ impl ContourStage {
             pixels,
         };
         let k = frame.frame_index;
+        // Uncertain predictions are searched for; tracked ones take the best-supported start
+        // and are searched for only when even that misses.
+        let mut which = Vec::new();
+        for i in 0..2 {
+            if uncertain(&header.predictions[i], k) {
+                // The reference support belongs to a track followed frame to frame.
+                self.last_support[i] = None;
+                which.push(i);
+            } else if self.choose_start(
+                view,
+                k,
+                i,
+                &alternatives[i],
+                &mut header.predictions[i],
+                &mut starts[i],
+            ) {
+                which.push(i);
+            }
+        }
         if self.recentre {
-            let which: Vec<usize> = (0..2)
-                .filter(|&i| uncertain(&header.predictions[i], k))
-                .collect();
             self.recentre(view, k, &which, &mut header.predictions, &mut starts);
         }
         let mut detected = self.detect(view, &params, &starts);

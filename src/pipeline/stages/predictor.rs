@@ -8,6 +8,12 @@
 //! partner now puts it (the knee flexes, it does not come apart; during a chair rise the knee
 //! travels ~75 mm while the shank turns by ~10°). The first frame starts from the configured
 //! initial pose.
+//!
+//! A constant-velocity step misses where the patient starts, stops or turns (by up to
+//! ~35 px at 7.5 fps) and lags a steady acceleration (~8 px mid-rise), so the predictor also
+//! offers alternatives, [`Predictor::alternatives`]: the last pose (a stop), half the step (a
+//! slowing), and a constant-acceleration step from the last three poses (mid-rise: within
+//! ~3 px). The contour stage keeps whichever lies best on the frame's edges.
 
 use nalgebra::{Point3, Translation3, UnitQuaternion};
 
@@ -27,7 +33,7 @@ struct Good {
 #[derive(Debug, Clone)]
 struct Track {
     initial: Pose,
-    /// Last two good refined poses, newest last.
+    /// Last three good refined poses, newest last.
     good: Vec<Good>,
     /// Newest frame a result (good or not) was seen for, and whether it was good.
     last_result: Option<(u64, bool)>,
@@ -94,7 +100,7 @@ impl Predictor {
                 frame_index: msg.frame_index,
                 pose,
             });
-            if t.good.len() > 2 {
+            if t.good.len() > 3 {
                 t.good.remove(0);
             }
             let partner = self.tracks[1 - ci].good.last().copied();
@@ -159,6 +165,7 @@ impl Predictor {
                 recovering: if lost { RECOVER_FROM_LAST } else { 0 },
                 points: 0,
                 recentred: 0,
+                chosen: 0,
             };
         };
         if lost && let Some(start) = self.carried_by_partner(ci, &last.pose, last.frame_index) {
@@ -169,24 +176,13 @@ impl Predictor {
                 recovering: RECOVER_FROM_PARTNER,
                 points: 0,
                 recentred: 0,
+                chosen: 0,
             };
         }
-        let mut start = last.pose;
-        let mut cv = false;
-        if self.constant_velocity
-            && !lost
-            && t.good.len() == 2
-            && frame_index > last.frame_index
-            && frame_index - last.frame_index <= MAX_EXTRAPOLATION_FRAMES
-        {
-            let prev = t.good[0];
-            let span = last.frame_index - prev.frame_index;
-            if span > 0 && span <= MAX_EXTRAPOLATION_FRAMES {
-                let s = (frame_index - last.frame_index) as f64 / span as f64;
-                start = extrapolate(&prev.pose, &last.pose, s);
-                cv = true;
-            }
-        }
+        let (start, cv) = match self.velocity_step(t, lost, frame_index) {
+            Some((prev, s)) => (extrapolate(&prev.pose, &last.pose, s), true),
+            None => (last.pose, false),
+        };
         PredictionWire {
             start: PoseWire::from(&start),
             from_frame: last.frame_index,
@@ -194,8 +190,64 @@ impl Predictor {
             recovering: if lost { RECOVER_FROM_LAST } else { 0 },
             points: 0,
             recentred: 0,
+            chosen: 0,
         }
     }
+
+    /// The pose before the last good one and the step fraction `s` of a constant-velocity
+    /// prediction for `frame_index`, if one applies: tracking (not `lost`), two good poses at
+    /// most [`MAX_EXTRAPOLATION_FRAMES`] apart and `frame_index` at most that far on.
+    fn velocity_step(&self, t: &Track, lost: bool, frame_index: u64) -> Option<(Good, f64)> {
+        let n = t.good.len();
+        if !self.constant_velocity || lost || n < 2 {
+            return None;
+        }
+        let (prev, last) = (t.good[n - 2], t.good[n - 1]);
+        let ahead = frame_index.checked_sub(last.frame_index)?;
+        let span = last.frame_index - prev.frame_index;
+        let within = |d: u64| d > 0 && d <= MAX_EXTRAPOLATION_FRAMES;
+        (within(ahead) && within(span)).then(|| (prev, ahead as f64 / span as f64))
+    }
+
+    /// Other starts for `component` on `frame_index` when [`Self::predict`] gives a
+    /// constant-velocity step: the last good pose (the motion stops), half the step (it
+    /// slows), and, from three good poses on consecutive frames, a constant-acceleration step
+    /// (it speeds up or slows steadily). Empty otherwise: a lost or new track is searched for
+    /// by the contour stage instead.
+    pub fn alternatives(&self, component: Component, frame_index: u64) -> Vec<Pose> {
+        let t = &self.tracks[component_index(component)];
+        let lost = t.last_result.is_some_and(|(_, good)| !good);
+        let Some((prev, s)) = self.velocity_step(t, lost, frame_index) else {
+            return Vec::new();
+        };
+        let n = t.good.len();
+        let last = t.good[n - 1];
+        let mut out = vec![last.pose, extrapolate(&prev.pose, &last.pose, 0.5 * s)];
+        let consecutive = |a: &Good, b: &Good| b.frame_index == a.frame_index + 1;
+        if n == 3
+            && consecutive(&t.good[0], &prev)
+            && consecutive(&prev, &last)
+            && frame_index == last.frame_index + 1
+        {
+            out.push(accelerate(&t.good[0].pose, &prev.pose, &last.pose));
+        }
+        out
+    }
+}
+
+/// The next pose after `a`, `b`, `c` (consecutive frames) at constant acceleration: the
+/// in-plane translation steps by `2(c − b) − (b − a)` and the rotation by `2ω₁ − ω₀`, with
+/// `ω₀`, `ω₁` the rotation vectors of the last two steps. The depth stays at `c`'s, as in
+/// [`extrapolate`]: frame-to-frame depth is the noisiest DOF (Sec. III), and differencing it
+/// twice would carry that noise into the start.
+pub fn accelerate(a: &Pose, b: &Pose, c: &Pose) -> Pose {
+    let w0 = (b.rotation * a.rotation.inverse()).scaled_axis();
+    let w1 = (c.rotation * b.rotation.inverse()).scaled_axis();
+    let rotation = UnitQuaternion::from_scaled_axis(2.0 * w1 - w0) * c.rotation;
+    let [ta, tb, tc] = [a, b, c].map(|p| p.translation.vector);
+    let mut t = tc + 2.0 * (tc - tb) - (tb - ta);
+    t.z = tc.z;
+    Pose::from_parts(Translation3::from(t), rotation)
 }
 
 /// `b` moved on by `s` times the motion from `a` to `b` (rotation about the camera axes
@@ -250,6 +302,44 @@ mod tests {
         let want = pose_at(2.0);
         assert!((got.translation.vector - want.translation.vector).norm() < 1e-9);
         assert!(got.rotation.angle_to(&want.rotation) < 1e-9);
+    }
+
+    /// Along `pose_at(k²)` (uniform acceleration in the image plane and in turn) the
+    /// constant-acceleration alternative lands on the next pose; with only two poses, or
+    /// across a gap, it is not offered.
+    #[test]
+    fn the_alternatives_include_a_constant_acceleration_step() {
+        let mut p = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
+        let at = |k: u64| {
+            let mut pose = pose_at((k * k) as f64);
+            pose.translation.vector.z = -900.0;
+            pose
+        };
+        p.observe(&msg(Component::Femoral, 0, Some(at(0))));
+        p.observe(&msg(Component::Femoral, 1, Some(at(1))));
+        let two = p.alternatives(Component::Femoral, 2);
+        assert_eq!(two.len(), 2, "last pose and half step only");
+        assert_eq!(two[0], at(1));
+        p.observe(&msg(Component::Femoral, 2, Some(at(2))));
+        let three = p.alternatives(Component::Femoral, 3);
+        assert_eq!(three.len(), 3);
+        let (got, want) = (three[2], at(3));
+        assert!((got.translation.vector - want.translation.vector).norm() < 1e-9);
+        assert!(got.rotation.angle_to(&want.rotation) < 1e-9);
+        // The constant-velocity start itself misses by the acceleration.
+        let cv = p.predict(Component::Femoral, 3).start.to_pose().unwrap();
+        assert!((cv.translation.vector - want.translation.vector).norm() > 1.0);
+        assert_eq!(
+            p.alternatives(Component::Femoral, 4).len(),
+            2,
+            "across a gap"
+        );
+        assert!(
+            p.alternatives(Component::Tibial, 3).is_empty(),
+            "no track yet"
+        );
+        p.observe(&msg(Component::Femoral, 3, None));
+        assert!(p.alternatives(Component::Femoral, 4).is_empty(), "lost");
     }
 
     #[test]
