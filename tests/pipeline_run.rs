@@ -98,7 +98,20 @@ fn threads_and_processes_track_a_short_stream_into_a_valid_recording() {
     for f in [&threads, &processes] {
         support::official_reader(f, &[("/fluoro/raw", 4), ("/diagnostics", 4)]);
         let rec = TrackedRecording::open(f).unwrap();
-        assert_eq!(rec.frames().unwrap().len(), 4, "{}", f.display());
+        let frames = rec.frames().unwrap();
+        assert_eq!(frames.len(), 4, "{}", f.display());
+        // Where each start came from is recorded: the configured pose searched for on the
+        // first frame, the first frame's pose on the second, then the motion model with the
+        // most edge support (frame 2, where the rise starts, also needs re-centring).
+        let starts: Vec<Option<&str>> = frames.iter().map(|r| r.femoral.start.as_deref()).collect();
+        assert_eq!(starts[0], Some("configured pose, re-centred"), "{starts:?}");
+        assert_eq!(starts[1], Some("last pose"), "{starts:?}");
+        assert!(
+            starts[2..]
+                .iter()
+                .all(|s| s.is_some_and(|s| s.contains("by edge support"))),
+            "{starts:?}"
+        );
         // The femoral component is tracked on every frame of the short stream.
         assert_eq!(rec.refined_poses(Component::Femoral).unwrap().len(), 4);
     }

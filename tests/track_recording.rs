@@ -105,6 +105,7 @@ fn result(world: &SyntheticWorld, k: usize) -> FrameResult {
         iterations: 7 + k as u32,
         points: 900 - i as u32 * 300,
         failure: None,
+        start: Some("constant acceleration (by edge support)".to_owned()),
     };
     let femoral = component(0, &truth.camera_from_femoral);
     let mut tibial = component(1, &truth.camera_from_tibial);
@@ -299,6 +300,7 @@ fn a_tracked_session_evaluates_to_the_offsets_it_was_given_and_passes_the_python
         assert_eq!(f.femoral.iterations, r.femoral.iterations);
         assert_eq!(f.femoral.contour_points, 50);
         assert_eq!(f.tibial.failure, r.tibial.failure);
+        assert_eq!(f.femoral.start, r.femoral.start);
         assert_eq!(f.tibial.refined.is_some(), r.tibial.refined.is_some());
         if let (Some(a), Some(b)) = (f.femoral.refined, r.femoral.refined) {
             close(

@@ -45,12 +45,18 @@ pub fn evaluate_cmd(args: EvaluateArgs) -> Result<()> {
 
 /// One line per frame; stage times in ms, in pipeline order.
 fn frames_table(frames: &[RecordedFrame]) -> String {
-    let component = |c: &RecordedComponent| match &c.failure {
-        Some(why) => format!("failed: {why}"),
-        None => format!(
-            "rmsd {:.3}→{:.3} mm, {} it, {}/{} pts",
-            c.conventional_rmsd_mm, c.rmsd_mm, c.iterations, c.points, c.contour_points
-        ),
+    let component = |c: &RecordedComponent| {
+        let result = match &c.failure {
+            Some(why) => format!("failed: {why}"),
+            None => format!(
+                "rmsd {:.3}→{:.3} mm, {} it, {}/{} pts",
+                c.conventional_rmsd_mm, c.rmsd_mm, c.iterations, c.points, c.contour_points
+            ),
+        };
+        match &c.start {
+            Some(start) => format!("{result}; start: {start}"),
+            None => result,
+        }
     };
     let mut out = String::new();
     for f in frames {

@@ -341,6 +341,33 @@ impl PredictionWire {
         self.recovering != 0
             || (self.from_frame != u64::MAX && frame_index > self.from_frame.saturating_add(2))
     }
+
+    /// Where the start came from, in words, for `/diagnostics`: the motion model (or the
+    /// configured pose, or a lost track's recovery), and whether the contour stage then
+    /// re-centred it on the frame's edges.
+    pub fn start_source(&self) -> String {
+        let model = if self.recovering == crate::pipeline::stages::predictor::RECOVER_FROM_PARTNER {
+            "recovering: with the partner component"
+        } else if self.recovering != 0 {
+            "recovering: last good pose"
+        } else if self.from_frame == u64::MAX {
+            "configured pose"
+        } else {
+            match (self.constant_velocity, self.chosen) {
+                (0, _) => "last pose",
+                (_, 0) => "constant velocity",
+                (_, 1) => "last pose (by edge support)",
+                (_, 2) => "half step (by edge support)",
+                (_, 3) => "constant acceleration (by edge support)",
+                _ => "alternative start (by edge support)",
+            }
+        };
+        if self.recentred != 0 {
+            format!("{model}, re-centred")
+        } else {
+            model.to_owned()
+        }
+    }
 }
 
 /// Header of the contour message of one frame.

@@ -337,6 +337,7 @@ impl RecorderStage {
                 iterations: refd.map_or(0, |h| h.iterations),
                 points: conv.map_or(0, |h| h.points),
                 failure,
+                start: p.contour_header.map(|h| h.predictions[i].start_source()),
             });
         }
         let tibial = components.pop().unwrap_or_default();

@@ -144,6 +144,9 @@ pub struct ComponentResult {
     pub points: u32,
     /// Why there is no (refined) pose. An empty string reads back as `None`.
     pub failure: Option<String>,
+    /// Where the fit's start pose came from, e.g. "constant acceleration (by edge
+    /// support)" or "last pose, re-centred". An empty string reads back as `None`.
+    pub start: Option<String>,
 }
 
 /// Pipeline figures of one frame.
@@ -677,6 +680,7 @@ fn component_message(c: &ComponentResult) -> ComponentDiagnosticsMessage {
         points: c.points,
         contour_points: u32::try_from(c.contour_pixels.len()).unwrap_or(u32::MAX),
         failure: c.failure.clone().unwrap_or_default(),
+        start: c.start.clone().unwrap_or_default(),
     }
 }
 

@@ -36,6 +36,8 @@ pub struct RecordedComponent {
     pub contour_points: u32,
     /// Why there is no (refined) pose.
     pub failure: Option<String>,
+    /// Where the fit's start pose came from.
+    pub start: Option<String>,
 }
 
 /// One frame's result as recorded (everything but the contour points, which live in the
@@ -201,6 +203,7 @@ impl TrackedRecording {
                         points: m.points,
                         contour_points: m.contour_points,
                         failure: non_empty(m.failure),
+                        start: non_empty(m.start),
                     }
                 };
                 RecordedFrame {

@@ -78,6 +78,9 @@ pub struct ComponentDiagnosticsMessage {
     /// Why there is no (refined) pose; empty when there is one.
     #[prost(string, tag = "8")]
     pub failure: String,
+    /// Where the fit's start pose came from (motion model, re-centring); empty if unknown.
+    #[prost(string, tag = "9")]
+    pub start: String,
 }
 
 /// Time one pipeline stage spent on the frame.
@@ -147,6 +150,7 @@ const COMPONENT_FIELDS: &[FieldSpec] = &[
     ("points", 6, Type::Uint32, false, None),
     ("contour_points", 7, Type::Uint32, false, None),
     ("failure", 8, Type::String, false, None),
+    ("start", 9, Type::String, false, None),
 ];
 
 const STAGE_FIELDS: &[FieldSpec] = &[
