@@ -159,6 +159,28 @@ impl ProjectedTriangle {
         (0..3).all(|k| self.edge_value(k, u, v) >= 0.0)
     }
 
+    /// The interval `[lo, hi]` of `u` where row `v` is inside, solved from the edge
+    /// functions (empty when `lo > hi`); `None` when an edge runs (nearly) along the row, where
+    /// solving for `u` would lose precision: the caller then tests every pixel. Rounding moves
+    /// the ends by far less than a pixel, so a pixel centre a pixel or more inside both ends is
+    /// inside by the exact test too.
+    #[inline]
+    fn row_span(&self, v: f64) -> Option<(f64, f64)> {
+        let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+        for &[a, b, c] in &self.edges {
+            if a.abs() <= 1e-9 * (a.abs() + b.abs()) {
+                return None;
+            }
+            let root = -(b * v + c) / a;
+            if a > 0.0 {
+                lo = lo.max(root);
+            } else {
+                hi = hi.min(root);
+            }
+        }
+        Some((lo, hi))
+    }
+
     /// The parameter interval `[lo, hi] ⊂ [0, 1]` of the segment `p0 + t·(p1 - p0)` inside the
     /// triangle, and which edge bounds it at `hi` (`None` if the segment end `p1` is inside).
     ///
@@ -299,29 +321,53 @@ impl Silhouette {
                 (tv0 - 0.5).ceil() as usize,
                 ((tv1 - 0.5).floor() as usize).min(h - 1),
             );
+            if i0 > i1 {
+                continue;
+            }
             for j in j0..=j1 {
-                if i0 > i1 {
-                    break;
-                }
                 let v = j as f64 + 0.5;
                 let row = &mut mask[j * w..(j + 1) * w];
-                for (i, m) in row.iter_mut().enumerate().take(i1 + 1).skip(i0) {
-                    if *m == 0 && tri.contains(i as f64 + 0.5, v) {
+                // Sliver triangles have boxes far larger than themselves: only the row's span
+                // (from the edge functions) is visited, and pixels within a pixel of its ends
+                // are decided by `contains` itself, so the mask is exactly the per-pixel test's.
+                let Some((lo, hi)) = tri.row_span(v) else {
+                    for (i, m) in row.iter_mut().enumerate().take(i1 + 1).skip(i0) {
+                        if *m == 0 && tri.contains(i as f64 + 0.5, v) {
+                            *m = 1;
+                        }
+                    }
+                    continue;
+                };
+                let first = ((lo - 1.5).ceil().max(i0 as f64) as usize).max(i0);
+                let last = ((hi + 0.5).floor().min(i1 as f64).max(0.0) as usize).min(i1);
+                for (i, m) in row.iter_mut().enumerate().take(last + 1).skip(first) {
+                    let u = i as f64 + 0.5;
+                    if *m == 0 && ((u >= lo + 1.0 && u <= hi - 1.0) || tri.contains(u, v)) {
                         *m = 1;
                     }
                 }
             }
         }
 
+        // Only the projected vertices' box can hold inside pixels.
+        let (c0, c1) = (
+            ((u_min - 0.5).floor().max(0.0) as usize).min(w - 1),
+            ((u_max + 0.5).ceil().max(0.0) as usize).min(w - 1),
+        );
+        let (r0, r1) = (
+            ((v_min - 0.5).floor().max(0.0) as usize).min(h - 1),
+            ((v_max + 0.5).ceil().max(0.0) as usize).min(h - 1),
+        );
         let mut area_px = 0usize;
         let mut bbox = [usize::MAX, 0, usize::MAX, 0];
-        for (j, row) in mask.chunks_exact(w).enumerate() {
+        for j in r0..=r1 {
+            let row = &mask[j * w + c0..=j * w + c1];
             let mut any = false;
             for (i, &m) in row.iter().enumerate() {
                 if m != 0 {
                     area_px += 1;
-                    bbox[0] = bbox[0].min(i);
-                    bbox[1] = bbox[1].max(i);
+                    bbox[0] = bbox[0].min(c0 + i);
+                    bbox[1] = bbox[1].max(c0 + i);
                     any = true;
                 }
             }
@@ -911,6 +957,40 @@ mod tests {
             "box: {} subpixel points, max distance to outline {max_d:.2e} px",
             pts.len()
         );
+    }
+
+    /// The mask is drawn row span by row span; it must be exactly the per-pixel test
+    /// ([`Silhouette::covers`] tests every triangle at the pixel centre) on the implants,
+    /// whose many sliver triangles are what the spans are for.
+    #[test]
+    fn implant_masks_are_the_per_pixel_test_at_every_pixel() {
+        use crate::synthetic::world::{SynthSettings, SyntheticWorld};
+        let world = SyntheticWorld::new(SynthSettings {
+            frames: 29,
+            ..SynthSettings::default()
+        })
+        .unwrap();
+        let scope = *world.renderer().scope();
+        for k in [0, 14, 28] {
+            let t = world.truth()[k];
+            for (mesh, pose) in [
+                (world.femoral_mesh(), t.camera_from_femoral),
+                (world.tibial_mesh(), t.camera_from_tibial),
+            ] {
+                let sil = Silhouette::render(mesh, &pose, &scope).unwrap();
+                let [c0, c1, r0, r1] = sil.bbox_px();
+                let mut inside = 0;
+                for j in r0.saturating_sub(2)..=(r1 + 2).min(sil.height_px() - 1) {
+                    for i in c0.saturating_sub(2)..=(c1 + 2).min(sil.width_px() - 1) {
+                        let p = Point2::new(i as f64 + 0.5, j as f64 + 0.5);
+                        assert_eq!(sil.is_inside(i, j), sil.covers(&p), "frame {k} ({i}, {j})");
+                        inside += usize::from(sil.is_inside(i, j));
+                    }
+                }
+                assert_eq!(inside, sil.area_px());
+                assert!(inside > 5000, "frame {k}: {inside} px");
+            }
+        }
     }
 
     #[test]
