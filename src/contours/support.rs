@@ -57,7 +57,8 @@ impl OutlineEdges {
     /// outline edge, `(I_out − I_in) / (I_out + I_in)` from samples [`SIDE_PX`] either side
     /// of its midpoint, weighted by the edge's projected length. Metal is dark, so an outline
     /// on its silhouette scores well above zero and one off it near zero (measured on the
-    /// synthetic rise: ~0.5 femoral, ~0.3 tibial at the truth; ≤ 0.25 of that 10 px off).
+    /// synthetic rise: ~0.5 femoral, ~0.3 tibial at the truth; ≥ 0.8 of that within 5 px,
+    /// mostly ≤ 0.4 of it 10–30 px off).
     /// `None` when no outline edge projects onto the frame (a vertex behind the focus, or
     /// the outline off the frame).
     pub fn support(

@@ -33,8 +33,10 @@ pub struct ContourStage {
 }
 
 /// A chosen start whose edge support is below this fraction of the last frame's is off its
-/// silhouette: every motion model missed (a turn, a jerk). Measured on the synthetic rise:
-/// starts within ~5 px keep ≥ 0.75 of the true pose's support, starts 10–30 px off ≤ 0.25.
+/// silhouette: every motion model missed (a turn, a jerk). Measured on the synthetic rise
+/// (noisy frames, the four motion models): starts within ~5 px keep ≥ 0.8 of the true pose's
+/// support, starts 10–30 px off mostly ≤ 0.4 of it (0–0.54: a start off mainly by a turn
+/// keeps part of its outline on the edges).
 const LOW_SUPPORT_FRACTION: f64 = 0.6;
 
 /// A component whose contour has shrunk below this fraction of the last frame's was predicted
