@@ -10,6 +10,7 @@ mod support;
 use fluorotrack::model::Component;
 use fluorotrack::pipeline::messages::{COMPONENTS, FrameHeader, Status};
 use fluorotrack::pipeline::session::{PipelineConfig, SessionPlan, prepare};
+use fluorotrack::pipeline::stages::correction::CorrectionStage;
 use fluorotrack::pose::PoseError;
 use fluorotrack::synthetic::world::{SynthSettings, SyntheticWorld};
 
@@ -36,6 +37,34 @@ fn plan(dir: &std::path::Path) -> SessionPlan {
     prepare(&config, &text, &dir.join("unused.mcap"), dir).expect("session prepared")
 }
 
+/// The synthetic chair rise the tests track.
+fn chair_rise() -> SyntheticWorld {
+    SyntheticWorld::new(SynthSettings {
+        frames: FRAMES,
+        ..SynthSettings::default()
+    })
+    .expect("synthetic world")
+}
+
+/// Frame `k` of the rise, distortion-corrected into `corrected`, with its header.
+fn corrected_frame(
+    world: &mut SyntheticWorld,
+    correction: &CorrectionStage,
+    k: u64,
+    corrected: &mut [u16],
+) -> FrameHeader {
+    let raw = world.render_frame(k as usize).expect("frame renders");
+    let header = FrameHeader {
+        frame_index: k,
+        width: raw.width,
+        height: raw.height,
+        bits: raw.bits as u32,
+        status: Status::Ok as u32,
+        ..Default::default()
+    };
+    correction.process(&header, &raw.pixels, corrected)
+}
+
 /// Runs the stages over the synthetic chair rise without the frames in `lost`.
 fn track_without(lost: std::ops::RangeInclusive<u64>) -> Vec<Row> {
     let dir = tempfile::tempdir().expect("temp dir");
@@ -50,25 +79,12 @@ fn track_without(lost: std::ops::RangeInclusive<u64>) -> Vec<Row> {
         .iter()
         .map(|&c| plan.depth_stage(c).expect("depth stage"))
         .collect();
-    let mut world = SyntheticWorld::new(SynthSettings {
-        frames: FRAMES,
-        ..SynthSettings::default()
-    })
-    .expect("synthetic world");
+    let mut world = chair_rise();
     let mut corrected = vec![0u16; correction.output_len()];
     let mut rows = Vec::new();
     for k in (0..FRAMES as u64).filter(|k| !lost.contains(k)) {
-        let raw = world.render_frame(k as usize).expect("frame renders");
+        let header = corrected_frame(&mut world, &correction, k, &mut corrected);
         let truth = world.truth()[k as usize];
-        let header = FrameHeader {
-            frame_index: k,
-            width: raw.width,
-            height: raw.height,
-            bits: raw.bits as u32,
-            status: Status::Ok as u32,
-            ..Default::default()
-        };
-        let header = correction.process(&header, &raw.pixels, &mut corrected);
         let predictions = COMPONENTS.map(|c| predictor.predict(c, k));
         let alternatives = COMPONENTS.map(|c| predictor.alternatives(c, k));
         let (contour_header, points) =
@@ -159,24 +175,11 @@ fn the_contour_stage_starts_from_the_alternative_on_the_silhouette() {
     let plan = plan(dir.path());
     let correction = plan.correction_stage().expect("correction stage");
     let (mut contours, _) = plan.contour_stage().expect("contour stage");
-    let mut world = SyntheticWorld::new(SynthSettings {
-        frames: FRAMES,
-        ..SynthSettings::default()
-    })
-    .expect("synthetic world");
+    let mut world = chair_rise();
     let k = 12u64;
-    let raw = world.render_frame(k as usize).expect("frame renders");
-    let truth = world.truth()[k as usize];
-    let header = FrameHeader {
-        frame_index: k,
-        width: raw.width,
-        height: raw.height,
-        bits: raw.bits as u32,
-        status: Status::Ok as u32,
-        ..Default::default()
-    };
     let mut corrected = vec![0u16; correction.output_len()];
-    let header = correction.process(&header, &raw.pixels, &mut corrected);
+    let header = corrected_frame(&mut world, &correction, k, &mut corrected);
+    let truth = world.truth()[k as usize];
     let truths = [truth.camera_from_femoral, truth.camera_from_tibial];
     let tracked = |start: &fluorotrack::pose::Pose| PredictionWire {
         start: PoseWire::from(start),

@@ -28,7 +28,8 @@ pub struct ContourStage {
     last_points: [usize; 2],
     /// The meshes' edges, for scoring warm starts by edge support.
     outlines: [OutlineEdges; 2],
-    /// Edge support of each component's chosen start on the last frame it was chosen on.
+    /// Edge support of each tracked component's start on the last frame (after any
+    /// re-centring): what the next frame's best start is compared with.
     last_support: [Option<f64>; 2],
 }
 
@@ -140,10 +141,8 @@ impl ContourStage {
                 COMPONENTS[i].name(),
                 self.last_support[i].unwrap_or(0.0)
             );
-        } else {
-            // A start off its silhouette is no reference for the next frame.
-            self.last_support[i] = Some(support);
         }
+        self.last_support[i] = Some(support);
         low
     }
 
@@ -354,6 +353,15 @@ impl ContourStage {
         }
         if self.recentre {
             self.recentre(view, k, &which, &mut header.predictions, &mut starts);
+            // The reference is the support where the search put the start, not where the
+            // motion models did: a frame that is darker or partly out of view from now on
+            // lowers it, instead of sending every later frame through the search.
+            for &i in &which {
+                if self.last_support[i].is_some() {
+                    self.last_support[i] =
+                        self.outlines[i].support(&self.meshes[i], &starts[i], &self.scope, view);
+                }
+            }
         }
         let mut detected = self.detect(view, &params, &starts);
         if self.recentre
