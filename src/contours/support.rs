@@ -207,8 +207,8 @@ mod tests {
         }
     }
 
-    /// A pose whose mesh lies behind the focus, or a frame of another size, gives no support
-    /// rather than a number.
+    /// A pose whose mesh lies behind the focus, or whose outline falls off the frame, gives
+    /// no support rather than a number.
     #[test]
     fn no_support_off_the_frame() {
         let settings = SynthSettings {

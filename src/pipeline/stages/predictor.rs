@@ -39,6 +39,13 @@ struct Track {
     last_result: Option<(u64, bool)>,
 }
 
+impl Track {
+    /// Whether the newest result was not a good pose (the track is lost).
+    fn lost(&self) -> bool {
+        self.last_result.is_some_and(|(_, good)| !good)
+    }
+}
+
 /// The warm-start predictor of both components.
 #[derive(Debug, Clone)]
 pub struct Predictor {
@@ -156,7 +163,7 @@ impl Predictor {
     pub fn predict(&self, component: Component, frame_index: u64) -> PredictionWire {
         let ci = component_index(component);
         let t = &self.tracks[ci];
-        let lost = t.last_result.is_some_and(|(_, good)| !good);
+        let lost = t.lost();
         let Some(last) = t.good.last().copied() else {
             return PredictionWire {
                 start: PoseWire::from(&t.initial),
@@ -179,7 +186,7 @@ impl Predictor {
                 chosen: 0,
             };
         }
-        let (start, cv) = match self.velocity_step(t, lost, frame_index) {
+        let (start, cv) = match self.velocity_step(t, frame_index) {
             Some((prev, s)) => (extrapolate(&prev.pose, &last.pose, s), true),
             None => (last.pose, false),
         };
@@ -195,11 +202,11 @@ impl Predictor {
     }
 
     /// The pose before the last good one and the step fraction `s` of a constant-velocity
-    /// prediction for `frame_index`, if one applies: tracking (not `lost`), two good poses at
+    /// prediction for `frame_index`, if one applies: tracking (not lost), two good poses at
     /// most [`MAX_EXTRAPOLATION_FRAMES`] apart and `frame_index` at most that far on.
-    fn velocity_step(&self, t: &Track, lost: bool, frame_index: u64) -> Option<(Good, f64)> {
+    fn velocity_step(&self, t: &Track, frame_index: u64) -> Option<(Good, f64)> {
         let n = t.good.len();
-        if !self.constant_velocity || lost || n < 2 {
+        if !self.constant_velocity || t.lost() || n < 2 {
             return None;
         }
         let (prev, last) = (t.good[n - 2], t.good[n - 1]);
@@ -216,8 +223,7 @@ impl Predictor {
     /// by the contour stage instead.
     pub fn alternatives(&self, component: Component, frame_index: u64) -> Vec<Pose> {
         let t = &self.tracks[component_index(component)];
-        let lost = t.last_result.is_some_and(|(_, good)| !good);
-        let Some((prev, s)) = self.velocity_step(t, lost, frame_index) else {
+        let Some((prev, s)) = self.velocity_step(t, frame_index) else {
             return Vec::new();
         };
         let n = t.good.len();
