@@ -208,3 +208,69 @@ fn the_contour_stage_starts_from_the_alternative_on_the_silhouette() {
         );
     }
 }
+
+/// Preparing a frame's likely starts while waiting for it (what the live stage does between
+/// frames) changes nothing the stages put out, and the preparations are used: over the
+/// first frames of the rise every contour message and pose is the same with and without.
+#[test]
+fn preparing_the_next_frame_changes_no_result_and_is_used() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let plan = plan(dir.path());
+    let correction = plan.correction_stage().expect("correction stage");
+    let mut world = chair_rise();
+    let mut corrected = vec![0u16; correction.output_len()];
+    let frames: Vec<(FrameHeader, Vec<u16>)> = (0..10u64)
+        .map(|k| {
+            let header = corrected_frame(&mut world, &correction, k, &mut corrected);
+            (header, corrected.clone())
+        })
+        .collect();
+    let run = |prepare_next: bool| {
+        let (mut contours, mut predictor) = plan.contour_stage().expect("contour stage");
+        let mut registrations: Vec<_> = COMPONENTS
+            .iter()
+            .map(|&c| plan.registration_stage(c).expect("registration stage"))
+            .collect();
+        let depths: Vec<_> = COMPONENTS
+            .iter()
+            .map(|&c| plan.depth_stage(c).expect("depth stage"))
+            .collect();
+        let mut out = Vec::new();
+        for (header, pixels) in &frames {
+            let k = header.frame_index;
+            let predictions = COMPONENTS.map(|c| predictor.predict(c, k));
+            let alternatives = COMPONENTS.map(|c| predictor.alternatives(c, k));
+            let (contour_header, points) =
+                contours.process(header, pixels, predictions, &alternatives);
+            let mut poses = Vec::new();
+            for i in 0..2 {
+                let (conventional, rays) = registrations[i].process(&contour_header, &points);
+                let refined = depths[i].process(&conventional, &rays);
+                predictor.observe(&refined);
+                poses.push(refined.pose);
+            }
+            if prepare_next {
+                let predictions = COMPONENTS.map(|c| predictor.predict(c, k + 1));
+                let alternatives = COMPONENTS.map(|c| predictor.alternatives(c, k + 1));
+                contours.prepare(k + 1, &predictions, &alternatives);
+            }
+            out.push((contour_header, points, poses));
+        }
+        (out, contours.prepared_hits())
+    };
+    let (plain, no_hits) = run(false);
+    let (prepared, hits) = run(true);
+    assert_eq!(no_hits, 0);
+    for (a, b) in plain.iter().zip(&prepared) {
+        let k = a.0.frame_index;
+        assert_eq!(a.0, b.0, "frame {k}: contour header");
+        assert!(a.1 == b.1, "frame {k}: contour points");
+        assert_eq!(a.2, b.2, "frame {k}: refined poses");
+    }
+    // Frames 1–9 of both components could use a preparation; most starts are the kind the
+    // last frame took (the first steps are from the configured pose, searched for).
+    assert!(
+        hits >= 10,
+        "{hits} of 18 component detections used a preparation"
+    );
+}

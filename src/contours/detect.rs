@@ -395,64 +395,62 @@ pub fn detect_contours<'f>(
     predictions: &[Prediction],
 ) -> Result<ContourSet, ContourError> {
     let frame: FrameRef<'f> = frame.into();
-    params.validate()?;
-    let (w, h) = (frame.width as usize, frame.height as usize);
-    if frame.pixels.len() != w * h {
-        return Err(ContourError::BadBuffer {
-            got: frame.pixels.len(),
-            width: frame.width,
-            height: frame.height,
-        });
-    }
-    if (frame.width, frame.height) != (scope.width_px, scope.height_px) {
-        return Err(ContourError::SizeMismatch {
-            frame_w: frame.width,
-            frame_h: frame.height,
-            scope_w: scope.width_px,
-            scope_h: scope.height_px,
-        });
-    }
-    if w < 16 || h < 16 {
-        return Err(ContourError::SizeMismatch {
-            frame_w: frame.width,
-            frame_h: frame.height,
-            scope_w: scope.width_px,
-            scope_h: scope.height_px,
-        });
-    }
+    check_frame(&frame, scope, params)?;
+    let prepared = prepare_predictions(predictions, scope, params)
+        .into_iter()
+        .collect::<Result<Vec<_>, _>>()?;
+    let prepared: Vec<&PreparedPrediction> = prepared.iter().collect();
+    detect_contours_prepared(frame, scope, params, &prepared)
+}
 
-    // Predicted boundaries, binned for nearest queries, and the region to search.
-    let mut predicted: Vec<(Component, PointBins)> = Vec::new();
-    // The predicted boundary points with their normals, for the rim correction.
-    let mut predicted_points: Vec<Vec<ContourPoint>> = Vec::new();
+/// [`PreparedPrediction::new`] of every prediction, in order, each on its own core (~4–6 ms
+/// each on the rise).
+pub fn prepare_predictions(
+    predictions: &[Prediction],
+    scope: &Fluoroscope,
+    params: &DetectorParams,
+) -> Vec<Result<PreparedPrediction, ContourError>> {
+    per_component(predictions, |p| PreparedPrediction::new(p, scope, params))
+}
+
+/// [`detect_contours`] around predictions prepared beforehand ([`PreparedPrediction::new`],
+/// with the same `params`): the frame's own work only. The contour stage prepares the next
+/// frame's most likely start while it waits for that frame.
+pub fn detect_contours_prepared<'f>(
+    frame: impl Into<FrameRef<'f>>,
+    scope: &Fluoroscope,
+    params: &DetectorParams,
+    prepared: &[&PreparedPrediction],
+) -> Result<ContourSet, ContourError> {
+    let frame: FrameRef<'f> = frame.into();
+    check_frame(&frame, scope, params)?;
+    let (w, h) = (frame.width as usize, frame.height as usize);
+    if let Some(p) = prepared.iter().find(|p| p.params != *params) {
+        return Err(ContourError::Prediction {
+            component: p.component.name(),
+            why: "it was prepared with other detector settings".into(),
+        });
+    }
     let band = params.band_px;
     let radius = (3.0 * params.sigma_px).ceil() as usize + 2;
     let mut roi_box = [0usize, w, 0, h];
-    if !predictions.is_empty() {
-        let mut b = [
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-        ];
-        // One silhouette per component, each on its own core (~2.5 ms each on the rise).
-        let boundaries = per_component(predictions, |p| {
-            Silhouette::render(p.mesh, &p.camera_from_model, scope)
-                .map(|sil| sil.contour_points(scope, ContourPrecision::Subpixel))
-                .map_err(|e| ContourError::Prediction {
-                    component: p.component.name(),
-                    why: e.to_string(),
-                })
-        });
-        for (p, boundary) in predictions.iter().zip(boundaries) {
-            let boundary = boundary?;
-            let pts: Vec<Point2<f64>> = boundary.iter().map(|c| c.pixel).collect();
-            predicted_points.push(boundary);
-            for q in &pts {
-                b = [b[0].min(q.x), b[1].max(q.x), b[2].min(q.y), b[3].max(q.y)];
-            }
-            predicted.push((p.component, PointBins::new(pts, band.max(4.0))));
-        }
+    if !prepared.is_empty() {
+        let b = prepared.iter().fold(
+            [
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            ],
+            |b, p| {
+                [
+                    b[0].min(p.bbox_px[0]),
+                    b[1].max(p.bbox_px[1]),
+                    b[2].min(p.bbox_px[2]),
+                    b[3].max(p.bbox_px[3]),
+                ]
+            },
+        );
         let pad = band + radius as f64 + 2.0;
         roi_box = [
             ((b[0] - pad).floor().max(0.0) as usize).min(w),
@@ -462,7 +460,7 @@ pub fn detect_contours<'f>(
         ];
         if roi_box[1] < roi_box[0] + 8 || roi_box[3] < roi_box[2] + 8 {
             return Err(ContourError::Prediction {
-                component: predictions[0].component.name(),
+                component: prepared[0].component.name(),
                 why: "the predicted silhouettes fall outside the image".into(),
             });
         }
@@ -550,8 +548,13 @@ pub fn detect_contours<'f>(
     // 7 (first part). With predictions, only crossings near a predicted boundary can be kept:
     // a mask of the band spares the metal and border tests (a dozen interpolated samples per
     // crossing) the rest of the region, where most crossings are background noise.
-    let in_band = (!predicted_points.is_empty())
-        .then(|| band_mask(&predicted_points, [x0, y0, roi_w, roi_h], band));
+    let in_band = (!prepared.is_empty()).then(|| {
+        let mut mask = vec![false; roi_w * roi_h];
+        for p in prepared {
+            p.mark_band(&mut mask, [x0, y0, roi_w, roi_h]);
+        }
+        mask
+    });
 
     // 3. Zero crossings, 4. metal test, 5. border.
     let mut stats = DetectionStats::default();
@@ -669,13 +672,13 @@ pub fn detect_contours<'f>(
         threshold,
         ..ContourSet::default()
     };
-    if predicted.is_empty() {
+    if prepared.is_empty() {
         set.unassigned = points;
     } else {
         for p in points {
-            let mut dists: Vec<(Component, f64)> = predicted
+            let mut dists: Vec<(Component, f64)> = prepared
                 .iter()
-                .map(|(c, bins)| (*c, bins.nearest(&p.pixel)))
+                .map(|c| (c.component, c.boundary.nearest(&p.pixel)))
                 .collect();
             dists.sort_by(|a, b| a.1.total_cmp(&b.1));
             let (best, d_best) = dists[0];
@@ -694,40 +697,13 @@ pub fn detect_contours<'f>(
                 Component::Tibial => set.tibial.push(p),
             }
         }
-        if params.rim_correction {
-            // Each component's points are corrected on their own core (~3.5 ms each).
-            let mut work: Vec<(&Prediction, &[ContourPoint], Vec<ContourPoint>)> = predictions
-                .iter()
-                .zip(&predicted_points)
-                .map(|(pred, boundary)| {
-                    let points = match pred.component {
-                        Component::Femoral => std::mem::take(&mut set.femoral),
-                        Component::Tibial => std::mem::take(&mut set.tibial),
-                    };
-                    (pred, boundary.as_slice(), points)
-                })
-                .collect();
-            let dropped = per_component_mut(&mut work, |(pred, boundary, points)| {
-                let model = rim::EdgeModel {
-                    mu_per_mm: match pred.component {
-                        Component::Femoral => params.femoral_mu_per_mm,
-                        Component::Tibial => params.tibial_mu_per_mm,
-                    },
-                    blur_px: params.system_blur_px,
-                    log_sigma_px: params.sigma_px,
+        for p in prepared {
+            if let Some(rim) = &p.rim {
+                let points = match p.component {
+                    Component::Femoral => &mut set.femoral,
+                    Component::Tibial => &mut set.tibial,
                 };
-                if points.is_empty() {
-                    0
-                } else {
-                    correct_rim(points, pred, boundary, &model, scope)
-                }
-            });
-            stats.faint_rim += dropped.iter().sum::<usize>();
-            for (pred, _, points) in work {
-                match pred.component {
-                    Component::Femoral => set.femoral.extend(points),
-                    Component::Tibial => set.tibial.extend(points),
-                }
+                stats.faint_rim += rim.correct(points, scope);
             }
         }
     }
@@ -747,6 +723,32 @@ pub fn detect_contours<'f>(
         });
     }
     Ok(set)
+}
+
+/// The settings, and the frame against the calibration.
+fn check_frame(
+    frame: &FrameRef<'_>,
+    scope: &Fluoroscope,
+    params: &DetectorParams,
+) -> Result<(), ContourError> {
+    params.validate()?;
+    let (w, h) = (frame.width as usize, frame.height as usize);
+    if frame.pixels.len() != w * h {
+        return Err(ContourError::BadBuffer {
+            got: frame.pixels.len(),
+            width: frame.width,
+            height: frame.height,
+        });
+    }
+    if (frame.width, frame.height) != (scope.width_px, scope.height_px) || w < 16 || h < 16 {
+        return Err(ContourError::SizeMismatch {
+            frame_w: frame.width,
+            frame_h: frame.height,
+            scope_w: scope.width_px,
+            scope_h: scope.height_px,
+        });
+    }
+    Ok(())
 }
 
 /// `f` of every item, the first on this thread and each other on its own scoped thread: the
@@ -779,16 +781,124 @@ fn per_component_mut<T: Send, R: Send>(items: &mut [T], f: impl Fn(&mut T) -> R 
     }
 }
 
-/// Which cells of the region `[x0, y0, w, h]` (pixels) lie within `band_px` of a predicted
-/// boundary point, with a margin of two pixels (a crossing's cell and its sub-pixel position
-/// differ by up to a pixel; the exact distance is tested later): a chamfer distance transform
-/// from the boundary points' cells.
-fn band_mask(boundaries: &[Vec<ContourPoint>], region: [usize; 4], band_px: f64) -> Vec<bool> {
-    let [x0, y0, w, h] = region;
+/// What a band-limited detection needs of one prediction, before the frame: the predicted
+/// silhouette's boundary (for the band and the assignment) and the rim-correction offsets
+/// along it. It depends on the pose and the settings only, so the contour stage can prepare
+/// the next frame's likely start while it waits for that frame, taking about half of the
+/// detection's work off the frame's latency.
+pub struct PreparedPrediction {
+    component: Component,
+    camera_from_model: Pose,
+    params: DetectorParams,
+    /// Predicted boundary pixels, binned for nearest queries.
+    boundary: PointBins,
+    /// Their bounding box `[x_min, x_max, y_min, y_max]` (pixels).
+    bbox_px: [f64; 4],
+    /// The band: which cells of `band_region` `[x0, y0, w, h]` lie near the boundary.
+    band_region: [usize; 4],
+    band: Vec<bool>,
+    /// `None` without rim correction (off, or the model does not project).
+    rim: Option<RimTable>,
+}
+
+impl PreparedPrediction {
+    /// Renders the predicted silhouette and prepares its band and rim offsets for detections
+    /// with `params` on frames of `scope`.
+    pub fn new(
+        prediction: &Prediction,
+        scope: &Fluoroscope,
+        params: &DetectorParams,
+    ) -> Result<Self, ContourError> {
+        params.validate()?;
+        let boundary = Silhouette::render(prediction.mesh, &prediction.camera_from_model, scope)
+            .map(|sil| sil.contour_points(scope, ContourPrecision::Subpixel))
+            .map_err(|e| ContourError::Prediction {
+                component: prediction.component.name(),
+                why: e.to_string(),
+            })?;
+        let bbox_px = boundary.iter().fold(
+            [
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            ],
+            |b, q| {
+                [
+                    b[0].min(q.pixel.x),
+                    b[1].max(q.pixel.x),
+                    b[2].min(q.pixel.y),
+                    b[3].max(q.pixel.y),
+                ]
+            },
+        );
+        let (band_region, band) = band_mask(&boundary, bbox_px, scope, params.band_px);
+        let rim = params
+            .rim_correction
+            .then(|| RimTable::new(prediction, &boundary, params, scope))
+            .flatten();
+        Ok(Self {
+            component: prediction.component,
+            camera_from_model: prediction.camera_from_model,
+            params: *params,
+            boundary: PointBins::new(
+                boundary.iter().map(|c| c.pixel).collect(),
+                params.band_px.max(4.0),
+            ),
+            bbox_px,
+            band_region,
+            band,
+            rim,
+        })
+    }
+
+    /// The component.
+    pub fn component(&self) -> Component {
+        self.component
+    }
+
+    /// Whether this is the preparation of `pose` of `component` for `params`.
+    pub fn is_for(&self, component: Component, pose: &Pose, params: &DetectorParams) -> bool {
+        self.component == component && self.camera_from_model == *pose && self.params == *params
+    }
+
+    /// Sets the cells of `mask` (over the region `[x0, y0, w, h]`) that lie in the band.
+    fn mark_band(&self, mask: &mut [bool], region: [usize; 4]) {
+        let [x0, y0, w, h] = region;
+        let [bx0, by0, bw, bh] = self.band_region;
+        for j in by0.max(y0)..(by0 + bh).min(y0 + h) {
+            for i in bx0.max(x0)..(bx0 + bw).min(x0 + w) {
+                if self.band[(j - by0) * bw + i - bx0] {
+                    mask[(j - y0) * w + i - x0] = true;
+                }
+            }
+        }
+    }
+}
+
+/// Which cells near a predicted boundary lie within `band_px` of it, with a margin of two
+/// pixels (a crossing's cell and its sub-pixel position differ by up to a pixel; the exact
+/// distance is tested later): a chamfer distance transform from the boundary points' cells,
+/// over the boundary's box grown by the reach (the cells beyond are all farther). Returns
+/// the region `[x0, y0, w, h]` and its cells. The transform is exact for 8-neighbour paths,
+/// so the union of two components' bands is the band of both boundaries together.
+fn band_mask(
+    boundary: &[ContourPoint],
+    bbox_px: [f64; 4],
+    scope: &Fluoroscope,
+    band_px: f64,
+) -> ([usize; 4], Vec<bool>) {
     let reach = (band_px + 2.0) as f32;
+    let grow = band_px + 4.0;
+    let (fw, fh) = (scope.width_px as usize, scope.height_px as usize);
+    let x0 = ((bbox_px[0] - grow).floor().max(0.0) as usize).min(fw);
+    let x1 = ((bbox_px[1] + grow).ceil().max(0.0) as usize).min(fw);
+    let y0 = ((bbox_px[2] - grow).floor().max(0.0) as usize).min(fh);
+    let y1 = ((bbox_px[3] + grow).ceil().max(0.0) as usize).min(fh);
+    let (w, h) = (x1.saturating_sub(x0), y1.saturating_sub(y0));
     let cap = reach + 2.0;
     let mut d = vec![cap; w * h];
-    for p in boundaries.iter().flatten() {
+    for p in boundary {
         let (i, j) = (p.pixel.x.floor() - x0 as f64, p.pixel.y.floor() - y0 as f64);
         if i >= 0.0 && j >= 0.0 && (i as usize) < w && (j as usize) < h {
             d[j as usize * w + i as usize] = 0.0;
@@ -803,7 +913,7 @@ fn band_mask(boundaries: &[Vec<ContourPoint>], region: [usize; 4], band_px: f64)
             },
         );
     });
-    d.into_iter().map(|v| v <= reach).collect()
+    ([x0, y0, w, h], d.into_iter().map(|v| v <= reach).collect())
 }
 
 /// Where the internal-edge test looks beyond a point's bright side (pixels along the normal):
@@ -817,74 +927,105 @@ pub const INTERNAL_RISE_SAMPLES_PX: [f64; 4] = [6.0, 9.0, 12.0, 15.0];
 /// spatial.
 const RIM_CELL_PX: f64 = 5.0;
 
-/// Moves each point by minus the offset of the detected edge predicted at its nearest
-/// predicted boundary point, along that point's normal: the rim offset of the metal's profile
-/// (see [`rim`]; `model.mu_per_mm` = 0 leaves it out) plus the curvature offset of the LoG
-/// zero crossing ([`rim::curvature_offset_px`]). Drops the points whose predicted boundary
-/// shows no edge near the silhouette (metal too thin there, e.g. a titanium stem tip: what
-/// was detected lies pixels inside and would pull the model in). Returns how many it dropped.
-fn correct_rim(
-    points: &mut Vec<ContourPoint>,
-    prediction: &Prediction,
-    boundary: &[ContourPoint],
-    model: &rim::EdgeModel,
-    scope: &Fluoroscope,
-) -> usize {
-    let lengths = if model.mu_per_mm > 0.0 {
-        match rim::PathLengths::new(prediction.mesh, &prediction.camera_from_model, scope) {
-            Some(lengths) => Some(lengths),
-            None => return 0,
-        }
-    } else {
-        None
-    };
-    let sigma_px = rim::crossing_sigma_px(model.log_sigma_px, model.blur_px);
-    let reach_px = rim::curvature_reach_px(sigma_px);
-    let boundary_bins = PointBins::new(boundary.iter().map(|b| b.pixel).collect(), reach_px);
-    let offset_at = |b: &ContourPoint| -> Option<f64> {
-        let rim_px = match &lengths {
-            Some(lengths) => rim::edge_offset_px(lengths, &b.pixel, &b.normal_px, model)?,
-            None => 0.0,
+/// The rim-correction offsets along one predicted boundary, thinned to one boundary point per
+/// [`RIM_CELL_PX`] cell: each is the offset of the detected edge predicted there, along that
+/// point's normal, namely the rim offset of the metal's profile (see [`rim`]; a zero
+/// attenuation leaves it out) plus the curvature offset of the LoG zero crossing
+/// ([`rim::curvature_offset_px`]); `None` where the profile shows no edge near the silhouette
+/// (metal too thin there, e.g. a titanium stem tip: what was detected lies pixels inside and
+/// would pull the model in).
+struct RimTable {
+    /// The thinned boundary points, binned.
+    cells: PointBins,
+    normals: Vec<Vector2<f64>>,
+    offsets_px: Vec<Option<f64>>,
+}
+
+impl RimTable {
+    /// `None` if the model does not project (no correction, nothing dropped).
+    fn new(
+        prediction: &Prediction,
+        boundary: &[ContourPoint],
+        params: &DetectorParams,
+        scope: &Fluoroscope,
+    ) -> Option<Self> {
+        let model = rim::EdgeModel {
+            mu_per_mm: match prediction.component {
+                Component::Femoral => params.femoral_mu_per_mm,
+                Component::Tibial => params.tibial_mu_per_mm,
+            },
+            blur_px: params.system_blur_px,
+            log_sigma_px: params.sigma_px,
         };
-        let mut near = Vec::new();
-        boundary_bins.for_each_near(&b.pixel, |k| {
-            if (boundary[k].pixel - b.pixel).norm_squared() <= reach_px * reach_px {
-                near.push(&boundary[k]);
+        let lengths = if model.mu_per_mm > 0.0 {
+            Some(rim::PathLengths::new(
+                prediction.mesh,
+                &prediction.camera_from_model,
+                scope,
+            )?)
+        } else {
+            None
+        };
+        let sigma_px = rim::crossing_sigma_px(model.log_sigma_px, model.blur_px);
+        let reach_px = rim::curvature_reach_px(sigma_px);
+        let boundary_bins = PointBins::new(boundary.iter().map(|b| b.pixel).collect(), reach_px);
+        let offset_at = |b: &ContourPoint| -> Option<f64> {
+            let rim_px = match &lengths {
+                Some(lengths) => rim::edge_offset_px(lengths, &b.pixel, &b.normal_px, &model)?,
+                None => 0.0,
+            };
+            let mut near = Vec::new();
+            boundary_bins.for_each_near(&b.pixel, |k| {
+                if (boundary[k].pixel - b.pixel).norm_squared() <= reach_px * reach_px {
+                    near.push(&boundary[k]);
+                }
+            });
+            let curvature_px = rim::curvature_per_px(&b.pixel, &b.normal_px, near)
+                .map_or(0.0, |kappa| rim::curvature_offset_px(kappa, sigma_px));
+            Some(rim_px + curvature_px)
+        };
+        let mut seen = std::collections::HashSet::new();
+        let thinned: Vec<&ContourPoint> = boundary
+            .iter()
+            .filter(|b| {
+                seen.insert((
+                    (b.pixel.x / RIM_CELL_PX).floor() as i64,
+                    (b.pixel.y / RIM_CELL_PX).floor() as i64,
+                ))
+            })
+            .collect();
+        Some(Self {
+            cells: PointBins::new(thinned.iter().map(|b| b.pixel).collect(), 4.0 * RIM_CELL_PX),
+            normals: thinned.iter().map(|b| b.normal_px).collect(),
+            offsets_px: thinned.iter().map(|b| offset_at(b)).collect(),
+        })
+    }
+
+    /// Moves each point by minus the offset at its nearest thinned boundary point, along that
+    /// point's normal; drops the points where the profile shows no edge. Returns how many it
+    /// dropped.
+    fn correct(&self, points: &mut Vec<ContourPoint>, scope: &Fluoroscope) -> usize {
+        let before = points.len();
+        points.retain_mut(|p| {
+            let Some(k) = self.cells.nearest_index(&p.pixel) else {
+                return true;
+            };
+            match self.offsets_px[k] {
+                Some(delta) => {
+                    let n = self.normals[k];
+                    *p = ContourPoint::from_pixel(
+                        scope,
+                        p.pixel - delta * n,
+                        p.normal_px,
+                        p.strength,
+                    );
+                    true
+                }
+                None => false,
             }
         });
-        let curvature_px = rim::curvature_per_px(&b.pixel, &b.normal_px, near)
-            .map_or(0.0, |kappa| rim::curvature_offset_px(kappa, sigma_px));
-        Some(rim_px + curvature_px)
-    };
-    let mut seen = std::collections::HashSet::new();
-    let thinned: Vec<&ContourPoint> = boundary
-        .iter()
-        .filter(|b| {
-            seen.insert((
-                (b.pixel.x / RIM_CELL_PX).floor() as i64,
-                (b.pixel.y / RIM_CELL_PX).floor() as i64,
-            ))
-        })
-        .collect();
-    let bins = PointBins::new(thinned.iter().map(|b| b.pixel).collect(), 4.0 * RIM_CELL_PX);
-    let mut offsets: Vec<Option<Option<f64>>> = vec![None; thinned.len()];
-    let before = points.len();
-    points.retain_mut(|p| {
-        let Some(k) = bins.nearest_index(&p.pixel) else {
-            return true;
-        };
-        let b = thinned[k];
-        let delta = *offsets[k].get_or_insert_with(|| offset_at(b));
-        match delta {
-            Some(delta) => {
-                let n = b.normal_px;
-                *p = ContourPoint::from_pixel(scope, p.pixel - delta * n, p.normal_px, p.strength);
-                true
-            }
-            None => false,
-        }
-    });
-    before - points.len()
+        before - points.len()
+    }
 }
 
 /// Separable Gaussian smoothing with clamped borders.
@@ -1315,6 +1456,85 @@ mod tests {
             d.len()
         );
         assert!(mean.abs() < 0.05 && rms < 0.15, "bias {mean}, rms {rms}");
+    }
+
+    /// The band of two predictions, each prepared on its own and marked into one mask, is
+    /// the band of both boundaries together: every cell within `band_px + 2` of a boundary
+    /// cell (Euclidean, with the chamfer metric's 8 % excess) is in it, none beyond.
+    #[test]
+    fn prepared_bands_mark_the_cells_near_either_boundary() {
+        let (_, mesh, pose) = box_frame(false);
+        let params = params();
+        let other = Pose::translation(4.0, 3.0, 0.0) * pose;
+        let prepared: Vec<PreparedPrediction> =
+            [(Component::Femoral, pose), (Component::Tibial, other)]
+                .into_iter()
+                .map(|(component, camera_from_model)| {
+                    let prediction = Prediction {
+                        component,
+                        mesh: &mesh,
+                        camera_from_model,
+                    };
+                    PreparedPrediction::new(&prediction, &scope(), &params).unwrap()
+                })
+                .collect();
+        assert!(prepared[1].is_for(Component::Tibial, &other, &params));
+        assert!(!prepared[1].is_for(Component::Tibial, &pose, &params));
+        let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
+        for p in &prepared {
+            let [bx, by, bw, bh] = p.band_region;
+            (x0, y0, x1, y1) = (x0.min(bx), y0.min(by), x1.max(bx + bw), y1.max(by + bh));
+        }
+        let (w, h) = (x1 - x0, y1 - y0);
+        let mut mask = vec![false; w * h];
+        for p in &prepared {
+            p.mark_band(&mut mask, [x0, y0, w, h]);
+        }
+        let seeds: Vec<(f64, f64)> = prepared
+            .iter()
+            .flat_map(|p| p.boundary.points.iter())
+            .map(|q| (q.x.floor(), q.y.floor()))
+            .collect();
+        let reach = params.band_px + 2.0;
+        let (mut inside, mut outside) = (0, 0);
+        for j in 0..h {
+            for i in 0..w {
+                let (x, y) = ((x0 + i) as f64, (y0 + j) as f64);
+                let d = seeds
+                    .iter()
+                    .map(|(sx, sy)| (x - sx).hypot(y - sy))
+                    .fold(f64::INFINITY, f64::min);
+                let marked = mask[j * w + i];
+                if d * 1.0824 <= reach {
+                    assert!(
+                        marked,
+                        "cell ({x}, {y}) {d:.2} px from a boundary is not in the band"
+                    );
+                    inside += 1;
+                } else if d > reach {
+                    assert!(
+                        !marked,
+                        "cell ({x}, {y}) {d:.2} px from the boundaries is in the band"
+                    );
+                    outside += 1;
+                }
+            }
+        }
+        assert!(
+            inside > 1000 && outside > 1000,
+            "{inside} in, {outside} out"
+        );
+        // A preparation is used only with the settings it was made for.
+        let (frame, _, _) = box_frame(false);
+        let wider = DetectorParams {
+            band_px: 20.0,
+            ..params
+        };
+        let refs: Vec<&PreparedPrediction> = prepared.iter().collect();
+        assert!(matches!(
+            detect_contours_prepared(&frame, &scope(), &wider, &refs),
+            Err(ContourError::Prediction { .. })
+        ));
     }
 
     #[test]

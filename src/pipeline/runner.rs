@@ -432,6 +432,8 @@ pub fn run_contours(
     }
     let mut last_sent: Option<u64> = None;
     let mut waiting_since: Option<Instant> = None;
+    // The frame whose starts were last prepared.
+    let mut prepared_for: Option<u64> = None;
     loop {
         observe_feedback(&mut feedback, predictor).map_err(&e)?;
         let ready = match last_sent {
@@ -481,6 +483,18 @@ pub fn run_contours(
                 }
                 last_sent = Some(k);
                 waiting_since = None;
+                continue;
+            }
+            // The poses are in and the next frame is not: prepare its likely starts now, off
+            // that frame's latency (a live camera leaves most of the frame period idle).
+            if let Some(k) = last_sent
+                && prepared_for != Some(k + 1)
+            {
+                let next = k + 1;
+                let predictions = COMPONENTS.map(|c| predictor.predict(c, next));
+                let alternatives = COMPONENTS.map(|c| predictor.alternatives(c, next));
+                stage.prepare(next, &predictions, &alternatives);
+                prepared_for = Some(next);
                 continue;
             }
         }

@@ -3,7 +3,8 @@
 
 use crate::contours::ContourPoint;
 use crate::contours::detect::{
-    ContourError, ContourSet, DetectorParams, Prediction, detect_contours,
+    ContourError, ContourSet, DetectorParams, Prediction, PreparedPrediction, detect_contours,
+    detect_contours_prepared, prepare_predictions,
 };
 use crate::contours::support::OutlineEdges;
 use crate::imaging::{Fluoroscope, FrameRef};
@@ -31,7 +32,20 @@ pub struct ContourStage {
     /// Edge support of each tracked component's start on the last frame (after any
     /// re-centring): what the next frame's best start is compared with.
     last_support: [Option<f64>; 2],
+    /// Which start each tracked component took on the last frame ([`PredictionWire::chosen`];
+    /// `None` after a search): the one [`prepare`](Self::prepare) bets on for the next.
+    last_chosen: [Option<u32>; 2],
+    /// Predictions prepared ahead of their frame ([`prepare`](Self::prepare)).
+    prepared: Vec<PreparedPrediction>,
+    /// Detections that found their prediction prepared, per component.
+    prepared_hits: u64,
 }
+
+/// [`PredictionWire::chosen`] of the constant-acceleration start ([`Predictor::alternatives`]
+/// puts it third, after the predictor's own).
+///
+/// [`Predictor::alternatives`]: crate::pipeline::stages::predictor::Predictor::alternatives
+const CONSTANT_ACCELERATION: usize = 3;
 
 /// A chosen start whose edge support is below this fraction of the last frame's is off its
 /// silhouette: every motion model missed (a turn, a jerk). Measured on the synthetic rise
@@ -95,8 +109,87 @@ impl ContourStage {
             last_points: [0; 2],
             outlines: [OutlineEdges::new(&meshes[0]), OutlineEdges::new(&meshes[1])],
             last_support: [None; 2],
+            last_chosen: [None; 2],
+            prepared: Vec::new(),
+            prepared_hits: 0,
             meshes,
         }
+    }
+
+    /// How many component detections found their prediction prepared by
+    /// [`prepare`](Self::prepare) so far.
+    pub fn prepared_hits(&self) -> u64 {
+        self.prepared_hits
+    }
+
+    /// The detector settings of a frame with these predictions: a wider band while a track
+    /// is recovering.
+    fn frame_params(&self, predictions: &[PredictionWire; 2]) -> DetectorParams {
+        let recovering = predictions.iter().any(|p| p.recovering != 0);
+        DetectorParams {
+            band_px: if recovering {
+                self.params.band_px.max(self.recover_band_px)
+            } else {
+                self.params.band_px
+            },
+            ..self.params
+        }
+    }
+
+    /// Prepares, before frame `frame_index` arrives, the silhouettes, bands and rim offsets
+    /// of the starts it will most likely take ([`PreparedPrediction`]): for each tracked
+    /// component the same kind of start as on the last frame ([`Predictor::alternatives`]
+    /// order) and the constant-acceleration one. [`process`](Self::process) then uses them if they are the chosen starts, and
+    /// detection on the frame costs about half as much. It changes no result: a start that
+    /// was not prepared is prepared when the frame comes.
+    ///
+    /// [`Predictor::alternatives`]: crate::pipeline::stages::predictor::Predictor::alternatives
+    pub fn prepare(
+        &mut self,
+        frame_index: u64,
+        predictions: &[PredictionWire; 2],
+        alternatives: &[Vec<Pose>; 2],
+    ) {
+        let params = self.frame_params(predictions);
+        let mut wanted: Vec<Prediction<'_>> = Vec::new();
+        for i in 0..2 {
+            if uncertain(&predictions[i], frame_index) {
+                continue;
+            }
+            let Some(start) = predictions[i].start.to_pose() else {
+                continue;
+            };
+            let candidate = |k: usize| match k {
+                0 => Some(start),
+                k => alternatives[i].get(k - 1).copied(),
+            };
+            let last = self.last_chosen[i].map_or(0, |k| k as usize);
+            let mut poses = vec![candidate(last).unwrap_or(start)];
+            // And the start taken most often when the last one was another (three frames in
+            // four on the chair rise).
+            if let Some(pose) = candidate(CONSTANT_ACCELERATION)
+                && !poses.contains(&pose)
+            {
+                poses.push(pose);
+            }
+            wanted.extend(poses.into_iter().map(|pose| Prediction {
+                component: COMPONENTS[i],
+                mesh: &self.meshes[i],
+                camera_from_model: pose,
+            }));
+        }
+        let held = |p: &PreparedPrediction, w: &Prediction<'_>| {
+            p.is_for(w.component, &w.camera_from_model, &params)
+        };
+        self.prepared.retain(|p| wanted.iter().any(|w| held(p, w)));
+        let missing: Vec<Prediction<'_>> = wanted
+            .into_iter()
+            .filter(|w| !self.prepared.iter().any(|p| held(p, w)))
+            .collect();
+        // A start that cannot be prepared fails again, with its reason, on its frame.
+        let made = prepare_predictions(&missing, &self.scope, &params);
+        self.prepared
+            .extend(made.into_iter().filter_map(Result::ok));
     }
 
     /// Chooses component `i`'s start among the predictor's (`start`) and its `alternatives`
@@ -143,6 +236,7 @@ impl ContourStage {
             );
         }
         self.last_support[i] = Some(support);
+        self.last_chosen[i] = (!low).then_some(k as u32);
         low
     }
 
@@ -184,31 +278,73 @@ impl ContourStage {
         moved
     }
 
-    /// Detects around `starts`; a prediction that cannot be used (its silhouette off the
-    /// image) drops that component for this frame, with the reason, instead of the frame.
+    /// Detects around `starts`, from their prepared predictions where [`prepare`](Self::prepare)
+    /// made them; a prediction that cannot be used (its silhouette off the image) drops that
+    /// component for this frame, with the reason, instead of the frame.
     fn detect(
-        &self,
+        &mut self,
         view: FrameRef<'_>,
         params: &DetectorParams,
         starts: &[Pose],
     ) -> Result<ContourSet, ContourError> {
-        let all = self.predictions(starts);
-        match detect_contours(view, &self.scope, params, &all) {
-            Err(ContourError::Prediction { component, why }) => {
-                let usable: Vec<Prediction<'_>> = all
-                    .into_iter()
-                    .filter(|p| p.component.name() != component)
-                    .collect();
-                let mut set = detect_contours(view, &self.scope, params, &usable)?;
-                let dropped = format!("the predicted {component} silhouette is unusable: {why}");
-                set.empty_reason = Some(match set.empty_reason.take() {
-                    Some(r) => format!("{dropped}; {r}"),
-                    None => dropped,
-                });
-                Ok(set)
+        let mut parts: Vec<Option<Result<PreparedPrediction, ContourError>>> = COMPONENTS
+            .iter()
+            .zip(starts)
+            .map(|(&c, pose)| {
+                let k = self
+                    .prepared
+                    .iter()
+                    .position(|p| p.is_for(c, pose, params))?;
+                Some(Ok(self.prepared.swap_remove(k)))
+            })
+            .collect();
+        self.prepared_hits += parts.iter().filter(|p| p.is_some()).count() as u64;
+        let missing: Vec<Prediction<'_>> = self
+            .predictions(starts)
+            .into_iter()
+            .zip(&parts)
+            .filter_map(|(p, part)| part.is_none().then_some(p))
+            .collect();
+        let mut made = prepare_predictions(&missing, &self.scope, params).into_iter();
+        let parts: Vec<Result<PreparedPrediction, ContourError>> = parts
+            .iter_mut()
+            .filter_map(|part| part.take().or_else(|| made.next()))
+            .collect();
+        let mut ok = Vec::new();
+        let mut errors = Vec::new();
+        for part in parts {
+            match part {
+                Ok(p) => ok.push(p),
+                Err(e) => errors.push(e),
             }
-            other => other,
         }
+        let mut errors = errors.into_iter();
+        let (component, why) = match errors.next() {
+            None => {
+                let all: Vec<&PreparedPrediction> = ok.iter().collect();
+                match detect_contours_prepared(view, &self.scope, params, &all) {
+                    Err(ContourError::Prediction { component, why }) => (component, why),
+                    other => return other,
+                }
+            }
+            Some(ContourError::Prediction { component, why }) => (component, why),
+            Some(e) => return Err(e),
+        };
+        // Both unusable: the frame has no prediction left.
+        if let Some(e) = errors.next() {
+            return Err(e);
+        }
+        let usable: Vec<&PreparedPrediction> = ok
+            .iter()
+            .filter(|p| p.component().name() != component)
+            .collect();
+        let mut set = detect_contours_prepared(view, &self.scope, params, &usable)?;
+        let dropped = format!("the predicted {component} silhouette is unusable: {why}");
+        set.empty_reason = Some(match set.empty_reason.take() {
+            Some(r) => format!("{dropped}; {r}"),
+            None => dropped,
+        });
+        Ok(set)
     }
 
     /// Moves the starts of components `which` parallel to the image plane onto the edges of a
@@ -253,8 +389,8 @@ impl ContourStage {
             .chain(&set.unassigned)
             .copied()
             .collect();
-        for &i in which {
-            let moved = if lost(&predictions[i]) {
+        let align = |i: usize| {
+            if lost(&predictions[i]) {
                 let from = self.in_view(i, &starts[i]);
                 align_in_plane_rotating(
                     &edges,
@@ -265,7 +401,22 @@ impl ContourStage {
                 )
             } else {
                 align_in_plane(&edges, &self.meshes[i], &starts[i], &self.scope)
-            };
+            }
+        };
+        // Both components on their own cores (~3.5 ms each).
+        let moved: Vec<Pose> = match which {
+            [first, second] => std::thread::scope(|s| {
+                let other = s.spawn(|| align(*second));
+                let mine = align(*first);
+                // A panic in the search is a bug, not input: re-raised here as on one thread.
+                let theirs = other
+                    .join()
+                    .unwrap_or_else(|p| std::panic::resume_unwind(p));
+                vec![mine, theirs]
+            }),
+            _ => which.iter().map(|&i| align(i)).collect(),
+        };
+        for (&i, moved) in which.iter().zip(moved) {
             if moved != starts[i] {
                 starts[i] = moved;
                 predictions[i].start = PoseWire::from(&moved);
@@ -316,15 +467,7 @@ impl ContourStage {
             };
             starts.push(pose);
         }
-        let recovering = predictions.iter().any(|p| p.recovering != 0);
-        let params = DetectorParams {
-            band_px: if recovering {
-                self.params.band_px.max(self.recover_band_px)
-            } else {
-                self.params.band_px
-            },
-            ..self.params
-        };
+        let params = self.frame_params(&predictions);
         let view = FrameRef {
             width: frame.width,
             height: frame.height,
@@ -335,6 +478,7 @@ impl ContourStage {
         // Uncertain predictions are searched for; tracked ones take the best-supported start
         // and are searched for only when even that misses.
         let mut which = Vec::new();
+        self.last_chosen = [None; 2];
         for i in 0..2 {
             if uncertain(&header.predictions[i], k) {
                 // The reference support belongs to a track followed frame to frame.
@@ -380,6 +524,12 @@ impl ContourStage {
                 if shrunk.iter().any(|&i| header.predictions[i].recentred != 0) {
                     detected = self.detect(view, &params, &starts);
                 }
+            }
+        }
+        for (chosen, p) in self.last_chosen.iter_mut().zip(&header.predictions) {
+            // A start a search moved is no kind of start to bet on.
+            if p.recentred != 0 {
+                *chosen = None;
             }
         }
         match detected {
