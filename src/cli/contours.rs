@@ -52,8 +52,15 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
     );
     for c in &report.conditions {
         println!(
-            "  {}: full frame {:.1} ms median (p90 {:.1}), within the predicted band {:.1} ms (p90 {:.1})",
-            c.name, c.full_frame_ms.median, c.full_frame_ms.p90, c.band_ms.median, c.band_ms.p90
+            "  {}: full frame {:.1} ms median (p90 {:.1}), within the predicted band {:.1} ms (p90 {:.1}): preparing the predictions {:.1} ms, the frame's own part {:.1} ms (p90 {:.1})",
+            c.name,
+            c.full_frame_ms.median,
+            c.full_frame_ms.p90,
+            c.band_ms.median,
+            c.band_ms.p90,
+            c.band_prepare_ms.median,
+            c.band_prepared_ms.median,
+            c.band_prepared_ms.p90
         );
         for a in c.per_component.iter().chain(std::iter::once(&c.full_frame)) {
             println!(

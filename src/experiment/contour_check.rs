@@ -13,7 +13,10 @@ use nalgebra::Point2;
 use serde::Serialize;
 
 use crate::contours::ContourPoint;
-use crate::contours::detect::{ContourError, DetectorParams, Prediction, detect_contours};
+use crate::contours::detect::{
+    ContourError, DetectorParams, Prediction, PreparedPrediction, detect_contours,
+    detect_contours_prepared, prepare_predictions,
+};
 use crate::model::Component;
 use crate::synthetic::silhouette::{ContourPrecision, Silhouette, SilhouetteError};
 use crate::synthetic::world::{SynthSettings, SyntheticWorld, WorldError};
@@ -69,6 +72,11 @@ pub struct Condition {
     pub full_frame_ms: Summary,
     /// Detection time within the predicted band (ms).
     pub band_ms: Summary,
+    /// Of that, preparing both predictions (silhouettes, bands, rim offsets: what depends on
+    /// the poses only; the contour stage does it while it waits for the frame) (ms).
+    pub band_prepare_ms: Summary,
+    /// The frame's own part: detection within the band from prepared predictions (ms).
+    pub band_prepared_ms: Summary,
 }
 
 /// What `experiment contour-check` prints.
@@ -174,6 +182,7 @@ pub fn contour_check(
         let mut tallies = [Tally::default(), Tally::default()];
         let mut full = Tally::default();
         let (mut full_ms, mut band_ms) = (Vec::new(), Vec::new());
+        let (mut prepare_ms, mut prepared_ms) = (Vec::new(), Vec::new());
         for k in (0..frames).step_by(every.max(1)) {
             let frame = world.render_frame(k)?;
             let t = world.truth()[k];
@@ -197,6 +206,16 @@ pub fn contour_check(
             let t0 = Instant::now();
             let banded = detect_contours(&frame, &scope, &params, &predictions)?;
             band_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            let t0 = Instant::now();
+            let prepared = prepare_predictions(&predictions, &scope, &params)
+                .into_iter()
+                .collect::<Result<Vec<PreparedPrediction>, _>>()?;
+            prepare_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            let refs: Vec<&PreparedPrediction> = prepared.iter().collect();
+            let t0 = Instant::now();
+            let again = detect_contours_prepared(&frame, &scope, &params, &refs)?;
+            prepared_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            std::hint::black_box(again);
             for (c, tally) in [Component::Femoral, Component::Tibial]
                 .iter()
                 .zip(&mut tallies)
@@ -221,6 +240,8 @@ pub fn contour_check(
             full_frame: full.result("both (full frame)"),
             full_frame_ms: Summary::of(&full_ms),
             band_ms: Summary::of(&band_ms),
+            band_prepare_ms: Summary::of(&prepare_ms),
+            band_prepared_ms: Summary::of(&prepared_ms),
         });
     }
     Ok(ContourCheckReport {
