@@ -206,15 +206,56 @@ impl SessionReader {
     ///
     /// Poses are small, so they are read at once; any undecodable pose is an error.
     pub fn poses(&self, topic: &str) -> Result<Vec<TimedPose>, RecordingError> {
-        self.decode_all(topic, "foxglove.PoseInFrame", |wire, header, data| {
-            decode_pose_in_frame(wire, data).map(|p| TimedPose {
-                log_time_ns: header.log_time,
-                sequence: header.sequence,
-                timestamp_ns: p.timestamp_ns,
-                frame_id: p.frame_id,
-                pose: p.pose,
-            })
-        })
+        self.decode_all(topic, POSE_SCHEMA, timed_pose)
+    }
+
+    /// The messages of `topics`, read in one pass over the file: each chunk is decompressed
+    /// once however many of its topics are wanted. A tracking session's chunks also hold
+    /// the frame images, so one pass per topic (eight for an evaluation) made reading the
+    /// results of a 120-frame replay take 2.4 s.
+    pub(crate) fn read_topics(&self, topics: &[&str]) -> Result<TopicBatch, RecordingError> {
+        let ids: BTreeSet<u16> = self
+            .channels
+            .values()
+            .filter(|c| topics.contains(&c.topic.as_str()))
+            .map(|c| c.id)
+            .collect();
+        let mut batch = TopicBatch::default();
+        if ids.is_empty() {
+            return Ok(batch);
+        }
+        let mut cursor = self.cursor(&topics.join(", "), ids)?;
+        while let Some(item) = cursor.next_with(|header, data| (*header, data.to_vec())) {
+            let (header, data) = item?;
+            batch
+                .messages
+                .entry(header.channel_id)
+                .or_default()
+                .push((header, data));
+        }
+        Ok(batch)
+    }
+
+    /// [`decode_all`](Self::decode_all) of `topic` from messages read by
+    /// [`read_topics`](Self::read_topics).
+    pub(crate) fn decode_batch<T>(
+        &self,
+        batch: &TopicBatch,
+        topic: &str,
+        schema_name: &str,
+        mut decode: impl FnMut(WireEncoding, &MessageHeader, &[u8]) -> Result<T, String>,
+    ) -> Result<Vec<T>, RecordingError> {
+        let mut out = Vec::new();
+        for (id, wire, _) in self.channels_of(topic, schema_name)? {
+            for (header, data) in batch.messages.get(&id).into_iter().flatten() {
+                let value = decode(wire, header, data)
+                    .map_err(|detail| bad_message(&self.path, topic, header, detail))?;
+                out.push((header.log_time, value));
+            }
+        }
+        // Stable: messages of one log time keep their file order.
+        out.sort_by_key(|(t, _)| *t);
+        Ok(out.into_iter().map(|(_, v)| v).collect())
     }
 
     /// Every message of `topic` (whose channels must carry `schema_name`) decoded by `decode`,
@@ -628,6 +669,30 @@ enum Source<'a> {
 
 /// Walks the messages of some channels, handing each to a closure (messages borrow the
 /// reader's decompressed chunk, so they cannot be returned by an ordinary iterator).
+/// Schema of pose topics.
+pub(crate) const POSE_SCHEMA: &str = "foxglove.PoseInFrame";
+
+/// A `foxglove.PoseInFrame` message with its log time and sequence.
+pub(crate) fn timed_pose(
+    wire: WireEncoding,
+    header: &MessageHeader,
+    data: &[u8],
+) -> Result<TimedPose, String> {
+    decode_pose_in_frame(wire, data).map(|p| TimedPose {
+        log_time_ns: header.log_time,
+        sequence: header.sequence,
+        timestamp_ns: p.timestamp_ns,
+        frame_id: p.frame_id,
+        pose: p.pose,
+    })
+}
+
+/// Messages of some topics, by channel, in log-time order ([`SessionReader::read_topics`]).
+#[derive(Debug, Default)]
+pub(crate) struct TopicBatch {
+    messages: HashMap<u16, Vec<(MessageHeader, Vec<u8>)>>,
+}
+
 struct MessageCursor<'a> {
     source: Source<'a>,
     file: &'a [u8],

@@ -3,6 +3,7 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::OnceLock;
 
 use prost::Message;
 
@@ -15,6 +16,7 @@ use crate::kinematics::{KneeKinematics, Side};
 use crate::model::Component;
 use crate::pose::Pose;
 use crate::recording::convert::WireEncoding;
+use crate::recording::reader::{POSE_SCHEMA, TopicBatch, timed_pose};
 use crate::recording::{RecordingError, SessionReader, TimedPose, names, topics};
 
 /// One component of a [`RecordedFrame`].
@@ -61,14 +63,38 @@ pub struct RecordedFrame {
 /// A finished tracking session opened for reading (checked like any [`SessionReader`]).
 pub struct TrackedRecording {
     reader: SessionReader,
+    /// The per-frame result topics, read in one pass on first use.
+    results: OnceLock<TopicBatch>,
 }
+
+/// The topics [`TrackedRecording`] reads.
+const RESULT_TOPICS: [&str; 8] = [
+    topics::DIAGNOSTICS,
+    topics::FEMORAL_POSE,
+    topics::TIBIAL_POSE,
+    topics::FEMORAL_POSE_CONVENTIONAL,
+    topics::TIBIAL_POSE_CONVENTIONAL,
+    topics::KINEMATICS,
+    topics::GROUND_TRUTH_FEMORAL_POSE,
+    topics::GROUND_TRUTH_TIBIAL_POSE,
+];
 
 impl TrackedRecording {
     /// Opens and checks the file (errors name it: not MCAP, truncated, corrupt).
     pub fn open(path: &Path) -> Result<Self, RecordingError> {
         Ok(Self {
             reader: SessionReader::open(path)?,
+            results: OnceLock::new(),
         })
+    }
+
+    /// The result topics' messages (read at the first call).
+    fn results(&self) -> Result<&TopicBatch, RecordingError> {
+        if let Some(batch) = self.results.get() {
+            return Ok(batch);
+        }
+        let batch = self.reader.read_topics(&RESULT_TOPICS)?;
+        Ok(self.results.get_or_init(|| batch))
     }
 
     /// The underlying reader.
@@ -135,7 +161,8 @@ impl TrackedRecording {
 
     fn poses_if_present(&self, topic: &str) -> Result<Vec<TimedPose>, RecordingError> {
         if self.reader.topics().iter().any(|t| t.topic == topic) {
-            self.reader.poses(topic)
+            self.reader
+                .decode_batch(self.results()?, topic, POSE_SCHEMA, timed_pose)
         } else {
             Ok(Vec::new())
         }
@@ -152,26 +179,31 @@ impl TrackedRecording {
         {
             return Ok(Vec::new());
         }
-        self.reader
-            .decode_all(topics::KINEMATICS, KINEMATICS_SCHEMA, |wire, _, data| {
+        self.reader.decode_batch(
+            self.results()?,
+            topics::KINEMATICS,
+            KINEMATICS_SCHEMA,
+            |wire, _, data| {
                 let m: KinematicsMessage = decode_protobuf(wire, data)?;
                 Ok((
                     m.frame_index,
                     m.capture_time_ns,
                     kinematics_from_message(&m),
                 ))
-            })
+            },
+        )
     }
 
     /// Every frame with a `/diagnostics` message, in log-time order, joined with its poses and
     /// kinematics by capture time. Refuses a file without `/diagnostics` (not a tracking
     /// session) with an error naming it.
     pub fn frames(&self) -> Result<Vec<RecordedFrame>, RecordingError> {
-        let diagnostics =
-            self.reader
-                .decode_all(topics::DIAGNOSTICS, DIAGNOSTICS_SCHEMA, |wire, _, data| {
-                    decode_protobuf::<DiagnosticsMessage>(wire, data)
-                })?;
+        let diagnostics = self.reader.decode_batch(
+            self.results()?,
+            topics::DIAGNOSTICS,
+            DIAGNOSTICS_SCHEMA,
+            |wire, _, data| decode_protobuf::<DiagnosticsMessage>(wire, data),
+        )?;
         let by_time = |poses: Vec<TimedPose>| -> HashMap<u64, Pose> {
             poses.into_iter().map(|p| (p.log_time_ns, p.pose)).collect()
         };
