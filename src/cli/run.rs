@@ -3,6 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
+use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -13,7 +14,11 @@ use fluorotrack::pipeline::messages::StageId;
 use fluorotrack::pipeline::session::{
     PipelineConfig, SessionPlan, prepare, run_in_process, run_stage_process,
 };
-use fluorotrack::pipeline::supervisor::{clean_stale_sessions, runtime_root, supervise};
+use fluorotrack::pipeline::supervisor::{
+    SupervisorObserver, clean_stale_sessions, runtime_root, supervise_with,
+};
+use fluorotrack::recording::topics;
+use fluorotrack::recording::track::TrackedRecording;
 
 /// `fluorotrack run`.
 #[derive(Args)]
@@ -130,16 +135,43 @@ fn run_session(
         out.display(),
         if in_process { "threads" } else { "processes" }
     );
+    let mut clock = ReadyClock(None);
     let result = if in_process {
+        clock.0 = Some(Instant::now());
         run_in_process(&plan, stop).map(|s| serde_json::json!({ "session": s }))
     } else {
         let exe = std::env::current_exe().context("locating the fluorotrack binary")?;
-        supervise(&plan, &exe, stop, |_, _| {}).map(|r| serde_json::json!({ "supervisor": r }))
+        supervise_with(&plan, &exe, stop, &mut clock)
+            .map(|r| serde_json::json!({ "supervisor": r }))
     };
+    let streamed_s = clock.0.map(|t| t.elapsed().as_secs_f64());
     let _ = std::fs::remove_dir_all(&dir);
     let mut summary = result.context("running the pipeline")?;
     if !out.exists() {
         bail!("the recorder did not finish {}", out.display());
+    }
+    // Frames through the whole pipeline per second: from every stage ready (threads: from
+    // the start) to the finished recording, without preparing the session before or the
+    // evaluation after.
+    let recorded = TrackedRecording::open(out)
+        .ok()
+        .and_then(|r| {
+            r.reader()
+                .topics()
+                .into_iter()
+                .find(|t| t.topic == topics::DIAGNOSTICS)
+        })
+        .map_or(0, |t| t.message_count);
+    if let Some(seconds) = streamed_s.filter(|&s| s > 0.0) {
+        let fps = recorded as f64 / seconds;
+        if json {
+            summary["throughput"] =
+                serde_json::json!({ "frames": recorded, "seconds": seconds, "fps": fps });
+        } else {
+            println!(
+                "pipeline: {recorded} frames in {seconds:.2} s from the stages' readiness to the finished recording ({fps:.1} frames/s)"
+            );
+        }
     }
     match evaluate_recording(out) {
         Ok(report) => {
@@ -156,6 +188,15 @@ fn run_session(
     }
     println!("recording: {}", out.display());
     Ok(())
+}
+
+/// When every stage process was ready: the start of the stream.
+struct ReadyClock(Option<Instant>);
+
+impl SupervisorObserver for ReadyClock {
+    fn ready(&mut self) {
+        self.0.get_or_insert_with(Instant::now);
+    }
 }
 
 pub(super) fn out_stem(out: &Path) -> String {
