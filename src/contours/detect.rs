@@ -35,6 +35,10 @@
 //!    sloping background is moved by `σ²·∂ₙ ln T`, read from the image beyond each point; with
 //!    predictions, assigned points are also moved back by the rim offset of the predicted
 //!    metal profile and by the curvature shift `σ²κ/2` of the predicted silhouette.
+//!
+//! What depends on the predictions only (their silhouettes, bands and rim offsets, about half
+//! the work of a band detection) is a [`PreparedPrediction`], which can be made before the
+//! frame arrives ([`detect_contours_prepared`]).
 
 use nalgebra::{Point2, Vector2};
 use serde::{Deserialize, Serialize};

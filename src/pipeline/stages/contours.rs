@@ -139,9 +139,9 @@ impl ContourStage {
     /// Prepares, before frame `frame_index` arrives, the silhouettes, bands and rim offsets
     /// of the starts it will most likely take ([`PreparedPrediction`]): for each tracked
     /// component the same kind of start as on the last frame ([`Predictor::alternatives`]
-    /// order) and the constant-acceleration one. [`process`](Self::process) then uses them if they are the chosen starts, and
-    /// detection on the frame costs about half as much. It changes no result: a start that
-    /// was not prepared is prepared when the frame comes.
+    /// order) and the constant-acceleration one. [`process`](Self::process) uses them where
+    /// they are the chosen starts, and detection on the frame then costs about half as much.
+    /// It changes no result: a start that was not prepared is prepared when the frame comes.
     ///
     /// [`Predictor::alternatives`]: crate::pipeline::stages::predictor::Predictor::alternatives
     pub fn prepare(
