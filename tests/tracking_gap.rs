@@ -10,7 +10,11 @@ mod support;
 use fluorotrack::model::Component;
 use fluorotrack::pipeline::messages::{COMPONENTS, FrameHeader, Status};
 use fluorotrack::pipeline::session::{PipelineConfig, SessionPlan, prepare};
+use fluorotrack::pipeline::stages::contours::ContourStage;
 use fluorotrack::pipeline::stages::correction::CorrectionStage;
+use fluorotrack::pipeline::stages::depth::DepthStage;
+use fluorotrack::pipeline::stages::predictor::Predictor;
+use fluorotrack::pipeline::stages::registration::RegistrationStage;
 use fluorotrack::pose::PoseError;
 use fluorotrack::synthetic::world::{SynthSettings, SyntheticWorld};
 
@@ -35,6 +39,30 @@ fn plan(dir: &std::path::Path) -> SessionPlan {
     // file sets the same value.
     unsafe { std::env::set_var("FLUOROTRACK_CACHE_DIR", &cache) };
     prepare(&config, &text, &dir.join("unused.mcap"), dir).expect("session prepared")
+}
+
+/// A session's per-frame stages, from the contour stage on, fresh.
+struct Stages {
+    contours: ContourStage,
+    predictor: Predictor,
+    registrations: Vec<RegistrationStage>,
+    depths: Vec<DepthStage>,
+}
+
+fn stages(plan: &SessionPlan) -> Stages {
+    let (contours, predictor) = plan.contour_stage().expect("contour stage");
+    Stages {
+        contours,
+        predictor,
+        registrations: COMPONENTS
+            .iter()
+            .map(|&c| plan.registration_stage(c).expect("registration stage"))
+            .collect(),
+        depths: COMPONENTS
+            .iter()
+            .map(|&c| plan.depth_stage(c).expect("depth stage"))
+            .collect(),
+    }
 }
 
 /// The synthetic chair rise the tests track.
@@ -70,15 +98,12 @@ fn track_without(lost: std::ops::RangeInclusive<u64>) -> Vec<Row> {
     let dir = tempfile::tempdir().expect("temp dir");
     let plan = plan(dir.path());
     let correction = plan.correction_stage().expect("correction stage");
-    let (mut contours, mut predictor) = plan.contour_stage().expect("contour stage");
-    let mut registrations: Vec<_> = COMPONENTS
-        .iter()
-        .map(|&c| plan.registration_stage(c).expect("registration stage"))
-        .collect();
-    let depths: Vec<_> = COMPONENTS
-        .iter()
-        .map(|&c| plan.depth_stage(c).expect("depth stage"))
-        .collect();
+    let Stages {
+        mut contours,
+        mut predictor,
+        mut registrations,
+        depths,
+    } = stages(&plan);
     let mut world = chair_rise();
     let mut corrected = vec![0u16; correction.output_len()];
     let mut rows = Vec::new();
@@ -226,15 +251,12 @@ fn preparing_the_next_frame_changes_no_result_and_is_used() {
         })
         .collect();
     let run = |prepare_next: bool| {
-        let (mut contours, mut predictor) = plan.contour_stage().expect("contour stage");
-        let mut registrations: Vec<_> = COMPONENTS
-            .iter()
-            .map(|&c| plan.registration_stage(c).expect("registration stage"))
-            .collect();
-        let depths: Vec<_> = COMPONENTS
-            .iter()
-            .map(|&c| plan.depth_stage(c).expect("depth stage"))
-            .collect();
+        let Stages {
+            mut contours,
+            mut predictor,
+            mut registrations,
+            depths,
+        } = stages(&plan);
         let mut out = Vec::new();
         for (header, pixels) in &frames {
             let k = header.frame_index;
