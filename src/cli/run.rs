@@ -153,15 +153,7 @@ fn run_session(
     // Frames through the whole pipeline per second: from every stage ready (threads: from
     // the start) to the finished recording, without preparing the session before or the
     // evaluation after.
-    let recorded = TrackedRecording::open(out)
-        .ok()
-        .and_then(|r| {
-            r.reader()
-                .topics()
-                .into_iter()
-                .find(|t| t.topic == topics::DIAGNOSTICS)
-        })
-        .map_or(0, |t| t.message_count);
+    let recorded = TrackedRecording::open(out).map_or(0, |r| r.message_count(topics::DIAGNOSTICS));
     if let Some(seconds) = streamed_s.filter(|&s| s > 0.0) {
         let fps = recorded as f64 / seconds;
         if json {

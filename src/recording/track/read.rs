@@ -104,10 +104,17 @@ impl TrackedRecording {
 
     /// Whether the file has messages on `topic`.
     pub fn has_messages(&self, topic: &str) -> bool {
+        self.message_count(topic) > 0
+    }
+
+    /// Messages on `topic` (from the summary's statistics; 0 if the topic is absent).
+    pub fn message_count(&self, topic: &str) -> u64 {
         self.reader
             .topics()
             .iter()
-            .any(|t| t.topic == topic && t.message_count > 0)
+            .filter(|t| t.topic == topic)
+            .map(|t| t.message_count)
+            .sum()
     }
 
     /// The side recorded in the session metadata (`fluorotrack.track`), if any.
