@@ -23,11 +23,11 @@
 //!    **The gauge `J`.** S-distortion turns the image by an angle ∝ ρ (a cone at the centre)
 //!    that no polynomial follows there: the fitted `P`'s own Jacobian at `c` is turned by
 //!    ~6·10⁻⁴ rad, which turns the whole corrected image (0.3 px RMS on a 1024² frame,
-//!    although the shape is right to 0.03 px). So `J` is `dP/dx(c)` times the conformal part
-//!    (turn and scale) of the correction that an auxiliary fit with the S-distortion terms
-//!    `r̂·x̂, r̂·ŷ` (zero Jacobian at the centre) makes to it. `C`'s Jacobian at `c` is then the
-//!    unit matrix up to that small conformal factor, and `C` matches the ideal frame to
-//!    ~0.1 px RMS (`experiment calibration-check`).
+//!    although the shape is right to 0.03 px). So `J` is `dP/dx(c)` times the turn of the
+//!    correction that an auxiliary fit with the S-distortion terms `r̂·x̂, r̂·ŷ` (zero
+//!    Jacobian at the centre) makes to it; not its scale, which those terms bias by a few
+//!    10⁻⁴ (a depth bias of a few tenths of a millimetre). `C` then matches the ideal frame to
+//!    ~0.05 px RMS (`experiment calibration-check`).
 //! 4. **Inverse** `C⁻¹` (corrected → distorted, for remapping frames): a second polynomial
 //!    fitted to `C` on a dense sample of the calibrated disk, of the lowest order (≥ n) whose
 //!    round trip stays below 10⁻³ px, up to 9.
@@ -809,9 +809,12 @@ pub fn calibrate_distortion(
     // is turned by ~6·10⁻⁴ rad (0.3 px at the rim of a 1024² frame).
     let gauge = PolyMap::fit(best.order, GAUGE_S_TERMS, &norm, &px, &mm)
         .ok_or_else(|| fit_err("the gauge fit is singular".into()))?;
-    // Only the conformal part (rotation and scale) of the gauge fit's correction to the pure
-    // polynomial's Jacobian is taken: the cone is a rotation, and the extra terms make the
-    // fit's anisotropic part noisier.
+    // Only the rotation of the gauge fit's correction to the pure polynomial's Jacobian is
+    // taken: the cone is a rotation, the extra terms make the fit's anisotropic part noisier,
+    // and they bias its scale. On the synthetic grid (seeds 1–5) the gauge fit's scale at the
+    // centre was 1.3–4.1·10⁻⁴ too large (the corrected image magnified by that: 0.1–0.35 mm of
+    // depth at 850 mm), the pure polynomial's 0.6–1.2·10⁻⁴ too small; taking the scale from
+    // the latter cut the residual to the ideal frame from 0.07–0.16 to 0.04–0.10 px RMS.
     let j_pure = p.jacobian(&norm, &centre);
     let j_gauge = gauge.jacobian(&norm, &centre);
     let m = j_pure
@@ -819,6 +822,13 @@ pub fn calibrate_distortion(
         .ok_or_else(|| fit_err("the fitted map is singular at the image centre".into()))?
         * j_gauge;
     let (ca, cb) = (0.5 * (m[(0, 0)] + m[(1, 1)]), 0.5 * (m[(1, 0)] - m[(0, 1)]));
+    let turn = ca.hypot(cb);
+    if turn <= 0.0 || !turn.is_finite() {
+        return Err(fit_err(
+            "the gauge fit is singular at the image centre".into(),
+        ));
+    }
+    let (ca, cb) = (ca / turn, cb / turn);
     let j = j_pure * Matrix2::new(ca, -cb, cb, ca);
     let (correction, mm_per_px) = correction_from_lattice_fit(&p, &j, &norm, &centre)
         .ok_or_else(|| fit_err("the fitted map is singular at the image centre".into()))?;
