@@ -496,3 +496,63 @@ fn robust_weights_ignore_spurious_edges_that_pull_least_squares_off() {
         robust.as_mm_deg()
     );
 }
+
+/// The near mirror pose of a tibial tray seen a few degrees off edge-on (`mirror_candidates`)
+/// is a second minimum of the conventional fit, tilted the other way with its depth ~5 mm off
+/// to make up the perspective. From a fit that settled there, the depth curve alone stays; with
+/// the mirror restart (`DepthParams::mirror_max_deg`) the refinement returns to the true pose.
+#[test]
+fn mirror_restart_leaves_the_tibial_trays_mirror_minimum() {
+    use fluorotrack::depth::{DepthParams, refine_depth};
+    use fluorotrack::registration::lm::{LmParams, solve};
+    let fx = fixture(Component::Tibial);
+    let c = fx.map.centroid_model();
+    // Views whose mirror lies 5.3° and 7.2° from the truth.
+    for view in [0, 7] {
+        let truth = view_pose(Component::Tibial, view, VIEWS, DISTANCE_MM);
+        let points = exact_contours(&fx.mesh, &truth);
+        let mut cost = RayCost::new(&fx.map, &scope(), &points);
+        let mirror = mirror_candidates(&truth, &c)
+            .into_iter()
+            .min_by(|a, b| {
+                a.rotation
+                    .angle_to(&truth.rotation)
+                    .total_cmp(&b.rotation.angle_to(&truth.rotation))
+            })
+            .expect("a pose has mirror poses");
+        let fit = solve(&mut cost, &mirror, Hints::Global, &LmParams::default());
+        let settled = PoseError::between(&fit.pose, &truth);
+        assert!(
+            fit.converged() && settled.translation_mm.z.abs() > 3.0,
+            "view {view}: the fit from the mirror should settle in its own minimum: {:?}",
+            settled.as_mm_deg()
+        );
+        let refine = |mirror_max_deg| {
+            let params = DepthParams {
+                mirror_max_deg,
+                ..Default::default()
+            };
+            let mut cost = RayCost::new(&fx.map, &scope(), &points);
+            let lambdas = &fit.evaluation.lambdas;
+            refine_depth(&mut cost, &fit.pose, lambdas, &params, &LmParams::default())
+        };
+        let plain = refine(None);
+        let e = PoseError::between(&plain.pose, &truth);
+        assert!(
+            !plain.mirrored && e.translation_mm.z.abs() > 3.0,
+            "view {view}: the curve alone left the mirror minimum: {:?}",
+            e.as_mm_deg()
+        );
+        let restarted = refine(Some(8.0));
+        let e = PoseError::between(&restarted.pose, &truth);
+        assert!(
+            restarted.mirrored
+                && e.translation_mm.z.abs() < 0.5
+                && e.in_plane_mm() < 0.05
+                && e.angle_rad().to_degrees() < 0.1,
+            "view {view}: with the mirror restart: mirrored {}, error {:?}",
+            restarted.mirrored,
+            e.as_mm_deg()
+        );
+    }
+}

@@ -10,6 +10,10 @@
 //! while the best sample sits at an end of the window — the minimum is outside it — the window
 //! is moved to that end and widened, until the minimum is bracketed, so that starts 10–30 mm
 //! off in depth (typical of real initial guesses) still converge.
+//!
+//! Either may first restart LM from the start's near mirror pose
+//! ([`DepthParams::mirror_max_deg`]), the depth–tilt ambiguity of a near-symmetric component
+//! that the curve, sampled with the tilt frozen, cannot resolve.
 
 pub mod polynomial;
 
@@ -19,6 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::pose::Pose;
 use crate::registration::cost::{Hints, RayCost};
 use crate::registration::lm::{LmParams, solve};
+use crate::registration::mirror_candidates;
 
 /// How the depth window is handled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -56,6 +61,24 @@ pub struct DepthParams {
     pub max_offset_mm: f64,
     /// LM iterations per profile sample.
     pub profile_iterations: usize,
+    /// Before the curve, LM is restarted from each mirror pose of the start
+    /// ([`mirror_candidates`]: the proper rotations a single view can hardly tell from it for
+    /// a near mirror-symmetric model) that lies within this angle (deg) of it, and the curve
+    /// is sampled around the lowest fit. `None` for none (the paper's curve alone).
+    ///
+    /// A tibial tray seen a few degrees off edge-on has a near mirror pose, tilted the other
+    /// way with its depth a few mm off to make up the perspective. A track that enters it (at
+    /// a reversal of the motion, where the prediction is poor) stays there, because every
+    /// later start is predicted from it, and a curve sampled with the tilt frozen cannot leave.
+    pub mirror_max_deg: Option<f64>,
+    /// LM iterations of each mirror restart.
+    pub mirror_iterations: usize,
+    /// A mirror fit replaces the start only when its RMSD is lower by this fraction. Near
+    /// edge-on the two poses fit equally well within the contour noise (the tibial tray of the
+    /// synthetic chair rise near standing: within 7 %, either way), and jumping on every small
+    /// gain would flip the track between them; a track caught in the wrong one fits 11–36 %
+    /// worse than the mirror (measured on the way back down).
+    pub mirror_margin: f64,
     /// Most rays the RMSD curve samples (every k-th contour point beyond that); `None` for
     /// all. The curve is compared with itself, so a uniform subset changes its noise, not its
     /// minimum; a tracker uses this to stay within its frame budget.
@@ -74,6 +97,9 @@ impl Default for DepthParams {
             max_offset_mm: 60.0,
             profile_iterations: 8,
             max_rays: None,
+            mirror_max_deg: None,
+            mirror_iterations: 20,
+            mirror_margin: 0.1,
         }
     }
 }
@@ -106,11 +132,14 @@ pub struct DepthWindow {
 /// Result of a depth refinement.
 #[derive(Debug, Clone, Serialize)]
 pub struct DepthOutcome {
-    /// Pose moved to the refined depth (other DOF untouched).
+    /// Pose moved to the refined depth (other DOF untouched, unless a mirror restart or the
+    /// profile strategy re-fitted them).
     #[serde(skip)]
     pub pose: Pose,
-    /// Total move along F→G (mm).
+    /// Total move along F→G (mm), a mirror restart's included.
     pub offset_mm: f64,
+    /// Whether a mirror restart replaced the start (see [`DepthParams::mirror_max_deg`]).
+    pub mirrored: bool,
     /// Unit direction of the F→G line, camera frame.
     #[serde(skip)]
     pub direction: Vector3<f64>,
@@ -167,8 +196,6 @@ pub fn refine_depth(
         relative_decrease_tol: 1e-6,
         ..*lm
     };
-    // Profile samples fitted so far: (offset, pose, minimisers).
-    let mut fitted: Vec<(f64, Pose, Vec<[f64; 2]>)> = vec![(0.0, *pose, lambdas.to_vec())];
     // The fixed-pose curve may run on a uniform subset of the rays (`max_rays`).
     let ray_step = params
         .max_rays
@@ -180,22 +207,51 @@ pub fn refine_depth(
     } else {
         Vec::new()
     };
+    // The curve is sampled around `base`: the start, or the mirror fit that beat it.
+    let mut base = *pose;
+    let mut base_offset = 0.0;
+    let mut base_hints: Vec<[f64; 2]> = if ray_step > 1 {
+        curve_hints
+    } else {
+        lambdas.to_vec()
+    };
+    let mut mirrored = false;
+    if let Some(max_deg) = params.mirror_max_deg.filter(|d| d.is_finite() && *d > 0.0) {
+        let c: &mut RayCost<'_> = match curve_cost.as_mut() {
+            Some(sub) => sub,
+            None => &mut *cost,
+        };
+        let found = mirror_restart(c, pose, &base_hints, max_deg.to_radians(), params, lm);
+        evaluations += found.evaluations;
+        if let Some((p, hints)) = found.better {
+            base_offset = (c.centroid_camera(&p) - c.centroid_camera(pose)).dot(&u);
+            base = p;
+            base_hints = hints;
+            mirrored = true;
+        }
+    }
+    // Profile samples fitted so far: (offset, pose, minimisers).
+    let mut fitted: Vec<(f64, Pose, Vec<[f64; 2]>)> = vec![(0.0, base, base_hints.clone())];
     let mut sample = |o: f64, evaluations: &mut usize| -> f64 {
         if !profile {
             *evaluations += 1;
-            let (c, h): (&mut RayCost<'_>, &[[f64; 2]]) = match curve_cost.as_mut() {
-                Some(sub) => (sub, &curve_hints),
-                None => (&mut *cost, lambdas),
+            let c: &mut RayCost<'_> = match curve_cost.as_mut() {
+                Some(sub) => sub,
+                None => &mut *cost,
             };
             return c
-                .evaluate(&moved(pose, &u, o), Hints::Shifted(h, u * o), false)
+                .evaluate(
+                    &moved(&base, &u, o),
+                    Hints::Shifted(&base_hints, u * o),
+                    false,
+                )
                 .rmsd_mm();
         }
         let nearest = fitted
             .iter()
             .min_by(|a, b| (a.0 - o).abs().total_cmp(&(b.0 - o).abs()))
             .map(|(oo, p, l)| (*oo, *p, l.clone()));
-        let (o0, p0, l0) = nearest.unwrap_or((0.0, *pose, lambdas.to_vec()));
+        let (o0, p0, l0) = nearest.unwrap_or((0.0, base, base_hints.clone()));
         let start = moved(&p0, &u, o - o0);
         let out = solve(cost, &start, Hints::Shifted(&l0, u * (o - o0)), &profile_lm);
         *evaluations += out.evaluations;
@@ -255,24 +311,87 @@ pub fn refine_depth(
             .iter()
             .min_by(|a, b| (a.0 - chosen).abs().total_cmp(&(b.0 - chosen).abs()))
             .map(|(o, p, l)| (*o, *p, l.clone()))
-            .unwrap_or((0.0, *pose, lambdas.to_vec()));
+            .unwrap_or((0.0, base, base_hints.clone()));
         (moved(&p, &u, chosen - o), l)
     } else {
-        // Each minimiser moves about `chosen·(u·d_i)` along its ray with the model.
+        // Each minimiser moves about `offset·(u·d_i)` along its ray with the model (a mirror
+        // fit's turn aside: its hints only seed the final LM's ray searches).
+        let offset = base_offset + chosen;
         let shifted = lambdas
             .iter()
             .zip(cost.directions())
-            .map(|(l, d)| l.map(|x| x + chosen * u.dot(d)))
+            .map(|(l, d)| l.map(|x| x + offset * u.dot(d)))
             .collect();
-        (moved(pose, &u, chosen), shifted)
+        (moved(&base, &u, chosen), shifted)
     };
     DepthOutcome {
         pose: pose_out,
-        offset_mm: chosen,
+        offset_mm: base_offset + chosen,
+        mirrored,
         direction: u,
         windows,
         evaluations,
         lambdas: lambdas_out,
+    }
+}
+
+/// What [`mirror_restart`] found.
+struct MirrorRestart {
+    /// RMSD evaluations made.
+    evaluations: usize,
+    /// The better fit, if one was: its pose and ray minimisers.
+    better: Option<(Pose, Vec<[f64; 2]>)>,
+}
+
+/// Runs LM from each mirror pose of `pose` ([`mirror_candidates`]) within `max_rad` of it,
+/// and returns the lowest fit if its RMSD beats the start's by `params.mirror_margin`. The
+/// other mirror poses of a model (half-turns for a tibial tray, 7–9° away for the femoral
+/// component of the synthetic chair rise, where they fit 15 times worse) are not tried.
+fn mirror_restart(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    hints: &[[f64; 2]],
+    max_rad: f64,
+    params: &DepthParams,
+    lm: &LmParams,
+) -> MirrorRestart {
+    let mut evaluations = 0;
+    let mut start_rmsd = None;
+    let restart_lm = LmParams {
+        max_iterations: params.mirror_iterations.max(1),
+        lock_depth_first: false,
+        lock_depth_always: false,
+        silhouette_aid: false,
+        stop_after_coarse: false,
+        ..*lm
+    };
+    let mut best: Option<(f64, Pose, Vec<[f64; 2]>)> = None;
+    let near = mirror_candidates(pose, &cost.map().centroid_model())
+        .into_iter()
+        .filter(|m| m.rotation.angle_to(&pose.rotation) <= max_rad);
+    for mirror in near {
+        let start = *start_rmsd.get_or_insert_with(|| {
+            evaluations += 1;
+            cost.evaluate(pose, Hints::Shifted(hints, Vector3::zeros()), false)
+                .rmsd_mm()
+        });
+        let out = solve(
+            cost,
+            &mirror,
+            Hints::Shifted(hints, Vector3::zeros()),
+            &restart_lm,
+        );
+        evaluations += out.evaluations;
+        if out.converged()
+            && out.rmsd_mm < start * (1.0 - params.mirror_margin)
+            && best.as_ref().is_none_or(|b| out.rmsd_mm < b.0)
+        {
+            best = Some((out.rmsd_mm, out.pose, out.evaluation.lambdas));
+        }
+    }
+    MirrorRestart {
+        evaluations,
+        better: best.map(|(_, p, l)| (p, l)),
     }
 }
 

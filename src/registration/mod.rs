@@ -100,10 +100,17 @@ impl Default for RegistrationParams {
     }
 }
 
+/// How near a mirror pose must be for the tracking settings to try it before the depth
+/// curve (deg; [`DepthParams::mirror_max_deg`]). On the synthetic chair rise the tibial tray's
+/// near mirror lies 0.3–2° from the fit and the femoral component's 7–9°, where it fits 15
+/// times worse: 6° tries the one and spares the other.
+pub const TRACKING_MIRROR_MAX_DEG: f64 = 6.0;
+
 impl RegistrationParams {
     /// Settings for frame-to-frame tracking from the previous frame's pose: LM without its
-    /// coarse stage or global confirmation ([`LmParams::tracking`]), no restarts, and the depth
-    /// curve sampled on at most 500 rays.
+    /// coarse stage or global confirmation ([`LmParams::tracking`]), no restarts, the near
+    /// mirror pose tried before the depth curve ([`TRACKING_MIRROR_MAX_DEG`]), and the curve
+    /// sampled on at most 500 rays.
     pub fn tracking() -> Self {
         let d = Self::default();
         Self {
@@ -114,6 +121,7 @@ impl RegistrationParams {
             },
             depth: DepthParams {
                 max_rays: Some(500),
+                mirror_max_deg: Some(TRACKING_MIRROR_MAX_DEG),
                 ..d.depth
             },
             ..d

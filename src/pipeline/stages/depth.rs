@@ -90,6 +90,14 @@ impl DepthStage {
                     h.reason = Reason::new(&format!("depth refinement {why}"));
                     return h;
                 }
+                if let Some(d) = r.depth.as_ref().filter(|d| d.mirrored) {
+                    tracing::debug!(
+                        frame = conventional.frame_index,
+                        component = self.component.name(),
+                        offset_mm = d.offset_mm,
+                        "depth refinement started from the near mirror pose"
+                    );
+                }
                 h.pose = PoseWire::from(&r.pose);
                 h.rmsd_mm = r.rmsd_mm;
                 h.iterations = r.iterations as u32;
