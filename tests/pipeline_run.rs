@@ -176,6 +176,24 @@ fn bad_configs_and_busy_outputs_are_refused_with_the_reason() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.toml") && err.contains("frams"), "{err}");
+    // A value out of range that parses: refused with the file and the setting.
+    let range = dir.path().join("range.toml");
+    std::fs::write(
+        &range,
+        "[capture]\nadapter = \"synthetic\"\nframes = 3\n[tracking]\nmirror_restart_deg = -2.0\n",
+    )
+    .unwrap();
+    let out = Command::new(bin())
+        .args(["run", "--config", range.to_str().unwrap(), "--out"])
+        .arg(dir.path().join("z.mcap"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("range.toml") && err.contains("mirror_restart_deg"),
+        "{err}"
+    );
     let missing = Command::new(bin())
         .args(["replay", "/nonexistent/in.mcap", "--out"])
         .arg(dir.path().join("y.mcap"))
@@ -191,7 +209,11 @@ fn the_default_configs_start_near_the_synthetic_first_frame() {
     use fluorotrack::synthetic::world::{SynthSettings, SyntheticWorld};
     let world = SyntheticWorld::new(SynthSettings::default()).unwrap();
     let truth = world.truth()[0];
-    for name in ["configs/chair_rise_live.toml", "configs/replay.toml"] {
+    for name in [
+        "configs/chair_rise_live.toml",
+        "configs/chair_rise_cycles.toml",
+        "configs/replay.toml",
+    ] {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(name);
         let config = PipelineConfig::load(&path).unwrap();
         for (spec, t) in [

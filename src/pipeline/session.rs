@@ -37,9 +37,9 @@ use crate::kinematics::Side;
 use crate::model::{Component, TriMesh, stl};
 use crate::pose::{Pose, pose_from_euler312};
 use crate::recording::track::{TrackSessionInfo, TrackWriter};
-use crate::registration::RegistrationParams;
 use crate::registration::distance_map::{DistanceMap, DistanceMapParams};
 use crate::registration::lm::Robust;
+use crate::registration::{RegistrationParams, TRACKING_MIRROR_MAX_DEG};
 
 /// Why a session could not be set up or run. Every variant names the file or setting.
 #[derive(Debug, thiserror::Error)]
@@ -122,6 +122,10 @@ pub struct TrackingParams {
     /// frames-check-style fits of the mid-rise tibia 5.9 → 1.3 mm). The first frame's cold
     /// fit stays plain least squares (robust weights with its restarts do not converge).
     pub robust: Robust,
+    /// Before its depth curve, the depth stage restarts LM from a mirror pose within this
+    /// many degrees of the fit and keeps it if it fits 10 % better
+    /// ([`crate::depth::DepthParams::mirror_max_deg`]); 0 turns the restart off.
+    pub mirror_restart_deg: f64,
     /// Fewest contour points to register a component.
     pub min_points: usize,
     /// LM iterations per fit while tracking.
@@ -143,6 +147,7 @@ impl Default for TrackingParams {
             recentre: true,
             recover_iterations: 120,
             robust: Robust::HuberThenTukey,
+            mirror_restart_deg: TRACKING_MIRROR_MAX_DEG,
             min_points: 30,
             max_iterations: 60,
             result_timeout_ms: 1500,
@@ -221,10 +226,26 @@ impl PipelineConfig {
             path: path.to_path_buf(),
             detail: format!("cannot read: {e}"),
         })?;
-        toml::from_str(&text).map_err(|e| SessionError::Config {
+        let config: Self = toml::from_str(&text).map_err(|e| SessionError::Config {
             path: path.to_path_buf(),
             detail: e.to_string(),
-        })
+        })?;
+        config.check().map_err(|detail| SessionError::Config {
+            path: path.to_path_buf(),
+            detail,
+        })?;
+        Ok(config)
+    }
+
+    /// Settings out of range that the parser cannot refuse by type.
+    pub fn check(&self) -> Result<(), String> {
+        let mirror_deg = self.tracking.mirror_restart_deg;
+        if !(mirror_deg.is_finite() && (0.0..=45.0).contains(&mirror_deg)) {
+            return Err(format!(
+                "tracking.mirror_restart_deg = {mirror_deg} must lie in 0..=45 (degrees; 0 for no mirror restart)"
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -298,6 +319,8 @@ pub fn prepare(
     out: &Path,
     dir: &Path,
 ) -> Result<SessionPlan, SessionError> {
+    // A config built in code (`fluorotrack track`) has not been through `load`.
+    config.check().map_err(setup)?;
     std::fs::create_dir_all(dir)
         .map_err(|e| setup(format!("cannot create {}: {e}", dir.display())))?;
     let source = open_source(&config.capture, &OpenOptions::default()).map_err(setup)?;
@@ -523,6 +546,8 @@ impl SessionPlan {
         let mut tracking = RegistrationParams::tracking();
         tracking.lm.max_iterations = t.max_iterations;
         tracking.lm.robust = t.robust;
+        tracking.depth.mirror_max_deg =
+            (t.mirror_restart_deg > 0.0).then_some(t.mirror_restart_deg);
         let mut recovery = tracking;
         recovery.lm.max_iterations = t.recover_iterations;
         Schedules {
