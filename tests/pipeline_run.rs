@@ -166,34 +166,31 @@ fn replaying_a_very_short_recording_loses_no_frame() {
 #[test]
 fn bad_configs_and_busy_outputs_are_refused_with_the_reason() {
     let (dir, _) = setup();
-    let bad = dir.path().join("bad.toml");
-    std::fs::write(&bad, "[capture]\nadapter = \"synthetic\"\nframs = 3\n").unwrap();
-    let out = Command::new(bin())
-        .args(["run", "--config", bad.to_str().unwrap(), "--out"])
-        .arg(dir.path().join("x.mcap"))
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("bad.toml") && err.contains("frams"), "{err}");
-    // A value out of range that parses: refused with the file and the setting.
-    let range = dir.path().join("range.toml");
-    std::fs::write(
-        &range,
-        "[capture]\nadapter = \"synthetic\"\nframes = 3\n[tracking]\nmirror_restart_deg = -2.0\n",
-    )
-    .unwrap();
-    let out = Command::new(bin())
-        .args(["run", "--config", range.to_str().unwrap(), "--out"])
-        .arg(dir.path().join("z.mcap"))
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("range.toml") && err.contains("mirror_restart_deg"),
-        "{err}"
-    );
+    // An unknown key, and a value out of range that parses: each refused with the file and
+    // the setting.
+    for (name, text, setting) in [
+        (
+            "bad.toml",
+            "[capture]\nadapter = \"synthetic\"\nframs = 3\n",
+            "frams",
+        ),
+        (
+            "range.toml",
+            "[capture]\nadapter = \"synthetic\"\nframes = 3\n[tracking]\nmirror_restart_deg = -2.0\n",
+            "mirror_restart_deg",
+        ),
+    ] {
+        let config = dir.path().join(name);
+        std::fs::write(&config, text).unwrap();
+        let out = Command::new(bin())
+            .args(["run", "--config", config.to_str().unwrap(), "--out"])
+            .arg(dir.path().join("x.mcap"))
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(name) && err.contains(setting), "{err}");
+    }
     let missing = Command::new(bin())
         .args(["replay", "/nonexistent/in.mcap", "--out"])
         .arg(dir.path().join("y.mcap"))
