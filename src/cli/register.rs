@@ -150,7 +150,8 @@ pub struct FramesCheckArgs {
     #[arg(long, default_value_t = 29)]
     pub frames: usize,
     /// Register with the tracking settings (`RegistrationParams::tracking()`: no coarse
-    /// stage, no restarts, no global confirmation), as the streaming tracker does.
+    /// stage, no restarts, no global confirmation, the near mirror pose tried before the depth
+    /// curve), as the streaming tracker does.
     #[arg(long)]
     pub tracking: bool,
     /// Also print one line per frame and component (errors, points, why a fit was refused).
