@@ -8,7 +8,9 @@
 mod support;
 
 use fluorotrack::model::Component;
-use fluorotrack::pipeline::messages::{COMPONENTS, FrameHeader, Status};
+use fluorotrack::pipeline::messages::{
+    COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseHeader, Status,
+};
 use fluorotrack::pipeline::session::{PipelineConfig, SessionPlan, prepare};
 use fluorotrack::pipeline::stages::contours::ContourStage;
 use fluorotrack::pipeline::stages::correction::CorrectionStage;
@@ -65,6 +67,31 @@ fn stages(plan: &SessionPlan) -> Stages {
     }
 }
 
+impl Stages {
+    /// One frame through the stages, as the pipeline runs it: predict, detect, register and
+    /// refine each component, and feed the refined poses back to the predictor.
+    fn track(
+        &mut self,
+        header: &FrameHeader,
+        pixels: &[u16],
+    ) -> (ContourHeader, Vec<ContourPointWire>, Vec<PoseHeader>) {
+        let k = header.frame_index;
+        let predictions = COMPONENTS.map(|c| self.predictor.predict(c, k));
+        let alternatives = COMPONENTS.map(|c| self.predictor.alternatives(c, k));
+        let (contour_header, points) =
+            self.contours
+                .process(header, pixels, predictions, &alternatives);
+        let mut refined = Vec::new();
+        for (registration, depth) in self.registrations.iter_mut().zip(&self.depths) {
+            let (conventional, rays) = registration.process(&contour_header, &points);
+            let pose = depth.process(&conventional, &rays);
+            self.predictor.observe(&pose);
+            refined.push(pose);
+        }
+        (contour_header, points, refined)
+    }
+}
+
 /// The synthetic chair rise the tests track.
 fn chair_rise() -> SyntheticWorld {
     SyntheticWorld::new(SynthSettings {
@@ -98,25 +125,15 @@ fn track_without(lost: std::ops::RangeInclusive<u64>) -> Vec<Row> {
     let dir = tempfile::tempdir().expect("temp dir");
     let plan = plan(dir.path());
     let correction = plan.correction_stage().expect("correction stage");
-    let Stages {
-        mut contours,
-        mut predictor,
-        mut registrations,
-        depths,
-    } = stages(&plan);
+    let mut stages = stages(&plan);
     let mut world = chair_rise();
     let mut corrected = vec![0u16; correction.output_len()];
     let mut rows = Vec::new();
     for k in (0..FRAMES as u64).filter(|k| !lost.contains(k)) {
         let header = corrected_frame(&mut world, &correction, k, &mut corrected);
         let truth = world.truth()[k as usize];
-        let predictions = COMPONENTS.map(|c| predictor.predict(c, k));
-        let alternatives = COMPONENTS.map(|c| predictor.alternatives(c, k));
-        let (contour_header, points) =
-            contours.process(&header, &corrected, predictions, &alternatives);
-        for (i, &c) in COMPONENTS.iter().enumerate() {
-            let (conventional, rays) = registrations[i].process(&contour_header, &points);
-            let refined = depths[i].process(&conventional, &rays);
+        let (_, _, refined) = stages.track(&header, &corrected);
+        for (&c, refined) in COMPONENTS.iter().zip(&refined) {
             let truth = match c {
                 Component::Femoral => truth.camera_from_femoral,
                 Component::Tibial => truth.camera_from_tibial,
@@ -131,7 +148,6 @@ fn track_without(lost: std::ops::RangeInclusive<u64>) -> Vec<Row> {
                 error,
                 reason: refined.reason.as_str().to_owned(),
             });
-            predictor.observe(&refined);
         }
     }
     rows
@@ -251,34 +267,20 @@ fn preparing_the_next_frame_changes_no_result_and_is_used() {
         })
         .collect();
     let run = |prepare_next: bool| {
-        let Stages {
-            mut contours,
-            mut predictor,
-            mut registrations,
-            depths,
-        } = stages(&plan);
+        let mut stages = stages(&plan);
         let mut out = Vec::new();
         for (header, pixels) in &frames {
             let k = header.frame_index;
-            let predictions = COMPONENTS.map(|c| predictor.predict(c, k));
-            let alternatives = COMPONENTS.map(|c| predictor.alternatives(c, k));
-            let (contour_header, points) =
-                contours.process(header, pixels, predictions, &alternatives);
-            let mut poses = Vec::new();
-            for i in 0..2 {
-                let (conventional, rays) = registrations[i].process(&contour_header, &points);
-                let refined = depths[i].process(&conventional, &rays);
-                predictor.observe(&refined);
-                poses.push(refined.pose);
-            }
+            let (contour_header, points, refined) = stages.track(header, pixels);
+            let poses: Vec<_> = refined.iter().map(|r| r.pose).collect();
             if prepare_next {
-                let predictions = COMPONENTS.map(|c| predictor.predict(c, k + 1));
-                let alternatives = COMPONENTS.map(|c| predictor.alternatives(c, k + 1));
-                contours.prepare(k + 1, &predictions, &alternatives);
+                let predictions = COMPONENTS.map(|c| stages.predictor.predict(c, k + 1));
+                let alternatives = COMPONENTS.map(|c| stages.predictor.alternatives(c, k + 1));
+                stages.contours.prepare(k + 1, &predictions, &alternatives);
             }
             out.push((contour_header, points, poses));
         }
-        (out, contours.prepared_hits())
+        (out, stages.contours.prepared_hits())
     };
     let (plain, no_hits) = run(false);
     let (prepared, hits) = run(true);
