@@ -179,6 +179,11 @@ fn bad_configs_and_busy_outputs_are_refused_with_the_reason() {
             "[capture]\nadapter = \"synthetic\"\nframes = 3\n[tracking]\nmirror_restart_deg = -2.0\n",
             "mirror_restart_deg",
         ),
+        (
+            "gain.toml",
+            "[capture]\nadapter = \"synthetic\"\nframes = 3\n[tracking]\nmirror_prior_gain_mm = -1.0\n",
+            "mirror_prior_gain_mm",
+        ),
     ] {
         let config = dir.path().join(name);
         std::fs::write(&config, text).unwrap();

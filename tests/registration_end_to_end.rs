@@ -22,8 +22,8 @@ use fluorotrack::pose::{Pose, PoseError, apply_camera_increment};
 use fluorotrack::registration::cost::{Hints, RayCost};
 use fluorotrack::registration::distance_map::{DistanceMap, DistanceMapParams};
 use fluorotrack::registration::{
-    Method, Registration, RegistrationError, RegistrationParams, mirror_candidates, register,
-    register_warm,
+    Method, Registration, RegistrationError, RegistrationParams, mirror_candidates,
+    refine_registration, register, register_warm,
 };
 use fluorotrack::synthetic::silhouette::{ContourPrecision, Silhouette};
 
@@ -497,62 +497,147 @@ fn robust_weights_ignore_spurious_edges_that_pull_least_squares_off() {
     );
 }
 
+/// Tibial views 0 and 7 (mirror poses 5.3° and 7.2° from the truth), each with its truth, its
+/// exact contours, and the LM fit from the nearest mirror pose, which settles in its own
+/// minimum ~5 mm off in depth.
+fn tibial_mirror_minima() -> Vec<(
+    Pose,
+    Vec<ContourPoint>,
+    fluorotrack::registration::lm::LmOutcome,
+)> {
+    use fluorotrack::registration::lm::{LmParams, solve};
+    let fx = fixture(Component::Tibial);
+    let c = fx.map.centroid_model();
+    [0, 7]
+        .into_iter()
+        .map(|view| {
+            let truth = view_pose(Component::Tibial, view, VIEWS, DISTANCE_MM);
+            let points = exact_contours(&fx.mesh, &truth);
+            let mut cost = RayCost::new(&fx.map, &scope(), &points);
+            let mirror = mirror_candidates(&truth, &c)
+                .into_iter()
+                .min_by(|a, b| {
+                    a.rotation
+                        .angle_to(&truth.rotation)
+                        .total_cmp(&b.rotation.angle_to(&truth.rotation))
+                })
+                .expect("a pose has mirror poses");
+            let fit = solve(&mut cost, &mirror, Hints::Global, &LmParams::default());
+            let settled = PoseError::between(&fit.pose, &truth);
+            assert!(
+                fit.converged() && settled.translation_mm.z.abs() > 3.0,
+                "view {view}: the fit from the mirror should settle in its own minimum: {:?}",
+                settled.as_mm_deg()
+            );
+            (truth, points, fit)
+        })
+        .collect()
+}
+
+/// Depth refinement of a tibial fit with the given settings.
+fn refine_tibial(
+    points: &[ContourPoint],
+    fit: &fluorotrack::registration::lm::LmOutcome,
+    params: &fluorotrack::depth::DepthParams,
+) -> fluorotrack::depth::DepthOutcome {
+    use fluorotrack::depth::refine_depth;
+    use fluorotrack::registration::lm::LmParams;
+    let fx = fixture(Component::Tibial);
+    let mut cost = RayCost::new(&fx.map, &scope(), points);
+    let lambdas = &fit.evaluation.lambdas;
+    refine_depth(&mut cost, &fit.pose, lambdas, params, &LmParams::default())
+}
+
 /// The near mirror pose of a tibial tray seen a few degrees off edge-on (`mirror_candidates`)
 /// is a second minimum of the conventional fit, tilted the other way with its depth ~5 mm off
 /// to make up the perspective. From a fit that settled there, the depth curve alone stays; with
 /// the mirror restart (`DepthParams::mirror_max_deg`) the refinement returns to the true pose.
 #[test]
 fn mirror_restart_leaves_the_tibial_trays_mirror_minimum() {
-    use fluorotrack::depth::{DepthParams, refine_depth};
-    use fluorotrack::registration::lm::{LmParams, solve};
-    let fx = fixture(Component::Tibial);
-    let c = fx.map.centroid_model();
-    // Views whose mirror lies 5.3° and 7.2° from the truth.
-    for view in [0, 7] {
-        let truth = view_pose(Component::Tibial, view, VIEWS, DISTANCE_MM);
-        let points = exact_contours(&fx.mesh, &truth);
-        let mut cost = RayCost::new(&fx.map, &scope(), &points);
-        let mirror = mirror_candidates(&truth, &c)
-            .into_iter()
-            .min_by(|a, b| {
-                a.rotation
-                    .angle_to(&truth.rotation)
-                    .total_cmp(&b.rotation.angle_to(&truth.rotation))
-            })
-            .expect("a pose has mirror poses");
-        let fit = solve(&mut cost, &mirror, Hints::Global, &LmParams::default());
-        let settled = PoseError::between(&fit.pose, &truth);
-        assert!(
-            fit.converged() && settled.translation_mm.z.abs() > 3.0,
-            "view {view}: the fit from the mirror should settle in its own minimum: {:?}",
-            settled.as_mm_deg()
-        );
+    use fluorotrack::depth::{DepthParams, MirrorChoice};
+    for (view, (truth, points, fit)) in tibial_mirror_minima().iter().enumerate() {
         let refine = |mirror_max_deg| {
             let params = DepthParams {
                 mirror_max_deg,
                 ..Default::default()
             };
-            let mut cost = RayCost::new(&fx.map, &scope(), &points);
-            let lambdas = &fit.evaluation.lambdas;
-            refine_depth(&mut cost, &fit.pose, lambdas, &params, &LmParams::default())
+            refine_tibial(points, fit, &params)
         };
         let plain = refine(None);
-        let e = PoseError::between(&plain.pose, &truth);
+        let e = PoseError::between(&plain.pose, truth);
         assert!(
-            !plain.mirrored && e.translation_mm.z.abs() > 3.0,
+            plain.mirrored.is_none() && e.translation_mm.z.abs() > 3.0,
             "view {view}: the curve alone left the mirror minimum: {:?}",
             e.as_mm_deg()
         );
         let restarted = refine(Some(8.0));
-        let e = PoseError::between(&restarted.pose, &truth);
+        let e = PoseError::between(&restarted.pose, truth);
         assert!(
-            restarted.mirrored
+            restarted.mirrored == Some(MirrorChoice::Image)
                 && e.translation_mm.z.abs() < 0.5
                 && e.in_plane_mm() < 0.05
                 && e.angle_rad().to_degrees() < 0.1,
-            "view {view}: with the mirror restart: mirrored {}, error {:?}",
+            "view {view}: with the mirror restart: mirrored {:?}, error {:?}",
             restarted.mirrored,
             e.as_mm_deg()
         );
+    }
+}
+
+/// Where the image cannot choose (here: a margin so wide that no fit counts as better), a
+/// `MirrorPrior` does, after the refinement: a result the prior finds implausible is replaced
+/// by the other minimum when the prior prefers that by the gain, and not when it prefers the
+/// result, gains too little, or cannot say.
+#[test]
+fn a_mirror_prior_chooses_where_the_image_cannot() {
+    use fluorotrack::depth::{DepthParams, MirrorChoice, MirrorPrior};
+    let params = RegistrationParams {
+        depth: DepthParams {
+            mirror_max_deg: Some(8.0),
+            mirror_margin: 1.0,
+            ..Default::default()
+        },
+        ..exact_params()
+    };
+    let fx = fixture(Component::Tibial);
+    for (view, (truth, points, fit)) in tibial_mirror_minima().iter().enumerate() {
+        let depth_from = |z: f64| move |p: &Pose| Some(p.translation.vector.z - z);
+        let near_truth = depth_from(truth.translation.vector.z);
+        let near_start = depth_from(fit.pose.translation.vector.z);
+        let unknown = |_: &Pose| None;
+        let run = |deviation_mm: &dyn Fn(&Pose) -> Option<f64>, min_gain_mm| {
+            let prior = MirrorPrior {
+                deviation_mm,
+                min_gain_mm,
+            };
+            let mut cost = RayCost::new(&fx.map, &scope(), points);
+            let lambdas = &fit.evaluation.lambdas;
+            refine_registration(&mut cost, &fit.pose, lambdas, 0, 0, &params, Some(&prior))
+                .expect("refinement accepted")
+        };
+        let mirrored = |r: &Registration| r.depth.as_ref()?.mirrored;
+        let chosen = run(&near_truth, 1.5);
+        let e = PoseError::between(&chosen.pose, truth);
+        assert!(
+            mirrored(&chosen) == Some(MirrorChoice::Prior)
+                && e.translation_mm.z.abs() < 0.5
+                && e.angle_rad().to_degrees() < 0.1,
+            "view {view}: the prior should take the other minimum: {:?}, error {:?}",
+            mirrored(&chosen),
+            e.as_mm_deg()
+        );
+        for (what, out) in [
+            ("prefers the start", run(&near_start, 1.5)),
+            ("gains too little", run(&near_truth, 50.0)),
+            ("cannot say", run(&unknown, 1.5)),
+        ] {
+            let e = PoseError::between(&out.pose, truth);
+            assert!(
+                mirrored(&out).is_none() && e.translation_mm.z.abs() > 3.0,
+                "view {view}: a prior that {what} should leave the start: {:?}, error {:?}",
+                mirrored(&out),
+                e.as_mm_deg()
+            );
+        }
     }
 }

@@ -82,9 +82,14 @@ impl Stages {
             self.contours
                 .process(header, pixels, predictions, &alternatives);
         let mut refined = Vec::new();
-        for (registration, depth) in self.registrations.iter_mut().zip(&self.depths) {
+        for (registration, depth) in self.registrations.iter_mut().zip(&mut self.depths) {
             let (conventional, rays) = registration.process(&contour_header, &points);
-            let pose = depth.process(&conventional, &rays);
+            // The tibial stage's mirror prior reads the femoral pose of the frame, refined
+            // just before (in the pipeline it waits for it).
+            for partner in &refined {
+                depth.observe_partner(partner);
+            }
+            let pose = depth.process(&conventional, &rays, &mut |_| Vec::new());
             self.predictor.observe(&pose);
             refined.push(pose);
         }

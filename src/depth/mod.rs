@@ -13,11 +13,13 @@
 //!
 //! Either may first restart LM from the start's near mirror pose
 //! ([`DepthParams::mirror_max_deg`]), the depth–tilt ambiguity of a near-symmetric component
-//! that the curve, sampled with the tilt frozen, cannot resolve.
+//! that the curve, sampled with the tilt frozen, cannot resolve. Where the image cannot tell
+//! the two apart either, a [`MirrorPrior`] from outside the image (a tracker: the knee's
+//! kinematics) may choose between them.
 
 pub mod polynomial;
 
-use nalgebra::Vector3;
+use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::pose::Pose;
@@ -104,6 +106,34 @@ impl Default for DepthParams {
     }
 }
 
+/// What chooses between a fit and a near mirror pose that fits as well (within
+/// [`DepthParams::mirror_margin`] either way): a penalty from outside the image, which also
+/// suggests where to look for the other pose (see `mirror_restart`).
+///
+/// A tibial tray seen edge-on has two poses, tilted either way, whose outlines differ only by
+/// perspective; with detected contours the noise decides between them. A tracker knows more
+/// than the one frame: the femoral component's pose of the same frame and how the knee moved
+/// on the frames before, and the two poses put the tibia several millimetres apart across the
+/// knee (medio-laterally, in a lateral view).
+pub struct MirrorPrior<'a> {
+    /// How far a pose lies from where the prior expects it (signed, mm; its magnitude is the
+    /// penalty); `None` where it cannot be said (no partner pose).
+    pub deviation_mm: &'a dyn Fn(&Pose) -> Option<f64>,
+    /// A mirror fit replaces the start only when its penalty is lower by at least this much
+    /// (mm), so that penalty noise does not flip a track the image left alone.
+    pub min_gain_mm: f64,
+}
+
+/// Why a mirror fit replaced the start, if one did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MirrorChoice {
+    /// It fits the contours better by [`DepthParams::mirror_margin`].
+    Image,
+    /// It fits about as well, and the [`MirrorPrior`] prefers it.
+    Prior,
+}
+
 /// Why a window's result was chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -138,8 +168,9 @@ pub struct DepthOutcome {
     pub pose: Pose,
     /// Total move along F→G (mm), a mirror restart's included.
     pub offset_mm: f64,
-    /// Whether a mirror restart replaced the start (see [`DepthParams::mirror_max_deg`]).
-    pub mirrored: bool,
+    /// Whether a mirror restart replaced the start, and why (see
+    /// [`DepthParams::mirror_max_deg`]).
+    pub mirrored: Option<MirrorChoice>,
     /// Unit direction of the F→G line, camera frame.
     #[serde(skip)]
     pub direction: Vector3<f64>,
@@ -170,6 +201,38 @@ pub fn refine_depth(
     params: &DepthParams,
     lm: &LmParams,
 ) -> DepthOutcome {
+    refine_depth_around(cost, pose, lambdas, params, lm, None)
+}
+
+/// [`refine_depth`] around `chosen`, a fit [`prior_choice`] took instead of `pose` (no mirror
+/// restart then; the outcome's offset is from `pose`).
+pub fn refine_depth_from(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    lambdas: &[[f64; 2]],
+    params: &DepthParams,
+    lm: &LmParams,
+    chosen: Replacement,
+) -> DepthOutcome {
+    refine_depth_around(cost, pose, lambdas, params, lm, Some(chosen))
+}
+
+/// Rays the fixed-pose curve samples: every `k`-th, so that at most `max_rays` remain.
+fn curve_ray_step(rays: usize, params: &DepthParams) -> usize {
+    params
+        .max_rays
+        .filter(|&m| m > 0 && params.strategy != DepthStrategy::Profile)
+        .map_or(1, |m| rays.div_ceil(m).max(1))
+}
+
+fn refine_depth_around(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    lambdas: &[[f64; 2]],
+    params: &DepthParams,
+    lm: &LmParams,
+    replacement: Option<Replacement>,
+) -> DepthOutcome {
     let g = cost.centroid_camera(pose).coords;
     let u = if g.norm() > 0.0 {
         g / g.norm()
@@ -197,10 +260,7 @@ pub fn refine_depth(
         ..*lm
     };
     // The fixed-pose curve may run on a uniform subset of the rays (`max_rays`).
-    let ray_step = params
-        .max_rays
-        .filter(|&m| m > 0 && !profile)
-        .map_or(1, |m| cost.len().div_ceil(m).max(1));
+    let ray_step = curve_ray_step(cost.len(), params);
     let mut curve_cost = (ray_step > 1).then(|| cost.subset(ray_step));
     let curve_hints: Vec<[f64; 2]> = if ray_step > 1 {
         lambdas.iter().step_by(ray_step).copied().collect()
@@ -215,19 +275,28 @@ pub fn refine_depth(
     } else {
         lambdas.to_vec()
     };
-    let mut mirrored = false;
-    if let Some(max_deg) = params.mirror_max_deg.filter(|d| d.is_finite() && *d > 0.0) {
+    let mut mirrored = None;
+    let max_deg = params.mirror_max_deg.filter(|d| d.is_finite() && *d > 0.0);
+    if replacement.is_some() || max_deg.is_some() {
         let c: &mut RayCost<'_> = match curve_cost.as_mut() {
             Some(sub) => sub,
             None => &mut *cost,
         };
-        let found = mirror_restart(c, pose, &base_hints, max_deg.to_radians(), params, lm);
-        evaluations += found.evaluations;
-        if let Some((p, hints)) = found.better {
+        let better = match (replacement, max_deg) {
+            (Some(r), _) => Some(r),
+            (None, Some(deg)) => {
+                let found =
+                    mirror_restart(c, pose, &base_hints, deg.to_radians(), params, lm, None);
+                evaluations += found.evaluations;
+                found.better
+            }
+            (None, None) => None,
+        };
+        if let Some((p, hints, why)) = better {
             base_offset = (c.centroid_camera(&p) - c.centroid_camera(pose)).dot(&u);
             base = p;
             base_hints = hints;
-            mirrored = true;
+            mirrored = Some(why);
         }
     }
     // Profile samples fitted so far: (offset, pose, minimisers).
@@ -335,28 +404,110 @@ pub fn refine_depth(
     }
 }
 
-/// What [`mirror_restart`] found.
-struct MirrorRestart {
+/// A fit that replaces a start: its pose, ray minimisers (on the curve's rays), and why.
+pub type Replacement = (Pose, Vec<[f64; 2]>, MirrorChoice);
+
+/// What a mirror restart found.
+pub struct Restart {
     /// RMSD evaluations made.
-    evaluations: usize,
-    /// The better fit, if one was: its pose and ray minimisers.
-    better: Option<(Pose, Vec<[f64; 2]>)>,
+    pub evaluations: usize,
+    /// The fit that replaces the start, if one does.
+    pub better: Option<Replacement>,
 }
 
-/// Runs LM from each mirror pose of `pose` ([`mirror_candidates`]) within `max_rad` of it,
-/// and returns the lowest fit if its RMSD beats the start's by `params.mirror_margin`. The
-/// other mirror poses of a model (half-turns for a tibial tray, 7–9° away for the femoral
-/// component of the synthetic chair rise, where they fit 15 times worse) are not tried.
-fn mirror_restart(
+/// The fit `prior` would take instead of `pose` ([`MirrorChoice::Prior`] only: what the image
+/// alone decides, [`refine_depth`] finds itself), from the mirror restart of
+/// [`DepthParams::mirror_max_deg`] on the curve's rays with the prior's own starts added
+/// (`mirror_restart`). `lambdas` are the ray minimisers at `pose`; refine around the result
+/// with [`refine_depth_from`].
+pub fn prior_choice(
     cost: &mut RayCost<'_>,
     pose: &Pose,
-    hints: &[[f64; 2]],
-    max_rad: f64,
+    lambdas: &[[f64; 2]],
     params: &DepthParams,
     lm: &LmParams,
-) -> MirrorRestart {
-    let mut evaluations = 0;
-    let mut start_rmsd = None;
+    prior: &MirrorPrior<'_>,
+) -> Restart {
+    let Some(max_deg) = params.mirror_max_deg.filter(|d| d.is_finite() && *d > 0.0) else {
+        return Restart {
+            evaluations: 0,
+            better: None,
+        };
+    };
+    let ray_step = curve_ray_step(cost.len(), params);
+    let hints: Vec<[f64; 2]> = lambdas.iter().step_by(ray_step).copied().collect();
+    let mut subset = (ray_step > 1).then(|| cost.subset(ray_step));
+    let c: &mut RayCost<'_> = match subset.as_mut() {
+        Some(sub) => sub,
+        None => &mut *cost,
+    };
+    let found = mirror_restart(
+        c,
+        pose,
+        &hints,
+        max_deg.to_radians(),
+        params,
+        lm,
+        Some(prior),
+    );
+    Restart {
+        evaluations: found.evaluations,
+        better: found.better.filter(|b| b.2 == MirrorChoice::Prior),
+    }
+}
+
+/// Which of the converged mirror fits `fits` (RMSD, penalty) replaces a start of RMSD
+/// `start_rmsd` and penalty `start_penalty`: the lowest one that beats it by `margin`
+/// (the image decides); otherwise, among those within `margin` above it, the one with the
+/// lowest penalty if that is lower than the start's by `min_gain` (the prior decides). A fit
+/// worse by more than `margin`, or an unknown penalty, never wins on the prior.
+pub fn choose_mirror(
+    start_rmsd: f64,
+    start_penalty: Option<f64>,
+    fits: &[(f64, Option<f64>)],
+    margin: f64,
+    min_gain: f64,
+) -> Option<(usize, MirrorChoice)> {
+    let by_image = fits
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| f.0 < start_rmsd * (1.0 - margin))
+        .min_by(|a, b| a.1.0.total_cmp(&b.1.0));
+    if let Some((i, _)) = by_image {
+        return Some((i, MirrorChoice::Image));
+    }
+    let start_penalty = start_penalty?;
+    fits.iter()
+        .enumerate()
+        .filter(|(_, f)| f.0 <= start_rmsd * (1.0 + margin))
+        .filter_map(|(i, f)| f.1.map(|p| (i, p)))
+        .filter(|(_, p)| *p <= start_penalty - min_gain)
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(i, _)| (i, MirrorChoice::Prior))
+}
+
+/// The mirror poses of `pose` ([`mirror_candidates`]) within `max_rad` of it. The other mirror
+/// poses of a model (half-turns for a tibial tray, 7–9° away for the femoral component of the
+/// synthetic chair rise, where they fit 15 times worse) are not tried.
+fn near_mirrors(cost: &RayCost<'_>, pose: &Pose, max_rad: f64) -> Vec<Pose> {
+    mirror_candidates(pose, &cost.map().centroid_model())
+        .into_iter()
+        .filter(|m| m.rotation.angle_to(&pose.rotation) <= max_rad)
+        .collect()
+}
+
+/// LM (`params.mirror_iterations`) from each of `starts`, a pose and the shift of the start's
+/// ray minimisers `hints` that goes with it: the converged fits (RMSD, pose, minimisers) no
+/// worse than `start_rmsd` by more than the margin — no other can matter.
+fn restart_fits(
+    cost: &mut RayCost<'_>,
+    starts: &[(Pose, Vector3<f64>)],
+    hints: &[[f64; 2]],
+    start_rmsd: f64,
+    params: &DepthParams,
+    lm: &LmParams,
+    evaluations: &mut usize,
+) -> Vec<(f64, Pose, Vec<[f64; 2]>)> {
     let restart_lm = LmParams {
         max_iterations: params.mirror_iterations.max(1),
         lock_depth_first: false,
@@ -365,34 +516,145 @@ fn mirror_restart(
         stop_after_coarse: false,
         ..*lm
     };
-    let mut best: Option<(f64, Pose, Vec<[f64; 2]>)> = None;
-    let near = mirror_candidates(pose, &cost.map().centroid_model())
-        .into_iter()
-        .filter(|m| m.rotation.angle_to(&pose.rotation) <= max_rad);
-    for mirror in near {
-        let start = *start_rmsd.get_or_insert_with(|| {
-            evaluations += 1;
-            cost.evaluate(pose, Hints::Shifted(hints, Vector3::zeros()), false)
-                .rmsd_mm()
-        });
-        let out = solve(
-            cost,
-            &mirror,
-            Hints::Shifted(hints, Vector3::zeros()),
-            &restart_lm,
-        );
-        evaluations += out.evaluations;
-        if out.converged()
-            && out.rmsd_mm < start * (1.0 - params.mirror_margin)
-            && best.as_ref().is_none_or(|b| out.rmsd_mm < b.0)
-        {
-            best = Some((out.rmsd_mm, out.pose, out.evaluation.lambdas));
+    let mut fits = Vec::new();
+    for (start, shift) in starts {
+        let out = solve(cost, start, Hints::Shifted(hints, *shift), &restart_lm);
+        *evaluations += out.evaluations;
+        if out.converged() && out.rmsd_mm <= start_rmsd * (1.0 + params.mirror_margin) {
+            fits.push((out.rmsd_mm, out.pose, out.evaluation.lambdas));
         }
     }
-    MirrorRestart {
-        evaluations,
-        better: best.map(|(_, p, l)| (p, l)),
+    fits
+}
+
+/// Largest depth move (mm) of a start the prior suggests: the mirror poses of the synthetic
+/// tray lie 3–6 mm apart; a suggestion beyond this comes from a prior that is itself off.
+const PRIOR_MAX_MOVE_MM: f64 = 10.0;
+
+/// Tilt (about the camera's x and y axes through the centroid, either way) of the starts at
+/// the prior's depth: the two minima of the synthetic tray near standing lie 0.8° apart.
+const PRIOR_TILT_RAD: f64 = 1.0 * std::f64::consts::PI / 180.0;
+
+/// Runs LM from each near mirror pose of `pose` within `max_rad`, and returns the fit
+/// [`choose_mirror`] takes: the lowest if its RMSD beats the start's by
+/// `params.mirror_margin`, else, with a `prior`, one about as good that the prior prefers.
+///
+/// A prior that finds the start implausible (by more than its gain) also gets LM started from
+/// where it would have the pose: `pose` moved along F→G until the prior's deviation vanishes,
+/// tilted by [`PRIOR_TILT_RAD`] either way about the camera's x and y axes. Seen exactly
+/// edge-on a tray is its own mirror, and its second minimum lies a few mm away in depth with a
+/// slight tilt the other way: LM from the mirror pose at the start's depth falls back into the
+/// start's minimum (measured on the synthetic chair rise near standing, mirrors 0.5–1.7°
+/// away), from the prior's depth and a tilt it reaches the other (0.8° away).
+///
+/// The prior is asked only after the mirror fits and only if they leave the choice open, so
+/// that a tracker's prior waiting for the partner component's pose of the frame overlaps them.
+fn mirror_restart(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    hints: &[[f64; 2]],
+    max_rad: f64,
+    params: &DepthParams,
+    lm: &LmParams,
+    prior: Option<&MirrorPrior<'_>>,
+) -> Restart {
+    let mirrors: Vec<_> = near_mirrors(cost, pose, max_rad)
+        .into_iter()
+        .map(|m| (m, Vector3::zeros()))
+        .collect();
+    if mirrors.is_empty() && prior.is_none() {
+        return Restart {
+            evaluations: 0,
+            better: None,
+        };
     }
+    let mut evaluations = 1;
+    let zero = Vector3::zeros();
+    let start_rmsd = cost
+        .evaluate(pose, Hints::Shifted(hints, zero), false)
+        .rmsd_mm();
+    let margin = params.mirror_margin;
+    let mut fits = restart_fits(
+        cost,
+        &mirrors,
+        hints,
+        start_rmsd,
+        params,
+        lm,
+        &mut evaluations,
+    );
+    let decided = fits.iter().any(|f| f.0 < start_rmsd * (1.0 - margin));
+    let deviation = |p: &Pose| prior.and_then(|pr| (pr.deviation_mm)(p));
+    let start_deviation = if decided { None } else { deviation(pose) };
+    if let (Some(pr), Some(d0)) = (prior, start_deviation)
+        && d0.abs() > pr.min_gain_mm
+    {
+        let starts = starts_by_prior(cost, pose, d0, &deviation);
+        let more = restart_fits(
+            cost,
+            &starts,
+            hints,
+            start_rmsd,
+            params,
+            lm,
+            &mut evaluations,
+        );
+        fits.extend(more);
+    }
+    let start_penalty = start_deviation.map(f64::abs);
+    let scored: Vec<_> = fits
+        .iter()
+        .map(|f| {
+            (
+                f.0,
+                start_penalty.and_then(|_| deviation(&f.1)).map(f64::abs),
+            )
+        })
+        .collect();
+    let min_gain = prior.map_or(0.0, |p| p.min_gain_mm);
+    let better =
+        choose_mirror(start_rmsd, start_penalty, &scored, margin, min_gain).map(|(i, why)| {
+            let (_, p, l) = fits.swap_remove(i);
+            (p, l, why)
+        });
+    Restart {
+        evaluations,
+        better,
+    }
+}
+
+/// Starts where the prior would have `pose` (its deviation there `d0`): moved along F→G until
+/// the deviation vanishes, and tilted either way about the camera's x and y axes; each with
+/// the shift of the ray minimisers that goes with it. None if the deviation does not change
+/// with depth.
+fn starts_by_prior(
+    cost: &RayCost<'_>,
+    pose: &Pose,
+    d0: f64,
+    deviation: &dyn Fn(&Pose) -> Option<f64>,
+) -> Vec<(Pose, Vector3<f64>)> {
+    let g = cost.centroid_camera(pose).coords;
+    let u = g / g.norm().max(1e-9);
+    let Some(per_mm) = deviation(&moved(pose, &u, 1.0)).map(|d1| d1 - d0) else {
+        return Vec::new();
+    };
+    if per_mm.abs() <= 0.1 {
+        return Vec::new();
+    }
+    let offset = (-d0 / per_mm).clamp(-PRIOR_MAX_MOVE_MM, PRIOR_MAX_MOVE_MM);
+    let there = moved(pose, &u, offset);
+    let centroid = cost.map().centroid_model();
+    let c = there * centroid;
+    let mut starts = Vec::new();
+    for axis in [Vector3::x_axis(), Vector3::y_axis()] {
+        for sign in [-1.0, 1.0] {
+            let rotation =
+                UnitQuaternion::from_axis_angle(&axis, sign * PRIOR_TILT_RAD) * there.rotation;
+            let t = c.coords - rotation * centroid.coords;
+            starts.push((Pose::from_parts(t.into(), rotation), u * offset));
+        }
+    }
+    starts
 }
 
 /// The lowest local minimum of a polynomial on [-1, 1]: a real root of the derivative with a
@@ -412,6 +674,42 @@ pub fn polynomial_minimum(c: &[f64]) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_image_decides_a_clear_mirror_and_the_prior_only_a_close_one() {
+        let (m, gain) = (0.1, 1.5);
+        // 15 % better: taken on the image, whatever the penalties say.
+        let clear = [(0.85, Some(9.0))];
+        assert_eq!(
+            choose_mirror(1.0, Some(0.0), &clear, m, gain),
+            Some((0, MirrorChoice::Image))
+        );
+        // Within the margin either way: the prior decides, by at least the gain.
+        for rmsd in [0.95, 1.05] {
+            let close = [(rmsd, Some(0.4))];
+            assert_eq!(
+                choose_mirror(1.0, Some(3.5), &close, m, gain),
+                Some((0, MirrorChoice::Prior))
+            );
+            assert_eq!(choose_mirror(1.0, Some(1.5), &close, m, gain), None);
+            assert_eq!(choose_mirror(1.0, None, &close, m, gain), None);
+            assert_eq!(
+                choose_mirror(1.0, Some(3.5), &[(rmsd, None)], m, gain),
+                None
+            );
+        }
+        // Worse by more than the margin: never, however plausible.
+        assert_eq!(
+            choose_mirror(1.0, Some(9.0), &[(1.2, Some(0.0))], m, gain),
+            None
+        );
+        // Of two close fits the prior takes the more plausible one.
+        let two = [(0.97, Some(2.0)), (1.02, Some(0.5))];
+        assert_eq!(
+            choose_mirror(1.0, Some(4.0), &two, m, gain),
+            Some((1, MirrorChoice::Prior))
+        );
+    }
 
     #[test]
     fn polynomial_minimum_picks_the_lower_interior_minimum() {

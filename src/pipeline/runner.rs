@@ -547,39 +547,112 @@ pub fn run_registration(
     )
 }
 
-/// Depth refinement of one component: conventional pose → refined pose.
-pub fn run_depth(bus: &Bus, ctx: &LoopContext, stage: &DepthStage) -> Result<(), StageError> {
+/// Depth refinement of one component: conventional pose → refined pose. A stage with a
+/// partner ([`DepthStage::partner`]: the tibia's, reading the femoral refined poses) keeps up
+/// with the partner's poses and, when a mirror choice needs the partner's pose of the frame
+/// it refines, waits for it, at most `partner_timeout` (the partner stage may be restarting).
+pub fn run_depth(
+    bus: &Bus,
+    ctx: &LoopContext,
+    stage: &mut DepthStage,
+    partner_timeout: Duration,
+) -> Result<(), StageError> {
     let component = stage.component();
     let me = StageId::depth(component);
     let e = tr(me);
     let mut sub = bus
         .subscriber::<PoseHeader, RayWire>(ctx.topics.conventional_of(component), me)
         .map_err(&e)?;
-    let out = std::cell::RefCell::new(
-        bus.publisher::<PoseHeader, RayWire>(ctx.topics.refined_of(component))
-            .map_err(&e)?,
-    );
+    let mut partner = stage
+        .partner()
+        .map(|c| bus.subscriber::<PoseHeader, RayWire>(ctx.topics.refined_of(c), me))
+        .transpose()
+        .map_err(&e)?;
+    let mut out = bus
+        .publisher::<PoseHeader, RayWire>(ctx.topics.refined_of(component))
+        .map_err(&e)?;
     let mut inbox = bus.inbox(me).map_err(&e)?;
-    single_input_loop(
-        ctx,
-        me,
-        &mut sub,
-        &mut inbox,
-        |h, rays| {
-            if h.status() == Status::End {
-                out.borrow_mut().send(h, &[])?;
-                return Ok(true);
+    ctx.ready();
+    loop {
+        if let Some(p) = partner.as_mut() {
+            while let Some(h) = p.try_recv(|h, _| *h).map_err(&e)? {
+                stage.observe_partner(&h);
             }
-            let t = Instant::now();
-            let mut refined = stage.process(h, rays);
-            refined.stamps.set(me, elapsed_ns(t));
-            out.borrow_mut().send(&refined, &[])?;
-            Ok(false)
-        },
-        // A restarted contour stage waits for these poses (its warm start) before it sends
-        // anything this stage could answer.
-        || out.borrow().update_connections(),
-    )
+        }
+        let handled = sub
+            .try_recv(|h, rays| -> Result<bool, TransportError> {
+                if h.status() == Status::End {
+                    out.send(h, &[])?;
+                    return Ok(true);
+                }
+                let t = Instant::now();
+                let mut failure = None;
+                let mut wait = |k: u64| {
+                    wait_for_partner(ctx, partner.as_mut(), &mut inbox, k, partner_timeout)
+                        .unwrap_or_else(|err| {
+                            failure = Some(err);
+                            Vec::new()
+                        })
+                };
+                let mut refined = stage.process(h, rays, &mut wait);
+                if let Some(err) = failure {
+                    return Err(err);
+                }
+                refined.stamps.set(me, elapsed_ns(t));
+                out.send(&refined, &[])?;
+                Ok(false)
+            })
+            .map_err(&e)?;
+        match handled {
+            Some(r) => {
+                if r.map_err(&e)? {
+                    return Ok(());
+                }
+                continue;
+            }
+            None if ctx.stopped() => return Ok(()),
+            None => {}
+        }
+        if !inbox.wait(IDLE_WAIT).map_err(&e)? {
+            // A restarted contour stage waits for these poses (its warm start) before it sends
+            // anything this stage could answer.
+            out.update_connections().map_err(&e)?;
+        }
+    }
+}
+
+/// The partner's refined-pose messages up to the one of frame `k` (or the end of the stream),
+/// waiting at most `timeout`; fewer if it passes or the stage is stopped.
+fn wait_for_partner(
+    ctx: &LoopContext,
+    partner: Option<&mut Subscriber<PoseHeader, RayWire>>,
+    inbox: &mut Inbox,
+    k: u64,
+    timeout: Duration,
+) -> Result<Vec<PoseHeader>, TransportError> {
+    let mut got = Vec::new();
+    let Some(sub) = partner else {
+        return Ok(got);
+    };
+    let since = Instant::now();
+    loop {
+        while let Some(h) = sub.try_recv(|h, _| *h)? {
+            let done = h.frame_index >= k || h.status() == Status::End;
+            got.push(h);
+            if done {
+                return Ok(got);
+            }
+        }
+        let left = timeout.saturating_sub(since.elapsed());
+        if left.is_zero() || ctx.stopped() {
+            tracing::warn!(
+                "depth: no partner pose for frame {k} after {:.0} ms; the mirror choice goes without it",
+                since.elapsed().as_secs_f64() * 1e3
+            );
+            return Ok(got);
+        }
+        inbox.wait(left.min(IDLE_WAIT))?;
+    }
 }
 
 /// Recorder: writes raw (and corrected) frames as they come, assembles each frame's results,

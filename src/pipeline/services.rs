@@ -122,16 +122,24 @@ impl Topics {
             header_bytes: size_of::<PoseHeader>(),
             element_bytes: size_of::<RayWire>(),
         });
-        let refined = COMPONENTS.map(|c| TopicSpec {
-            name: format!("pose/refined/{}", c.name()),
-            subscribers: vec![StageId::Contours, StageId::Recorder],
-            wakes: vec![StageId::Contours, StageId::Recorder],
-            // A restarted contour stage resumes from the last two refined poses
-            // (constant-velocity prediction).
-            history: 2,
-            max_len: 0,
-            header_bytes: size_of::<PoseHeader>(),
-            element_bytes: size_of::<RayWire>(),
+        let refined = COMPONENTS.map(|c| {
+            let mut subscribers = vec![StageId::Contours, StageId::Recorder];
+            // The tibial depth stage's mirror choice reads the femoral poses
+            // (`stages::depth::LateralShiftPrior`).
+            if c == Component::Femoral {
+                subscribers.push(StageId::DepthTibial);
+            }
+            TopicSpec {
+                name: format!("pose/refined/{}", c.name()),
+                wakes: subscribers.clone(),
+                subscribers,
+                // A restarted contour stage resumes from the last two refined poses
+                // (constant-velocity prediction).
+                history: 2,
+                max_len: 0,
+                header_bytes: size_of::<PoseHeader>(),
+                element_bytes: size_of::<RayWire>(),
+            }
         });
         Self {
             raw: frame("frames/raw", vec![StageId::Correction, StageId::Recorder]),

@@ -20,7 +20,7 @@ use super::runner::{
 use super::services::Topics;
 use super::stages::contours::ContourStage;
 use super::stages::correction::CorrectionStage;
-use super::stages::depth::DepthStage;
+use super::stages::depth::{DepthStage, LateralShiftPrior, MIRROR_PRIOR_GAIN_MM};
 use super::stages::predictor::Predictor;
 use super::stages::recorder::{RecorderStage, RecorderTotals};
 use super::stages::registration::{DivergenceLimits, RegistrationStage, Schedules};
@@ -126,6 +126,11 @@ pub struct TrackingParams {
     /// many degrees of the fit and keeps it if it fits 10 % better
     /// ([`crate::depth::DepthParams::mirror_max_deg`]); 0 turns the restart off.
     pub mirror_restart_deg: f64,
+    /// Where the tibial tray's fit and its mirror fit the contours about equally well (within
+    /// 10 % either way), the mirror replaces the fit when its knee lateral shift lies at least
+    /// this much (mm) nearer the median of the last frames'
+    /// ([`super::stages::depth::LateralShiftPrior`]); 0 turns this off.
+    pub mirror_prior_gain_mm: f64,
     /// Fewest contour points to register a component.
     pub min_points: usize,
     /// LM iterations per fit while tracking.
@@ -148,6 +153,7 @@ impl Default for TrackingParams {
             recover_iterations: 120,
             robust: Robust::HuberThenTukey,
             mirror_restart_deg: TRACKING_MIRROR_MAX_DEG,
+            mirror_prior_gain_mm: MIRROR_PRIOR_GAIN_MM,
             min_points: 30,
             max_iterations: 60,
             result_timeout_ms: 1500,
@@ -243,6 +249,12 @@ impl PipelineConfig {
         if !(mirror_deg.is_finite() && (0.0..=45.0).contains(&mirror_deg)) {
             return Err(format!(
                 "tracking.mirror_restart_deg = {mirror_deg} must lie in 0..=45 (degrees; 0 for no mirror restart)"
+            ));
+        }
+        let gain_mm = self.tracking.mirror_prior_gain_mm;
+        if !(gain_mm.is_finite() && gain_mm >= 0.0) {
+            return Err(format!(
+                "tracking.mirror_prior_gain_mm = {gain_mm} must be a millimetre figure ≥ 0 (0 for no lateral-shift prior)"
             ));
         }
         Ok(())
@@ -577,13 +589,16 @@ impl SessionPlan {
         let mesh = self.mesh(c)?;
         let map = self.map(&mesh)?;
         let tracking = self.registration_schedules().tracking;
-        Ok(DepthStage::new(
-            c,
-            self.scope,
-            map,
-            tracking,
-            self.config.tracking.divergence,
-        ))
+        let t = &self.config.tracking;
+        let stage = DepthStage::new(c, self.scope, map, tracking, t.divergence);
+        let gain_mm = t.mirror_prior_gain_mm;
+        Ok(
+            if c == Component::Tibial && gain_mm > 0.0 && tracking.depth.mirror_max_deg.is_some() {
+                stage.with_prior(LateralShiftPrior::new(self.config.side, gain_mm))
+            } else {
+                stage
+            },
+        )
     }
 
     /// The recorder stage; `resume` salvages an earlier (crashed) recorder's file.
@@ -682,7 +697,7 @@ pub fn run_in_process(
         .iter()
         .map(|&c| plan.registration_stage(c))
         .collect::<Result<Vec<_>, _>>()?;
-    let depths = COMPONENTS
+    let mut depths = COMPONENTS
         .iter()
         .map(|&c| plan.depth_stage(c))
         .collect::<Result<Vec<_>, _>>()?;
@@ -711,8 +726,8 @@ pub fn run_in_process(
         for r in regs.iter_mut() {
             handles.push(s.spawn(move || run_registration(bus, ctx, r).map(|_| 0)));
         }
-        for d in depths.iter() {
-            handles.push(s.spawn(move || run_depth(bus, ctx, d).map(|_| 0)));
+        for d in depths.iter_mut() {
+            handles.push(s.spawn(move || run_depth(bus, ctx, d, result_timeout).map(|_| 0)));
         }
         let rec = s.spawn(|| {
             run_recorder(bus, ctx, &mut recorder, record_corrected)?;
@@ -819,7 +834,12 @@ pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(),
             } else {
                 Component::Tibial
             };
-            run_depth(&bus, &ctx, &plan.depth_stage(c)?)?
+            run_depth(
+                &bus,
+                &ctx,
+                &mut plan.depth_stage(c)?,
+                Duration::from_millis(t.result_timeout_ms),
+            )?
         }
         StageId::Recorder => {
             let mut rec = plan.recorder_stage(resume)?;

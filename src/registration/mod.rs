@@ -19,7 +19,10 @@ pub mod simplex_sa;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use crate::depth::{DepthOutcome, DepthParams, refine_depth};
+use crate::depth::{
+    DepthOutcome, DepthParams, MirrorPrior, Replacement, prior_choice, refine_depth,
+    refine_depth_from,
+};
 use crate::pose::Pose;
 use cost::{Evaluation, Hints, RayCost};
 use lm::{LmParams, Robust};
@@ -392,6 +395,7 @@ pub fn register_warm(
                 first.iterations,
                 first.evaluations,
                 params,
+                None,
             )
         }
         Method::SimplexSa => {
@@ -421,7 +425,8 @@ pub fn register_warm(
 /// conventional pose is published (and recorded) before the refinement.
 ///
 /// `lambdas` are the conventional fit's ray minimisers (hints for the depth samples);
-/// `conventional_iterations`/`_evaluations` are carried into the totals.
+/// `conventional_iterations`/`_evaluations` are carried into the totals; `prior` chooses
+/// between the fit and a mirror pose that fits as well ([`MirrorPrior`]).
 pub fn refine_registration(
     cost: &mut RayCost<'_>,
     conventional_pose: &Pose,
@@ -429,6 +434,7 @@ pub fn refine_registration(
     conventional_iterations: usize,
     conventional_evaluations: usize,
     params: &RegistrationParams,
+    prior: Option<&MirrorPrior<'_>>,
 ) -> Result<Registration, RegistrationError> {
     if !pose_is_finite(conventional_pose) {
         return Err(RegistrationError::InvalidStart {
@@ -451,11 +457,18 @@ pub fn refine_registration(
         conventional_iterations,
         conventional_evaluations,
         params,
+        prior,
     );
     accept(registration, Method::Proposed, params)
 }
 
-/// Eq. (4) depth refinement along F→G from `pose`, then LM once more (Sec. II-D2).
+/// Eq. (4) depth refinement along F→G from `pose`, then LM once more (Sec. II-D2); `prior`
+/// chooses between near minima the image cannot tell apart ([`MirrorPrior`]).
+///
+/// The refinement runs without the prior first, and again with it only if the prior finds
+/// that result implausible (by more than its gain; nothing could replace a plausible one): a
+/// tracker's prior may wait for the partner component's pose of the frame, which has mostly
+/// arrived by then (2 % of the synthetic chair rise's tibial frames run twice).
 fn refined_after(
     cost: &mut RayCost<'_>,
     pose: &Pose,
@@ -463,8 +476,54 @@ fn refined_after(
     iterations: usize,
     evaluations: usize,
     params: &RegistrationParams,
+    prior: Option<&MirrorPrior<'_>>,
 ) -> Registration {
-    let depth = refine_depth(cost, pose, lambdas, &params.depth, &params.lm);
+    let first = curve_then_lm(cost, pose, lambdas, iterations, evaluations, params, None);
+    let Some(prior) = prior else {
+        return first;
+    };
+    let deviation_mm = (prior.deviation_mm)(&first.pose);
+    if deviation_mm.is_none_or(|d| d.abs() <= prior.min_gain_mm) {
+        return first;
+    }
+    tracing::debug!(
+        deviation_mm,
+        "refined pose implausible to the prior: looking for another minimum"
+    );
+    let found = prior_choice(cost, pose, lambdas, &params.depth, &params.lm, prior);
+    let evaluations = first.evaluations + found.evaluations;
+    match found.better {
+        Some(chosen) => curve_then_lm(
+            cost,
+            pose,
+            lambdas,
+            iterations,
+            evaluations,
+            params,
+            Some(chosen),
+        ),
+        None => Registration {
+            evaluations,
+            ..first
+        },
+    }
+}
+
+/// Eq. (4) depth refinement along F→G from `pose` (or around `chosen`, a fit taken instead of
+/// it), then LM once more (Sec. II-D2).
+fn curve_then_lm(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    lambdas: &[[f64; 2]],
+    iterations: usize,
+    evaluations: usize,
+    params: &RegistrationParams,
+    chosen: Option<Replacement>,
+) -> Registration {
+    let depth = match chosen {
+        Some(c) => refine_depth_from(cost, pose, lambdas, &params.depth, &params.lm, c),
+        None => refine_depth(cost, pose, lambdas, &params.depth, &params.lm),
+    };
     let second = lm::solve(
         cost,
         &depth.pose,
