@@ -344,6 +344,14 @@ fn killing_the_tibial_registration_loses_a_few_frames_and_tracking_resumes() {
     check_lost_and_resumed(&o, "registration-tibial");
 }
 
+/// The tibial depth stage waits for the femoral refined pose of a frame whose tibial fit its
+/// lateral-shift prior doubts: a killed femoral depth stage must not stall it for good.
+#[test]
+fn killing_the_femoral_depth_stage_loses_a_few_frames_and_tracking_resumes() {
+    let o = kill_mid_run("depth-femoral", Duration::from_millis(1000));
+    check_lost_and_resumed(&o, "depth-femoral");
+}
+
 #[test]
 fn killing_the_contour_stage_loses_a_few_frames_and_tracking_resumes() {
     let o = kill_mid_run("contours", Duration::from_millis(1000));
