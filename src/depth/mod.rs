@@ -108,7 +108,7 @@ impl Default for DepthParams {
 
 /// What chooses between a fit and a near mirror pose that fits as well (within
 /// [`DepthParams::mirror_margin`] either way): a penalty from outside the image, which also
-/// suggests where to look for the other pose (see `mirror_restart`).
+/// suggests where to look for the other pose ([`prior_choice`]).
 ///
 /// A tibial tray seen edge-on has two poses, tilted either way, whose outlines differ only by
 /// perspective; with detected contours the noise decides between them. A tracker knows more
@@ -547,8 +547,7 @@ const PRIOR_TILT_RAD: f64 = 1.0 * std::f64::consts::PI / 180.0;
 /// start's minimum (measured on the synthetic chair rise near standing, mirrors 0.5–1.7°
 /// away), from the prior's depth and a tilt it reaches the other (0.8° away).
 ///
-/// The prior is asked only after the mirror fits and only if they leave the choice open, so
-/// that a tracker's prior waiting for the partner component's pose of the frame overlaps them.
+/// With a prior, the prior is asked only if the mirror fits leave the choice open.
 fn mirror_restart(
     cost: &mut RayCost<'_>,
     pose: &Pose,

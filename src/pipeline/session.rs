@@ -126,10 +126,10 @@ pub struct TrackingParams {
     /// many degrees of the fit and keeps it if it fits 10 % better
     /// ([`crate::depth::DepthParams::mirror_max_deg`]); 0 turns the restart off.
     pub mirror_restart_deg: f64,
-    /// Where the tibial tray's fit and its mirror fit the contours about equally well (within
-    /// 10 % either way), the mirror replaces the fit when its knee lateral shift lies at least
-    /// this much (mm) nearer the median of the last frames'
-    /// ([`super::stages::depth::LateralShiftPrior`]); 0 turns this off.
+    /// When the tibial fit's knee lateral shift strays from the median of the last frames' by
+    /// more than this (mm), the depth stage looks for another minimum, and one that fits the
+    /// contours about as well (within 10 % either way) with its shift at least this much
+    /// nearer replaces the fit ([`super::stages::depth::LateralShiftPrior`]); 0 turns this off.
     pub mirror_prior_gain_mm: f64,
     /// Fewest contour points to register a component.
     pub min_points: usize,
