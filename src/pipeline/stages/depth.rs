@@ -312,6 +312,7 @@ impl DepthStage {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::pipeline::stages::pose_message;
     use nalgebra::{Translation3, UnitQuaternion};
 
     fn at(x_mm: f64) -> Pose {
@@ -319,19 +320,6 @@ mod tests {
             Translation3::new(x_mm, 0.0, -900.0),
             UnitQuaternion::identity(),
         )
-    }
-
-    fn femoral_msg(k: u64, pose: Option<Pose>) -> PoseHeader {
-        PoseHeader {
-            frame_index: k,
-            status: if pose.is_some() {
-                Status::Ok as u32
-            } else {
-                Status::Failed as u32
-            },
-            pose: pose.map(|p| PoseWire::from(&p)).unwrap_or_default(),
-            ..Default::default()
-        }
     }
 
     /// With both components unrotated the lateral shift of a right knee is the tibial
@@ -343,7 +331,7 @@ mod tests {
         // Frames 0–9: shifts 0.1·k, except a failed femur on frame 5 and a wild frame 7.
         for k in 0..10u64 {
             let femoral = (k != 5).then(|| at(k as f64));
-            prior.observe_femoral(&femoral_msg(k, femoral));
+            prior.observe_femoral(&pose_message(Component::Femoral, k, femoral));
             let shift = if k == 7 { 6.0 } else { 0.1 * k as f64 };
             prior.observe_tibial(k, at(k as f64 + shift));
         }

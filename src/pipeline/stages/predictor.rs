@@ -271,21 +271,8 @@ pub fn extrapolate(a: &Pose, b: &Pose, s: f64) -> Pose {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::pipeline::stages::pose_message;
     use nalgebra::Vector3;
-
-    fn msg(component: Component, k: u64, pose: Option<Pose>) -> PoseHeader {
-        PoseHeader {
-            frame_index: k,
-            component: component_index(component) as u32,
-            status: if pose.is_some() {
-                Status::Ok as u32
-            } else {
-                Status::Failed as u32
-            },
-            pose: pose.map(|p| PoseWire::from(&p)).unwrap_or_default(),
-            ..Default::default()
-        }
-    }
 
     fn pose_at(k: f64) -> Pose {
         Pose::from_parts(
@@ -298,8 +285,12 @@ mod tests {
     fn constant_velocity_continues_a_uniform_in_plane_motion_exactly() {
         let mut p = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
         for k in 0..2 {
-            p.observe(&msg(Component::Femoral, k, Some(pose_at(k as f64))));
-            p.observe(&msg(Component::Tibial, k, Some(pose_at(k as f64))));
+            p.observe(&pose_message(
+                Component::Femoral,
+                k,
+                Some(pose_at(k as f64)),
+            ));
+            p.observe(&pose_message(Component::Tibial, k, Some(pose_at(k as f64))));
         }
         assert!(p.has_results_for(1) && !p.has_results_for(2));
         let pred = p.predict(Component::Femoral, 2);
@@ -321,12 +312,12 @@ mod tests {
             pose.translation.vector.z = -900.0;
             pose
         };
-        p.observe(&msg(Component::Femoral, 0, Some(at(0))));
-        p.observe(&msg(Component::Femoral, 1, Some(at(1))));
+        p.observe(&pose_message(Component::Femoral, 0, Some(at(0))));
+        p.observe(&pose_message(Component::Femoral, 1, Some(at(1))));
         let two = p.alternatives(Component::Femoral, 2);
         assert_eq!(two.len(), 2, "last pose and half step only");
         assert_eq!(two[0], at(1));
-        p.observe(&msg(Component::Femoral, 2, Some(at(2))));
+        p.observe(&pose_message(Component::Femoral, 2, Some(at(2))));
         let three = p.alternatives(Component::Femoral, 3);
         assert_eq!(three.len(), 3);
         let (got, want) = (three[2], at(3));
@@ -344,16 +335,16 @@ mod tests {
             p.alternatives(Component::Tibial, 3).is_empty(),
             "no track yet"
         );
-        p.observe(&msg(Component::Femoral, 3, None));
+        p.observe(&pose_message(Component::Femoral, 3, None));
         assert!(p.alternatives(Component::Femoral, 4).is_empty(), "lost");
     }
 
     #[test]
     fn a_lost_track_restarts_from_the_last_good_pose_without_velocity() {
         let mut p = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
-        p.observe(&msg(Component::Tibial, 0, Some(pose_at(0.0))));
-        p.observe(&msg(Component::Tibial, 1, Some(pose_at(1.0))));
-        p.observe(&msg(Component::Tibial, 2, None));
+        p.observe(&pose_message(Component::Tibial, 0, Some(pose_at(0.0))));
+        p.observe(&pose_message(Component::Tibial, 1, Some(pose_at(1.0))));
+        p.observe(&pose_message(Component::Tibial, 2, None));
         let pred = p.predict(Component::Tibial, 3);
         assert_eq!(
             (pred.recovering, pred.constant_velocity, pred.from_frame),
@@ -364,7 +355,7 @@ mod tests {
         let f = p.predict(Component::Femoral, 3);
         assert_eq!(f.from_frame, u64::MAX);
         // Old or repeated results change nothing.
-        p.observe(&msg(Component::Tibial, 1, Some(pose_at(5.0))));
+        p.observe(&pose_message(Component::Tibial, 1, Some(pose_at(5.0))));
         assert_eq!(p.predict(Component::Tibial, 3), pred);
     }
 
@@ -377,15 +368,15 @@ mod tests {
             UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 0.3)),
         );
         let tibial = pose_at(0.0);
-        p.observe(&msg(Component::Femoral, 0, Some(femoral)));
-        p.observe(&msg(Component::Tibial, 0, Some(tibial)));
+        p.observe(&pose_message(Component::Femoral, 0, Some(femoral)));
+        p.observe(&pose_message(Component::Tibial, 0, Some(tibial)));
         // The femur is lost on frame 1; the tibia moves on 30 mm and turns.
-        p.observe(&msg(Component::Femoral, 1, None));
+        p.observe(&pose_message(Component::Femoral, 1, None));
         let moved = Pose::from_parts(
             Translation3::new(30.0, -5.0, -900.0),
             UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, -0.2)),
         );
-        p.observe(&msg(Component::Tibial, 1, Some(moved)));
+        p.observe(&pose_message(Component::Tibial, 1, Some(moved)));
         let f = p.predict(Component::Femoral, 2);
         assert_eq!(f.recovering, RECOVER_FROM_PARTNER);
         let start = f.start.to_pose().unwrap();
@@ -395,8 +386,8 @@ mod tests {
         assert!(start.rotation.angle_to(&femoral.rotation) < 1e-12);
         // Without a newer partner pose the lost track starts from its own last pose.
         let mut q = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
-        q.observe(&msg(Component::Femoral, 0, Some(femoral)));
-        q.observe(&msg(Component::Femoral, 1, None));
+        q.observe(&pose_message(Component::Femoral, 0, Some(femoral)));
+        q.observe(&pose_message(Component::Femoral, 1, None));
         assert_eq!(
             q.predict(Component::Femoral, 2).recovering,
             RECOVER_FROM_LAST
@@ -406,7 +397,7 @@ mod tests {
     #[test]
     fn a_restart_without_the_last_poses_searches_instead_of_starting_over() {
         let mut p = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
-        p.observe(&msg(Component::Tibial, 4, Some(pose_at(4.0))));
+        p.observe(&pose_message(Component::Tibial, 4, Some(pose_at(4.0))));
         p.assume_lost();
         let f = p.predict(Component::Femoral, 9);
         assert_eq!((f.recovering, f.from_frame), (1, u64::MAX));
