@@ -549,8 +549,9 @@ pub fn run_registration(
 
 /// Depth refinement of one component: conventional pose → refined pose. A stage with a
 /// partner ([`DepthStage::partner`]: the tibia's, reading the femoral refined poses) keeps up
-/// with the partner's poses and, when a mirror choice needs the partner's pose of the frame
-/// it refines, waits for it, at most `partner_timeout` (the partner stage may be restarting).
+/// with the partner's poses and, when its prior needs the partner's pose of the frame it
+/// refines (after the plain refinement, once the prior has a reference), waits for it, at most
+/// `partner_timeout` (the partner stage may be restarting).
 pub fn run_depth(
     bus: &Bus,
     ctx: &LoopContext,

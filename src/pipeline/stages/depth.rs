@@ -191,9 +191,9 @@ impl DepthStage {
 
     /// Refines a conventional pose; a message without a pose passes through with its reason.
     ///
-    /// `wait_partner(k)` is called at most once, when a mirror choice needs the partner's
-    /// pose of frame `k` and it has not been observed yet: it returns the partner messages that
-    /// arrived meanwhile (a transport waits for frame `k`'s, bounded).
+    /// `wait_partner(k)` is called at most once, when the prior needs the partner's pose of
+    /// frame `k` (to judge the plain refinement) and it has not been observed yet: it returns
+    /// the partner messages that arrived meanwhile (a transport waits for frame `k`'s, bounded).
     pub fn process(
         &mut self,
         conventional: &PoseHeader,
