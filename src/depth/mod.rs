@@ -217,12 +217,29 @@ pub fn refine_depth_from(
     refine_depth_around(cost, pose, lambdas, params, lm, Some(chosen))
 }
 
-/// Rays the fixed-pose curve samples: every `k`-th, so that at most `max_rays` remain.
-fn curve_ray_step(rays: usize, params: &DepthParams) -> usize {
-    params
+/// The rays the fixed-pose curve (and the mirror restart) samples: every `k`-th ray of `cost`
+/// so that at most `max_rays` remain (`None` when that is all of them), with their minimisers
+/// from `lambdas`. The profile strategy re-fits with every ray.
+fn curve_rays<'m>(
+    cost: &RayCost<'m>,
+    lambdas: &[[f64; 2]],
+    params: &DepthParams,
+) -> (Option<RayCost<'m>>, Vec<[f64; 2]>) {
+    let step = params
         .max_rays
         .filter(|&m| m > 0 && params.strategy != DepthStrategy::Profile)
-        .map_or(1, |m| rays.div_ceil(m).max(1))
+        .map_or(1, |m| cost.len().div_ceil(m).max(1));
+    let hints = lambdas.iter().step_by(step).copied().collect();
+    ((step > 1).then(|| cost.subset(step)), hints)
+}
+
+impl DepthParams {
+    /// [`Self::mirror_max_deg`] in radians, if the mirror restart is on.
+    fn mirror_max_rad(&self) -> Option<f64> {
+        self.mirror_max_deg
+            .filter(|d| d.is_finite() && *d > 0.0)
+            .map(f64::to_radians)
+    }
 }
 
 fn refine_depth_around(
@@ -260,44 +277,29 @@ fn refine_depth_around(
         ..*lm
     };
     // The fixed-pose curve may run on a uniform subset of the rays (`max_rays`).
-    let ray_step = curve_ray_step(cost.len(), params);
-    let mut curve_cost = (ray_step > 1).then(|| cost.subset(ray_step));
-    let curve_hints: Vec<[f64; 2]> = if ray_step > 1 {
-        lambdas.iter().step_by(ray_step).copied().collect()
-    } else {
-        Vec::new()
-    };
-    // The curve is sampled around `base`: the start, or the mirror fit that beat it.
+    let (mut curve_cost, mut base_hints) = curve_rays(cost, lambdas, params);
+    // The curve is sampled around `base`: the start, or the mirror fit that replaced it.
     let mut base = *pose;
     let mut base_offset = 0.0;
-    let mut base_hints: Vec<[f64; 2]> = if ray_step > 1 {
-        curve_hints
-    } else {
-        lambdas.to_vec()
-    };
     let mut mirrored = None;
-    let max_deg = params.mirror_max_deg.filter(|d| d.is_finite() && *d > 0.0);
-    if replacement.is_some() || max_deg.is_some() {
-        let c: &mut RayCost<'_> = match curve_cost.as_mut() {
-            Some(sub) => sub,
-            None => &mut *cost,
-        };
-        let better = match (replacement, max_deg) {
-            (Some(r), _) => Some(r),
-            (None, Some(deg)) => {
-                let found =
-                    mirror_restart(c, pose, &base_hints, deg.to_radians(), params, lm, None);
-                evaluations += found.evaluations;
-                found.better
-            }
-            (None, None) => None,
-        };
-        if let Some((p, hints, why)) = better {
-            base_offset = (c.centroid_camera(&p) - c.centroid_camera(pose)).dot(&u);
-            base = p;
-            base_hints = hints;
-            mirrored = Some(why);
+    let better = match (replacement, params.mirror_max_rad()) {
+        (Some(r), _) => Some(r),
+        (None, Some(max_rad)) => {
+            let c: &mut RayCost<'_> = match curve_cost.as_mut() {
+                Some(sub) => sub,
+                None => &mut *cost,
+            };
+            let found = mirror_restart(c, pose, &base_hints, max_rad, params, lm, None);
+            evaluations += found.evaluations;
+            found.better
         }
+        (None, None) => None,
+    };
+    if let Some((p, hints, why)) = better {
+        base_offset = (cost.centroid_camera(&p) - cost.centroid_camera(pose)).dot(&u);
+        base = p;
+        base_hints = hints;
+        mirrored = Some(why);
     }
     // Profile samples fitted so far: (offset, pose, minimisers).
     let mut fitted: Vec<(f64, Pose, Vec<[f64; 2]>)> = vec![(0.0, base, base_hints.clone())];
@@ -428,28 +430,18 @@ pub fn prior_choice(
     lm: &LmParams,
     prior: &MirrorPrior<'_>,
 ) -> Restart {
-    let Some(max_deg) = params.mirror_max_deg.filter(|d| d.is_finite() && *d > 0.0) else {
+    let Some(max_rad) = params.mirror_max_rad() else {
         return Restart {
             evaluations: 0,
             better: None,
         };
     };
-    let ray_step = curve_ray_step(cost.len(), params);
-    let hints: Vec<[f64; 2]> = lambdas.iter().step_by(ray_step).copied().collect();
-    let mut subset = (ray_step > 1).then(|| cost.subset(ray_step));
+    let (mut subset, hints) = curve_rays(cost, lambdas, params);
     let c: &mut RayCost<'_> = match subset.as_mut() {
         Some(sub) => sub,
         None => &mut *cost,
     };
-    let found = mirror_restart(
-        c,
-        pose,
-        &hints,
-        max_deg.to_radians(),
-        params,
-        lm,
-        Some(prior),
-    );
+    let found = mirror_restart(c, pose, &hints, max_rad, params, lm, Some(prior));
     Restart {
         evaluations: found.evaluations,
         better: found.better.filter(|b| b.2 == MirrorChoice::Prior),
