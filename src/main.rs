@@ -215,6 +215,19 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    // Each frame's images (2–4 MB apiece, several per frame and stage) would otherwise go
+    // back to the kernel when freed (glibc trims its heap beyond twice a threshold that
+    // follows the largest freed block) and be faulted in afresh on the next frame: ~6600
+    // page faults, 10–25 ms, per full-frame contour detection, worst with two threads
+    // faulting at once. Held in the heap, they are reused; the memory a stage holds is its
+    // high-water mark, as it would be with buffers kept across frames.
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc settings changed before any thread is started or anything allocated on
+    // another thread.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
     // iceoryx2 warns in every process that it runs on its built-in defaults (we configure it
     // in code): only its errors by default; RUST_LOG overrides.
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
