@@ -217,6 +217,20 @@ pub struct DetectionStats {
     pub accepted: usize,
 }
 
+impl std::ops::AddAssign for DetectionStats {
+    fn add_assign(&mut self, other: Self) {
+        self.crossings += other.crossings;
+        self.not_metal += other.not_metal;
+        self.near_border += other.near_border;
+        self.short_chains += other.short_chains;
+        self.internal += other.internal;
+        self.outside_band += other.outside_band;
+        self.overlap += other.overlap;
+        self.faint_rim += other.faint_rim;
+        self.accepted += other.accepted;
+    }
+}
+
 /// The detected contour points: per component when predictions were given, else unassigned.
 #[derive(Debug, Clone, Default)]
 pub struct ContourSet {
@@ -368,10 +382,6 @@ struct Roi {
 }
 
 impl Roi {
-    fn at(&self, i: usize, j: usize) -> f32 {
-        self.data[j * self.w + i]
-    }
-
     /// Bilinear sample at frame pixel position `p` (centres at `k + ½`), clamped.
     fn sample(&self, p: &Point2<f64>) -> f32 {
         let x = (p.x - 0.5 - self.x0 as f64).clamp(0.0, (self.w - 1) as f64);
@@ -383,6 +393,17 @@ impl Roi {
         let bottom =
             self.data[r + self.w] + fx * (self.data[r + self.w + 1] - self.data[r + self.w]);
         top + fy * (bottom - top)
+    }
+
+    /// The metal test's two samples at `pixel` with outward normal `n`: the darkest within
+    /// `side_px` on the dark side (a strip thinner than `side_px`, a flange tip or a rim seen
+    /// edge-on, is still metal) and the one `side_px` out on the bright side.
+    fn sides(&self, pixel: &Point2<f64>, n: &Vector2<f64>, side_px: f64) -> (f64, f64) {
+        let dark = (1..=side_px.ceil() as usize)
+            .map(|k| self.sample(&(pixel - (k as f64).min(side_px) * n)) as f64)
+            .fold(f64::INFINITY, f64::min);
+        let bright = self.sample(&(pixel + side_px * n)) as f64;
+        (dark, bright)
     }
 }
 
@@ -414,7 +435,7 @@ pub fn prepare_predictions(
     scope: &Fluoroscope,
     params: &DetectorParams,
 ) -> Vec<Result<PreparedPrediction, ContourError>> {
-    per_component(predictions, |p| PreparedPrediction::new(p, scope, params))
+    on_own_threads(predictions, |p| PreparedPrediction::new(p, scope, params))
 }
 
 /// [`detect_contours`] around predictions prepared beforehand ([`PreparedPrediction::new`],
@@ -426,7 +447,18 @@ pub fn detect_contours_prepared<'f>(
     params: &DetectorParams,
     prepared: &[&PreparedPrediction],
 ) -> Result<ContourSet, ContourError> {
-    let frame: FrameRef<'f> = frame.into();
+    detect_banded(frame.into(), scope, params, prepared, PARALLEL_MIN_PX)
+}
+
+/// [`detect_contours_prepared`], with regions of at least `parallel_min_px` pixels filtered
+/// and scanned in two bands of rows on two cores.
+fn detect_banded(
+    frame: FrameRef<'_>,
+    scope: &Fluoroscope,
+    params: &DetectorParams,
+    prepared: &[&PreparedPrediction],
+    parallel_min_px: usize,
+) -> Result<ContourSet, ContourError> {
     check_frame(&frame, scope, params)?;
     let (w, h) = (frame.width as usize, frame.height as usize);
     if let Some(p) = prepared.iter().find(|p| p.params != *params) {
@@ -490,12 +522,13 @@ pub fn detect_contours_prepared<'f>(
         data: Vec::with_capacity(roi_w * roi_h),
     };
     for j in y0..y1 {
-        for i in x0..x1 {
-            let v = frame.pixels[j * w + i] as usize;
-            linear.data.push(lut.get(v).copied().unwrap_or(1.0));
-        }
+        linear.data.extend(
+            frame.pixels[j * w + x0..j * w + x1]
+                .iter()
+                .map(|&v| lut.get(v as usize).copied().unwrap_or(1.0)),
+        );
     }
-    let smooth = gaussian(&linear, params.sigma_px);
+    let smooth = gaussian(&linear, params.sigma_px, parallel_min_px);
 
     // LoG of the smoothed image; gradients only where needed.
     let mut lap = vec![0.0f32; roi_w * roi_h];
@@ -510,11 +543,29 @@ pub fn detect_contours_prepared<'f>(
             out[i] = row[i - 1] + row[i + 1] + up[i] + down[i] - 4.0 * row[i];
         }
     }
-    let grad_at = |i: usize, j: usize| -> f32 {
-        let gx = 0.5 * (smooth.at(i + 1, j) - smooth.at(i - 1, j));
-        let gy = 0.5 * (smooth.at(i, j + 1) - smooth.at(i, j - 1));
-        (gx * gx + gy * gy).sqrt()
-    };
+    // Squared gradient magnitude of the smoothed image (central differences; 0 on the ROI's
+    // border): read twice per candidate crossing, and a whole pass over the region vectorises.
+    let mut gradient2 = vec![0.0f32; roi_w * roi_h];
+    for j in 1..roi_h.saturating_sub(1) {
+        let (up, row, down) = (
+            &smooth.data[(j - 1) * roi_w + 1..j * roi_w - 1],
+            &smooth.data[j * roi_w..(j + 1) * roi_w],
+            &smooth.data[(j + 1) * roi_w + 1..(j + 2) * roi_w - 1],
+        );
+        let out = &mut gradient2[j * roi_w + 1..(j + 1) * roi_w - 1];
+        for ((((o, &u), &d), &l), &r) in out
+            .iter_mut()
+            .zip(up)
+            .zip(down)
+            .zip(&row[..roi_w - 2])
+            .zip(&row[2..])
+        {
+            let gx = 0.5 * (r - l);
+            let gy = 0.5 * (d - u);
+            *o = gx * gx + gy * gy;
+        }
+    }
+    let grad_at = |i: usize, j: usize| -> f32 { gradient2[j * roi_w + i].sqrt() };
     // Robust noise level of the gradient: its median over a sparse sample of the region
     // (mostly background).
     let mut sample: Vec<f32> = Vec::new();
@@ -549,6 +600,7 @@ pub fn detect_contours_prepared<'f>(
 
     // 5. Border-connected dark regions (field stop, shutters) on a coarse grid.
     let outside = OutsideField::find(&smooth, w, h);
+    let screen = MetalScreen::new(&smooth, params.side_px, params.metal_ratio);
     // 7 (first part). With predictions, only crossings near a predicted boundary can be kept:
     // a mask of the band spares the metal and border tests (a dozen interpolated samples per
     // crossing) the rest of the region, where most crossings are background noise.
@@ -560,95 +612,40 @@ pub fn detect_contours_prepared<'f>(
         mask
     });
 
-    // 3. Zero crossings, 4. metal test, 5. border.
+    // 3. Zero crossings, 4. metal test, 5. border: a large region in two bands of rows on
+    // two cores, their points joined in row order (the same points as one pass).
+    let scan = Crossings {
+        roi_w,
+        frame_w: w,
+        frame_h: h,
+        lap: &lap,
+        gradient2: &gradient2,
+        smooth: &smooth,
+        linear: &linear,
+        in_band: in_band.as_deref(),
+        screen: &screen,
+        outside: &outside,
+        params,
+        threshold,
+        bright_min,
+        margin: params.border_margin_px.max(radius as f64),
+        background: params.rim_correction.then(|| {
+            rim::BackgroundSlope::new(rim::crossing_sigma_px(
+                params.sigma_px,
+                params.system_blur_px,
+            ))
+        }),
+        scope,
+        weakest2: (params.hysteresis_low * threshold * (1.0 - 1e-5)).powi(2) as f32,
+    };
     let mut stats = DetectionStats::default();
     let mut points: Vec<ContourPoint> = Vec::new();
-    let margin = params.border_margin_px.max(radius as f64);
-    let background = params.rim_correction.then(|| {
-        rim::BackgroundSlope::new(rim::crossing_sigma_px(
-            params.sigma_px,
-            params.system_blur_px,
-        ))
-    });
-    for j in 1..roi_h.saturating_sub(2) {
-        for i in 1..roi_w.saturating_sub(2) {
-            let lp = lap[j * roi_w + i];
-            for (di, dj) in [(1usize, 0usize), (0, 1)] {
-                let lq = lap[(j + dj) * roi_w + i + di];
-                if !((lp > 0.0 && lq <= 0.0) || (lp < 0.0 && lq >= 0.0)) {
-                    continue;
-                }
-                let t = lp / (lp - lq);
-                let (gp, gq) = (grad_at(i, j), grad_at(i + di, j + dj));
-                let g = gp + t * (gq - gp);
-                // Hysteresis: weak crossings are kept here and survive only in a chain that
-                // also holds a strong one.
-                if (g as f64) < params.hysteresis_low * threshold {
-                    continue;
-                }
-                stats.crossings += 1;
-                if in_band.as_ref().is_some_and(|m| !m[j * roi_w + i]) {
-                    stats.outside_band += 1;
-                    continue;
-                }
-                let pixel = Point2::new(
-                    (x0 + i) as f64 + 0.5 + t as f64 * di as f64,
-                    (y0 + j) as f64 + 0.5 + t as f64 * dj as f64,
-                );
-                // Outward normal: towards brighter.
-                let e = 0.5;
-                let gx = smooth.sample(&Point2::new(pixel.x + e, pixel.y))
-                    - smooth.sample(&Point2::new(pixel.x - e, pixel.y));
-                let gy = smooth.sample(&Point2::new(pixel.x, pixel.y + e))
-                    - smooth.sample(&Point2::new(pixel.x, pixel.y - e));
-                let n = Vector2::new(gx as f64, gy as f64);
-                let norm = n.norm();
-                if norm <= 0.0 {
-                    continue;
-                }
-                let n = n / norm;
-                // The darkest sample within `side_px` on the dark side: a strip thinner than
-                // `side_px` (a flange tip, a rim seen edge-on) is still metal.
-                let dark = (1..=params.side_px.ceil() as usize)
-                    .map(|k| smooth.sample(&(pixel - (k as f64).min(params.side_px) * n)) as f64)
-                    .fold(f64::INFINITY, f64::min);
-                let bright = smooth.sample(&(pixel + params.side_px * n)) as f64;
-                if !(dark < params.metal_ratio * bright && bright > bright_min) {
-                    stats.not_metal += 1;
-                    continue;
-                }
-                // A thinner metal step beyond (see `internal_rise`): internal.
-                if params.internal_rise > 0.0 {
-                    let beyond = INTERNAL_RISE_SAMPLES_PX
-                        .iter()
-                        .map(|&k| smooth.sample(&(pixel + k * n)) as f64)
-                        .fold(f64::NEG_INFINITY, f64::max);
-                    if beyond > params.internal_rise * bright {
-                        stats.internal += 1;
-                        continue;
-                    }
-                }
-                let near_image_border = pixel.x < margin
-                    || pixel.y < margin
-                    || pixel.x > w as f64 - margin
-                    || pixel.y > h as f64 - margin;
-                if near_image_border || outside.near(&linear, &pixel, params.border_margin_px) {
-                    stats.near_border += 1;
-                    continue;
-                }
-                // The background's slope shifts the crossing (see `rim`): undone here, from
-                // the image, so that points found without predictions are corrected too.
-                let pixel = match &background {
-                    Some(b) => {
-                        let near = smooth.sample(&(pixel + b.near_px * n)) as f64;
-                        let far = smooth.sample(&(pixel + b.far_px() * n)) as f64;
-                        pixel - b.offset_px(near, far) * n
-                    }
-                    None => pixel,
-                };
-                points.push(ContourPoint::from_pixel(scope, pixel, n, g as f64));
-            }
-        }
+    for (found, counts) in on_own_threads(
+        &row_bands(1..roi_h.saturating_sub(2), roi_w, parallel_min_px),
+        |rows| scan.rows(rows.clone()),
+    ) {
+        points.extend(found);
+        stats += counts;
     }
 
     // 6. Chains.
@@ -729,6 +726,213 @@ pub fn detect_contours_prepared<'f>(
     Ok(set)
 }
 
+/// What the crossing scan (steps 3–5) reads: the region's images and the frame's settings.
+struct Crossings<'a> {
+    roi_w: usize,
+    frame_w: usize,
+    frame_h: usize,
+    lap: &'a [f32],
+    /// Squared gradient magnitude of `smooth`.
+    gradient2: &'a [f32],
+    smooth: &'a Roi,
+    linear: &'a Roi,
+    in_band: Option<&'a [bool]>,
+    screen: &'a MetalScreen,
+    outside: &'a OutsideField,
+    params: &'a DetectorParams,
+    threshold: f64,
+    bright_min: f64,
+    margin: f64,
+    background: Option<rim::BackgroundSlope>,
+    scope: &'a Fluoroscope,
+    /// Below this squared gradient at both pixels a pair cannot clear the hysteresis
+    /// threshold: its crossing's gradient is interpolated between theirs (the margin covers
+    /// f32 rounding).
+    weakest2: f32,
+}
+
+impl Crossings<'_> {
+    /// The points of ROI rows `rows`, in order (pixel by pixel, the horizontal pair first).
+    fn rows(&self, rows: std::ops::Range<usize>) -> (Vec<ContourPoint>, DetectionStats) {
+        let w = self.roi_w;
+        let mut points = Vec::new();
+        let mut stats = DetectionStats::default();
+        let end = w.saturating_sub(2);
+        let mark = |j: usize, out: &mut [u8]| {
+            for (o, &g2) in out.iter_mut().zip(&self.gradient2[j * w..(j + 1) * w]) {
+                *o = u8::from(g2 >= self.weakest2);
+            }
+        };
+        let (mut strong, mut strong_below) = (vec![0u8; w], vec![0u8; w]);
+        let mut candidates = vec![0u8; w];
+        if let Some(first) = rows.clone().next() {
+            mark(first, &mut strong_below);
+        }
+        for j in rows {
+            std::mem::swap(&mut strong, &mut strong_below);
+            mark(j + 1, &mut strong_below);
+            // Bit 0: the pair with the right neighbour may clear the threshold; bit 1: the
+            // pair with the one below. Most of a frame is neither (one branch-free pass), and
+            // eight such pixels at a time are passed over.
+            for i in 1..end {
+                candidates[i] = (strong[i] | strong[i + 1]) | ((strong[i] | strong_below[i]) << 1);
+            }
+            for (c, chunk) in candidates[..end].chunks(8).enumerate() {
+                if chunk.iter().all(|&b| b == 0) {
+                    continue;
+                }
+                for (k, &b) in chunk.iter().enumerate() {
+                    let i = c * 8 + k;
+                    if i == 0 {
+                        continue;
+                    }
+                    if b & 1 != 0 {
+                        self.crossing(i, j, 1, 0, &mut points, &mut stats);
+                    }
+                    if b & 2 != 0 {
+                        self.crossing(i, j, 0, 1, &mut points, &mut stats);
+                    }
+                }
+            }
+        }
+        (points, stats)
+    }
+
+    /// The zero crossing between ROI pixel (`i`, `j`) and (`i + di`, `j + dj`), if any, through
+    /// the hysteresis, band, metal, internal and border tests, and its background correction.
+    fn crossing(
+        &self,
+        i: usize,
+        j: usize,
+        di: usize,
+        dj: usize,
+        points: &mut Vec<ContourPoint>,
+        stats: &mut DetectionStats,
+    ) {
+        let roi_w = self.roi_w;
+        let (p, q) = (j * roi_w + i, (j + dj) * roi_w + i + di);
+        let (g2p, g2q, lp, lq) = (
+            self.gradient2[p],
+            self.gradient2[q],
+            self.lap[p],
+            self.lap[q],
+        );
+        if !((lp > 0.0 && lq <= 0.0) || (lp < 0.0 && lq >= 0.0)) {
+            return;
+        }
+        let t = lp / (lp - lq);
+        let (gp, gq) = (g2p.sqrt(), g2q.sqrt());
+        let g = gp + t * (gq - gp);
+        // Hysteresis: weak crossings are kept here and survive only in a chain that
+        // also holds a strong one.
+        if (g as f64) < self.params.hysteresis_low * self.threshold {
+            return;
+        }
+        stats.crossings += 1;
+        if self.in_band.is_some_and(|m| !m[p]) {
+            stats.outside_band += 1;
+            return;
+        }
+        if !self.screen.may_border_metal(i, j) {
+            stats.not_metal += 1;
+            return;
+        }
+        let pixel = Point2::new(
+            (self.smooth.x0 + i) as f64 + 0.5 + t as f64 * di as f64,
+            (self.smooth.y0 + j) as f64 + 0.5 + t as f64 * dj as f64,
+        );
+        // Outward normal: towards brighter.
+        let e = 0.5;
+        let gx = self.smooth.sample(&Point2::new(pixel.x + e, pixel.y))
+            - self.smooth.sample(&Point2::new(pixel.x - e, pixel.y));
+        let gy = self.smooth.sample(&Point2::new(pixel.x, pixel.y + e))
+            - self.smooth.sample(&Point2::new(pixel.x, pixel.y - e));
+        let n = Vector2::new(gx as f64, gy as f64);
+        let norm = n.norm();
+        if norm <= 0.0 {
+            return;
+        }
+        let n = n / norm;
+        let (dark, bright) = self.smooth.sides(&pixel, &n, self.params.side_px);
+        if !(dark < self.params.metal_ratio * bright && bright > self.bright_min) {
+            stats.not_metal += 1;
+            return;
+        }
+        // A thinner metal step beyond (see `internal_rise`): internal.
+        if self.params.internal_rise > 0.0 {
+            let beyond = INTERNAL_RISE_SAMPLES_PX
+                .iter()
+                .map(|&k| self.smooth.sample(&(pixel + k * n)) as f64)
+                .fold(f64::NEG_INFINITY, f64::max);
+            if beyond > self.params.internal_rise * bright {
+                stats.internal += 1;
+                return;
+            }
+        }
+        let near_image_border = pixel.x < self.margin
+            || pixel.y < self.margin
+            || pixel.x > self.frame_w as f64 - self.margin
+            || pixel.y > self.frame_h as f64 - self.margin;
+        if near_image_border
+            || self
+                .outside
+                .near(self.linear, &pixel, self.params.border_margin_px)
+        {
+            stats.near_border += 1;
+            return;
+        }
+        // The background's slope shifts the crossing (see `rim`): undone here, from
+        // the image, so that points found without predictions are corrected too.
+        let pixel = match &self.background {
+            Some(b) => {
+                let near = self.smooth.sample(&(pixel + b.near_px * n)) as f64;
+                let far = self.smooth.sample(&(pixel + b.far_px() * n)) as f64;
+                pixel - b.offset_px(near, far) * n
+            }
+            None => pixel,
+        };
+        points.push(ContourPoint::from_pixel(self.scope, pixel, n, g as f64));
+    }
+}
+
+/// Row bands of a region of `width` pixels: two halves (one per core) when it holds at
+/// least `min_px` pixels, else one.
+fn row_bands(
+    rows: std::ops::Range<usize>,
+    width: usize,
+    min_px: usize,
+) -> Vec<std::ops::Range<usize>> {
+    if rows.len() * width < min_px {
+        return vec![rows];
+    }
+    let mid = rows.start + rows.len() / 2;
+    vec![rows.start..mid, mid..rows.end]
+}
+
+/// [`row_bands`] of an image buffer of `width` × `height`: each band's first row and its
+/// pixels.
+fn row_bands_mut(
+    data: &mut [f32],
+    width: usize,
+    height: usize,
+    min_px: usize,
+) -> Vec<(usize, &mut [f32])> {
+    let bands = row_bands(0..height, width, min_px);
+    let mut out = Vec::with_capacity(bands.len());
+    let mut rest = data;
+    for rows in bands {
+        let (band, tail) = rest.split_at_mut(rows.len() * width);
+        out.push((rows.start, band));
+        rest = tail;
+    }
+    out
+}
+
+/// Regions of fewer pixels are filtered and scanned on one thread: a scoped thread costs
+/// ~50 µs, and the box around two predicted silhouettes (~0.2 Mpx on the rise) takes a few
+/// ms on one core. A full frame (1 Mpx) takes 15–16 ms on two, 28–30 on one.
+const PARALLEL_MIN_PX: usize = 250_000;
+
 /// The settings, and the frame against the calibration.
 fn check_frame(
     frame: &FrameRef<'_>,
@@ -755,16 +959,17 @@ fn check_frame(
     Ok(())
 }
 
-/// `f` of every item, the first on this thread and each other on its own scoped thread: the
-/// detector's per-component work (two components, two cores), in order.
-fn per_component<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+/// `f` of every item, the first on this thread and each other on its own scoped thread, in
+/// order: the detector's per-component work (two components, two cores) and its halves of a
+/// large region.
+fn on_own_threads<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
     let mut refs: Vec<&T> = items.iter().collect();
-    per_component_mut(&mut refs, |item| f(item))
+    on_own_threads_mut(&mut refs, |item| f(item))
 }
 
 /// `f` of every item, the first on this thread and each other on its own scoped thread, over
-/// mutable items ([`per_component`] lends it shared ones).
-fn per_component_mut<T: Send, R: Send>(items: &mut [T], f: impl Fn(&mut T) -> R + Sync) -> Vec<R> {
+/// mutable items ([`on_own_threads`] lends it shared ones).
+fn on_own_threads_mut<T: Send, R: Send>(items: &mut [T], f: impl Fn(&mut T) -> R + Sync) -> Vec<R> {
     match items {
         [] => Vec::new(),
         [only] => vec![f(only)],
@@ -1033,7 +1238,7 @@ impl RimTable {
 }
 
 /// Separable Gaussian smoothing with clamped borders.
-fn gaussian(src: &Roi, sigma: f64) -> Roi {
+fn gaussian(src: &Roi, sigma: f64, parallel_min_px: usize) -> Roi {
     let radius = (3.0 * sigma).ceil() as usize;
     let mut k: Vec<f32> = (0..=2 * radius)
         .map(|i| {
@@ -1044,49 +1249,124 @@ fn gaussian(src: &Roi, sigma: f64) -> Roi {
     let s: f32 = k.iter().sum();
     k.iter_mut().for_each(|v| *v /= s);
     let (w, h) = (src.w, src.h);
+    // Each pass writes its rows in two bands on two cores when the region is large.
     let mut tmp = vec![0.0f32; w * h];
     // Rows: tap-major over the interior so the inner loop runs along the row (vectorises),
     // clamped sums only at the two ends.
     let interior = w.saturating_sub(2 * radius);
-    for j in 0..h {
-        let row = &src.data[j * w..(j + 1) * w];
-        let out = &mut tmp[j * w..(j + 1) * w];
-        if interior > 0 {
-            for (t, &kv) in k.iter().enumerate() {
-                for (o, &v) in out[radius..radius + interior]
-                    .iter_mut()
-                    .zip(&row[t..t + interior])
-                {
-                    *o += kv * v;
+    on_own_threads_mut(
+        &mut row_bands_mut(&mut tmp, w, h, parallel_min_px),
+        |(j0, band)| {
+            for (j, out) in (*j0..).zip(band.chunks_mut(w)) {
+                let row = &src.data[j * w..(j + 1) * w];
+                if interior > 0 {
+                    for (t, &kv) in k.iter().enumerate() {
+                        for (o, &v) in out[radius..radius + interior]
+                            .iter_mut()
+                            .zip(&row[t..t + interior])
+                        {
+                            *o += kv * v;
+                        }
+                    }
+                }
+                for i in (0..w).filter(|&i| interior == 0 || i < radius || i >= radius + interior) {
+                    let mut acc = 0.0;
+                    for (t, kv) in k.iter().enumerate() {
+                        let x = (i + t).saturating_sub(radius).min(w - 1);
+                        acc += kv * row[x];
+                    }
+                    out[i] = acc;
                 }
             }
-        }
-        for i in (0..w).filter(|&i| interior == 0 || i < radius || i >= radius + interior) {
-            let mut acc = 0.0;
-            for (t, kv) in k.iter().enumerate() {
-                let x = (i + t).saturating_sub(radius).min(w - 1);
-                acc += kv * row[x];
-            }
-            out[i] = acc;
-        }
-    }
+        },
+    );
     let mut data = vec![0.0f32; w * h];
-    for j in 0..h {
-        let out = &mut data[j * w..(j + 1) * w];
-        for (t, kv) in k.iter().enumerate() {
-            let y = (j + t).saturating_sub(radius).min(h - 1);
-            let row = &tmp[y * w..(y + 1) * w];
-            for (o, v) in out.iter_mut().zip(row) {
-                *o += kv * v;
+    on_own_threads_mut(
+        &mut row_bands_mut(&mut data, w, h, parallel_min_px),
+        |(j0, band)| {
+            for (j, out) in (*j0..).zip(band.chunks_mut(w)) {
+                for (t, kv) in k.iter().enumerate() {
+                    let y = (j + t).saturating_sub(radius).min(h - 1);
+                    let row = &tmp[y * w..(y + 1) * w];
+                    for (o, v) in out.iter_mut().zip(row) {
+                        *o += kv * v;
+                    }
+                }
             }
-        }
-    }
+        },
+    );
     Roi {
         x0: src.x0,
         y0: src.y0,
         w,
         h,
         data,
+    }
+}
+
+/// Where the metal test (step 4) can pass at all, on coarse cells: its samples are bilinear
+/// in the smoothed image, so they lie between the least and the greatest pixel near the
+/// crossing, and where even those two are within `metal_ratio` of each other no sample pair
+/// can be. Most crossings of a full frame are noise in tissue (~95 % fail the metal test at
+/// the default dose), and this spares them the test's dozen samples: an exact screen, the
+/// points kept are the same.
+struct MetalScreen {
+    cell_px: usize,
+    cells_w: usize,
+    /// Per cell, whether the 3 × 3 cells around it hold a pixel below `metal_ratio` × their
+    /// brightest.
+    open: Vec<bool>,
+}
+
+impl MetalScreen {
+    fn new(img: &Roi, side_px: f64, metal_ratio: f64) -> Self {
+        // A crossing's samples reach `side_px` from a point within a pixel of it, and each
+        // reads the pixel beyond: all within `reach` of the crossing's pixel, hence within
+        // the 3 × 3 cells around its cell when a cell is at least `reach` wide.
+        let reach = side_px.ceil() as usize + 2;
+        let c = reach.max(8);
+        let (cw, ch) = (img.w.div_ceil(c), img.h.div_ceil(c));
+        let mut lo = vec![f32::INFINITY; cw * ch];
+        let mut hi = vec![f32::NEG_INFINITY; cw * ch];
+        for j in 0..img.h {
+            let row = &img.data[j * img.w..(j + 1) * img.w];
+            let (lo, hi) = (
+                &mut lo[(j / c) * cw..(j / c + 1) * cw],
+                &mut hi[(j / c) * cw..(j / c + 1) * cw],
+            );
+            for ((chunk, l), u) in row.chunks(c).zip(lo.iter_mut()).zip(hi.iter_mut()) {
+                for &v in chunk {
+                    *l = l.min(v);
+                    *u = u.max(v);
+                }
+            }
+        }
+        // Rounding of the bilinear weights can take a sample an ulp past its pixels; the
+        // margin keeps the screen exact.
+        let slack = 1.0 + 1e-5;
+        let mut open = vec![false; cw * ch];
+        for cy in 0..ch {
+            for cx in 0..cw {
+                let (mut l, mut u) = (f32::INFINITY, f32::NEG_INFINITY);
+                for y in cy.saturating_sub(1)..(cy + 2).min(ch) {
+                    for x in cx.saturating_sub(1)..(cx + 2).min(cw) {
+                        l = l.min(lo[y * cw + x]);
+                        u = u.max(hi[y * cw + x]);
+                    }
+                }
+                open[cy * cw + cx] = (l as f64) < metal_ratio * u as f64 * slack * slack;
+            }
+        }
+        Self {
+            cell_px: c,
+            cells_w: cw,
+            open,
+        }
+    }
+
+    /// Whether the metal test can pass at the crossing of ROI pixel (`i`, `j`).
+    fn may_border_metal(&self, i: usize, j: usize) -> bool {
+        self.open[(j / self.cell_px) * self.cells_w + i / self.cell_px]
     }
 }
 
@@ -1106,14 +1386,21 @@ impl OutsideField {
         let c = OUTSIDE_CELL_PX;
         let (cw, ch) = (img.w.div_ceil(c), img.h.div_ceil(c));
         let mut mean = vec![0.0f32; cw * ch];
-        let mut count = vec![0u32; cw * ch];
         for j in 0..img.h {
-            for i in 0..img.w {
-                mean[(j / c) * cw + i / c] += img.at(i, j);
-                count[(j / c) * cw + i / c] += 1;
+            let row = &img.data[j * img.w..(j + 1) * img.w];
+            for (m, chunk) in mean[(j / c) * cw..(j / c + 1) * cw]
+                .iter_mut()
+                .zip(row.chunks(c))
+            {
+                for &v in chunk {
+                    *m += v;
+                }
             }
         }
-        for (m, &n) in mean.iter_mut().zip(&count) {
+        for (k, m) in mean.iter_mut().enumerate() {
+            // Cells on the right and bottom edges may be partial.
+            let (cx, cy) = (k % cw, k / cw);
+            let n = (img.w - cx * c).min(c) * (img.h - cy * c).min(c);
             *m /= n.max(1) as f32;
         }
         let mut sorted: Vec<f32> = mean.clone();
@@ -1445,6 +1732,75 @@ mod tests {
                 Some((p.pixel - t.pixel).dot(&t.normal_px.normalize()))
             })
             .collect()
+    }
+
+    /// Splitting the region into two bands of rows on two cores changes nothing.
+    #[test]
+    fn two_cores_find_the_same_points_as_one() {
+        let (frame, mesh, pose) = box_frame(true);
+        let prepared = PreparedPrediction::new(
+            &Prediction {
+                component: Component::Femoral,
+                mesh: &mesh,
+                camera_from_model: pose,
+            },
+            &scope(),
+            &params(),
+        )
+        .unwrap();
+        for predictions in [vec![], vec![&prepared]] {
+            let [one, two] = [usize::MAX, 0].map(|min_px| {
+                detect_banded((&frame).into(), &scope(), &params(), &predictions, min_px).unwrap()
+            });
+            assert!(one.stats.accepted > 100, "{:?}", one.stats);
+            assert_eq!(one.stats, two.stats);
+            let key = |set: &ContourSet| -> Vec<[u64; 4]> {
+                set.femoral
+                    .iter()
+                    .chain(&set.unassigned)
+                    .map(|p| [p.pixel.x, p.pixel.y, p.normal_px.x, p.strength].map(f64::to_bits))
+                    .collect()
+            };
+            assert_eq!(key(&one), key(&two));
+        }
+    }
+
+    /// Wherever the metal test passes, for any direction of the normal, the coarse screen
+    /// lets the crossing through: it only spares the test where it must fail.
+    #[test]
+    fn the_metal_screen_never_hides_a_metal_edge() {
+        let (frame, _, _) = box_frame(true);
+        let params = params();
+        let (w, h) = (frame.width as usize, frame.height as usize);
+        let linear = Roi {
+            x0: 0,
+            y0: 0,
+            w,
+            h,
+            data: frame.pixels.iter().map(|&v| v as f32 / 4095.0).collect(),
+        };
+        let smooth = gaussian(&linear, params.sigma_px, usize::MAX);
+        let screen = MetalScreen::new(&smooth, params.side_px, params.metal_ratio);
+        let (mut passed, mut screened) = (0, 0);
+        for j in (1..h - 2).step_by(2) {
+            for i in 1..w - 2 {
+                let open = screen.may_border_metal(i, j);
+                screened += usize::from(!open);
+                for k in 0..8 {
+                    let a = k as f64 * std::f64::consts::FRAC_PI_4 + 0.1;
+                    let n = Vector2::new(a.cos(), a.sin());
+                    // The crossing lies within a pixel of (i, j), towards the next one.
+                    let pixel = Point2::new(i as f64 + 0.5 + 0.9 * (k % 2) as f64, j as f64 + 0.5);
+                    let (dark, bright) = smooth.sides(&pixel, &n, params.side_px);
+                    if dark < params.metal_ratio * bright {
+                        passed += 1;
+                        assert!(open, "({i}, {j}): dark {dark}, bright {bright}, screened");
+                    }
+                }
+            }
+        }
+        // The test means something: both outcomes occur, and most of the frame is screened.
+        assert!(passed > 1000 && screened > w * h / 4, "{passed} {screened}");
     }
 
     #[test]
