@@ -930,7 +930,8 @@ fn row_bands_mut(
 
 /// Regions of fewer pixels are filtered and scanned on one thread: a scoped thread costs
 /// ~50 µs, and the box around two predicted silhouettes (~0.2 Mpx on the rise) takes a few
-/// ms on one core. A full frame (1 Mpx) takes 15–16 ms on two, 28–30 on one.
+/// ms on one core. A full frame (1 Mpx) takes ~0.6 of its one-core time on two (16–22 ms
+/// against 26–37 ms, pinned to one core, on the 2-core development machine).
 const PARALLEL_MIN_PX: usize = 250_000;
 
 /// The settings, and the frame against the calibration.
