@@ -285,10 +285,7 @@ fn refine_depth_around(
     let better = match (replacement, params.mirror_max_rad()) {
         (Some(r), _) => Some(r),
         (None, Some(max_rad)) => {
-            let c: &mut RayCost<'_> = match curve_cost.as_mut() {
-                Some(sub) => sub,
-                None => &mut *cost,
-            };
+            let c = curve_cost.as_mut().unwrap_or(&mut *cost);
             let found = mirror_restart(c, pose, &base_hints, max_rad, params, lm, None);
             evaluations += found.evaluations;
             found.better
@@ -306,10 +303,7 @@ fn refine_depth_around(
     let mut sample = |o: f64, evaluations: &mut usize| -> f64 {
         if !profile {
             *evaluations += 1;
-            let c: &mut RayCost<'_> = match curve_cost.as_mut() {
-                Some(sub) => sub,
-                None => &mut *cost,
-            };
+            let c = curve_cost.as_mut().unwrap_or(&mut *cost);
             return c
                 .evaluate(
                     &moved(&base, &u, o),
@@ -437,10 +431,7 @@ pub fn prior_choice(
         };
     };
     let (mut subset, hints) = curve_rays(cost, lambdas, params);
-    let c: &mut RayCost<'_> = match subset.as_mut() {
-        Some(sub) => sub,
-        None => &mut *cost,
-    };
+    let c = subset.as_mut().unwrap_or(&mut *cost);
     let found = mirror_restart(c, pose, &hints, max_rad, params, lm, Some(prior));
     Restart {
         evaluations: found.evaluations,
