@@ -345,7 +345,7 @@ pub fn contours_cmd(args: ContoursArgs) -> Result<()> {
     println!(
         "{}: femoral {} points, tibial {}, unassigned {} ({ms:.1} ms; {} crossings above {:.4}, \
          {} not metal, {} near the border, {} in short chains, {} internal, {} outside the band, \
-         {} where both predictions meet)",
+         {} where both predictions meet, {} facing across the predicted silhouette)",
         args.source.frame.display(),
         set.femoral.len(),
         set.tibial.len(),
@@ -357,7 +357,8 @@ pub fn contours_cmd(args: ContoursArgs) -> Result<()> {
         s.short_chains,
         s.internal,
         s.outside_band,
-        s.overlap
+        s.overlap,
+        s.facing
     );
     if let Some(reason) = &set.empty_reason {
         println!("no contour points: {reason}");

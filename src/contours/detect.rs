@@ -30,7 +30,9 @@
 //! 7. **Prediction band and assignment** (when warm-start poses are given): only points within
 //!    `band_px` of a predicted silhouette boundary are kept, each is assigned to the component
 //!    whose predicted boundary is nearer, and points within `overlap_margin_px` of both (where
-//!    the two silhouettes touch or overlap) are dropped.
+//!    the two silhouettes touch or overlap) are dropped, as are points whose normal faces
+//!    away from every predicted normal near them (`normal_tolerance_deg`: edges that cross
+//!    the silhouette).
 //! 8. **Edge corrections** (`rim_correction`, [`rim`]): the zero crossing of a step on a
 //!    sloping background is moved by `σ²·∂ₙ ln T`, read from the image beyond each point; with
 //!    predictions, assigned points are also moved back by the rim offset of the predicted
@@ -94,6 +96,12 @@ pub struct DetectorParams {
     pub band_px: f64,
     /// Points nearer than this to both predicted boundaries are dropped (pixels).
     pub overlap_margin_px: f64,
+    /// With predictions, a point is kept only if its normal lies within this angle (deg) of
+    /// the normal of a predicted boundary point near it (within [`NORMAL_SLACK_PX`] of the
+    /// nearest). An edge that crosses the band, such as a bone or cement edge meeting a
+    /// stem's tip, passes the metal test where it touches the metal but runs across the
+    /// silhouette; a tracked prediction is off by a few degrees. 180 turns the test off.
+    pub normal_tolerance_deg: f64,
     /// Correct the points for where the LoG puts an edge that is not a straight step on a
     /// flat background ([`crate::contours::rim`]): every point for the slope of the background
     /// beyond it, and, with predictions, assigned points for the rim profile and the curvature
@@ -127,6 +135,7 @@ impl Default for DetectorParams {
             border_margin_px: 6.0,
             band_px: 10.0,
             overlap_margin_px: 3.0,
+            normal_tolerance_deg: 60.0,
             rim_correction: true,
             femoral_mu_per_mm: crate::synthetic::xray::mu_per_mm::COBALT_CHROMIUM,
             tibial_mu_per_mm: crate::synthetic::xray::mu_per_mm::TITANIUM,
@@ -210,6 +219,8 @@ pub struct DetectionStats {
     pub outside_band: usize,
     /// Dropped where the two predicted boundaries are both near.
     pub overlap: usize,
+    /// Dropped because no predicted boundary point near them faces their way.
+    pub facing: usize,
     /// Dropped because the edge model predicts no visible edge near the silhouette there
     /// (rim correction).
     pub faint_rim: usize,
@@ -226,6 +237,7 @@ impl std::ops::AddAssign for DetectionStats {
         self.internal += other.internal;
         self.outside_band += other.outside_band;
         self.overlap += other.overlap;
+        self.facing += other.facing;
         self.faint_rim += other.faint_rim;
         self.accepted += other.accepted;
     }
@@ -352,6 +364,12 @@ impl DetectorParams {
             "must be 0 (off) or at least 1",
         )?;
         check(
+            "normal_tolerance_deg",
+            self.normal_tolerance_deg,
+            self.normal_tolerance_deg > 0.0 && self.normal_tolerance_deg <= 180.0,
+            "must be above 0 and at most 180 degrees",
+        )?;
+        check(
             "shadow_px",
             self.shadow_px,
             (0.0..=100.0).contains(&self.shadow_px),
@@ -468,6 +486,7 @@ fn detect_banded(
         });
     }
     let band = params.band_px;
+    let normal_cos = params.normal_tolerance_deg.to_radians().cos();
     let radius = (3.0 * params.sigma_px).ceil() as usize + 2;
     let mut roi_box = [0usize, w, 0, h];
     if !prepared.is_empty() {
@@ -677,9 +696,9 @@ fn detect_banded(
         set.unassigned = points;
     } else {
         for p in points {
-            let mut dists: Vec<(Component, f64)> = prepared
+            let mut dists: Vec<(&PreparedPrediction, f64)> = prepared
                 .iter()
-                .map(|c| (c.component, c.boundary.nearest(&p.pixel)))
+                .map(|c| (*c, c.boundary.nearest(&p.pixel)))
                 .collect();
             dists.sort_by(|a, b| a.1.total_cmp(&b.1));
             let (best, d_best) = dists[0];
@@ -693,7 +712,13 @@ fn detect_banded(
                 stats.overlap += 1;
                 continue;
             }
-            match best {
+            if params.normal_tolerance_deg < 180.0
+                && !best.faces_like(&p, d_best + NORMAL_SLACK_PX, normal_cos)
+            {
+                stats.facing += 1;
+                continue;
+            }
+            match best.component {
                 Component::Femoral => set.femoral.push(p),
                 Component::Tibial => set.tibial.push(p),
             }
@@ -1002,6 +1027,8 @@ pub struct PreparedPrediction {
     params: DetectorParams,
     /// Predicted boundary pixels, binned for nearest queries.
     boundary: PointBins,
+    /// Their unit outward normals.
+    boundary_normals: Vec<Vector2<f64>>,
     /// Their bounding box `[x_min, x_max, y_min, y_max]` (pixels).
     bbox_px: [f64; 4],
     /// The band: which cells of `band_region` `[x0, y0, w, h]` lie near the boundary.
@@ -1055,6 +1082,14 @@ impl PreparedPrediction {
                 boundary.iter().map(|c| c.pixel).collect(),
                 params.band_px.max(4.0),
             ),
+            boundary_normals: boundary
+                .iter()
+                .map(|c| {
+                    c.normal_px
+                        .try_normalize(1e-12)
+                        .unwrap_or_else(Vector2::zeros)
+                })
+                .collect(),
             bbox_px,
             band_region,
             band,
@@ -1070,6 +1105,22 @@ impl PreparedPrediction {
     /// Whether this is the preparation of `pose` of `component` for `params`.
     pub fn is_for(&self, component: Component, pose: &Pose, params: &DetectorParams) -> bool {
         self.component == component && self.camera_from_model == *pose && self.params == *params
+    }
+
+    /// Whether a predicted boundary point within `reach_px` of `p` has a normal within the
+    /// angle whose cosine is `min_cos` of `p`'s.
+    fn faces_like(&self, p: &ContourPoint, reach_px: f64, min_cos: f64) -> bool {
+        let n = p.normal_px;
+        let mut found = false;
+        self.boundary.for_each_near(&p.pixel, |k| {
+            if !found
+                && (self.boundary.points[k] - p.pixel).norm_squared() <= reach_px * reach_px
+                && self.boundary_normals[k].dot(&n) >= min_cos * n.norm()
+            {
+                found = true;
+            }
+        });
+        found
     }
 
     /// Sets the cells of `mask` (over the region `[x0, y0, w, h]`) that lie in the band.
@@ -1125,6 +1176,11 @@ fn band_mask(
     });
     ([x0, y0, w, h], d.into_iter().map(|v| v <= reach).collect())
 }
+
+/// How much farther than the nearest predicted boundary point the normal test looks for one
+/// that faces a point's way (pixels): round a corner of the silhouette the nearest point may
+/// lie on the other side.
+const NORMAL_SLACK_PX: f64 = 3.0;
 
 /// Where the internal-edge test looks beyond a point's bright side (pixels along the normal):
 /// past the metal test's `side_px`, across a thin part of the metal to the tissue beyond.
@@ -1896,6 +1952,67 @@ mod tests {
             detect_contours_prepared(&frame, &scope(), &wider, &refs),
             Err(ContourError::Prediction { .. })
         ));
+    }
+
+    /// Edges of unpredicted metal that run across the band (a bar joined to the side of the
+    /// predicted box) are dropped by the normal test, and only they are.
+    #[test]
+    fn edges_running_across_the_predicted_silhouette_are_dropped() {
+        let boxed = cuboid(Vector3::new(25.0, 18.0, 10.0));
+        let bar = cuboid(Vector3::new(20.0, 4.0, 10.0));
+        let pose = Pose::translation(0.0, 0.0, -850.0);
+        let settings = XraySettings {
+            noise: false,
+            ..XraySettings::default()
+        };
+        let mut r = XrayRenderer::new(scope(), settings, DistortionModel::identity(256.0)).unwrap();
+        let mesh = |mesh, camera_from_model| SceneMesh {
+            name: "test object",
+            mesh,
+            camera_from_model,
+            mu_per_mm: 1.0,
+        };
+        let scene = XrayScene {
+            meshes: vec![
+                mesh(&boxed, pose),
+                mesh(&bar, Pose::translation(22.5, 0.0, -850.0)),
+            ],
+            uniform_optical_depth: 2.0,
+            ..XrayScene::default()
+        };
+        let frame = r.render(&scene, &mut Rng::seed_from_u64(5)).unwrap();
+        let predictions = [Prediction {
+            component: Component::Femoral,
+            mesh: &boxed,
+            camera_from_model: pose,
+        }];
+        let detect = |normal_tolerance_deg| {
+            let params = DetectorParams {
+                normal_tolerance_deg,
+                ..params()
+            };
+            detect_contours(&frame, &scope(), &params, &predictions).unwrap()
+        };
+        // The bar's edges: along x, within 20 px of the image centre's row (the box's own edges
+        // along x lie ~38 px from it).
+        let centre = scope().image_mm_to_pixel(&Point2::origin());
+        let across = |set: &ContourSet| {
+            set.femoral
+                .iter()
+                .filter(|p| p.normal_px.normalize().y.abs() > 0.9)
+                .filter(|p| (p.pixel.y - centre.y).abs() < 20.0)
+                .count()
+        };
+        let off = detect(180.0);
+        let on = detect(DetectorParams::default().normal_tolerance_deg);
+        assert!(
+            across(&off) >= 8,
+            "the bar's edges reach the band: {:?}",
+            off.stats
+        );
+        assert_eq!(across(&on), 0, "{:?}", on.stats);
+        assert_eq!(on.stats.facing, off.femoral.len() - on.femoral.len());
+        assert!(on.femoral.len() > 300, "{:?}", on.stats);
     }
 
     #[test]
