@@ -260,15 +260,14 @@ pub fn edge_offset_px(
         .map(|i| (-0.5 * (i as f64 / sigma).powi(2)).exp())
         .collect();
     let ksum: f64 = kernel.iter().sum();
-    let smooth: Vec<f64> = (0..count as i64)
-        .map(|k| {
-            kernel
-                .iter()
-                .zip(-reach..=reach)
-                .map(|(w, i)| w * transmission[(k + i).clamp(0, count as i64 - 1) as usize])
-                .sum::<f64>()
-                / ksum
-        })
+    // The profile held at its end values beyond them, so that every output is a plain dot
+    // product (four running sums: the convolution was half of this function's time).
+    let r = reach as usize;
+    let padded: Vec<f64> = (0..count + 2 * r)
+        .map(|k| transmission[k.saturating_sub(r).min(count - 1)])
+        .collect();
+    let smooth: Vec<f64> = (0..count)
+        .map(|k| dot4(&kernel, &padded[k..k + kernel.len()]) / ksum)
         .collect();
     // Gradient (outward = brighter) away from the clamped ends.
     let lo = reach as usize + 1;
@@ -309,6 +308,23 @@ pub fn edge_offset_px(
         }
     }
     best.map(|(s, _)| s)
+}
+
+/// `Σ aᵢ·bᵢ` over the shorter of the two, in four interleaved running sums (independent
+/// additions pipeline; a single running sum waits on each addition).
+fn dot4(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for j in 0..4 {
+            acc[j] += x[j] * y[j];
+        }
+    }
+    let tail: f64 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 /// The σ that places the detector's zero crossings (pixels): the LoG's Gaussian `log_sigma_px`,

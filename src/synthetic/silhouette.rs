@@ -132,10 +132,21 @@ impl ProjectedTriangle {
         // order the corners so that the third lies on the non-negative side of the first edge.
         let p = if area2 > 0.0 { p } else { [p[0], p[2], p[1]] };
         let edge = |a: Point2<f64>, b: Point2<f64>| {
-            // e(q) = (b - a) × (q - a), expanded into coefficients.
-            let ea = -(b.y - a.y);
-            let eb = b.x - a.x;
-            [ea, eb, -(ea * a.x + eb * a.y)]
+            // e(q) = (b - a) × (q - a), expanded into coefficients. They are computed from the
+            // edge's ends in one fixed order and negated for the other, so that the two
+            // triangles sharing an edge get exactly opposite values at every point: a pixel
+            // centre on the edge lies in at least one of them (no crack between triangles
+            // facing the focus, the only ones the mask rasterises).
+            let coefficients = |a: Point2<f64>, b: Point2<f64>| {
+                let ea = -(b.y - a.y);
+                let eb = b.x - a.x;
+                [ea, eb, -(ea * a.x + eb * a.y)]
+            };
+            if (a.x, a.y) <= (b.x, b.y) {
+                coefficients(a, b)
+            } else {
+                coefficients(b, a).map(|c| -c)
+            }
         };
         Some(Self {
             edges: [edge(p[0], p[1]), edge(p[1], p[2]), edge(p[2], p[0])],
@@ -297,20 +308,37 @@ impl Silhouette {
             });
         }
 
-        let triangles: Vec<ProjectedTriangle> = mesh
+        // A ray through a closed, outward-oriented mesh enters it through a triangle facing
+        // the focus ([`TriMesh::validate`] holds every model to that): those triangles alone
+        // cover the silhouette, the pixels on their shared and rim edges included (the test
+        // is inclusive), so the mask and the tiles of the boundary tracing hold only them,
+        // half the work. (Same points to the bit on the synthetic rise's frames.)
+        let in_camera: Vec<Point3<f64>> = mesh
+            .vertices
+            .iter()
+            .map(|v| camera_from_model * v)
+            .collect();
+        let (triangles, facing): (Vec<ProjectedTriangle>, Vec<bool>) = mesh
             .triangles
             .iter()
             .filter_map(|t| {
-                ProjectedTriangle::new([
+                let tri = ProjectedTriangle::new([
                     projected[t[0] as usize],
                     projected[t[1] as usize],
                     projected[t[2] as usize],
-                ])
+                ])?;
+                let [a, b, c] = t.map(|k| in_camera[k as usize]);
+                let facing = (b - a).cross(&(c - a)).dot(&a.coords) <= 0.0;
+                Some((tri, facing))
             })
-            .collect();
+            .unzip();
 
         let mut mask = vec![0u8; w * h];
-        for tri in &triangles {
+        for tri in triangles
+            .iter()
+            .zip(&facing)
+            .filter_map(|(t, &f)| f.then_some(t))
+        {
             let [tu0, tu1, tv0, tv1] = tri.bbox_px;
             // Pixel centres i + 0.5 within [tu0, tu1]; the border check keeps these in range.
             let (i0, i1) = (
@@ -398,7 +426,11 @@ impl Silhouette {
             )
         };
         let mut tile_start = vec![0u32; tiles_x * tiles_y + 1];
-        for tri in &triangles {
+        for tri in triangles
+            .iter()
+            .zip(&facing)
+            .filter_map(|(t, &f)| f.then_some(t))
+        {
             let (x0, x1, y0, y1) = tile_range(tri);
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
@@ -411,7 +443,7 @@ impl Silhouette {
         }
         let mut fill = tile_start.clone();
         let mut tile_triangles = vec![0u32; tile_start[tile_start.len() - 1] as usize];
-        for (n, tri) in triangles.iter().enumerate() {
+        for (n, tri) in triangles.iter().enumerate().filter(|&(n, _)| facing[n]) {
             let (x0, x1, y0, y1) = tile_range(tri);
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
