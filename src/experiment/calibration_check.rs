@@ -87,6 +87,8 @@ pub struct CalibrationCheckReport {
     pub cage_beads_used: [usize; 2],
     /// Undistortion of one full frame, one thread (ms): median, p90.
     pub undistort_ms: [f64; 2],
+    /// The same on two threads, as the correction stage runs it (ms): median, p90.
+    pub undistort_two_threads_ms: [f64; 2],
     /// Building the remap table (ms).
     pub remap_build_ms: f64,
 }
@@ -207,11 +209,13 @@ impl CalibrationCheckReport {
         );
         let _ = writeln!(
             s,
-            "undistort one {}×{} frame, one thread: median {:.2} ms, p90 {:.2} ms (remap table built in {:.0} ms)",
+            "undistort one {}×{} frame, one thread: median {:.2} ms, p90 {:.2} ms; two threads (the correction stage): median {:.2} ms, p90 {:.2} ms (remap table built in {:.0} ms)",
             self.width_px,
             self.height_px,
             self.undistort_ms[0],
             self.undistort_ms[1],
+            self.undistort_two_threads_ms[0],
+            self.undistort_two_threads_ms[1],
             self.remap_build_ms
         );
         for (what, ok) in self.targets_met() {
@@ -317,6 +321,12 @@ pub fn run(
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     times.remove(0); // the first touches cold pages
+    let mut two = Vec::new();
+    for _ in 0..30 {
+        let t = Instant::now();
+        undistorter.undistort_samples_on(cage_frame.view(), &mut out.pixels, 2)?;
+        two.push(t.elapsed().as_secs_f64() * 1e3);
+    }
 
     let intr = calibrate_intrinsics(
         &cage_frame,
@@ -352,6 +362,7 @@ pub fn run(
         reprojection_rms_px: intr.reprojection_rms_px,
         cage_beads_used: intr.beads_used,
         undistort_ms: [median(&times), percentile(&times, 90.0)],
+        undistort_two_threads_ms: [median(&two), percentile(&two, 90.0)],
         remap_build_ms,
     })
 }

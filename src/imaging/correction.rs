@@ -64,6 +64,25 @@ struct Remap {
     fy: f32,
 }
 
+/// Resamples `src` (rows of `w`) into `out` through `table`, entry for entry.
+fn remap(src: &[u16], w: usize, out: &mut [u16], table: &[Remap]) {
+    for (o, r) in out.iter_mut().zip(table) {
+        if r.index == NO_SOURCE {
+            *o = 0;
+            continue;
+        }
+        let k = r.index as usize;
+        // The table only holds indices with a right and a lower neighbour.
+        let (Some(top), Some(bottom)) = (src.get(k..k + 2), src.get(k + w..k + w + 2)) else {
+            *o = 0;
+            continue;
+        };
+        let t = top[0] as f32 + r.fx * (top[1] as f32 - top[0] as f32);
+        let b = bottom[0] as f32 + r.fx * (bottom[1] as f32 - bottom[0] as f32);
+        *o = (t + r.fy * (b - t) + 0.5) as u16;
+    }
+}
+
 /// Distortion correction of frames and points; the identity when built without a calibration.
 #[derive(Debug, Clone)]
 pub struct Undistorter {
@@ -195,6 +214,19 @@ impl Undistorter {
         frame: FrameRef<'_>,
         out: &mut [u16],
     ) -> Result<(), CorrectionError> {
+        self.undistort_samples_on(frame, out, 1)
+    }
+
+    /// As [`Self::undistort_samples`], the rows split between `threads` threads (the same
+    /// samples: each corrected pixel is computed alone). The correction stage uses two: at
+    /// the frame's start the registration and depth stages of the last frame are done, so
+    /// the second core is free.
+    pub fn undistort_samples_on(
+        &self,
+        frame: FrameRef<'_>,
+        out: &mut [u16],
+        threads: usize,
+    ) -> Result<(), CorrectionError> {
         self.check(&frame)?;
         if out.len() != frame.pixels.len() {
             return Err(CorrectionError::BadBuffer {
@@ -208,23 +240,24 @@ impl Undistorter {
             out.copy_from_slice(frame.pixels);
             return Ok(());
         }
-        let src = frame.pixels;
-        let w = self.width as usize;
-        for (o, r) in out.iter_mut().zip(&self.table) {
-            if r.index == NO_SOURCE {
-                *o = 0;
-                continue;
-            }
-            let k = r.index as usize;
-            // The table only holds indices with a right and a lower neighbour.
-            let (Some(top), Some(bottom)) = (src.get(k..k + 2), src.get(k + w..k + w + 2)) else {
-                *o = 0;
-                continue;
-            };
-            let t = top[0] as f32 + r.fx * (top[1] as f32 - top[0] as f32);
-            let b = bottom[0] as f32 + r.fx * (bottom[1] as f32 - bottom[0] as f32);
-            *o = (t + r.fy * (b - t) + 0.5) as u16;
+        let (src, w) = (frame.pixels, self.width as usize);
+        let threads = threads.clamp(1, 8);
+        // Whole rows per part, so that the parts are contiguous in `out` and in the table.
+        let part = (self.height as usize).div_ceil(threads).max(1) * w;
+        if threads == 1 || part >= out.len() {
+            remap(src, w, out, &self.table);
+            return Ok(());
         }
+        std::thread::scope(|s| {
+            let mut parts = out.chunks_mut(part).zip(self.table.chunks(part));
+            let first = parts.next();
+            for (o, t) in parts {
+                s.spawn(move || remap(src, w, o, t));
+            }
+            if let Some((o, t)) = first {
+                remap(src, w, o, t);
+            }
+        });
         Ok(())
     }
 
@@ -300,6 +333,13 @@ mod tests {
         assert!(n > 1000 && worst < 4.0, "worst {worst} counts");
         // Outside the calibrated disk the output is dark.
         assert_eq!(out.pixels[0], 0);
+        // Split between threads (an odd count, so the parts differ in size): the same samples.
+        for threads in [2, 3] {
+            let mut split = vec![1u16; raw.pixels.len()];
+            u.undistort_samples_on(raw.view(), &mut split, threads)
+                .unwrap();
+            assert!(split == out.pixels, "{threads} threads");
+        }
     }
 
     #[test]

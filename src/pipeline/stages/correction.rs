@@ -69,7 +69,7 @@ impl CorrectionStage {
             bits: header.bits as u8,
             pixels,
         };
-        if let Err(e) = self.undistorter.undistort_samples(frame, out) {
+        if let Err(e) = self.undistorter.undistort_samples_on(frame, out, 2) {
             h.status = Status::Skipped as u32;
             h.reason = Reason::new(&format!("frame {}: {e}", header.frame_index));
             return h;
