@@ -218,9 +218,7 @@ impl Undistorter {
     }
 
     /// As [`Self::undistort_samples`], the rows split between `threads` threads (the same
-    /// samples: each corrected pixel is computed alone). The correction stage uses two: at
-    /// the frame's start the registration and depth stages of the last frame are done, so
-    /// the second core is free.
+    /// samples: each corrected pixel is computed alone), as the correction stage runs it.
     pub fn undistort_samples_on(
         &self,
         frame: FrameRef<'_>,

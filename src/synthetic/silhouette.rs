@@ -119,6 +119,12 @@ struct ProjectedTriangle {
     edges: [[f64; 3]; 3],
     /// Bounding box `[u_min, u_max, v_min, v_max]` (px).
     bbox_px: [f64; 4],
+    /// Whether the triangle faces the focus (its outward normal points towards it). A pinhole
+    /// keeps a triangle's winding, seen from the focus, on the image plane; pixel rows grow
+    /// downwards, which mirrors it: the triangles of an outward-oriented mesh that face the
+    /// focus have a negative signed area in (column, row) (a test checks this against the
+    /// normals).
+    faces_focus: bool,
 }
 
 impl ProjectedTriangle {
@@ -149,6 +155,7 @@ impl ProjectedTriangle {
             }
         };
         Some(Self {
+            faces_focus: area2 < 0.0,
             edges: [edge(p[0], p[1]), edge(p[1], p[2]), edge(p[2], p[0])],
             bbox_px: [
                 p[0].x.min(p[1].x).min(p[2].x),
@@ -313,25 +320,18 @@ impl Silhouette {
         // cover the silhouette, the pixels on their shared and rim edges included (the test
         // is inclusive), so the mask and the tiles of the boundary tracing hold only them,
         // half the work. (Same points to the bit on the synthetic rise's frames.)
-        let in_camera: Vec<Point3<f64>> = mesh
-            .vertices
-            .iter()
-            .map(|v| camera_from_model * v)
-            .collect();
-        let (triangles, facing): (Vec<ProjectedTriangle>, Vec<bool>) = mesh
+        let triangles: Vec<ProjectedTriangle> = mesh
             .triangles
             .iter()
             .filter_map(|t| {
-                let tri = ProjectedTriangle::new([
+                ProjectedTriangle::new([
                     projected[t[0] as usize],
                     projected[t[1] as usize],
                     projected[t[2] as usize],
-                ])?;
-                let [a, b, c] = t.map(|k| in_camera[k as usize]);
-                let facing = (b - a).cross(&(c - a)).dot(&a.coords) <= 0.0;
-                Some((tri, facing))
+                ])
             })
-            .unzip();
+            .collect();
+        let facing: Vec<bool> = triangles.iter().map(|t| t.faces_focus).collect();
 
         let mut mask = vec![0u8; w * h];
         for tri in triangles
@@ -769,6 +769,30 @@ mod tests {
         (0..n)
             .map(|k| (k, segment_distance(p, &poly[k], &poly[(k + 1) % n])))
             .fold((0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a })
+    }
+
+    /// The projected winding says which triangles face the focus, as their normals do.
+    #[test]
+    fn projected_winding_tells_the_triangles_facing_the_focus() {
+        let scope = Fluoroscope::paper_simulation();
+        let pose = pose_from_euler312(Vector3::new(10.0, -20.0, -850.0), 0.3, -0.5, 1.1);
+        for mesh in [
+            uv_sphere(40.0, 48, 96),
+            crate::model::parametric::tibial_component(crate::model::parametric::Detail::default()),
+        ] {
+            let px = project_vertices(&mesh, &pose, &scope).unwrap();
+            let (mut front, mut back) = (0, 0);
+            for t in &mesh.triangles {
+                let Some(tri) = ProjectedTriangle::new(t.map(|k| px[k as usize])) else {
+                    continue;
+                };
+                let [a, b, c] = t.map(|k| pose * mesh.vertices[k as usize]);
+                let towards_focus = (b - a).cross(&(c - a)).dot(&a.coords) < 0.0;
+                assert_eq!(tri.faces_focus, towards_focus);
+                *if towards_focus { &mut front } else { &mut back } += 1;
+            }
+            assert!(front > 100 && back > 100, "{front} / {back}");
+        }
     }
 
     #[test]

@@ -5,6 +5,10 @@ use crate::imaging::FrameRef;
 use crate::imaging::correction::Undistorter;
 use crate::pipeline::messages::{FrameHeader, Reason, Status};
 
+/// Threads a frame's correction is split between: at a frame's start the last frame's
+/// registration and depth stages are done, so the machine's second core is free.
+const CORRECTION_THREADS: usize = 2;
+
 /// The correction stage.
 pub struct CorrectionStage {
     undistorter: Undistorter,
@@ -69,7 +73,10 @@ impl CorrectionStage {
             bits: header.bits as u8,
             pixels,
         };
-        if let Err(e) = self.undistorter.undistort_samples_on(frame, out, 2) {
+        if let Err(e) = self
+            .undistorter
+            .undistort_samples_on(frame, out, CORRECTION_THREADS)
+        {
             h.status = Status::Skipped as u32;
             h.reason = Reason::new(&format!("frame {}: {e}", header.frame_index));
             return h;
