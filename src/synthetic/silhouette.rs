@@ -331,14 +331,9 @@ impl Silhouette {
                 ])
             })
             .collect();
-        let facing: Vec<bool> = triangles.iter().map(|t| t.faces_focus).collect();
 
         let mut mask = vec![0u8; w * h];
-        for tri in triangles
-            .iter()
-            .zip(&facing)
-            .filter_map(|(t, &f)| f.then_some(t))
-        {
+        for tri in triangles.iter().filter(|t| t.faces_focus) {
             let [tu0, tu1, tv0, tv1] = tri.bbox_px;
             // Pixel centres i + 0.5 within [tu0, tu1]; the border check keeps these in range.
             let (i0, i1) = (
@@ -426,11 +421,7 @@ impl Silhouette {
             )
         };
         let mut tile_start = vec![0u32; tiles_x * tiles_y + 1];
-        for tri in triangles
-            .iter()
-            .zip(&facing)
-            .filter_map(|(t, &f)| f.then_some(t))
-        {
+        for tri in triangles.iter().filter(|t| t.faces_focus) {
             let (x0, x1, y0, y1) = tile_range(tri);
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
@@ -443,7 +434,7 @@ impl Silhouette {
         }
         let mut fill = tile_start.clone();
         let mut tile_triangles = vec![0u32; tile_start[tile_start.len() - 1] as usize];
-        for (n, tri) in triangles.iter().enumerate().filter(|&(n, _)| facing[n]) {
+        for (n, tri) in triangles.iter().enumerate().filter(|(_, t)| t.faces_focus) {
             let (x0, x1, y0, y1) = tile_range(tri);
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
