@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::pose::Pose;
 use crate::registration::cost::{Hints, RayCost};
-use crate::registration::lm::{LmParams, solve};
+use crate::registration::lm::{LmOutcome, LmParams, solve};
 use crate::registration::mirror_candidates;
 
 /// How the depth window is handled.
@@ -499,9 +499,34 @@ fn restart_fits(
         stop_after_coarse: false,
         ..*lm
     };
+    let run = |cost: &mut RayCost<'_>, starts: &[(Pose, Vector3<f64>)]| -> Vec<LmOutcome> {
+        starts
+            .iter()
+            .map(|(start, shift)| solve(cost, start, Hints::Shifted(hints, *shift), &restart_lm))
+            .collect()
+    };
+    // The restarts are independent: with several (the prior's four), half go to a second
+    // core, which the other component's chain has usually left idle by the time its depth
+    // stage gets here. Each LM is the same either way; the fits keep the starts' order.
+    let outcomes: Vec<LmOutcome> = if starts.len() >= 2 {
+        let (mine, theirs) = starts.split_at(starts.len().div_ceil(2));
+        let mut other = cost.clone();
+        std::thread::scope(|s| {
+            let handle = s.spawn(|| run(&mut other, theirs));
+            let mut outcomes = run(cost, mine);
+            // A panic in LM is a bug, not input: re-raised here as on one thread.
+            outcomes.extend(
+                handle
+                    .join()
+                    .unwrap_or_else(|p| std::panic::resume_unwind(p)),
+            );
+            outcomes
+        })
+    } else {
+        run(cost, starts)
+    };
     let mut fits = Vec::new();
-    for (start, shift) in starts {
-        let out = solve(cost, start, Hints::Shifted(hints, *shift), &restart_lm);
+    for out in outcomes {
         *evaluations += out.evaluations;
         if out.converged() && out.rmsd_mm <= start_rmsd * (1.0 + params.mirror_margin) {
             fits.push((out.rmsd_mm, out.pose, out.evaluation.lambdas));

@@ -194,7 +194,9 @@ impl Evaluation {
     }
 }
 
-/// The cost of one component against one contour set.
+/// The cost of one component against one contour set (a clone evaluates on its own, e.g.
+/// on another thread).
+#[derive(Clone)]
 pub struct RayCost<'m> {
     map: &'m DistanceMap,
     view: MapView<'m>,

@@ -286,7 +286,7 @@ fn gradient_at(g: &GridGeometry, cell: &Cell, p: &Point3<f64>) -> Vector3<f64> {
 pub type Basin = (f64, f64);
 
 /// Reusable buffers for the global search (no allocation per ray).
-#[derive(Debug, Default)]
+#[derive(Debug, Default, Clone)]
 pub struct SearchScratch {
     bricks: Vec<(f32, f64, f64)>,
     minima: Vec<(f64, f64)>,
