@@ -21,6 +21,44 @@ use crate::pose::Pose;
 /// the edge (~1.5 px), within the thinnest flange seen in the chair rise (~6 px).
 const SIDE_PX: f64 = 3.0;
 
+/// Separate peaks of the coarse grid [`OutlineEdges::best_shift`] refines.
+const SHIFT_PEAKS: usize = 4;
+
+/// Step of [`OutlineEdges::best_shift`]'s coarse grid (pixels).
+const SHIFT_GRID_PX: i32 = 4;
+
+/// Most 1-px steps a coarse peak climbs (it starts within a grid step of its top).
+const SHIFT_CLIMB_STEPS: usize = 6;
+
+/// Refined peaks farther apart than this (pixels, either axis) are separate places.
+const SHIFT_PEAK_APART_PX: i32 = 3;
+
+/// A shift whose runner-up peak ([`ShiftFit::runner_up`]) has this fraction of its support
+/// or more is not clear: near standing the tray's outline also fits ~9 px above its
+/// silhouette, with up to 10 % more support than at it (synthetic rise, default dose).
+pub const AMBIGUOUS_SHIFT_FRACTION: f64 = 0.9;
+
+/// The outline shift [`OutlineEdges::best_shift`] found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShiftFit {
+    /// The shift (pixels: columns right, rows down).
+    pub shift_px: Vector2<f64>,
+    /// The outline's support there.
+    pub support: f64,
+    /// The best other peak (shift, support), if there is one: a close second means the
+    /// outline fits two places (a tray's plate slid by about its own thickness).
+    pub runner_up: Option<(Vector2<f64>, f64)>,
+}
+
+impl ShiftFit {
+    /// Whether the outline fits here clearly better than anywhere else searched
+    /// ([`AMBIGUOUS_SHIFT_FRACTION`]).
+    pub fn is_clear(&self) -> bool {
+        self.runner_up
+            .is_none_or(|r| r.1 < AMBIGUOUS_SHIFT_FRACTION * self.support)
+    }
+}
+
 /// A mesh's edges with the triangles on either side, for [`OutlineEdges::support`].
 #[derive(Debug, Clone)]
 pub struct OutlineEdges {
@@ -69,18 +107,105 @@ impl OutlineEdges {
         frame: FrameRef<'_>,
     ) -> Option<f64> {
         let outline = self.outline(mesh, camera_from_model, scope)?;
-        let (mut sum, mut weight) = (0.0, 0.0);
-        for e in &outline {
-            let (Some(outside), Some(inside)) = (
-                sample(frame, &(e.pixel + SIDE_PX * e.normal)),
-                sample(frame, &(e.pixel - SIDE_PX * e.normal)),
-            ) else {
-                continue;
-            };
-            sum += e.length_px * (outside - inside) / (outside + inside + 1.0);
-            weight += e.length_px;
+        ShiftTaps::new(&outline, frame).contrast(frame, 0, 0)
+    }
+
+    /// The shift of the outline `camera_from_model` predicts, within ±`max_shift_px` along
+    /// each image axis, with the most [`support`](Self::support) on `frame`, and how clearly
+    /// it wins ([`ShiftFit`]). A start a few millimetres off (a rise starting or stopping
+    /// faster than any motion model predicts) is found this way in about a millisecond,
+    /// where searching the frame's detected edges
+    /// ([`crate::registration::frame::align_in_plane`]) needs a wide contour detection
+    /// first. The shifts are scored with the whole outline (with half its edges the tray's
+    /// second peak near standing fell off the grid) on a [`SHIFT_GRID_PX`] grid (the support
+    /// peak is ~6 px wide, [`SIDE_PX`] either side), and the grid's best few local maxima
+    /// climbed to their pixel maximum. `None` as for `support`.
+    pub fn best_shift(
+        &self,
+        mesh: &TriMesh,
+        camera_from_model: &Pose,
+        scope: &Fluoroscope,
+        frame: FrameRef<'_>,
+        max_shift_px: i32,
+    ) -> Option<ShiftFit> {
+        let outline = self.outline(mesh, camera_from_model, scope)?;
+        let taps = ShiftTaps::new(&outline, frame);
+        let max = max_shift_px.clamp(0, 256);
+        let at = |du: i32, dv: i32| Vector2::new(du as f64, dv as f64);
+        // The coarse grid: shifts g·(i − n), g·(j − n) px.
+        let g = SHIFT_GRID_PX;
+        let n = max / g;
+        let side = (2 * n + 1) as usize;
+        let mut grid = vec![f64::NEG_INFINITY; side * side];
+        for j in 0..side {
+            for i in 0..side {
+                let (du, dv) = (g * (i as i32 - n), g * (j as i32 - n));
+                if let Some(c) = taps.contrast(frame, du, dv) {
+                    grid[j * side + i] = c;
+                }
+            }
         }
-        (weight > 0.0).then(|| sum / weight)
+        // Its local maxima, best first (a tie keeps the smaller shift).
+        let mut peaks: Vec<(f64, i32, i32)> = Vec::new();
+        for j in 0..side {
+            for i in 0..side {
+                let c = grid[j * side + i];
+                if c == f64::NEG_INFINITY {
+                    continue;
+                }
+                let highest = (j.saturating_sub(1)..(j + 2).min(side)).all(|y| {
+                    (i.saturating_sub(1)..(i + 2).min(side)).all(|x| grid[y * side + x] <= c)
+                });
+                if highest {
+                    peaks.push((c, g * (i as i32 - n), g * (j as i32 - n)));
+                }
+            }
+        }
+        peaks.sort_by(|a, b| {
+            b.0.total_cmp(&a.0)
+                .then((a.1.abs() + a.2.abs()).cmp(&(b.1.abs() + b.2.abs())))
+        });
+        peaks.truncate(SHIFT_PEAKS);
+        let apart = |a: (i32, i32), b: (i32, i32)| {
+            (a.0 - b.0).abs().max((a.1 - b.1).abs()) > SHIFT_PEAK_APART_PX
+        };
+        // Each peak climbed to its pixel maximum with the whole outline: (support, du, dv).
+        let full = |du: i32, dv: i32| {
+            (du.abs() <= max && dv.abs() <= max)
+                .then(|| taps.contrast(frame, du, dv))
+                .flatten()
+        };
+        let refined: Vec<(f64, i32, i32)> = peaks
+            .iter()
+            .filter_map(|&(_, cu, cv)| {
+                let mut best = (full(cu, cv)?, cu, cv);
+                for _ in 0..SHIFT_CLIMB_STEPS {
+                    let (_, u, v) = best;
+                    let step = (-1..=1)
+                        .flat_map(|dv| (-1..=1).map(move |du| (u + du, v + dv)))
+                        .filter(|&p| p != (u, v))
+                        .filter_map(|(du, dv)| full(du, dv).map(|c| (c, du, dv)))
+                        .filter(|c| c.0 > best.0)
+                        .max_by(|a, b| a.0.total_cmp(&b.0));
+                    match step {
+                        Some(c) => best = c,
+                        None => break,
+                    }
+                }
+                Some(best)
+            })
+            .collect();
+        let &(support, du, dv) = refined.iter().max_by(|a, b| a.0.total_cmp(&b.0))?;
+        let runner_up = refined
+            .iter()
+            .filter(|r| apart((r.1, r.2), (du, dv)))
+            .max_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|r| (at(r.1, r.2), r.0));
+        Some(ShiftFit {
+            shift_px: at(du, dv),
+            support,
+            runner_up,
+        })
     }
 
     /// The outline `camera_from_model` predicts: one sample per contour-generator edge, at
@@ -141,20 +266,105 @@ struct OutlineSample {
     length_px: f64,
 }
 
-/// Bilinear sample at pixel position `p` (centres at `k + ½`); `None` off the frame.
-fn sample(frame: FrameRef<'_>, p: &Point2<f64>) -> Option<f64> {
-    let (w, h) = (frame.width as usize, frame.height as usize);
-    let (x, y) = (p.x - 0.5, p.y - 0.5);
-    if !(x >= 0.0 && y >= 0.0 && x < (w - 1) as f64 && y < (h - 1) as f64) {
-        return None;
+/// An outline's samples ([`SIDE_PX`] outside and inside each edge) prepared for shifts by
+/// whole pixels, which move each sample's bilinear cell and keep its weights: a shift then
+/// costs eight pixel reads per edge (the ±32-px search scores ~300 shifts and climbs).
+struct ShiftTaps {
+    /// Per edge: its length and its outside and inside taps.
+    edges: Vec<(f64, [Tap; 2])>,
+    width: i64,
+    height: i64,
+}
+
+/// A bilinear sample's cell (column, row of its top-left pixel) and weights.
+#[derive(Clone, Copy)]
+struct Tap {
+    i: i64,
+    j: i64,
+    fx: f64,
+    fy: f64,
+}
+
+impl ShiftTaps {
+    fn new(outline: &[OutlineSample], frame: FrameRef<'_>) -> Self {
+        let tap = |p: Point2<f64>| {
+            let (x, y) = (p.x - 0.5, p.y - 0.5);
+            if !(x.is_finite() && y.is_finite()) {
+                // Off every frame, whatever the shift.
+                return Tap {
+                    i: i64::MIN / 4,
+                    j: i64::MIN / 4,
+                    fx: 0.0,
+                    fy: 0.0,
+                };
+            }
+            let (i, j) = (x.floor(), y.floor());
+            Tap {
+                i: i as i64,
+                j: j as i64,
+                fx: x - i,
+                fy: y - j,
+            }
+        };
+        let edges = outline
+            .iter()
+            .map(|e| {
+                (
+                    e.length_px,
+                    [
+                        tap(e.pixel + SIDE_PX * e.normal),
+                        tap(e.pixel - SIDE_PX * e.normal),
+                    ],
+                )
+            })
+            .collect();
+        Self {
+            edges,
+            width: frame.width as i64,
+            height: frame.height as i64,
+        }
     }
-    let (i, j) = (x as usize, y as usize);
-    let (fx, fy) = (x - i as f64, y - j as f64);
-    let at = |i: usize, j: usize| frame.pixels.get(j * w + i).map(|&v| v as f64);
-    let (p00, p10, p01, p11) = (at(i, j)?, at(i + 1, j)?, at(i, j + 1)?, at(i + 1, j + 1)?);
-    let top = p00 + fx * (p10 - p00);
-    let bottom = p01 + fx * (p11 - p01);
-    Some(top + fy * (bottom - top))
+
+    /// Bilinear sample of `t` moved by (`du`, `dv`) (pixel centres at `k + ½`); `None` off
+    /// the frame.
+    fn sample(&self, frame: FrameRef<'_>, t: &Tap, du: i32, dv: i32) -> Option<f64> {
+        let (i, j) = (t.i + du as i64, t.j + dv as i64);
+        if i < 0 || j < 0 || i >= self.width - 1 || j >= self.height - 1 {
+            return None;
+        }
+        let w = self.width as usize;
+        let k = j as usize * w + i as usize;
+        let (top, bottom) = (
+            frame.pixels.get(k..k + 2)?,
+            frame.pixels.get(k + w..k + w + 2)?,
+        );
+        let (p00, p10, p01, p11) = (
+            top[0] as f64,
+            top[1] as f64,
+            bottom[0] as f64,
+            bottom[1] as f64,
+        );
+        let upper = p00 + t.fx * (p10 - p00);
+        let lower = p01 + t.fx * (p11 - p01);
+        Some(upper + t.fy * (lower - upper))
+    }
+
+    /// Mean contrast across the outline moved by (`du`, `dv`) pixels (see
+    /// [`OutlineEdges::support`]); `None` when no edge has both samples on the frame.
+    fn contrast(&self, frame: FrameRef<'_>, du: i32, dv: i32) -> Option<f64> {
+        let (mut sum, mut weight) = (0.0, 0.0);
+        for (length, [outside, inside]) in &self.edges {
+            let (Some(outside), Some(inside)) = (
+                self.sample(frame, outside, du, dv),
+                self.sample(frame, inside, du, dv),
+            ) else {
+                continue;
+            };
+            sum += length * (outside - inside) / (outside + inside + 1.0);
+            weight += length;
+        }
+        (weight > 0.0).then(|| sum / weight)
+    }
 }
 
 #[cfg(test)]
@@ -204,6 +414,59 @@ mod tests {
                 * Translation3::from(-centre.coords)
                 * pose;
             assert!(at(&turned) < best, "turned by 5°");
+        }
+    }
+
+    /// A start a few millimetres off in the image plane is brought back to its silhouette by
+    /// the outline's best shift, to within a pixel, with the support of the truth.
+    #[test]
+    fn the_best_shift_brings_a_start_back_onto_its_silhouette() {
+        use crate::registration::frame::shifted_in_plane;
+        let settings = SynthSettings {
+            frames: 29,
+            distortion: false,
+            ..SynthSettings::default()
+        };
+        let mut world = SyntheticWorld::new(settings).expect("world");
+        let scope = *world.renderer().scope();
+        for k in [3, 14, 25] {
+            let frame = world.render_frame(k).expect("frame");
+            let truth = world.truth()[k];
+            for (femoral, mesh, pose) in [
+                (true, world.femoral_mesh(), truth.camera_from_femoral),
+                (false, world.tibial_mesh(), truth.camera_from_tibial),
+            ] {
+                let edges = OutlineEdges::new(mesh);
+                let centroid = pose * mesh.volume_centroid();
+                let off = Vector2::new(-9.0, 6.0);
+                let start = shifted_in_plane(&pose, &centroid, &off, &scope);
+                let fit = edges
+                    .best_shift(mesh, &start, &scope, frame.view(), 16)
+                    .expect("a shift");
+                let at_truth = edges
+                    .support(mesh, &pose, &scope, frame.view())
+                    .expect("support");
+                // Either the outline fits one place, within 4 px of the truth (well inside
+                // the 15-px band; the tray's peak is broad along its stem), with the
+                // truth's support…
+                if fit.is_clear() {
+                    assert!(
+                        (fit.shift_px + off).norm() <= 4.0,
+                        "frame {k}: shift {:?} for a start {off:?} off",
+                        fit.shift_px
+                    );
+                    assert!(fit.support >= 0.9 * at_truth, "{fit:?} against {at_truth}");
+                } else {
+                    // …or it says that it fits two places, and one of them is the truth;
+                    // the femoral outline, with no symmetry, always fits one.
+                    assert!(!femoral, "frame {k}: femoral {fit:?}");
+                    let near = |p: Vector2<f64>| (p + off).norm() <= 4.0;
+                    assert!(
+                        near(fit.shift_px) || fit.runner_up.is_some_and(|r| near(r.0)),
+                        "frame {k}: {fit:?}"
+                    );
+                }
+            }
         }
     }
 

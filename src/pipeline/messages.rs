@@ -321,8 +321,10 @@ pub struct PredictionWire {
     pub recovering: u32,
     /// Contour points of this component in the payload.
     pub points: u32,
-    /// 1 when the contour stage re-centred `start` on the frame's edges (the prediction was
-    /// uncertain: first frame, a gap, a lost track); `start` is then the re-centred pose.
+    /// 1 when the contour stage re-centred `start` on the frame's edges by a search (the
+    /// prediction was uncertain: first frame, a gap, a lost track, or it missed by more than
+    /// a nearby shift recovers); 2 when it shifted a tracked start a few pixels onto its
+    /// edges by edge support. `start` is then the moved pose.
     pub recentred: u32,
     /// Which start the contour stage took for a tracked component, by edge support: 0 the
     /// predictor's, k ≥ 1 its k-th alternative (1 the last pose, 2 half the step, 3 a
@@ -362,10 +364,12 @@ impl PredictionWire {
                 _ => "alternative start (by edge support)",
             }
         };
-        if self.recentred != 0 {
-            format!("{model}, re-centred")
-        } else {
-            model.to_owned()
+        match self.recentred {
+            0 => model.to_owned(),
+            crate::pipeline::stages::contours::SHIFTED => {
+                format!("{model}, shifted onto its edges")
+            }
+            _ => format!("{model}, re-centred"),
         }
     }
 }

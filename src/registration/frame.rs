@@ -466,7 +466,7 @@ fn aligned_in_plane(
 /// `pose` moved parallel to the image plane so that the image of `point_in_camera` (and of
 /// everything at its depth) moves by `shift_px` (columns right, rows down): at that depth a
 /// pixel is pitch·|z|/PD, and camera y is up.
-fn shifted_in_plane(
+pub fn shifted_in_plane(
     pose: &Pose,
     point_in_camera: &Point3<f64>,
     shift_px: &Vector2<f64>,

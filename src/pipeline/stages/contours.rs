@@ -1,12 +1,14 @@
 //! Contour stage: corrected frame + warm-start predictions → contour points of both
 //! components (Sec. II-C, automated: `contours::detect`).
 
+use nalgebra::Vector2;
+
 use crate::contours::ContourPoint;
 use crate::contours::detect::{
     ContourError, ContourSet, DetectorParams, Prediction, PreparedPrediction, detect_contours,
     detect_contours_prepared, prepare_predictions,
 };
-use crate::contours::support::OutlineEdges;
+use crate::contours::support::{OutlineEdges, ShiftFit};
 use crate::imaging::{Fluoroscope, FrameRef};
 use crate::model::TriMesh;
 use crate::pipeline::messages::{
@@ -15,7 +17,7 @@ use crate::pipeline::messages::{
 };
 use crate::pose::Pose;
 use crate::registration::frame::{
-    ALIGN_BAND_PX, AlignSearch, align_in_plane, align_in_plane_rotating,
+    ALIGN_BAND_PX, AlignSearch, align_in_plane, align_in_plane_rotating, shifted_in_plane,
 };
 
 /// The contour stage.
@@ -35,6 +37,9 @@ pub struct ContourStage {
     /// Which start each tracked component took on the last frame ([`PredictionWire::chosen`];
     /// `None` after a search): the one [`prepare`](Self::prepare) bets on for the next.
     last_chosen: [Option<u32>; 2],
+    /// Each component's image motion since its last pose on this frame, where its start was
+    /// shifted ([`OutlineEdges::best_shift`]).
+    moved_px: [Option<Vector2<f64>>; 2],
     /// Predictions prepared ahead of their frame ([`prepare`](Self::prepare)).
     prepared: Vec<PreparedPrediction>,
     /// Detections that found their prediction prepared, per component.
@@ -53,6 +58,19 @@ const CONSTANT_ACCELERATION: usize = 3;
 /// support, starts 10–30 px off mostly ≤ 0.4 of it (0–0.54: a start off mainly by a turn
 /// keeps part of its outline on the edges).
 const LOW_SUPPORT_FRACTION: f64 = 0.6;
+
+/// How far (pixels, each image axis) a tracked start whose edge support is low is shifted
+/// to find its edges before the search is called: where the synthetic rise starts and stops
+/// (the recipe's shank tilt, `12°·sin(πτ)`, starts and stops at full speed) every motion
+/// model misses by 10–30 px.
+const SHIFT_SEARCH_PX: i32 = 32;
+
+/// [`PredictionWire::recentred`] of a start the search ([`align_in_plane`]) moved.
+pub const RECENTRED: u32 = 1;
+
+/// [`PredictionWire::recentred`] of a start moved by its outline's best shift
+/// ([`OutlineEdges::best_shift`]).
+pub const SHIFTED: u32 = 2;
 
 /// A component whose contour has shrunk below this fraction of the last frame's was predicted
 /// off its silhouette (a constant-velocity step overshoots by up to 8 mm, ~25 px, where the
@@ -80,6 +98,33 @@ const RECOVER_SEARCH: [AlignSearch; 2] = [
         turn_step_deg: 5.0,
     },
 ];
+
+/// The components touch at the knee, so where the rise starts or stops, faster than a
+/// motion model predicts, both move by nearly the same image shift since their last poses:
+/// a component's move this close (pixels) to its partner's agrees with it.
+const PARTNER_SHIFT_PX: f64 = 6.0;
+
+/// The shift (and its support) to take from `fit`: its best if that clearly wins; if two
+/// places fit about as well (the tray's outline near standing), the one of them that agrees
+/// with the partner component's move on this frame, if exactly one does; else none.
+/// `partner` is the partner's image motion since its last pose and the offset of the
+/// shifted start from this component's last pose (pixels).
+fn clear_shift(
+    fit: &ShiftFit,
+    partner: Option<(Vector2<f64>, Vector2<f64>)>,
+) -> Option<(Vector2<f64>, f64)> {
+    if fit.is_clear() {
+        return Some((fit.shift_px, fit.support));
+    }
+    let (partner_px, offset_px) = partner?;
+    let (runner_px, runner_support) = fit.runner_up?;
+    let agrees = |s: &Vector2<f64>| (s + offset_px - partner_px).norm() <= PARTNER_SHIFT_PX;
+    match (agrees(&fit.shift_px), agrees(&runner_px)) {
+        (true, false) => Some((fit.shift_px, fit.support)),
+        (false, true) => Some((runner_px, runner_support)),
+        _ => None,
+    }
+}
 
 /// Whether a prediction may be far from where the component is: the configured start pose,
 /// a step over dropped or failed frames, or the last good pose of a lost track. The chair
@@ -110,6 +155,7 @@ impl ContourStage {
             outlines: [OutlineEdges::new(&meshes[0]), OutlineEdges::new(&meshes[1])],
             last_support: [None; 2],
             last_chosen: [None; 2],
+            moved_px: [None; 2],
             prepared: Vec::new(),
             prepared_hits: 0,
             meshes,
@@ -219,24 +265,54 @@ impl ContourStage {
                 Some(b) if b.2 >= c.2 => Some(b),
                 _ => Some(c),
             });
-        let Some((k, pose, support)) = scored else {
+        let Some((k, mut pose, mut support)) = scored else {
             return false;
         };
-        if k != 0 {
-            *start = pose;
-            prediction.start = PoseWire::from(&pose);
-        }
         prediction.chosen = k as u32;
-        let low = self.last_support[i].is_some_and(|r| support < LOW_SUPPORT_FRACTION * r);
+        let reference = self.last_support[i];
+        let is_low = |support: f64| reference.is_some_and(|r| support < LOW_SUPPORT_FRACTION * r);
+        let mut low = is_low(support);
         if low {
             tracing::debug!(
                 "frame {frame_index}: {} start off its silhouette (edge support {support:.3}, last frame {:.3})",
                 COMPONENTS[i].name(),
-                self.last_support[i].unwrap_or(0.0)
+                reference.unwrap_or(0.0)
             );
+            // A start a few millimetres off is moved onto its edges by the outline's best
+            // shift; only one that no nearby shift brings back needs the search.
+            // The image motion since the last pose that a shift of `pose` stands for.
+            let last_pose = alternatives.first().copied().unwrap_or(*start);
+            let image_of = |p: &Pose| self.scope.project_to_pixel(&(p * mesh.volume_centroid()));
+            let offset_px = image_of(&pose)
+                .zip(image_of(&last_pose))
+                .map(|(a, b)| a - b);
+            let partner = self.moved_px[1 - i].zip(offset_px);
+            if let Some(fit) = outlines.best_shift(mesh, &pose, &self.scope, view, SHIFT_SEARCH_PX)
+                && let Some((shift_px, shifted)) = clear_shift(&fit, partner)
+                && !is_low(shifted)
+                // A best shift on the search's edge may be the slope of a peak beyond it.
+                && shift_px.amax() < SHIFT_SEARCH_PX as f64
+            {
+                self.moved_px[i] = offset_px.map(|o| o + shift_px);
+                let centroid = pose * mesh.volume_centroid();
+                pose = shifted_in_plane(&pose, &centroid, &shift_px, &self.scope);
+                support = shifted;
+                prediction.recentred = SHIFTED;
+                low = false;
+                tracing::debug!(
+                    "frame {frame_index}: {} start shifted by ({:.0}, {:.0}) px onto its edges (edge support {support:.3})",
+                    COMPONENTS[i].name(),
+                    shift_px.x,
+                    shift_px.y
+                );
+            }
+        }
+        if k != 0 || prediction.recentred == SHIFTED {
+            *start = pose;
+            prediction.start = PoseWire::from(&pose);
         }
         self.last_support[i] = Some(support);
-        self.last_chosen[i] = (!low).then_some(k as u32);
+        self.last_chosen[i] = (!low && prediction.recentred != SHIFTED).then_some(k as u32);
         low
     }
 
@@ -420,7 +496,7 @@ impl ContourStage {
             if moved != starts[i] {
                 starts[i] = moved;
                 predictions[i].start = PoseWire::from(&moved);
-                predictions[i].recentred = 1;
+                predictions[i].recentred = RECENTRED;
             }
         }
     }
@@ -479,6 +555,7 @@ impl ContourStage {
         // and are searched for only when even that misses.
         let mut which = Vec::new();
         self.last_chosen = [None; 2];
+        self.moved_px = [None; 2];
         for i in 0..2 {
             if uncertain(&header.predictions[i], k) {
                 // The reference support belongs to a track followed frame to frame.
@@ -513,7 +590,7 @@ impl ContourStage {
         {
             let shrunk: Vec<usize> = (0..2)
                 .filter(|&i| {
-                    header.predictions[i].recentred == 0
+                    header.predictions[i].recentred != RECENTRED
                         && (set.of(COMPONENTS[i]).len() as f64)
                             < SHRUNK_FRACTION * self.last_points[i] as f64
                 })
@@ -521,7 +598,10 @@ impl ContourStage {
             if !shrunk.is_empty() {
                 tracing::debug!("frame {k}: contour of {shrunk:?} shrank, re-centring");
                 self.recentre(view, k, &shrunk, &mut header.predictions, &mut starts);
-                if shrunk.iter().any(|&i| header.predictions[i].recentred != 0) {
+                if shrunk
+                    .iter()
+                    .any(|&i| header.predictions[i].recentred == RECENTRED)
+                {
                     detected = self.detect(view, &params, &starts);
                 }
             }
@@ -565,6 +645,41 @@ mod tests {
             recovering,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn an_ambiguous_shift_is_taken_only_where_the_partner_component_agrees() {
+        let fit = |best: (f64, f64), runner: Option<((f64, f64), f64)>| ShiftFit {
+            shift_px: Vector2::new(best.0, best.1),
+            support: 1.0,
+            runner_up: runner.map(|(p, s)| (Vector2::new(p.0, p.1), s)),
+        };
+        // The partner moved 22 px right since its last pose; this start is 10 px right of
+        // this component's last pose.
+        let partner = Some((Vector2::new(22.0, 0.0), Vector2::new(10.0, 0.0)));
+        // A clear best is taken whatever the partner did.
+        let clear = fit((9.0, 3.0), Some(((9.0, -6.0), 0.5)));
+        assert_eq!(
+            clear_shift(&clear, None),
+            Some((Vector2::new(9.0, 3.0), 1.0))
+        );
+        // Two places: the one whose move agrees with the partner's, best or runner-up…
+        let two = fit((10.0, 9.0), Some(((11.0, 2.0), 0.95)));
+        assert_eq!(
+            clear_shift(&two, partner),
+            Some((Vector2::new(11.0, 2.0), 0.95))
+        );
+        let two = fit((11.0, 2.0), Some(((10.0, 12.0), 0.95)));
+        assert_eq!(
+            clear_shift(&two, partner),
+            Some((Vector2::new(11.0, 2.0), 1.0))
+        );
+        // …and none without a partner move, or when both or neither agree.
+        assert_eq!(clear_shift(&two, None), None);
+        let both = fit((11.0, 2.0), Some(((12.0, -3.0), 0.95)));
+        assert_eq!(clear_shift(&both, partner), None);
+        let neither = fit((21.0, 2.0), Some(((9.0, -6.0), 0.95)));
+        assert_eq!(clear_shift(&neither, partner), None);
     }
 
     #[test]
