@@ -373,18 +373,24 @@ mod tests {
     use crate::synthetic::world::{SynthSettings, SyntheticWorld};
     use nalgebra::{Translation3, Vector3};
 
-    /// On a rendered chair-rise frame the true pose has clearly more support than the same
-    /// pose moved by 8 mm in the image plane or turned by 5°, and support falls as the offset
-    /// grows: what choosing among warm starts relies on.
-    #[test]
-    fn the_true_pose_has_the_most_support() {
+    /// The synthetic chair rise without distortion, and its fluoroscope.
+    fn rise_world() -> (SyntheticWorld, Fluoroscope) {
         let settings = SynthSettings {
             frames: 29,
             distortion: false,
             ..SynthSettings::default()
         };
-        let mut world = SyntheticWorld::new(settings).expect("world");
+        let world = SyntheticWorld::new(settings).expect("world");
         let scope = *world.renderer().scope();
+        (world, scope)
+    }
+
+    /// On a rendered chair-rise frame the true pose has clearly more support than the same
+    /// pose moved by 8 mm in the image plane or turned by 5°, and support falls as the offset
+    /// grows: what choosing among warm starts relies on.
+    #[test]
+    fn the_true_pose_has_the_most_support() {
+        let (mut world, scope) = rise_world();
         let frame = world.render_frame(14).expect("frame");
         let truth = world.truth()[14];
         for (mesh, pose) in [
@@ -418,17 +424,12 @@ mod tests {
     }
 
     /// A start a few millimetres off in the image plane is brought back to its silhouette by
-    /// the outline's best shift, to within a pixel, with the support of the truth.
+    /// the outline's best shift, or the shift says that the outline fits two places, one of
+    /// them the truth's (only the tray's does).
     #[test]
     fn the_best_shift_brings_a_start_back_onto_its_silhouette() {
         use crate::registration::frame::shifted_in_plane;
-        let settings = SynthSettings {
-            frames: 29,
-            distortion: false,
-            ..SynthSettings::default()
-        };
-        let mut world = SyntheticWorld::new(settings).expect("world");
-        let scope = *world.renderer().scope();
+        let (mut world, scope) = rise_world();
         for k in [3, 14, 25] {
             let frame = world.render_frame(k).expect("frame");
             let truth = world.truth()[k];

@@ -279,8 +279,8 @@ impl ContourStage {
                 reference.unwrap_or(0.0)
             );
             // A start a few millimetres off is moved onto its edges by the outline's best
-            // shift; only one that no nearby shift brings back needs the search.
-            // The image motion since the last pose that a shift of `pose` stands for.
+            // shift; only one that no nearby shift brings back needs the search. A shift of
+            // `pose` stands for this image motion since the last pose plus the shift:
             let last_pose = alternatives.first().copied().unwrap_or(*start);
             let image_of = |p: &Pose| self.scope.project_to_pixel(&(p * mesh.volume_centroid()));
             let offset_px = image_of(&pose)
