@@ -113,7 +113,7 @@ impl OutlineEdges {
     /// The shift of the outline `camera_from_model` predicts, within ±`max_shift_px` along
     /// each image axis, with the most [`support`](Self::support) on `frame`, and how clearly
     /// it wins ([`ShiftFit`]). A start a few millimetres off (a rise starting or stopping
-    /// faster than any motion model predicts) is found this way in about a millisecond,
+    /// faster than any motion model predicts) is found this way in a few milliseconds,
     /// where searching the frame's detected edges
     /// ([`crate::registration::frame::align_in_plane`]) needs a wide contour detection
     /// first. The shifts are scored with the whole outline (with half its edges the tray's
