@@ -26,8 +26,18 @@ const WATCH_INTERVAL: Duration = Duration::from_millis(20);
 /// How long the stages get to open their ports at start.
 const STARTUP_TIMEOUT: Duration = Duration::from_secs(120);
 
-/// How long the stages get to finish after the end of the stream before they are killed.
+/// How long the stages get to finish after the end of the stream before they are stopped,
+/// at least: a session whose replay capture waits longer for a stalled pipeline
+/// (`stall_timeout_ms`) gives the stages as long. The frames still in the pipeline when
+/// they are stopped are recorded as lost, so a fixed 20 s on a heavily loaded machine (a
+/// test suite's parallel sessions, a 2-frame replay whose first frame is a search) lost
+/// frames that a session configured to wait would have tracked.
 const SHUTDOWN_GRACE: Duration = Duration::from_secs(20);
+
+/// [`SHUTDOWN_GRACE`], or the session's stall timeout if longer.
+fn shutdown_grace(plan: &SessionPlan) -> Duration {
+    SHUTDOWN_GRACE.max(Duration::from_millis(plan.config.tracking.stall_timeout_ms))
+}
 
 /// One stage restart.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -252,6 +262,7 @@ pub fn supervise_with(
     let mut ready_told = false;
     let mut stopping_told = false;
     let mut stream_done_at: Option<Instant> = None;
+    let grace = shutdown_grace(plan);
     loop {
         if !ready_told && ready_file(&plan.dir, StageId::Capture).exists() {
             ready_told = true;
@@ -330,10 +341,10 @@ pub fn supervise_with(
         if report.recorder_finished {
             break;
         }
-        if stream_done_at.is_some_and(|t| t.elapsed() > SHUTDOWN_GRACE) {
+        if stream_done_at.is_some_and(|t| t.elapsed() > grace) {
             tracing::error!(
-                "supervisor: the pipeline did not finish within {} s of the end of the stream",
-                SHUTDOWN_GRACE.as_secs()
+                "supervisor: the pipeline did not finish within {:.0} s of the end of the stream",
+                grace.as_secs_f64()
             );
             break;
         }
