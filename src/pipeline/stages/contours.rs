@@ -287,7 +287,8 @@ impl ContourStage {
                 .zip(image_of(&last_pose))
                 .map(|(a, b)| a - b);
             let partner = self.moved_px[1 - i].zip(offset_px);
-            if let Some(fit) = outlines.best_shift(mesh, &pose, &self.scope, view, SHIFT_SEARCH_PX)
+            let fit = outlines.best_shift(mesh, &pose, &self.scope, view, SHIFT_SEARCH_PX);
+            if let Some(fit) = fit
                 && let Some((shift_px, shifted)) = clear_shift(&fit, partner)
                 && !is_low(shifted)
                 // A best shift on the search's edge may be the slope of a peak beyond it.
@@ -304,6 +305,16 @@ impl ContourStage {
                     COMPONENTS[i].name(),
                     shift_px.x,
                     shift_px.y
+                );
+            } else if let Some(fit) = fit {
+                // What the search is then called for, so that a frame it costs can be read.
+                tracing::debug!(
+                    "frame {frame_index}: {} start not shifted: best shift {:?} px (edge support {:.3}), runner-up {:?}, partner's move and this start's offset {:?} px",
+                    COMPONENTS[i].name(),
+                    fit.shift_px.as_slice(),
+                    fit.support,
+                    fit.runner_up.map(|(s, v)| ([s.x, s.y], v)),
+                    partner.map(|(p, o)| ([p.x, p.y], [o.x, o.y]))
                 );
             }
         }
