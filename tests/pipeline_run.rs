@@ -164,6 +164,47 @@ fn replaying_a_very_short_recording_loses_no_frame() {
 }
 
 #[test]
+fn replay_without_a_config_uses_the_built_in_default_outside_the_checkout() {
+    // The working directory has no configs/: the built-in copy of configs/replay.toml.
+    let (dir, _) = setup();
+    let input = dir.path().join("two.mcap");
+    run(
+        dir.path(),
+        &["synth", "--frames", "2", "--out", input.to_str().unwrap()],
+    );
+    assert!(!dir.path().join("configs").exists());
+    let out = Command::new(bin())
+        .args(["replay", "two.mcap", "--out", "replayed.mcap"])
+        .current_dir(dir.path())
+        .env("FLUOROTRACK_RUNTIME_DIR", dir.path().join("runtime"))
+        .env("FLUOROTRACK_CACHE_DIR", dir.path().join("cache"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rec = TrackedRecording::open(&dir.path().join("replayed.mcap")).expect("recording opens");
+    assert_eq!(rec.refined_poses(Component::Femoral).unwrap().len(), 2);
+    // A config named but missing is an error that names it, not the default.
+    let missing = Command::new(bin())
+        .args([
+            "replay",
+            "two.mcap",
+            "--out",
+            "again.mcap",
+            "--config",
+            "mine.toml",
+        ])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("mine.toml"));
+}
+
+#[test]
 fn bad_configs_and_busy_outputs_are_refused_with_the_reason() {
     let (dir, _) = setup();
     // An unknown key, and a value out of range that parses: each refused with the file and

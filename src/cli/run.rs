@@ -20,12 +20,60 @@ use fluorotrack::pipeline::supervisor::{
 use fluorotrack::recording::topics;
 use fluorotrack::recording::track::TrackedRecording;
 
+/// A config `run`, `soak` or `replay` takes without `--config`: the file at `path` under the
+/// working directory where there is one (a checkout, where a lab edits it), else the same
+/// file as built into the binary, so that the commands also work from any other directory.
+pub struct DefaultConfig {
+    /// Path relative to the working directory (the repository's own).
+    pub path: &'static str,
+    /// The repository's file, built in.
+    pub text: &'static str,
+}
+
+/// The built-in synthetic default: the live chair rise.
+pub const LIVE_CONFIG: DefaultConfig = DefaultConfig {
+    path: "configs/chair_rise_live.toml",
+    text: include_str!("../../configs/chair_rise_live.toml"),
+};
+
+/// The replay default (tracking settings; the capture is the input recording).
+pub const REPLAY_CONFIG: DefaultConfig = DefaultConfig {
+    path: "configs/replay.toml",
+    text: include_str!("../../configs/replay.toml"),
+};
+
+/// The config `given`, else `default`: its path (for messages) and text.
+pub fn config_text(given: Option<&Path>, default: &DefaultConfig) -> Result<(PathBuf, String)> {
+    let path = given.unwrap_or(Path::new(default.path));
+    match std::fs::read_to_string(path) {
+        Ok(text) => Ok((path.to_path_buf(), text)),
+        Err(e) if given.is_none() && e.kind() == std::io::ErrorKind::NotFound => {
+            tracing::info!("{} not found here: using the built-in copy", default.path);
+            Ok((
+                PathBuf::from(format!("{} (built in)", default.path)),
+                default.text.to_owned(),
+            ))
+        }
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
+}
+
+/// The config `given`, else `default` ([`config_text`]), parsed: path, text, config.
+pub fn load_config(
+    given: Option<&Path>,
+    default: &DefaultConfig,
+) -> Result<(PathBuf, String, PipelineConfig)> {
+    let (path, text) = config_text(given, default)?;
+    let config = PipelineConfig::parse(&text, &path)?;
+    Ok((path, text, config))
+}
+
 /// `fluorotrack run`.
 #[derive(Args)]
 pub struct RunArgs {
-    /// Run config (TOML).
-    #[arg(long, default_value = "configs/chair_rise_live.toml")]
-    pub config: PathBuf,
+    /// Run config (TOML) [default: configs/chair_rise_live.toml here, else its built-in copy].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Output recording (default: the config's `recording.out`, else `session.mcap`).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -48,9 +96,10 @@ pub struct ReplayArgs {
     /// Output recording.
     #[arg(long)]
     pub out: PathBuf,
-    /// Run config for the tracking settings (its capture section is replaced by the input).
-    #[arg(long, default_value = "configs/replay.toml")]
-    pub config: PathBuf,
+    /// Run config for the tracking settings (its capture section is replaced by the input)
+    /// [default: configs/replay.toml here, else its built-in copy].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Reproduce the recorded frame intervals instead of running as fast as possible.
     #[arg(long)]
     pub paced: bool,
@@ -204,9 +253,7 @@ pub(super) fn out_stem(out: &Path) -> String {
 
 /// `fluorotrack run`.
 pub fn run_cmd(args: RunArgs) -> Result<()> {
-    let text = std::fs::read_to_string(&args.config)
-        .with_context(|| format!("reading {}", args.config.display()))?;
-    let config = PipelineConfig::load(&args.config)?;
+    let (_, text, config) = load_config(args.config.as_deref(), &LIVE_CONFIG)?;
     let out = args
         .out
         .clone()
@@ -218,9 +265,7 @@ pub fn run_cmd(args: RunArgs) -> Result<()> {
 
 /// `fluorotrack replay`.
 pub fn replay_cmd(args: ReplayArgs) -> Result<()> {
-    let text = std::fs::read_to_string(&args.config)
-        .with_context(|| format!("reading {}", args.config.display()))?;
-    let mut config = PipelineConfig::load(&args.config)?;
+    let (_, text, mut config) = load_config(args.config.as_deref(), &REPLAY_CONFIG)?;
     config.capture = CaptureConfig::Mcap {
         path: args.input.clone(),
         topic: fluorotrack::recording::topics::RAW_FRAMES.to_owned(),

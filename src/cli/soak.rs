@@ -15,7 +15,9 @@ use serde::Serialize;
 
 use fluorotrack::evaluate::{EvaluationReport, evaluate_recording};
 use fluorotrack::pipeline::messages::StageId;
-use fluorotrack::pipeline::session::{PipelineConfig, prepare};
+use fluorotrack::pipeline::session::prepare;
+
+use crate::cli::run::{LIVE_CONFIG, load_config};
 use fluorotrack::pipeline::soak::{
     FrameFigures, RssBook, RssReport, frame_figures, live_capture, vm_rss_kib,
 };
@@ -40,9 +42,10 @@ pub struct SoakArgs {
     /// Frame rate (default: the config's world, 7.5 fps); the trial keeps its span in time.
     #[arg(long, allow_negative_numbers = true)]
     pub fps: Option<f64>,
-    /// Run config; its capture must be the synthetic adapter (made live and repeating).
-    #[arg(long, default_value = "configs/chair_rise_live.toml")]
-    pub config: PathBuf,
+    /// Run config; its capture must be the synthetic adapter (made live and repeating)
+    /// [default: configs/chair_rise_live.toml here, else its built-in copy].
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Output recording (default: `$TMPDIR/fluorotrack-soak-PID.mcap`, removed after the
     /// summary unless `--keep`; about 1.5 MB per frame).
     #[arg(long)]
@@ -128,9 +131,9 @@ fn read_rss(pid: u32) -> Option<u64> {
 
 /// `fluorotrack soak`.
 pub fn soak_cmd(args: SoakArgs) -> Result<()> {
-    let mut config = PipelineConfig::load(&args.config)?;
+    let (path, _, mut config) = load_config(args.config.as_deref(), &LIVE_CONFIG)?;
     config.capture = live_capture(&config.capture, args.duration, args.fps)
-        .with_context(|| format!("soak with {}", args.config.display()))?;
+        .with_context(|| format!("soak with {}", path.display()))?;
     let fps = match &config.capture {
         fluorotrack::pipeline::capture::CaptureConfig::Synthetic { world, .. } => world.fps,
         _ => bail!("internal: the soak capture is not synthetic"),

@@ -232,7 +232,12 @@ impl PipelineConfig {
             path: path.to_path_buf(),
             detail: format!("cannot read: {e}"),
         })?;
-        let config: Self = toml::from_str(&text).map_err(|e| SessionError::Config {
+        Self::parse(&text, path)
+    }
+
+    /// Parses a config's `text`; errors name `path`, where the text came from.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, SessionError> {
+        let config: Self = toml::from_str(text).map_err(|e| SessionError::Config {
             path: path.to_path_buf(),
             detail: e.to_string(),
         })?;
