@@ -165,7 +165,8 @@ fn replaying_a_very_short_recording_loses_no_frame() {
 
 #[test]
 fn replay_without_a_config_uses_the_built_in_default_outside_the_checkout() {
-    // The working directory has no configs/: the built-in copy of configs/replay.toml.
+    // Without --config, the built-in copy of configs/replay.toml, wherever it runs (here a
+    // directory without configs/).
     let (dir, _) = setup();
     let input = dir.path().join("two.mcap");
     run(

@@ -20,50 +20,50 @@ use fluorotrack::pipeline::supervisor::{
 use fluorotrack::recording::topics;
 use fluorotrack::recording::track::TrackedRecording;
 
-/// A config `run`, `soak` or `replay` takes without `--config`: the file at `path` under the
-/// working directory where there is one (a checkout, where a lab edits it), else the same
-/// file as built into the binary, so that the commands also work from any other directory.
-pub struct DefaultConfig {
-    /// Path relative to the working directory (the repository's own).
-    pub path: &'static str,
-    /// The repository's file, built in.
+/// A repository config built into the binary: what `run`, `soak`, `replay` and `track` take
+/// without `--config`, so they behave the same from any directory (an installed binary, a
+/// shell outside the checkout). Editing the file in `configs/` changes it at the next build.
+pub struct BuiltInConfig {
+    /// The file it was built from (for messages).
+    pub name: &'static str,
+    /// Its text.
     pub text: &'static str,
 }
 
-/// The built-in synthetic default: the live chair rise.
-pub const LIVE_CONFIG: DefaultConfig = DefaultConfig {
-    path: "configs/chair_rise_live.toml",
+/// The synthetic default: the live chair rise.
+pub const LIVE_CONFIG: BuiltInConfig = BuiltInConfig {
+    name: "configs/chair_rise_live.toml",
     text: include_str!("../../configs/chair_rise_live.toml"),
 };
 
 /// The replay default (tracking settings; the capture is the input recording).
-pub const REPLAY_CONFIG: DefaultConfig = DefaultConfig {
-    path: "configs/replay.toml",
+pub const REPLAY_CONFIG: BuiltInConfig = BuiltInConfig {
+    name: "configs/replay.toml",
     text: include_str!("../../configs/replay.toml"),
 };
 
-/// The config `given`, else `default`: its path (for messages) and text.
-pub fn config_text(given: Option<&Path>, default: &DefaultConfig) -> Result<(PathBuf, String)> {
-    let path = given.unwrap_or(Path::new(default.path));
-    match std::fs::read_to_string(path) {
-        Ok(text) => Ok((path.to_path_buf(), text)),
-        Err(e) if given.is_none() && e.kind() == std::io::ErrorKind::NotFound => {
-            tracing::info!("{} not found here: using the built-in copy", default.path);
-            Ok((
-                PathBuf::from(format!("{} (built in)", default.path)),
-                default.text.to_owned(),
-            ))
-        }
-        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
-    }
-}
+/// The image-sequence default of `track`.
+pub const IMAGE_SEQUENCE_CONFIG: BuiltInConfig = BuiltInConfig {
+    name: "configs/image_sequence.toml",
+    text: include_str!("../../configs/image_sequence.toml"),
+};
 
-/// The config `given`, else `default` ([`config_text`]), parsed: path, text, config.
+/// The config file `given`, else the built-in `default`, parsed and checked: where it came
+/// from (for messages), its text (recorded with the session) and the config.
 pub fn load_config(
     given: Option<&Path>,
-    default: &DefaultConfig,
+    default: &BuiltInConfig,
 ) -> Result<(PathBuf, String, PipelineConfig)> {
-    let (path, text) = config_text(given, default)?;
+    let (path, text) = match given {
+        Some(path) => (
+            path.to_path_buf(),
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
+        ),
+        None => (
+            PathBuf::from(format!("built-in {}", default.name)),
+            default.text.to_owned(),
+        ),
+    };
     let config = PipelineConfig::parse(&text, &path)?;
     Ok((path, text, config))
 }
@@ -71,7 +71,7 @@ pub fn load_config(
 /// `fluorotrack run`.
 #[derive(Args)]
 pub struct RunArgs {
-    /// Run config (TOML) [default: configs/chair_rise_live.toml here, else its built-in copy].
+    /// Run config (TOML) [default: the built-in configs/chair_rise_live.toml].
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Output recording (default: the config's `recording.out`, else `session.mcap`).
@@ -97,7 +97,7 @@ pub struct ReplayArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Run config for the tracking settings (its capture section is replaced by the input)
-    /// [default: configs/replay.toml here, else its built-in copy].
+    /// [default: the built-in configs/replay.toml].
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Reproduce the recorded frame intervals instead of running as fast as possible.

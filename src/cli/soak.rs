@@ -16,8 +16,6 @@ use serde::Serialize;
 use fluorotrack::evaluate::{EvaluationReport, evaluate_recording};
 use fluorotrack::pipeline::messages::StageId;
 use fluorotrack::pipeline::session::prepare;
-
-use crate::cli::run::{LIVE_CONFIG, load_config};
 use fluorotrack::pipeline::soak::{
     FrameFigures, RssBook, RssReport, frame_figures, live_capture, vm_rss_kib,
 };
@@ -25,6 +23,8 @@ use fluorotrack::pipeline::supervisor::{
     Restart, SupervisorObserver, clean_stale_sessions, runtime_root, supervise_with,
 };
 use fluorotrack::recording::TrackedRecording;
+
+use super::run::{LIVE_CONFIG, load_config};
 
 /// How often the memory of every process is read during the soak (for the peak).
 const SAMPLE_INTERVAL: Duration = Duration::from_secs(2);
@@ -43,7 +43,7 @@ pub struct SoakArgs {
     #[arg(long, allow_negative_numbers = true)]
     pub fps: Option<f64>,
     /// Run config; its capture must be the synthetic adapter (made live and repeating)
-    /// [default: configs/chair_rise_live.toml here, else its built-in copy].
+    /// [default: the built-in configs/chair_rise_live.toml].
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Output recording (default: `$TMPDIR/fluorotrack-soak-PID.mcap`, removed after the

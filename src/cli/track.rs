@@ -25,16 +25,12 @@ use fluorotrack::imaging::jointtrack::{read_euler312_rows, write_euler312_rows};
 use fluorotrack::kinematics::Side;
 use fluorotrack::model::{self, Component, LengthUnit, Winding, stl};
 use fluorotrack::pipeline::capture::{CaptureConfig, CaptureItem, OpenOptions, open_source};
-use fluorotrack::pipeline::session::{DistortionSource, PipelineConfig, prepare, run_in_process};
+use fluorotrack::pipeline::session::{DistortionSource, prepare, run_in_process};
 use fluorotrack::pipeline::supervisor::{clean_stale_sessions, runtime_root, supervise};
 use fluorotrack::pose::{Pose, euler312_from_pose};
 use fluorotrack::recording::track::{RecordedComponent, TrackedRecording};
 
-use super::run::{out_stem, refuse_existing};
-
-/// The built-in image-sequence settings (`configs/image_sequence.toml`), used without
-/// `--config` so `track` works from any directory.
-const DEFAULT_CONFIG: &str = include_str!("../../configs/image_sequence.toml");
+use super::run::{IMAGE_SEQUENCE_CONFIG, load_config, out_stem, refuse_existing};
 
 /// Options of `track`.
 #[derive(Args)]
@@ -278,20 +274,6 @@ fn normalised_models(args: &TrackArgs, dir: &Path) -> Result<[PathBuf; 2]> {
     Ok([out[0].clone(), out[1].clone()])
 }
 
-fn load_config(args: &TrackArgs) -> Result<PipelineConfig> {
-    let (text, name) = match &args.config {
-        Some(p) => (
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-            p.display().to_string(),
-        ),
-        None => (
-            DEFAULT_CONFIG.to_owned(),
-            "built-in configs/image_sequence.toml".to_owned(),
-        ),
-    };
-    toml::from_str(&text).with_context(|| format!("{name}: not a valid run config"))
-}
-
 fn distortion_source(s: &str) -> DistortionSource {
     match s {
         "none" => DistortionSource::None,
@@ -312,7 +294,7 @@ impl Drop for WorkDir {
 /// Runs `track`.
 pub fn track_cmd(args: TrackArgs) -> Result<()> {
     let started = Instant::now();
-    let mut config = load_config(&args)?;
+    let (_, _, mut config) = load_config(args.config.as_deref(), &IMAGE_SEQUENCE_CONFIG)?;
     let jts = [
         args.jts_dir.join("femoral.jts"),
         args.jts_dir.join("tibial.jts"),
