@@ -139,17 +139,23 @@ fn replaying_a_recording_twice_gives_bit_identical_poses() {
     assert_eq!(pa, pb);
 }
 
+/// A 2-frame synthetic recording in `dir`.
+fn two_frame_recording(dir: &Path) -> PathBuf {
+    let input = dir.join("two.mcap");
+    run(
+        dir,
+        &["synth", "--frames", "2", "--out", input.to_str().unwrap()],
+    );
+    input
+}
+
 #[test]
 fn replaying_a_very_short_recording_loses_no_frame() {
     // A 2-frame replay is over before the recorder has read its first frame: the capture
     // must keep its frames deliverable until the recorder has finished (it used to exit,
     // and about one run in three the recorder never saw the frames and waited 20 s).
     let (dir, config) = setup();
-    let input = dir.path().join("two.mcap");
-    run(
-        dir.path(),
-        &["synth", "--frames", "2", "--out", input.to_str().unwrap()],
-    );
+    let input = two_frame_recording(dir.path());
     for k in 0..5 {
         let out = dir.path().join(format!("replay{k}.mcap"));
         replay(dir.path(), &input, &out, &config);
@@ -168,11 +174,7 @@ fn replay_without_a_config_uses_the_built_in_default_outside_the_checkout() {
     // Without --config, the built-in copy of configs/replay.toml, wherever it runs (here a
     // directory without configs/).
     let (dir, _) = setup();
-    let input = dir.path().join("two.mcap");
-    run(
-        dir.path(),
-        &["synth", "--frames", "2", "--out", input.to_str().unwrap()],
-    );
+    let input = two_frame_recording(dir.path());
     assert!(!dir.path().join("configs").exists());
     let out = Command::new(bin())
         .args(["replay", "two.mcap", "--out", "replayed.mcap"])
