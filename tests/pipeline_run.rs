@@ -177,7 +177,9 @@ fn replay_without_a_config_uses_the_built_in_default_outside_the_checkout() {
     let input = two_frame_recording(dir.path());
     assert!(!dir.path().join("configs").exists());
     let out = Command::new(bin())
-        .args(["replay", "two.mcap", "--out", "replayed.mcap"])
+        .arg("replay")
+        .arg(&input)
+        .args(["--out", "replayed.mcap"])
         .current_dir(dir.path())
         .env("FLUOROTRACK_RUNTIME_DIR", dir.path().join("runtime"))
         .env("FLUOROTRACK_CACHE_DIR", dir.path().join("cache"))
