@@ -1107,6 +1107,54 @@ impl PreparedPrediction {
         self.component == component && self.camera_from_model == *pose && self.params == *params
     }
 
+    /// This preparation moved by a whole-pixel `shift_px` (columns, rows), as the preparation
+    /// of `camera_from_model`: this pose moved parallel to the image plane by that shift
+    /// ([`crate::registration::frame::shifted_in_plane`]). It stands in for rendering the
+    /// moved pose, which costs ~10 ms a component on the frame's path: within the contour
+    /// stage's ±32 px shifts the view direction turns by under 0.5°, and a silhouette point
+    /// at depth Δz from the centroid moves by shift·Δz/z, under 0.7 px for a 20-px shift of a
+    /// 70-mm implant a metre from the focus; the band is 10 px wide and the rim offsets
+    /// change slowly along the outline. `None` where the band was cut by the frame's border
+    /// or the moved one would be (its cells there are unknown): prepare the pose instead.
+    pub fn translated(
+        &self,
+        camera_from_model: Pose,
+        shift_px: [i32; 2],
+        scope: &Fluoroscope,
+    ) -> Option<Self> {
+        let [dx, dy] = shift_px;
+        let by = Vector2::new(f64::from(dx), f64::from(dy));
+        let [x0, y0, w, h] = self.band_region;
+        let (fw, fh) = (scope.width_px as i64, scope.height_px as i64);
+        let whole = band_region_unclipped(self.bbox_px, self.params.band_px);
+        let fits = |[x0, y0, w, h]: [i64; 4]| x0 >= 0 && y0 >= 0 && x0 + w <= fw && y0 + h <= fh;
+        let moved = [
+            x0 as i64 + i64::from(dx),
+            y0 as i64 + i64::from(dy),
+            w as i64,
+            h as i64,
+        ];
+        if whole != [x0 as i64, y0 as i64, w as i64, h as i64] || !fits(whole) || !fits(moved) {
+            return None;
+        }
+        let b = self.bbox_px;
+        Some(Self {
+            component: self.component,
+            camera_from_model,
+            params: self.params,
+            boundary: self.boundary.translated(&by),
+            boundary_normals: self.boundary_normals.clone(),
+            bbox_px: [b[0] + by.x, b[1] + by.x, b[2] + by.y, b[3] + by.y],
+            band_region: moved.map(|v| v as usize),
+            band: self.band.clone(),
+            rim: self.rim.as_ref().map(|rim| RimTable {
+                cells: rim.cells.translated(&by),
+                normals: rim.normals.clone(),
+                offsets_px: rim.offsets_px.clone(),
+            }),
+        })
+    }
+
     /// Whether a predicted boundary point within `reach_px` of `p` has a normal within the
     /// angle whose cosine is `min_cos` of `p`'s.
     fn faces_like(&self, p: &ContourPoint, reach_px: f64, min_cos: f64) -> bool {
@@ -1150,12 +1198,11 @@ fn band_mask(
     band_px: f64,
 ) -> ([usize; 4], Vec<bool>) {
     let reach = (band_px + 2.0) as f32;
-    let grow = band_px + 4.0;
-    let (fw, fh) = (scope.width_px as usize, scope.height_px as usize);
-    let x0 = ((bbox_px[0] - grow).floor().max(0.0) as usize).min(fw);
-    let x1 = ((bbox_px[1] + grow).ceil().max(0.0) as usize).min(fw);
-    let y0 = ((bbox_px[2] - grow).floor().max(0.0) as usize).min(fh);
-    let y1 = ((bbox_px[3] + grow).ceil().max(0.0) as usize).min(fh);
+    let (fw, fh) = (scope.width_px as i64, scope.height_px as i64);
+    let [x0, y0, w, h] = band_region_unclipped(bbox_px, band_px);
+    let (x1, y1) = ((x0 + w).clamp(0, fw), (y0 + h).clamp(0, fh));
+    let (x0, y0) = (x0.clamp(0, fw), y0.clamp(0, fh));
+    let (x0, y0, x1, y1) = (x0 as usize, y0 as usize, x1 as usize, y1 as usize);
     let (w, h) = (x1.saturating_sub(x0), y1.saturating_sub(y0));
     let cap = reach + 2.0;
     let mut d = vec![cap; w * h];
@@ -1175,6 +1222,18 @@ fn band_mask(
         );
     });
     ([x0, y0, w, h], d.into_iter().map(|v| v <= reach).collect())
+}
+
+/// The region `[x0, y0, w, h]` (pixels) a band of `band_px` around a boundary with this
+/// bounding box covers before the frame's border cuts it: the box grown by the band's reach
+/// and its margin.
+fn band_region_unclipped(bbox_px: [f64; 4], band_px: f64) -> [i64; 4] {
+    let grow = band_px + 4.0;
+    let x0 = (bbox_px[0] - grow).floor() as i64;
+    let x1 = (bbox_px[1] + grow).ceil() as i64;
+    let y0 = (bbox_px[2] - grow).floor() as i64;
+    let y1 = (bbox_px[3] + grow).ceil() as i64;
+    [x0, y0, (x1 - x0).max(0), (y1 - y0).max(0)]
 }
 
 /// How much farther than the nearest predicted boundary point the normal test looks for one
@@ -1670,6 +1729,17 @@ impl PointBins {
             rows,
             start: count,
             order,
+        }
+    }
+
+    /// The same bins with every point moved by `by`.
+    fn translated(&self, by: &Vector2<f64>) -> Self {
+        Self {
+            points: self.points.iter().map(|p| p + by).collect(),
+            origin: self.origin + by,
+            start: self.start.clone(),
+            order: self.order.clone(),
+            ..*self
         }
     }
 
@@ -2283,5 +2353,78 @@ mod tests {
         eprintln!("tilted plate: bias {off:+.3} px without, {on:+.3} px with the rim correction");
         assert!(off < -0.15, "the plate's rims should be seen inside: {off}");
         assert!(on.abs() < 0.5 * off.abs(), "{on} vs {off}");
+    }
+
+    /// A preparation moved by a whole-pixel shift stands in for preparing the moved pose: the
+    /// same points, the same rim correction; and it is refused where the frame's border cuts
+    /// the band.
+    #[test]
+    fn a_translated_preparation_detects_what_a_fresh_one_does() {
+        // A tilted titanium plate: its outline spans ±7 mm in depth and its rim offsets
+        // are large, so what changes with the view direction shows.
+        let mesh = cuboid(Vector3::new(20.0, 15.0, 1.0));
+        let pose = Pose::from_parts(
+            Translation3::new(2.0, -1.0, -850.0),
+            UnitQuaternion::from_euler_angles(0.0, 45f64.to_radians(), 0.2),
+        );
+        let shift = [14, -9];
+        let shift_px = Vector2::new(14.0, -9.0);
+        let centroid = pose * mesh.volume_centroid();
+        let moved =
+            crate::registration::frame::shifted_in_plane(&pose, &centroid, &shift_px, &scope());
+        let mu = crate::synthetic::xray::mu_per_mm::TITANIUM;
+        let frame = render_one(&mesh, moved, mu, true, 7);
+        let p = DetectorParams {
+            tibial_mu_per_mm: mu,
+            metal_ratio: 0.8,
+            ..params()
+        };
+        let prepare = |pose: Pose| {
+            let prediction = Prediction {
+                component: Component::Tibial,
+                mesh: &mesh,
+                camera_from_model: pose,
+            };
+            PreparedPrediction::new(&prediction, &scope(), &p).unwrap()
+        };
+        let fresh = prepare(moved);
+        let translated = prepare(pose).translated(moved, shift, &scope()).unwrap();
+        assert!(translated.is_for(Component::Tibial, &moved, &p));
+        // The outlines agree to a fraction of a pixel, across them (their points sample
+        // each outline at other places along it).
+        let apart = fresh
+            .boundary
+            .points
+            .iter()
+            .filter_map(|q| {
+                let k = translated.boundary.nearest_index(q)?;
+                let n = translated.boundary_normals[k];
+                Some((q - translated.boundary.points[k]).dot(&n).abs())
+            })
+            .fold(0.0, f64::max);
+        assert!(apart < 0.3, "outlines {apart:.2} px apart");
+        let a = detect_contours_prepared(&frame, &scope(), &p, &[&fresh]).unwrap();
+        let b = detect_contours_prepared(&frame, &scope(), &p, &[&translated]).unwrap();
+        assert!(a.tibial.len() > 100, "{:?}", a.stats);
+        let (na, nb) = (a.tibial.len() as f64, b.tibial.len() as f64);
+        assert!((na - nb).abs() <= 0.02 * na, "{na} vs {nb} points");
+        let mean = |set: &ContourSet| {
+            let d = distances(&set.tibial, &mesh, &moved);
+            d.iter().sum::<f64>() / d.len() as f64
+        };
+        let (bias_fresh, bias_translated) = (mean(&a), mean(&b));
+        eprintln!(
+            "{na} / {nb} points, bias {bias_fresh:+.3} / {bias_translated:+.3} px, outlines {apart:.2} px apart"
+        );
+        assert!(
+            (bias_fresh - bias_translated).abs() < 0.03,
+            "bias {bias_fresh:+.3} px fresh, {bias_translated:+.3} px translated"
+        );
+        // Moved up to the border, the band would be cut: no stand-in.
+        assert!(
+            prepare(pose)
+                .translated(moved, [0, -230], &scope())
+                .is_none()
+        );
     }
 }
