@@ -296,8 +296,9 @@ fn preparing_the_next_frame_changes_no_result_and_is_used() {
         assert!(a.1 == b.1, "frame {k}: contour points");
         assert_eq!(a.2, b.2, "frame {k}: refined poses");
     }
-    // Frames 1–9 of both components could use a preparation; most starts are the kind the
-    // last frame took (the first steps are from the configured pose, searched for).
+    // Frames 1–9 of both components could use a preparation (every start a tracked
+    // component may take is prepared; the first steps are from the configured pose, searched
+    // for, and a shifted start uses its unshifted one's, moved, prepared or not).
     assert!(
         hits >= 10,
         "{hits} of 18 component detections used a preparation"

@@ -34,23 +34,18 @@ pub struct ContourStage {
     /// Edge support of each tracked component's start on the last frame (after any
     /// re-centring): what the next frame's best start is compared with.
     last_support: [Option<f64>; 2],
-    /// Which start each tracked component took on the last frame ([`PredictionWire::chosen`];
-    /// `None` after a search): the one [`prepare`](Self::prepare) bets on for the next.
-    last_chosen: [Option<u32>; 2],
     /// Each component's image motion since its last pose on this frame, where its start was
     /// shifted ([`OutlineEdges::best_shift`]).
     moved_px: [Option<Vector2<f64>>; 2],
+    /// Each component's start on this frame where it was shifted: the start it was shifted
+    /// from, by how many pixels (columns, rows) and the shifted start. Its detection moves
+    /// the preparation of the first, if there is one, instead of preparing the second.
+    shifted_from: [Option<(Pose, [i32; 2], Pose)>; 2],
     /// Predictions prepared ahead of their frame ([`prepare`](Self::prepare)).
     prepared: Vec<PreparedPrediction>,
     /// Detections that found their prediction prepared, per component.
     prepared_hits: u64,
 }
-
-/// [`PredictionWire::chosen`] of the constant-acceleration start ([`Predictor::alternatives`]
-/// puts it third, after the predictor's own).
-///
-/// [`Predictor::alternatives`]: crate::pipeline::stages::predictor::Predictor::alternatives
-const CONSTANT_ACCELERATION: usize = 3;
 
 /// A chosen start whose edge support is below this fraction of the last frame's is off its
 /// silhouette: every motion model missed (a turn, a jerk). Measured on the synthetic rise
@@ -154,8 +149,8 @@ impl ContourStage {
             last_points: [0; 2],
             outlines: [OutlineEdges::new(&meshes[0]), OutlineEdges::new(&meshes[1])],
             last_support: [None; 2],
-            last_chosen: [None; 2],
             moved_px: [None; 2],
+            shifted_from: [None; 2],
             prepared: Vec::new(),
             prepared_hits: 0,
             meshes,
@@ -183,11 +178,16 @@ impl ContourStage {
     }
 
     /// Prepares, before frame `frame_index` arrives, the silhouettes, bands and rim offsets
-    /// of the starts it will most likely take ([`PreparedPrediction`]): for each tracked
-    /// component the same kind of start as on the last frame ([`Predictor::alternatives`]
-    /// order) and the constant-acceleration one. [`process`](Self::process) uses them where
-    /// they are the chosen starts, and detection on the frame then costs about half as much.
-    /// It changes no result: a start that was not prepared is prepared when the frame comes.
+    /// of the starts it may take ([`PreparedPrediction`]): for each tracked component its
+    /// prediction and every alternative ([`Predictor::alternatives`]), up to four starts. One
+    /// start of each component takes ~6.5 ms (`fluorotrack experiment contour-check`), four
+    /// ~26 ms of the ~90 ms a live frame period leaves idle. [`process`](Self::process) uses
+    /// them where they are the chosen starts, and detection on the frame then costs about
+    /// half as much; a chosen start that is shifted onto its edges uses its preparation
+    /// moved ([`PreparedPrediction::translated`]). Preparing only the last frame's kind of
+    /// start and the constant-acceleration one left 10 of 28 shifted starts without one
+    /// (30-s soak). Otherwise it changes no result: a start that was not prepared is
+    /// prepared when the frame comes.
     ///
     /// [`Predictor::alternatives`]: crate::pipeline::stages::predictor::Predictor::alternatives
     pub fn prepare(
@@ -205,18 +205,11 @@ impl ContourStage {
             let Some(start) = predictions[i].start.to_pose() else {
                 continue;
             };
-            let candidate = |k: usize| match k {
-                0 => Some(start),
-                k => alternatives[i].get(k - 1).copied(),
-            };
-            let last = self.last_chosen[i].map_or(0, |k| k as usize);
-            let mut poses = vec![candidate(last).unwrap_or(start)];
-            // And the start taken most often when the last one was another (three frames in
-            // four on the chair rise).
-            if let Some(pose) = candidate(CONSTANT_ACCELERATION)
-                && !poses.contains(&pose)
-            {
-                poses.push(pose);
+            let mut poses = vec![start];
+            for pose in &alternatives[i] {
+                if !poses.contains(pose) {
+                    poses.push(*pose);
+                }
             }
             wanted.extend(poses.into_iter().map(|pose| Prediction {
                 component: COMPONENTS[i],
@@ -296,7 +289,11 @@ impl ContourStage {
             {
                 self.moved_px[i] = offset_px.map(|o| o + shift_px);
                 let centroid = pose * mesh.volume_centroid();
+                let from = pose;
                 pose = shifted_in_plane(&pose, &centroid, &shift_px, &self.scope);
+                // Best shifts are whole pixels.
+                let whole = [shift_px.x.round() as i32, shift_px.y.round() as i32];
+                self.shifted_from[i] = Some((from, whole, pose));
                 support = shifted;
                 prediction.recentred = SHIFTED;
                 low = false;
@@ -323,7 +320,6 @@ impl ContourStage {
             prediction.start = PoseWire::from(&pose);
         }
         self.last_support[i] = Some(support);
-        self.last_chosen[i] = (!low && prediction.recentred != SHIFTED).then_some(k as u32);
         low
     }
 
@@ -386,6 +382,48 @@ impl ContourStage {
             })
             .collect();
         self.prepared_hits += parts.iter().filter(|p| p.is_some()).count() as u64;
+        // A shifted start: its unshifted start's preparation, moved, whether that was
+        // prepared before the frame or is prepared now (both on their own cores), so that the
+        // result does not depend on the timing.
+        let shifted: Vec<(usize, Pose, [i32; 2], Pose)> = (0..2)
+            .filter(|&i| parts[i].is_none())
+            .filter_map(|i| {
+                let (from, shift_px, to) = self.shifted_from[i]?;
+                (to == starts[i]).then_some((i, from, shift_px, to))
+            })
+            .collect();
+        let mut bases: Vec<Option<PreparedPrediction>> = shifted
+            .iter()
+            .map(|&(i, from, ..)| {
+                let k = self
+                    .prepared
+                    .iter()
+                    .position(|p| p.is_for(COMPONENTS[i], &from, params))?;
+                Some(self.prepared.swap_remove(k))
+            })
+            .collect();
+        let unprepared: Vec<Prediction<'_>> = shifted
+            .iter()
+            .zip(&bases)
+            .filter(|(_, b)| b.is_none())
+            .map(|(&(i, from, ..), _)| Prediction {
+                component: COMPONENTS[i],
+                mesh: &self.meshes[i],
+                camera_from_model: from,
+            })
+            .collect();
+        let mut fresh = prepare_predictions(&unprepared, &self.scope, params).into_iter();
+        for (base, &(i, _, shift_px, to)) in bases.iter_mut().zip(&shifted) {
+            let base = match base.take() {
+                Some(b) => Some(b),
+                None => fresh.next().and_then(Result::ok),
+            };
+            // Where the border cuts the band, or the unshifted start does not project,
+            // the shifted start is prepared itself.
+            parts[i] = base
+                .and_then(|b| b.translated(to, shift_px, &self.scope))
+                .map(Ok);
+        }
         let missing: Vec<Prediction<'_>> = self
             .predictions(starts)
             .into_iter()
@@ -565,8 +603,8 @@ impl ContourStage {
         // Uncertain predictions are searched for; tracked ones take the best-supported start
         // and are searched for only when even that misses.
         let mut which = Vec::new();
-        self.last_chosen = [None; 2];
         self.moved_px = [None; 2];
+        self.shifted_from = [None; 2];
         for i in 0..2 {
             if uncertain(&header.predictions[i], k) {
                 // The reference support belongs to a track followed frame to frame.
@@ -615,12 +653,6 @@ impl ContourStage {
                 {
                     detected = self.detect(view, &params, &starts);
                 }
-            }
-        }
-        for (chosen, p) in self.last_chosen.iter_mut().zip(&header.predictions) {
-            // A start a search moved is no kind of start to bet on.
-            if p.recentred != 0 {
-                *chosen = None;
             }
         }
         match detected {
