@@ -38,16 +38,41 @@ const SHIFT_PEAK_APART_PX: i32 = 3;
 /// silhouette, with up to 10 % more support than at it (synthetic rise, default dose).
 pub const AMBIGUOUS_SHIFT_FRACTION: f64 = 0.9;
 
-/// The outline shift [`OutlineEdges::best_shift`] found.
+/// An outline edge whose contrast ([`OutlineEdges::support`]) reaches this lies on an edge
+/// of the frame, for [`ShiftPeak::coverage`]: at the truth the tray's mean is ~0.3, and off
+/// its silhouette an edge over bone or soft tissue has ~0.
+pub const COVERED_CONTRAST: f64 = 0.1;
+
+/// Of two places an outline fits about as well, one covered by this factor more of its
+/// length ([`ShiftPeak::coverage`]) is where the component is. Where the sit-down starts (the
+/// soak's frame 30), the tray's best shift lies 6–10 px below its silhouette, with up to 8 %
+/// more support than at it; there its plate's upper rim lies on the metal's lower edge, which
+/// doubles the contrast there, and its lower rim on bone, which has none: 0.51–0.54 of the
+/// outline covered against 0.63–0.66 near the truth (1.18–1.28 times more; 32 starts off by
+/// 9–14 px on frames 29–31 and 86 of the repeating rise).
+pub const COVERAGE_MARGIN: f64 = 1.1;
+
+/// One place an outline fits ([`OutlineEdges::best_shift`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ShiftFit {
+pub struct ShiftPeak {
     /// The shift (pixels: columns right, rows down).
     pub shift_px: Vector2<f64>,
     /// The outline's support there.
     pub support: f64,
-    /// The best other peak (shift, support), if there is one: a close second means the
-    /// outline fits two places (a tray's plate slid by about its own thickness).
-    pub runner_up: Option<(Vector2<f64>, f64)>,
+    /// The fraction of the outline's length whose contrast there is at least
+    /// [`COVERED_CONTRAST`]: the mean contrast (the support) can be as high where part of
+    /// the outline lies on doubled contrast and part on none.
+    pub coverage: f64,
+}
+
+/// The outline shift [`OutlineEdges::best_shift`] found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShiftFit {
+    /// The peak with the most support.
+    pub best: ShiftPeak,
+    /// The best other peak, if there is one: a close second means the outline fits two
+    /// places (a tray's plate slid by about its own thickness).
+    pub runner_up: Option<ShiftPeak>,
 }
 
 impl ShiftFit {
@@ -55,7 +80,21 @@ impl ShiftFit {
     /// ([`AMBIGUOUS_SHIFT_FRACTION`]).
     pub fn is_clear(&self) -> bool {
         self.runner_up
-            .is_none_or(|r| r.1 < AMBIGUOUS_SHIFT_FRACTION * self.support)
+            .is_none_or(|r| r.support < AMBIGUOUS_SHIFT_FRACTION * self.best.support)
+    }
+
+    /// Of the best peak and the runner-up, the one covered by [`COVERAGE_MARGIN`] times more
+    /// of the outline's length, if one is.
+    pub fn better_covered(&self) -> Option<ShiftPeak> {
+        let runner = self.runner_up?;
+        let best = self.best;
+        if best.coverage >= COVERAGE_MARGIN * runner.coverage {
+            Some(best)
+        } else if runner.coverage >= COVERAGE_MARGIN * best.coverage {
+            Some(runner)
+        } else {
+            None
+        }
     }
 }
 
@@ -195,15 +234,19 @@ impl OutlineEdges {
                 Some(best)
             })
             .collect();
-        let &(support, du, dv) = refined.iter().max_by(|a, b| a.0.total_cmp(&b.0))?;
-        let runner_up = refined
-            .iter()
-            .filter(|r| apart((r.1, r.2), (du, dv)))
-            .max_by(|a, b| a.0.total_cmp(&b.0))
-            .map(|r| (at(r.1, r.2), r.0));
-        Some(ShiftFit {
+        let peak = |&(support, du, dv): &(f64, i32, i32)| ShiftPeak {
             shift_px: at(du, dv),
             support,
+            coverage: taps.coverage(frame, du, dv).unwrap_or(0.0),
+        };
+        let best = refined.iter().max_by(|a, b| a.0.total_cmp(&b.0))?;
+        let runner_up = refined
+            .iter()
+            .filter(|r| apart((r.1, r.2), (best.1, best.2)))
+            .max_by(|a, b| a.0.total_cmp(&b.0))
+            .map(peak);
+        Some(ShiftFit {
+            best: peak(best),
             runner_up,
         })
     }
@@ -349,6 +392,25 @@ impl ShiftTaps {
         Some(upper + t.fy * (lower - upper))
     }
 
+    /// Fraction of the outline's length, moved by (`du`, `dv`) pixels, whose contrast is at
+    /// least [`COVERED_CONTRAST`] ([`ShiftPeak::coverage`]); `None` as for [`Self::contrast`].
+    fn coverage(&self, frame: FrameRef<'_>, du: i32, dv: i32) -> Option<f64> {
+        let (mut covered, mut weight) = (0.0, 0.0);
+        for (length, [outside, inside]) in &self.edges {
+            let (Some(outside), Some(inside)) = (
+                self.sample(frame, outside, du, dv),
+                self.sample(frame, inside, du, dv),
+            ) else {
+                continue;
+            };
+            if (outside - inside) / (outside + inside + 1.0) >= COVERED_CONTRAST {
+                covered += length;
+            }
+            weight += length;
+        }
+        (weight > 0.0).then(|| covered / weight)
+    }
+
     /// Mean contrast across the outline moved by (`du`, `dv`) pixels (see
     /// [`OutlineEdges::support`]); `None` when no edge has both samples on the frame.
     fn contrast(&self, frame: FrameRef<'_>, du: i32, dv: i32) -> Option<f64> {
@@ -450,22 +512,28 @@ mod tests {
                 // Either the outline fits one place, within 4 px of the truth (well inside
                 // the 15-px band; the tray's peak is broad along its stem), with the
                 // truth's support…
+                let near = |p: &ShiftPeak| (p.shift_px + off).norm() <= 4.0;
                 if fit.is_clear() {
                     assert!(
-                        (fit.shift_px + off).norm() <= 4.0,
-                        "frame {k}: shift {:?} for a start {off:?} off",
-                        fit.shift_px
+                        near(&fit.best),
+                        "frame {k}: {fit:?} for a start {off:?} off"
                     );
-                    assert!(fit.support >= 0.9 * at_truth, "{fit:?} against {at_truth}");
-                } else {
-                    // …or it says that it fits two places, and one of them is the truth;
-                    // the femoral outline, with no symmetry, always fits one.
-                    assert!(!femoral, "frame {k}: femoral {fit:?}");
-                    let near = |p: Vector2<f64>| (p + off).norm() <= 4.0;
                     assert!(
-                        near(fit.shift_px) || fit.runner_up.is_some_and(|r| near(r.0)),
+                        fit.best.support >= 0.9 * at_truth,
+                        "{fit:?} against {at_truth}"
+                    );
+                } else {
+                    // …or it says that it fits two places, and one of them is the truth
+                    // (and the better covered, if one is); the femoral outline, with no
+                    // symmetry, always fits one.
+                    assert!(!femoral, "frame {k}: femoral {fit:?}");
+                    assert!(
+                        near(&fit.best) || fit.runner_up.is_some_and(|r| near(&r)),
                         "frame {k}: {fit:?}"
                     );
+                    if let Some(covered) = fit.better_covered() {
+                        assert!(near(&covered), "frame {k}: {fit:?}");
+                    }
                 }
             }
         }
@@ -489,5 +557,44 @@ mod tests {
         assert!(edges.support(mesh, &behind, &scope, frame.view()).is_none());
         let aside = Translation3::new(5000.0, 0.0, 0.0) * world.truth()[0].camera_from_femoral;
         assert!(edges.support(mesh, &aside, &scope, frame.view()).is_none());
+    }
+
+    /// Where the sit-down starts (frame 30 of the repeating rise), every motion model misses
+    /// the tray by ~11 px and its outline fits two places about as well: the one it best
+    /// fits lies 6–10 px below its silhouette, and the one nearer the truth is told by how
+    /// much of the outline lies on an edge.
+    #[test]
+    fn the_better_covered_of_two_tray_fits_is_the_true_one() {
+        use crate::registration::frame::shifted_in_plane;
+        let mut world = SyntheticWorld::new(SynthSettings {
+            frames: 29,
+            ..SynthSettings::default()
+        })
+        .expect("world");
+        let scope = *world.renderer().scope();
+        let frame = world.render_repeating(30).expect("frame");
+        let pose = world.truth()[world.trial_index(30)].camera_from_tibial;
+        let mesh = world.tibial_mesh();
+        let edges = OutlineEdges::new(mesh);
+        let centroid = pose * mesh.volume_centroid();
+        for off in [
+            (-11.0, 0.0),
+            (-9.0, 0.0),
+            (-14.0, 0.0),
+            (-11.0, 3.0),
+            (-11.0, -2.0),
+        ] {
+            let off = Vector2::new(off.0, off.1);
+            let start = shifted_in_plane(&pose, &centroid, &off, &scope);
+            let fit = edges
+                .best_shift(mesh, &start, &scope, frame.view(), 32)
+                .expect("a shift");
+            assert!(!fit.is_clear(), "{off:?}: {fit:?}");
+            let covered = fit.better_covered().expect("one better covered");
+            // Within 5 px of the truth (the tray's peak is broad along its stem), and not
+            // the best-supported peak.
+            assert!((covered.shift_px + off).norm() <= 5.0, "{off:?}: {fit:?}");
+            assert_ne!(covered, fit.best, "{off:?}: {fit:?}");
+        }
     }
 }

@@ -8,7 +8,7 @@ use crate::contours::detect::{
     ContourError, ContourSet, DetectorParams, Prediction, PreparedPrediction, detect_contours,
     detect_contours_prepared, prepare_predictions,
 };
-use crate::contours::support::{OutlineEdges, ShiftFit};
+use crate::contours::support::{OutlineEdges, ShiftFit, ShiftPeak};
 use crate::imaging::{Fluoroscope, FrameRef};
 use crate::model::TriMesh;
 use crate::pipeline::messages::{
@@ -99,26 +99,27 @@ const RECOVER_SEARCH: [AlignSearch; 2] = [
 /// a component's move this close (pixels) to its partner's agrees with it.
 const PARTNER_SHIFT_PX: f64 = 6.0;
 
-/// The shift (and its support) to take from `fit`: its best if that clearly wins; if two
-/// places fit about as well (the tray's outline near standing), the one of them that agrees
-/// with the partner component's move on this frame, if exactly one does; else none.
+/// The peak to take from `fit`: its best if that clearly wins; if two places fit about as
+/// well (the tray's outline near standing), the one of them that agrees with the partner
+/// component's move on this frame, if exactly one does, else the one of them covered by
+/// clearly more of the outline's length ([`ShiftFit::better_covered`]); else none.
 /// `partner` is the partner's image motion since its last pose and the offset of the
 /// shifted start from this component's last pose (pixels).
-fn clear_shift(
-    fit: &ShiftFit,
-    partner: Option<(Vector2<f64>, Vector2<f64>)>,
-) -> Option<(Vector2<f64>, f64)> {
+fn clear_shift(fit: &ShiftFit, partner: Option<(Vector2<f64>, Vector2<f64>)>) -> Option<ShiftPeak> {
     if fit.is_clear() {
-        return Some((fit.shift_px, fit.support));
+        return Some(fit.best);
     }
-    let (partner_px, offset_px) = partner?;
-    let (runner_px, runner_support) = fit.runner_up?;
-    let agrees = |s: &Vector2<f64>| (s + offset_px - partner_px).norm() <= PARTNER_SHIFT_PX;
-    match (agrees(&fit.shift_px), agrees(&runner_px)) {
-        (true, false) => Some((fit.shift_px, fit.support)),
-        (false, true) => Some((runner_px, runner_support)),
-        _ => None,
+    let runner = fit.runner_up?;
+    if let Some((partner_px, offset_px)) = partner {
+        let agrees =
+            |p: &ShiftPeak| (p.shift_px + offset_px - partner_px).norm() <= PARTNER_SHIFT_PX;
+        match (agrees(&fit.best), agrees(&runner)) {
+            (true, false) => return Some(fit.best),
+            (false, true) => return Some(runner),
+            _ => {}
+        }
     }
+    fit.better_covered()
 }
 
 /// Whether a prediction may be far from where the component is: the configured start pose,
@@ -282,7 +283,11 @@ impl ContourStage {
             let partner = self.moved_px[1 - i].zip(offset_px);
             let fit = outlines.best_shift(mesh, &pose, &self.scope, view, SHIFT_SEARCH_PX);
             if let Some(fit) = fit
-                && let Some((shift_px, shifted)) = clear_shift(&fit, partner)
+                && let Some(ShiftPeak {
+                    shift_px,
+                    support: shifted,
+                    ..
+                }) = clear_shift(&fit, partner)
                 && !is_low(shifted)
                 // A best shift on the search's edge may be the slope of a peak beyond it.
                 && shift_px.amax() < SHIFT_SEARCH_PX as f64
@@ -306,11 +311,13 @@ impl ContourStage {
             } else if let Some(fit) = fit {
                 // What the search is then called for, so that a frame it costs can be read.
                 tracing::debug!(
-                    "frame {frame_index}: {} start not shifted: best shift {:?} px (edge support {:.3}), runner-up {:?}, partner's move and this start's offset {:?} px",
+                    "frame {frame_index}: {} start not shifted: best shift {:?} px (edge support {:.3}, coverage {:.2}), runner-up {:?}, partner's move and this start's offset {:?} px",
                     COMPONENTS[i].name(),
-                    fit.shift_px.as_slice(),
-                    fit.support,
-                    fit.runner_up.map(|(s, v)| ([s.x, s.y], v)),
+                    fit.best.shift_px.as_slice(),
+                    fit.best.support,
+                    fit.best.coverage,
+                    fit.runner_up
+                        .map(|r| ([r.shift_px.x, r.shift_px.y], r.support, r.coverage)),
                     partner.map(|(p, o)| ([p.x, p.y], [o.x, o.y]))
                 );
             }
@@ -691,38 +698,48 @@ mod tests {
     }
 
     #[test]
-    fn an_ambiguous_shift_is_taken_only_where_the_partner_component_agrees() {
-        let fit = |best: (f64, f64), runner: Option<((f64, f64), f64)>| ShiftFit {
-            shift_px: Vector2::new(best.0, best.1),
-            support: 1.0,
-            runner_up: runner.map(|(p, s)| (Vector2::new(p.0, p.1), s)),
+    fn an_ambiguous_shift_is_taken_where_the_partner_agrees_or_it_is_better_covered() {
+        let peak = |(x, y): (f64, f64), support: f64, coverage: f64| ShiftPeak {
+            shift_px: Vector2::new(x, y),
+            support,
+            coverage,
+        };
+        // Best with support 1 and coverage 0.6; runner-up given.
+        let fit = |best: (f64, f64), runner: Option<ShiftPeak>| ShiftFit {
+            best: peak(best, 1.0, 0.6),
+            runner_up: runner,
         };
         // The partner moved 22 px right since its last pose; this start is 10 px right of
         // this component's last pose.
         let partner = Some((Vector2::new(22.0, 0.0), Vector2::new(10.0, 0.0)));
         // A clear best is taken whatever the partner did.
-        let clear = fit((9.0, 3.0), Some(((9.0, -6.0), 0.5)));
-        assert_eq!(
-            clear_shift(&clear, None),
-            Some((Vector2::new(9.0, 3.0), 1.0))
-        );
+        let clear = fit((9.0, 3.0), Some(peak((9.0, -6.0), 0.5, 0.9)));
+        assert_eq!(clear_shift(&clear, None), Some(clear.best));
         // Two places: the one whose move agrees with the partner's, best or runner-up…
-        let two = fit((10.0, 9.0), Some(((11.0, 2.0), 0.95)));
-        assert_eq!(
-            clear_shift(&two, partner),
-            Some((Vector2::new(11.0, 2.0), 0.95))
-        );
-        let two = fit((11.0, 2.0), Some(((10.0, 12.0), 0.95)));
-        assert_eq!(
-            clear_shift(&two, partner),
-            Some((Vector2::new(11.0, 2.0), 1.0))
-        );
-        // …and none without a partner move, or when both or neither agree.
+        let runner = peak((11.0, 2.0), 0.95, 0.6);
+        let two = fit((10.0, 9.0), Some(runner));
+        assert_eq!(clear_shift(&two, partner), Some(runner));
+        let two = fit((11.0, 2.0), Some(peak((10.0, 12.0), 0.95, 0.6)));
+        assert_eq!(clear_shift(&two, partner), Some(two.best));
+        // …none without a partner move, or when both or neither agree, if both are
+        // about as well covered…
         assert_eq!(clear_shift(&two, None), None);
-        let both = fit((11.0, 2.0), Some(((12.0, -3.0), 0.95)));
+        let both = fit((11.0, 2.0), Some(peak((12.0, -3.0), 0.95, 0.63)));
         assert_eq!(clear_shift(&both, partner), None);
-        let neither = fit((21.0, 2.0), Some(((9.0, -6.0), 0.95)));
+        let neither = fit((21.0, 2.0), Some(peak((9.0, -6.0), 0.95, 0.57)));
         assert_eq!(clear_shift(&neither, partner), None);
+        // …and else the better covered (the partner's agreement goes first).
+        let covered = peak((12.0, -3.0), 0.95, 0.7);
+        let both = fit((11.0, 2.0), Some(covered));
+        assert_eq!(clear_shift(&both, partner), Some(covered));
+        assert_eq!(clear_shift(&both, None), Some(covered));
+        let neither = fit((21.0, 2.0), Some(peak((9.0, -6.0), 0.95, 0.5)));
+        assert_eq!(clear_shift(&neither, partner), Some(neither.best));
+        let agrees_less_covered = fit((10.0, 9.0), Some(peak((11.0, 2.0), 0.95, 0.4)));
+        assert_eq!(
+            clear_shift(&agrees_less_covered, partner),
+            agrees_less_covered.runner_up
+        );
     }
 
     #[test]
