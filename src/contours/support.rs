@@ -395,25 +395,32 @@ impl ShiftTaps {
     /// Fraction of the outline's length, moved by (`du`, `dv`) pixels, whose contrast is at
     /// least [`COVERED_CONTRAST`] ([`ShiftPeak::coverage`]); `None` as for [`Self::contrast`].
     fn coverage(&self, frame: FrameRef<'_>, du: i32, dv: i32) -> Option<f64> {
-        let (mut covered, mut weight) = (0.0, 0.0);
-        for (length, [outside, inside]) in &self.edges {
-            let (Some(outside), Some(inside)) = (
-                self.sample(frame, outside, du, dv),
-                self.sample(frame, inside, du, dv),
-            ) else {
-                continue;
-            };
+        self.per_length(frame, du, dv, |length, outside, inside| {
             if (outside - inside) / (outside + inside + 1.0) >= COVERED_CONTRAST {
-                covered += length;
+                length
+            } else {
+                0.0
             }
-            weight += length;
-        }
-        (weight > 0.0).then(|| covered / weight)
+        })
     }
 
     /// Mean contrast across the outline moved by (`du`, `dv`) pixels (see
     /// [`OutlineEdges::support`]); `None` when no edge has both samples on the frame.
     fn contrast(&self, frame: FrameRef<'_>, du: i32, dv: i32) -> Option<f64> {
+        self.per_length(frame, du, dv, |length, outside, inside| {
+            length * (outside - inside) / (outside + inside + 1.0)
+        })
+    }
+
+    /// The sum of `term(length, outside, inside)` over the edges with both samples on the
+    /// frame, moved by (`du`, `dv`) pixels, per unit of their length; `None` without one.
+    fn per_length(
+        &self,
+        frame: FrameRef<'_>,
+        du: i32,
+        dv: i32,
+        term: impl Fn(f64, f64, f64) -> f64,
+    ) -> Option<f64> {
         let (mut sum, mut weight) = (0.0, 0.0);
         for (length, [outside, inside]) in &self.edges {
             let (Some(outside), Some(inside)) = (
@@ -422,7 +429,7 @@ impl ShiftTaps {
             ) else {
                 continue;
             };
-            sum += length * (outside - inside) / (outside + inside + 1.0);
+            sum += term(*length, outside, inside);
             weight += length;
         }
         (weight > 0.0).then(|| sum / weight)
