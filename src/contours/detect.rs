@@ -1109,12 +1109,12 @@ impl PreparedPrediction {
 
     /// This preparation moved by a whole-pixel `shift_px` (columns, rows), as the preparation
     /// of `camera_from_model`: this pose moved parallel to the image plane by that shift
-    /// ([`crate::registration::frame::shifted_in_plane`]). It stands in for rendering the
-    /// moved pose, which costs ~10 ms a component on the frame's path: within the contour
-    /// stage's ±32 px shifts the view direction turns by under 0.5°, and a silhouette point
-    /// at depth Δz from the centroid moves by shift·Δz/z, under 0.7 px for a 20-px shift of a
-    /// 70-mm implant a metre from the focus; the band is 10 px wide and the rim offsets
-    /// change slowly along the outline. `None` where the band was cut by the frame's border
+    /// ([`crate::registration::frame::shifted_in_plane`]). It stands in for preparing the
+    /// moved pose on the frame's path (~6.5 ms a component, `fluorotrack experiment
+    /// contour-check`): within the contour stage's ±32 px shifts the view direction turns by
+    /// under 0.5°, and a silhouette point at depth Δz from the centroid moves by shift·Δz/z,
+    /// under 0.7 px for a 20-px shift of a 70-mm implant a metre from the focus; the band is
+    /// 10–15 px wide and the rim offsets change slowly along the outline. `None` where the band was cut by the frame's border
     /// or the moved one would be (its cells there are unknown): prepare the pose instead.
     pub fn translated(
         &self,
@@ -1127,14 +1127,16 @@ impl PreparedPrediction {
         let [x0, y0, w, h] = self.band_region;
         let (fw, fh) = (scope.width_px as i64, scope.height_px as i64);
         let whole = band_region_unclipped(self.bbox_px, self.params.band_px);
-        let fits = |[x0, y0, w, h]: [i64; 4]| x0 >= 0 && y0 >= 0 && x0 + w <= fw && y0 + h <= fh;
         let moved = [
             x0 as i64 + i64::from(dx),
             y0 as i64 + i64::from(dy),
             w as i64,
             h as i64,
         ];
-        if whole != [x0 as i64, y0 as i64, w as i64, h as i64] || !fits(whole) || !fits(moved) {
+        let [mx, my, mw, mh] = moved;
+        // The stored band is the whole one only if the border did not cut it.
+        let cut = whole != [x0 as i64, y0 as i64, w as i64, h as i64];
+        if cut || mx < 0 || my < 0 || mx + mw > fw || my + mh > fh {
             return None;
         }
         let b = self.bbox_px;
