@@ -2323,15 +2323,21 @@ mod tests {
         assert_eq!(near(&on, 160.0), 0);
     }
 
-    #[test]
-    fn rim_correction_removes_most_of_the_bias_of_a_thin_tilted_plate() {
-        // A 2 mm titanium plate turned 45° about the image's vertical axis: at its left and
-        // right ends the path grows from 0 over ~3 px, so the visible edge lies inside.
+    /// A 2 mm plate turned 45° about the image's vertical axis.
+    fn tilted_plate() -> (TriMesh, Pose) {
         let mesh = cuboid(Vector3::new(20.0, 15.0, 1.0));
         let pose = Pose::from_parts(
             Translation3::new(2.0, -1.0, -850.0),
             UnitQuaternion::from_euler_angles(0.0, 45f64.to_radians(), 0.2),
         );
+        (mesh, pose)
+    }
+
+    #[test]
+    fn rim_correction_removes_most_of_the_bias_of_a_thin_tilted_plate() {
+        // A 2 mm titanium plate turned 45° about the image's vertical axis: at its left and
+        // right ends the path grows from 0 over ~3 px, so the visible edge lies inside.
+        let (mesh, pose) = tilted_plate();
         let mu = crate::synthetic::xray::mu_per_mm::TITANIUM;
         let frame = render_one(&mesh, pose, mu, false, 5);
         let prediction = [Prediction {
@@ -2364,13 +2370,9 @@ mod tests {
     fn a_translated_preparation_detects_what_a_fresh_one_does() {
         // A tilted titanium plate: its outline spans ±7 mm in depth and its rim offsets
         // are large, so what changes with the view direction shows.
-        let mesh = cuboid(Vector3::new(20.0, 15.0, 1.0));
-        let pose = Pose::from_parts(
-            Translation3::new(2.0, -1.0, -850.0),
-            UnitQuaternion::from_euler_angles(0.0, 45f64.to_radians(), 0.2),
-        );
+        let (mesh, pose) = tilted_plate();
         let shift = [14, -9];
-        let shift_px = Vector2::new(14.0, -9.0);
+        let shift_px = Vector2::new(f64::from(shift[0]), f64::from(shift[1]));
         let centroid = pose * mesh.volume_centroid();
         let moved =
             crate::registration::frame::shifted_in_plane(&pose, &centroid, &shift_px, &scope());
