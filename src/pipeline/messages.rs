@@ -237,18 +237,25 @@ impl StageId {
 pub struct Stamps {
     /// Processing time per [`StageId`] (ns).
     pub busy_ns: [u64; STAGE_COUNT],
+    /// [`monotonic_ns`] when each stage finished the frame; with the frame's latency origin
+    /// this tells a stage's processing from its waiting in a queue.
+    pub done_mono_ns: [u64; STAGE_COUNT],
 }
 
 impl Stamps {
-    /// Records `ns` for `stage`.
+    /// Records `ns` for `stage`, which finishes the frame now.
     pub fn set(&mut self, stage: StageId, ns: u64) {
         self.busy_ns[stage as usize] = ns;
+        self.done_mono_ns[stage as usize] = monotonic_ns();
     }
 
     /// Elementwise maximum (merging the two components' branches).
     pub fn merged(&self, other: &Stamps) -> Stamps {
         let mut out = *self;
         for (o, b) in out.busy_ns.iter_mut().zip(other.busy_ns) {
+            *o = (*o).max(b);
+        }
+        for (o, b) in out.done_mono_ns.iter_mut().zip(other.done_mono_ns) {
             *o = (*o).max(b);
         }
         out

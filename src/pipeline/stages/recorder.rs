@@ -1,9 +1,13 @@
 //! Recorder stage: assembles each frame's messages (raw frame, contours, conventional and
 //! refined poses of both components) into one [`FrameResult`] and writes it with the
-//! [`TrackWriter`]. Raw frames are written the moment they arrive, so a frame is recorded
-//! even when the pipeline loses it (a stage crash): such a frame is written as lost once a
-//! later frame has completed (every stage handles frames in order, so an older frame that is
-//! still incomplete then will never complete).
+//! [`TrackWriter`]. A raw frame is kept from the moment it arrives and written with the
+//! frame's results, so a frame is recorded even when the pipeline loses it (a stage crash):
+//! such a frame is written as lost once a later frame has completed (every stage handles
+//! frames in order, so an older frame that is still incomplete then will never complete).
+//!
+//! Writing a raw frame costs the recorder ~10–20 ms (encoding and compressing 2 MiB): done on
+//! arrival it took a core from correction and contour detection, the start of the frame's
+//! own latency; done after the results, it falls in the idle rest of the frame period.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
@@ -17,6 +21,7 @@ use crate::pipeline::messages::{
     Status, component_index, monotonic_ns,
 };
 use crate::pipeline::stages::predictor::RECOVER_FROM_PARTNER;
+use crate::pose::Pose;
 use crate::recording::RecordingError;
 use crate::recording::track::{
     ComponentResult, FrameDiagnostics, FrameResult, LogLevel, TrackWriter,
@@ -32,6 +37,19 @@ struct Pending {
     conventional: [Option<PoseHeader>; 2],
     refined: [Option<PoseHeader>; 2],
     contour_header: Option<ContourHeader>,
+    /// The raw frame and its ground truth, until the frame is written.
+    raw: Option<RawFrame>,
+}
+
+/// A raw frame held by the recorder (a copy: the sample goes back to the capture's pool).
+#[derive(Debug)]
+struct RawFrame {
+    width: u32,
+    height: u32,
+    bits: u8,
+    pixels: Vec<u16>,
+    /// Ground truth: camera_from_femoral, camera_from_tibial.
+    truth: Option<(Pose, Pose)>,
 }
 
 impl Pending {
@@ -117,7 +135,7 @@ impl RecorderStage {
         self.written_up_to.is_none_or(|w| frame_index > w)
     }
 
-    /// A raw frame: written at once (with its ground truth), and its result awaited.
+    /// A raw frame: kept (with its ground truth) until its results are written.
     pub fn raw_frame(&mut self, h: &FrameHeader, pixels: &[u16]) -> Result<(), RecordingError> {
         if h.status() == Status::End {
             self.raw_ended = true;
@@ -126,23 +144,30 @@ impl RecorderStage {
         if !self.is_new(h.frame_index) || self.pending.contains_key(&h.frame_index) {
             return Ok(());
         }
-        if h.status() == Status::Ok && !pixels.is_empty() {
-            let frame = FrameRef {
+        let truth = match (
+            h.has_truth,
+            h.truth_femoral.to_pose(),
+            h.truth_tibial.to_pose(),
+        ) {
+            (0, _, _) => None,
+            (_, Some(f), Some(t)) => Some((f, t)),
+            _ => None,
+        };
+        let keep = (h.status() == Status::Ok && !pixels.is_empty()) || truth.is_some();
+        let p = self.pending.entry(h.frame_index).or_default();
+        if keep {
+            p.raw = Some(RawFrame {
                 width: h.width,
                 height: h.height,
                 bits: h.bits as u8,
-                pixels,
-            };
-            self.writer()?
-                .write_raw_frame(h.frame_index, h.capture_time_ns, frame)?;
+                pixels: if h.status() == Status::Ok {
+                    pixels.to_vec()
+                } else {
+                    Vec::new()
+                },
+                truth,
+            });
         }
-        if h.has_truth != 0
-            && let (Some(f), Some(t)) = (h.truth_femoral.to_pose(), h.truth_tibial.to_pose())
-        {
-            self.writer()?
-                .write_ground_truth(h.frame_index, h.capture_time_ns, &f, &t)?;
-        }
-        let p = self.pending.entry(h.frame_index).or_default();
         p.capture_time_ns = h.capture_time_ns;
         p.captured_mono_ns = h.captured_mono_ns;
         p.dropped_total = h.dropped_total;
@@ -284,7 +309,7 @@ impl RecorderStage {
         &self.latencies_ns
     }
 
-    fn write_frame(&mut self, k: u64, p: Pending) -> Result<ProgressHeader, RecordingError> {
+    fn write_frame(&mut self, k: u64, mut p: Pending) -> Result<ProgressHeader, RecordingError> {
         let gap = match self.resumed_after.take() {
             Some(w) if k > w + 1 => Some((w + 1, k - 1)),
             _ => None,
@@ -363,6 +388,7 @@ impl RecorderStage {
         } else {
             0
         };
+
         if complete && !skipped {
             self.latencies_ns.push(latency);
         }
@@ -396,6 +422,21 @@ impl RecorderStage {
         } else {
             None
         };
+        if tracing::enabled!(tracing::Level::DEBUG) {
+            let timeline: Vec<String> = StageId::ALL
+                .iter()
+                .filter(|&&s| stamps.done_mono_ns[s as usize] > 0)
+                .map(|&s| {
+                    let done = stamps.done_mono_ns[s as usize].saturating_sub(p.captured_mono_ns);
+                    format!("{} {:.1}", s.name(), done as f64 * 1e-6)
+                })
+                .collect();
+            tracing::debug!(
+                "frame {k}: stages done at (ms after capture) {}; recorded at {:.1}",
+                timeline.join(", "),
+                latency as f64 * 1e-6
+            );
+        }
         let stage_latency_ns = StageId::ALL
             .iter()
             .filter(|&&s| s != StageId::Recorder && stamps.busy_ns[s as usize] > 0)
@@ -418,6 +459,21 @@ impl RecorderStage {
         let side_note = note.filter(|_| lost || skipped);
         let w = self.writer()?;
         w.write_frame_result(&result)?;
+        // The frame after its results: the poses are recorded first (the latency's end).
+        if let Some(raw) = p.raw.take() {
+            if !raw.pixels.is_empty() {
+                let frame = FrameRef {
+                    width: raw.width,
+                    height: raw.height,
+                    bits: raw.bits,
+                    pixels: &raw.pixels,
+                };
+                w.write_raw_frame(k, p.capture_time_ns, frame)?;
+            }
+            if let Some((f, t)) = &raw.truth {
+                w.write_ground_truth(k, p.capture_time_ns, f, t)?;
+            }
+        }
         if let Some(why) = &result.femoral.failure.as_ref().filter(|_| skipped) {
             w.write_log(
                 p.capture_time_ns,
