@@ -46,7 +46,8 @@ pub struct TopicSpec {
     pub name: String,
     /// The stages that subscribe.
     pub subscribers: Vec<StageId>,
-    /// The stages woken when a message is sent (subscribers that wait on it).
+    /// The stages woken when a message is sent (subscribers that wait on it), in this order:
+    /// the one that needs the message soonest first.
     pub wakes: Vec<StageId>,
     /// Samples kept for late joiners (a restarted stage gets the last poses).
     pub history: usize,
@@ -123,11 +124,13 @@ impl Topics {
             element_bytes: size_of::<RayWire>(),
         });
         let refined = COMPONENTS.map(|c| {
-            let mut subscribers = vec![StageId::Contours, StageId::Recorder];
-            // The tibial depth stage's mirror choice reads the femoral poses
-            // (`stages::depth::LateralShiftPrior`).
+            // Woken in this order. A woken stage may take the sender's core before the sender
+            // wakes the next one (2 cores, 8 processes): the contour stage, which prepares the
+            // next frame's starts when it wakes here, goes last. The tibial depth stage's mirror
+            // choice may be waiting for the femoral pose (`stages::depth::LateralShiftPrior`).
+            let mut subscribers = vec![StageId::Recorder, StageId::Contours];
             if c == Component::Femoral {
-                subscribers.push(StageId::DepthTibial);
+                subscribers.insert(0, StageId::DepthTibial);
             }
             TopicSpec {
                 name: format!("pose/refined/{}", c.name()),
