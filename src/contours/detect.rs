@@ -456,6 +456,59 @@ pub fn prepare_predictions(
     on_own_threads(predictions, |p| PreparedPrediction::new(p, scope, params))
 }
 
+/// [`prepare_predictions`] as background work: each on its own thread at a lower scheduling
+/// priority (`nice` +[`BACKGROUND_NICE`]), so that any stage with a frame to finish takes the
+/// core first. The contour stage prepares the next frame's starts the moment the poses of
+/// the last one arrive, which is when the recorder has them to record: at equal priority the
+/// preparation's threads held the recorder off both cores for up to 20 ms in one frame of
+/// ten (60-s soak).
+pub fn prepare_predictions_in_background(
+    predictions: &[Prediction],
+    scope: &Fluoroscope,
+    params: &DetectorParams,
+) -> Vec<Result<PreparedPrediction, ContourError>> {
+    std::thread::scope(|s| {
+        let handles: Vec<_> = predictions
+            .iter()
+            .map(|p| {
+                s.spawn(move || {
+                    lower_this_threads_priority();
+                    PreparedPrediction::new(p, scope, params)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| match h.join() {
+                Ok(r) => r,
+                // A panic in the preparation is a bug, not input: re-raised as on one thread.
+                Err(panic) => std::panic::resume_unwind(panic),
+            })
+            .collect()
+    })
+}
+
+/// How much lower (nice) background threads run.
+const BACKGROUND_NICE: libc::c_int = 10;
+
+/// Lowers the calling thread's priority by [`BACKGROUND_NICE`] (on Linux `setpriority` with a
+/// thread id applies to that thread alone). A thread cannot raise it again without
+/// privileges, so only threads that end with their work call this. Failing, it leaves the
+/// priority as it was: the work is the same, only less polite.
+fn lower_this_threads_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: gettid and setpriority take no pointers; the thread id is the caller's own.
+    unsafe {
+        let tid = libc::gettid();
+        let now = libc::getpriority(libc::PRIO_PROCESS, tid as libc::id_t);
+        libc::setpriority(
+            libc::PRIO_PROCESS,
+            tid as libc::id_t,
+            now.saturating_add(BACKGROUND_NICE).min(19),
+        );
+    }
+}
+
 /// [`detect_contours`] around predictions prepared beforehand ([`PreparedPrediction::new`],
 /// with the same `params`): the frame's own work only. The contour stage prepares the next
 /// frame's most likely start while it waits for that frame.

@@ -6,7 +6,7 @@ use nalgebra::Vector2;
 use crate::contours::ContourPoint;
 use crate::contours::detect::{
     ContourError, ContourSet, DetectorParams, Prediction, PreparedPrediction, detect_contours,
-    detect_contours_prepared, prepare_predictions,
+    detect_contours_prepared, prepare_predictions, prepare_predictions_in_background,
 };
 use crate::contours::support::{OutlineEdges, ShiftFit, ShiftPeak};
 use crate::imaging::{Fluoroscope, FrameRef};
@@ -227,7 +227,7 @@ impl ContourStage {
             .filter(|w| !self.prepared.iter().any(|p| held(p, w)))
             .collect();
         // A start that cannot be prepared fails again, with its reason, on its frame.
-        let made = prepare_predictions(&missing, &self.scope, &params);
+        let made = prepare_predictions_in_background(&missing, &self.scope, &params);
         self.prepared
             .extend(made.into_iter().filter_map(Result::ok));
     }
