@@ -181,6 +181,25 @@ pub struct DepthOutcome {
     /// Ray minimisers near the chosen pose (hints for the final LM).
     #[serde(skip)]
     pub lambdas: Vec<[f64; 2]>,
+    /// The mirror restart's fits from the start, for a second look with a prior
+    /// ([`prior_choice`]), which would otherwise make them again.
+    #[serde(skip)]
+    pub mirror_fits: Option<MirrorFits>,
+}
+
+/// A converged fit: RMSD (mm), pose, ray minimisers.
+type Fit = (f64, Pose, Vec<[f64; 2]>);
+
+/// What the mirror restart fits from the near mirror poses of a start, on the curve's rays:
+/// the same for the first look and a second one with a prior (same start, rays and hints).
+#[derive(Debug, Clone)]
+pub struct MirrorFits {
+    /// RMSD at the start (mm).
+    start_rmsd: f64,
+    /// The converged fits no worse than the start by more than the margin.
+    fits: Vec<Fit>,
+    /// RMSD evaluations they took.
+    evaluations: usize,
 }
 
 /// The pose translated by `offset_mm` along the unit vector `u`.
@@ -282,12 +301,15 @@ fn refine_depth_around(
     let mut base = *pose;
     let mut base_offset = 0.0;
     let mut mirrored = None;
+    let mut mirror_fits = None;
     let better = match (replacement, params.mirror_max_rad()) {
         (Some(r), _) => Some(r),
         (None, Some(max_rad)) => {
             let c = curve_cost.as_mut().unwrap_or(&mut *cost);
-            let found = mirror_restart(c, pose, &base_hints, max_rad, params, lm, None);
-            evaluations += found.evaluations;
+            let first = near_mirror_fits(c, pose, &base_hints, max_rad, params, lm);
+            let found = mirror_restart(c, pose, &base_hints, params, lm, None, &first);
+            evaluations += first.evaluations + found.evaluations;
+            mirror_fits = Some(first);
             found.better
         }
         (None, None) => None,
@@ -397,6 +419,7 @@ fn refine_depth_around(
         windows,
         evaluations,
         lambdas: lambdas_out,
+        mirror_fits,
     }
 }
 
@@ -414,8 +437,9 @@ pub struct Restart {
 /// The fit `prior` would take instead of `pose` ([`MirrorChoice::Prior`] only: what the image
 /// alone decides, [`refine_depth`] finds itself), from the mirror restart of
 /// [`DepthParams::mirror_max_deg`] on the curve's rays with the prior's own starts added
-/// (`mirror_restart`). `lambdas` are the ray minimisers at `pose`; refine around the result
-/// with [`refine_depth_from`].
+/// (`mirror_restart`). `lambdas` are the ray minimisers at `pose`; `first`, the mirror fits
+/// [`refine_depth`] made from `pose` ([`DepthOutcome::mirror_fits`]), made again if `None`.
+/// Refine around the result with [`refine_depth_from`].
 pub fn prior_choice(
     cost: &mut RayCost<'_>,
     pose: &Pose,
@@ -423,6 +447,7 @@ pub fn prior_choice(
     params: &DepthParams,
     lm: &LmParams,
     prior: &MirrorPrior<'_>,
+    first: Option<&MirrorFits>,
 ) -> Restart {
     let Some(max_rad) = params.mirror_max_rad() else {
         return Restart {
@@ -432,9 +457,17 @@ pub fn prior_choice(
     };
     let (mut subset, hints) = curve_rays(cost, lambdas, params);
     let c = subset.as_mut().unwrap_or(&mut *cost);
-    let found = mirror_restart(c, pose, &hints, max_rad, params, lm, Some(prior));
+    let made;
+    let (first, made_evaluations) = match first {
+        Some(f) => (f, 0),
+        None => {
+            made = near_mirror_fits(c, pose, &hints, max_rad, params, lm);
+            (&made, made.evaluations)
+        }
+    };
+    let found = mirror_restart(c, pose, &hints, params, lm, Some(prior), first);
     Restart {
-        evaluations: found.evaluations,
+        evaluations: made_evaluations + found.evaluations,
         better: found.better.filter(|b| b.2 == MirrorChoice::Prior),
     }
 }
@@ -490,7 +523,7 @@ fn restart_fits(
     params: &DepthParams,
     lm: &LmParams,
     evaluations: &mut usize,
-) -> Vec<(f64, Pose, Vec<[f64; 2]>)> {
+) -> Vec<Fit> {
     let restart_lm = LmParams {
         max_iterations: params.mirror_iterations.max(1),
         lock_depth_first: false,
@@ -543,9 +576,44 @@ const PRIOR_MAX_MOVE_MM: f64 = 10.0;
 /// the prior's depth: the two minima of the synthetic tray near standing lie 0.8° apart.
 const PRIOR_TILT_RAD: f64 = 1.0 * std::f64::consts::PI / 180.0;
 
-/// Runs LM from each near mirror pose of `pose` within `max_rad`, and returns the fit
-/// [`choose_mirror`] takes: the lowest if its RMSD beats the start's by
-/// `params.mirror_margin`, else, with a `prior`, one about as good that the prior prefers.
+/// LM from each near mirror pose of `pose` within `max_rad` ([`near_mirrors`]), on `cost`
+/// (the curve's rays) with the start's ray minimisers `hints`.
+fn near_mirror_fits(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    hints: &[[f64; 2]],
+    max_rad: f64,
+    params: &DepthParams,
+    lm: &LmParams,
+) -> MirrorFits {
+    let mirrors: Vec<_> = near_mirrors(cost, pose, max_rad)
+        .into_iter()
+        .map(|m| (m, Vector3::zeros()))
+        .collect();
+    let mut evaluations = 1;
+    let start_rmsd = cost
+        .evaluate(pose, Hints::Shifted(hints, Vector3::zeros()), false)
+        .rmsd_mm();
+    let fits = restart_fits(
+        cost,
+        &mirrors,
+        hints,
+        start_rmsd,
+        params,
+        lm,
+        &mut evaluations,
+    );
+    MirrorFits {
+        start_rmsd,
+        fits,
+        evaluations,
+    }
+}
+
+/// The fit [`choose_mirror`] takes instead of `pose` among the near mirror fits `first`
+/// ([`near_mirror_fits`]): the lowest if its RMSD beats the start's by `params.mirror_margin`,
+/// else, with a `prior`, one about as good that the prior prefers. The evaluations counted
+/// are this call's, not `first`'s.
 ///
 /// A prior that finds the start implausible (by more than its gain) also gets LM started from
 /// where it would have the pose: `pose` moved along F→G until the prior's deviation vanishes,
@@ -560,36 +628,21 @@ fn mirror_restart(
     cost: &mut RayCost<'_>,
     pose: &Pose,
     hints: &[[f64; 2]],
-    max_rad: f64,
     params: &DepthParams,
     lm: &LmParams,
     prior: Option<&MirrorPrior<'_>>,
+    first: &MirrorFits,
 ) -> Restart {
-    let mirrors: Vec<_> = near_mirrors(cost, pose, max_rad)
-        .into_iter()
-        .map(|m| (m, Vector3::zeros()))
-        .collect();
-    if mirrors.is_empty() && prior.is_none() {
+    if first.fits.is_empty() && prior.is_none() {
         return Restart {
             evaluations: 0,
             better: None,
         };
     }
-    let mut evaluations = 1;
-    let zero = Vector3::zeros();
-    let start_rmsd = cost
-        .evaluate(pose, Hints::Shifted(hints, zero), false)
-        .rmsd_mm();
+    let mut evaluations = 0;
+    let start_rmsd = first.start_rmsd;
     let margin = params.mirror_margin;
-    let mut fits = restart_fits(
-        cost,
-        &mirrors,
-        hints,
-        start_rmsd,
-        params,
-        lm,
-        &mut evaluations,
-    );
+    let mut fits = first.fits.clone();
     let decided = fits.iter().any(|f| f.0 < start_rmsd * (1.0 - margin));
     let deviation = |p: &Pose| prior.and_then(|pr| (pr.deviation_mm)(p));
     let start_deviation = if decided { None } else { deviation(pose) };

@@ -490,7 +490,16 @@ fn refined_after(
         deviation_mm,
         "refined pose implausible to the prior: looking for another minimum"
     );
-    let found = prior_choice(cost, pose, lambdas, &params.depth, &params.lm, prior);
+    let first_fits = first.depth.as_ref().and_then(|d| d.mirror_fits.as_ref());
+    let found = prior_choice(
+        cost,
+        pose,
+        lambdas,
+        &params.depth,
+        &params.lm,
+        prior,
+        first_fits,
+    );
     let evaluations = first.evaluations + found.evaluations;
     match found.better {
         Some(chosen) => curve_then_lm(
