@@ -641,3 +641,73 @@ fn a_mirror_prior_chooses_where_the_image_cannot() {
         }
     }
 }
+
+/// The prior's second look (`prior_choice`) handed the first pass's near-mirror fits
+/// (`DepthOutcome::mirror_fits`) takes the same fit as one that makes them again, with fewer
+/// evaluations.
+#[test]
+fn the_second_look_with_the_first_pass_fits_matches_one_without() {
+    use fluorotrack::depth::{DepthParams, MirrorChoice, MirrorPrior, prior_choice, refine_depth};
+    let params = DepthParams {
+        mirror_max_deg: Some(8.0),
+        mirror_margin: 1.0,
+        ..Default::default()
+    };
+    let lm = exact_params().lm;
+    let fx = fixture(Component::Tibial);
+    for (view, (truth, points, fit)) in tibial_mirror_minima().iter().enumerate() {
+        let z = truth.translation.vector.z;
+        let deviation_mm = move |p: &Pose| Some(p.translation.vector.z - z);
+        let prior = MirrorPrior {
+            deviation_mm: &deviation_mm,
+            min_gain_mm: 1.5,
+        };
+        let lambdas = &fit.evaluation.lambdas;
+        let mut cost = RayCost::new(&fx.map, &scope(), points);
+        let first = refine_depth(&mut cost, &fit.pose, lambdas, &params, &lm);
+        let kept = first.mirror_fits.as_ref();
+        assert!(
+            kept.is_some(),
+            "view {view}: the first pass kept no mirror fits"
+        );
+        let reused = prior_choice(&mut cost, &fit.pose, lambdas, &params, &lm, &prior, kept);
+        let mut fresh_cost = RayCost::new(&fx.map, &scope(), points);
+        let made = prior_choice(
+            &mut fresh_cost,
+            &fit.pose,
+            lambdas,
+            &params,
+            &lm,
+            &prior,
+            None,
+        );
+        let (Some(a), Some(b)) = (&reused.better, &made.better) else {
+            panic!(
+                "view {view}: both looks should take a fit: reused {}, made {}",
+                reused.better.is_some(),
+                made.better.is_some()
+            );
+        };
+        // Bit for bit: a ray without a minimum holds NaN.
+        let bits =
+            |l: &[[f64; 2]]| -> Vec<[u64; 2]> { l.iter().map(|m| m.map(f64::to_bits)).collect() };
+        let same_minimisers = bits(&a.1) == bits(&b.1);
+        assert!(
+            a.0 == b.0
+                && same_minimisers
+                && a.2 == MirrorChoice::Prior
+                && b.2 == MirrorChoice::Prior,
+            "view {view}: the two looks took different fits (same pose {}, same minimisers {}): {:?} vs {:?}",
+            a.0 == b.0,
+            same_minimisers,
+            PoseError::between(&a.0, truth).as_mm_deg(),
+            PoseError::between(&b.0, truth).as_mm_deg()
+        );
+        assert!(
+            reused.evaluations < made.evaluations,
+            "view {view}: reusing the fits saved nothing: {} vs {} evaluations",
+            reused.evaluations,
+            made.evaluations
+        );
+    }
+}

@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use fluorotrack::recording::topics;
 use fluorotrack::recording::track::{RecordedFrame, TrackedRecording};
 
 /// Frames of the stream: the 29-frame trial rise and the sit back down. Unpaced, a release
@@ -221,6 +222,8 @@ fn is_lost(f: &RecordedFrame) -> bool {
 
 struct Outcome {
     frames: Vec<RecordedFrame>,
+    /// Messages on the raw-frame topic.
+    raw_frames: u64,
     python: serde_json::Value,
     _dir: tempfile::TempDir,
 }
@@ -271,14 +274,14 @@ fn kill_mid_run(name: &str, after: Duration) -> Outcome {
     assert_eq!(summary["supervisor"]["recorder_finished"], true);
 
     let python = support::official_reader(&out, &[]);
-    let frames = TrackedRecording::open(&out)
-        .expect("the recording opens")
-        .frames()
-        .expect("its frames decode");
+    let recording = TrackedRecording::open(&out).expect("the recording opens");
+    let frames = recording.frames().expect("its frames decode");
+    let raw_frames = recording.message_count(topics::RAW_FRAMES);
     let left = session_processes(&dir.path().join("runtime"));
     assert!(left.is_empty(), "processes left behind: {left:?}");
     Outcome {
         frames,
+        raw_frames,
         python,
         _dir: dir,
     }
@@ -323,6 +326,15 @@ fn check_lost_and_resumed(o: &Outcome, name: &str) {
     assert!(
         first_log.contains(&format!("frame {}", lost[0])),
         "first log line {first_log:?}, lost {lost:?}"
+    );
+    // The recorder holds each raw frame until the frame's results are in: a frame lost in
+    // the pipeline is still written with its image.
+    assert_eq!(
+        o.raw_frames,
+        o.frames.len() as u64,
+        "raw frames recorded, of {} frames ({} lost)",
+        o.frames.len(),
+        lost.len()
     );
     let last_lost = *lost.last().unwrap_or(&0);
     let after: Vec<&RecordedFrame> = o
