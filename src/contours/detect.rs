@@ -477,14 +477,7 @@ pub fn prepare_predictions_in_background(
                 })
             })
             .collect();
-        handles
-            .into_iter()
-            .map(|h| match h.join() {
-                Ok(r) => r,
-                // A panic in the preparation is a bug, not input: re-raised as on one thread.
-                Err(panic) => std::panic::resume_unwind(panic),
-            })
-            .collect()
+        handles.into_iter().map(joined).collect()
     })
 }
 
@@ -1059,13 +1052,18 @@ fn on_own_threads_mut<T: Send, R: Send>(items: &mut [T], f: impl Fn(&mut T) -> R
                 .map(|item| s.spawn(move || f(item)))
                 .collect();
             let mut out = vec![f(first)];
-            // A panic in `f` is a bug, not input: re-raised here as on one thread.
-            out.extend(others.into_iter().map(|h| match h.join() {
-                Ok(r) => r,
-                Err(panic) => std::panic::resume_unwind(panic),
-            }));
+            out.extend(others.into_iter().map(joined));
             out
         }),
+    }
+}
+
+/// The result of a scoped thread. A panic in it is a bug, not input: re-raised here as on one
+/// thread.
+fn joined<R>(handle: std::thread::ScopedJoinHandle<'_, R>) -> R {
+    match handle.join() {
+        Ok(r) => r,
+        Err(panic) => std::panic::resume_unwind(panic),
     }
 }
 
