@@ -23,6 +23,7 @@ pub mod experiment;
 pub mod imaging;
 pub mod kinematics;
 pub mod model;
+pub mod parallel;
 pub mod pipeline;
 pub mod pose;
 pub mod recording;

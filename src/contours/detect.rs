@@ -48,6 +48,7 @@ use serde::{Deserialize, Serialize};
 use crate::contours::{ContourPoint, rim};
 use crate::imaging::{Fluoroscope, FrameRef};
 use crate::model::{Component, TriMesh};
+use crate::parallel::joined;
 use crate::pose::Pose;
 use crate::synthetic::silhouette::{ContourPrecision, Silhouette};
 
@@ -1055,15 +1056,6 @@ fn on_own_threads_mut<T: Send, R: Send>(items: &mut [T], f: impl Fn(&mut T) -> R
             out.extend(others.into_iter().map(joined));
             out
         }),
-    }
-}
-
-/// The result of a scoped thread. A panic in it is a bug, not input: re-raised here as on one
-/// thread.
-fn joined<R>(handle: std::thread::ScopedJoinHandle<'_, R>) -> R {
-    match handle.join() {
-        Ok(r) => r,
-        Err(panic) => std::panic::resume_unwind(panic),
     }
 }
 

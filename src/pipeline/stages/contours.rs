@@ -11,6 +11,7 @@ use crate::contours::detect::{
 use crate::contours::support::{OutlineEdges, ShiftFit, ShiftPeak};
 use crate::imaging::{Fluoroscope, FrameRef};
 use crate::model::TriMesh;
+use crate::parallel::joined;
 use crate::pipeline::messages::{
     COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseWire, PredictionWire, Reason,
     Status,
@@ -540,11 +541,7 @@ impl ContourStage {
             [first, second] => std::thread::scope(|s| {
                 let other = s.spawn(|| align(*second));
                 let mine = align(*first);
-                // A panic in the search is a bug, not input: re-raised here as on one thread.
-                let theirs = other
-                    .join()
-                    .unwrap_or_else(|p| std::panic::resume_unwind(p));
-                vec![mine, theirs]
+                vec![mine, joined(other)]
             }),
             _ => which.iter().map(|&i| align(i)).collect(),
         };
