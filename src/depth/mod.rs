@@ -22,6 +22,7 @@ pub mod polynomial;
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
+use crate::parallel::joined;
 use crate::pose::Pose;
 use crate::registration::cost::{Hints, RayCost};
 use crate::registration::lm::{LmOutcome, LmParams, solve};
@@ -220,7 +221,20 @@ pub fn refine_depth(
     params: &DepthParams,
     lm: &LmParams,
 ) -> DepthOutcome {
-    refine_depth_around(cost, pose, lambdas, params, lm, None)
+    refine_depth_around(cost, pose, lambdas, params, lm, Around::Start(None))
+}
+
+/// [`refine_depth`] with the near mirror fits of `pose` already made ([`near_mirror_fits_of`]
+/// with the same arguments): the same outcome, their evaluations counted in it.
+pub fn refine_depth_with_fits(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    lambdas: &[[f64; 2]],
+    params: &DepthParams,
+    lm: &LmParams,
+    fits: MirrorFits,
+) -> DepthOutcome {
+    refine_depth_around(cost, pose, lambdas, params, lm, Around::Start(Some(fits)))
 }
 
 /// [`refine_depth`] around `chosen`, a fit [`prior_choice`] took instead of `pose` (no mirror
@@ -233,7 +247,30 @@ pub fn refine_depth_from(
     lm: &LmParams,
     chosen: Replacement,
 ) -> DepthOutcome {
-    refine_depth_around(cost, pose, lambdas, params, lm, Some(chosen))
+    refine_depth_around(cost, pose, lambdas, params, lm, Around::Chosen(chosen))
+}
+
+/// The near mirror fits [`refine_depth`] makes from `pose` first (`None` with the mirror
+/// restart off), for [`refine_depth_with_fits`] and [`prior_choice`] to share.
+pub fn near_mirror_fits_of(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    lambdas: &[[f64; 2]],
+    params: &DepthParams,
+    lm: &LmParams,
+) -> Option<MirrorFits> {
+    let max_rad = params.mirror_max_rad()?;
+    let (mut subset, hints) = curve_rays(cost, lambdas, params);
+    let c = subset.as_mut().unwrap_or(&mut *cost);
+    Some(near_mirror_fits(c, pose, &hints, max_rad, params, lm))
+}
+
+/// What a depth refinement starts around.
+enum Around {
+    /// The start itself (its near mirror fits, if already made).
+    Start(Option<MirrorFits>),
+    /// A fit that replaced the start.
+    Chosen(Replacement),
 }
 
 /// The rays the fixed-pose curve (and the mirror restart) samples: every `k`-th ray of `cost`
@@ -267,7 +304,7 @@ fn refine_depth_around(
     lambdas: &[[f64; 2]],
     params: &DepthParams,
     lm: &LmParams,
-    replacement: Option<Replacement>,
+    around: Around,
 ) -> DepthOutcome {
     let g = cost.centroid_camera(pose).coords;
     let u = if g.norm() > 0.0 {
@@ -302,17 +339,18 @@ fn refine_depth_around(
     let mut base_offset = 0.0;
     let mut mirrored = None;
     let mut mirror_fits = None;
-    let better = match (replacement, params.mirror_max_rad()) {
-        (Some(r), _) => Some(r),
-        (None, Some(max_rad)) => {
+    let better = match (around, params.mirror_max_rad()) {
+        (Around::Chosen(r), _) => Some(r),
+        (Around::Start(made), Some(max_rad)) => {
             let c = curve_cost.as_mut().unwrap_or(&mut *cost);
-            let first = near_mirror_fits(c, pose, &base_hints, max_rad, params, lm);
+            let first =
+                made.unwrap_or_else(|| near_mirror_fits(c, pose, &base_hints, max_rad, params, lm));
             let found = mirror_restart(c, pose, &base_hints, params, lm, None, &first);
             evaluations += first.evaluations + found.evaluations;
             mirror_fits = Some(first);
             found.better
         }
-        (None, None) => None,
+        (Around::Start(_), None) => None,
     };
     if let Some((p, hints, why)) = better {
         base_offset = (cost.centroid_camera(&p) - cost.centroid_camera(pose)).dot(&u);
@@ -547,12 +585,7 @@ fn restart_fits(
         std::thread::scope(|s| {
             let handle = s.spawn(|| run(&mut other, theirs));
             let mut outcomes = run(cost, mine);
-            // A panic in LM is a bug, not input: re-raised here as on one thread.
-            outcomes.extend(
-                handle
-                    .join()
-                    .unwrap_or_else(|p| std::panic::resume_unwind(p)),
-            );
+            outcomes.extend(joined(handle));
             outcomes
         })
     } else {
