@@ -20,9 +20,10 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::depth::{
-    DepthOutcome, DepthParams, MirrorPrior, Replacement, prior_choice, refine_depth,
-    refine_depth_from,
+    DepthOutcome, DepthParams, MirrorPrior, Replacement, near_mirror_fits_of, prior_choice,
+    refine_depth, refine_depth_from, refine_depth_with_fits,
 };
+use crate::parallel::joined;
 use crate::pose::Pose;
 use cost::{Evaluation, Hints, RayCost};
 use lm::{LmParams, Robust};
@@ -465,10 +466,16 @@ pub fn refine_registration(
 /// Eq. (4) depth refinement along F→G from `pose`, then LM once more (Sec. II-D2); `prior`
 /// chooses between near minima the image cannot tell apart ([`MirrorPrior`]).
 ///
-/// The refinement runs without the prior first, and again with it only if the prior finds
-/// that result implausible (by more than its gain; nothing could replace a plausible one): a
-/// tracker's prior may wait for the partner component's pose of the frame, which has mostly
-/// arrived by then (2 % of the synthetic chair rise's tibial frames run twice).
+/// The refinement runs without the prior first, and its result stands unless the prior finds
+/// it implausible (by more than its gain; nothing could replace a plausible one): then the
+/// prior's second look ([`prior_choice`]) may replace it. That look starts from `pose` and
+/// its near mirror fits, not from the first result, so it runs beside the first refinement,
+/// on the core the other component's chain has usually left idle by then, instead of after
+/// it: its LM runs only where the prior finds `pose` itself implausible, which on the
+/// synthetic chair rise is exactly where it finds the first result so (14 of 560 tibial
+/// frames, 10–18 ms each). A tracker's prior may wait for the partner component's pose of the
+/// frame; that wait now also overlaps the first refinement. The result is the same, to the
+/// bit, as running the two one after the other.
 fn refined_after(
     cost: &mut RayCost<'_>,
     pose: &Pose,
@@ -478,27 +485,41 @@ fn refined_after(
     params: &RegistrationParams,
     prior: Option<&MirrorPrior<'_>>,
 ) -> Registration {
-    let first = curve_then_lm(cost, pose, lambdas, iterations, evaluations, params, None);
     let Some(prior) = prior else {
-        return first;
+        return curve_then_lm(cost, pose, lambdas, iterations, evaluations, params, None);
     };
+    let fits = near_mirror_fits_of(cost, pose, lambdas, &params.depth, &params.lm);
+    let mut own = cost.clone();
+    let (first, found) = std::thread::scope(|s| {
+        let first_fits = fits.clone();
+        let first = s.spawn(move || {
+            let depth = match first_fits {
+                Some(f) => {
+                    refine_depth_with_fits(&mut own, pose, lambdas, &params.depth, &params.lm, f)
+                }
+                None => refine_depth(&mut own, pose, lambdas, &params.depth, &params.lm),
+            };
+            lm_after_depth(&mut own, pose, depth, iterations, evaluations, params)
+        });
+        let found = prior_choice(
+            cost,
+            pose,
+            lambdas,
+            &params.depth,
+            &params.lm,
+            prior,
+            fits.as_ref(),
+        );
+        (joined(first), found)
+    });
     let deviation_mm = (prior.deviation_mm)(&first.pose);
     if deviation_mm.is_none_or(|d| d.abs() <= prior.min_gain_mm) {
         return first;
     }
     tracing::debug!(
         deviation_mm,
-        "refined pose implausible to the prior: looking for another minimum"
-    );
-    let first_fits = first.depth.as_ref().and_then(|d| d.mirror_fits.as_ref());
-    let found = prior_choice(
-        cost,
-        pose,
-        lambdas,
-        &params.depth,
-        &params.lm,
-        prior,
-        first_fits,
+        replaced = found.better.is_some(),
+        "refined pose implausible to the prior: the second look's result taken"
     );
     let evaluations = first.evaluations + found.evaluations;
     match found.better {
@@ -533,6 +554,18 @@ fn curve_then_lm(
         Some(c) => refine_depth_from(cost, pose, lambdas, &params.depth, &params.lm, c),
         None => refine_depth(cost, pose, lambdas, &params.depth, &params.lm),
     };
+    lm_after_depth(cost, pose, depth, iterations, evaluations, params)
+}
+
+/// LM once more from the refined depth (Sec. II-D2).
+fn lm_after_depth(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    depth: DepthOutcome,
+    iterations: usize,
+    evaluations: usize,
+    params: &RegistrationParams,
+) -> Registration {
     let second = lm::solve(
         cost,
         &depth.pose,
