@@ -711,3 +711,63 @@ fn the_second_look_with_the_first_pass_fits_matches_one_without() {
         );
     }
 }
+
+/// The near mirror fits made ahead (`near_mirror_fits_of`, which the prior's second look and
+/// the first refinement share when they run side by side) give the refinement
+/// (`refine_depth_with_fits`) that `refine_depth` makes on its own, to the bit, with the same
+/// evaluations counted.
+#[test]
+fn a_refinement_with_its_mirror_fits_made_ahead_matches_one_that_makes_them() {
+    use fluorotrack::depth::{
+        DepthParams, near_mirror_fits_of, refine_depth, refine_depth_with_fits,
+    };
+    let params = DepthParams {
+        mirror_max_deg: Some(8.0),
+        ..Default::default()
+    };
+    let lm = exact_params().lm;
+    let fx = fixture(Component::Tibial);
+    for (view, (_, points, fit)) in tibial_mirror_minima().iter().enumerate() {
+        let lambdas = &fit.evaluation.lambdas;
+        let mut cost = RayCost::new(&fx.map, &scope(), points);
+        let plain = refine_depth(&mut cost, &fit.pose, lambdas, &params, &lm);
+        let mut cost = RayCost::new(&fx.map, &scope(), points);
+        let fits = near_mirror_fits_of(&mut cost, &fit.pose, lambdas, &params, &lm)
+            .expect("the mirror restart is on");
+        let ahead = refine_depth_with_fits(&mut cost, &fit.pose, lambdas, &params, &lm, fits);
+        let bits = |p: &Pose| -> Vec<u64> {
+            let t = p.translation.vector;
+            let q = p.rotation.coords;
+            [t.x, t.y, t.z, q.x, q.y, q.z, q.w]
+                .map(f64::to_bits)
+                .to_vec()
+        };
+        assert!(
+            bits(&plain.pose) == bits(&ahead.pose)
+                && plain.offset_mm.to_bits() == ahead.offset_mm.to_bits()
+                && plain.mirrored == ahead.mirrored
+                && plain.evaluations == ahead.evaluations,
+            "view {view}: offsets {} / {} mm, mirrored {:?} / {:?}, evaluations {} / {}",
+            plain.offset_mm,
+            ahead.offset_mm,
+            plain.mirrored,
+            ahead.mirrored,
+            plain.evaluations,
+            ahead.evaluations
+        );
+        assert!(
+            plain.mirrored.is_some(),
+            "view {view}: the test should exercise a mirror fit"
+        );
+    }
+    // With the mirror restart off there is nothing to make ahead.
+    let (_, points, fit) = &tibial_mirror_minima()[0];
+    let mut cost = RayCost::new(&fx.map, &scope(), points);
+    let off = DepthParams {
+        mirror_max_deg: None,
+        ..Default::default()
+    };
+    assert!(
+        near_mirror_fits_of(&mut cost, &fit.pose, &fit.evaluation.lambdas, &off, &lm).is_none()
+    );
+}
