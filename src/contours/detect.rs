@@ -457,12 +457,13 @@ pub fn prepare_predictions(
     on_own_threads(predictions, |p| PreparedPrediction::new(p, scope, params))
 }
 
-/// [`prepare_predictions`] as background work: each on its own thread at a lower scheduling
-/// priority (`nice` +[`BACKGROUND_NICE`]), so that any stage with a frame to finish takes the
-/// core first. The contour stage prepares the next frame's starts the moment the poses of
-/// the last one arrive, which is when the recorder has them to record: at equal priority the
-/// preparation's threads held the recorder off both cores for up to 20 ms in one frame of
-/// ten (60-s soak).
+/// [`prepare_predictions`] as background work: each on its own thread under the idle
+/// scheduling class ([`run_this_thread_in_background`]), so that any stage with a frame to
+/// finish takes the core first. The contour stage prepares the next frame's starts the
+/// moment the poses of the last one arrive, which is when the recorder has them to record: at
+/// equal priority the preparation's threads held the recorder off both cores for up to 20 ms
+/// in one frame of ten (60-s soak), and at `nice` +10 still for 10–20 ms in one frame of
+/// twenty (each thread, once picked, ran out its 4-ms tick: `perf sched timehist`).
 pub fn prepare_predictions_in_background(
     predictions: &[Prediction],
     scope: &Fluoroscope,
@@ -473,7 +474,7 @@ pub fn prepare_predictions_in_background(
             .iter()
             .map(|p| {
                 s.spawn(move || {
-                    lower_this_threads_priority();
+                    run_this_thread_in_background();
                     PreparedPrediction::new(p, scope, params)
                 })
             })
@@ -482,24 +483,32 @@ pub fn prepare_predictions_in_background(
     })
 }
 
-/// How much lower (nice) background threads run.
+/// How much lower (nice) background threads run where the idle class is refused.
 const BACKGROUND_NICE: libc::c_int = 10;
 
-/// Lowers the calling thread's priority by [`BACKGROUND_NICE`] (on Linux `setpriority` with a
-/// thread id applies to that thread alone). A thread cannot raise it again without
-/// privileges, so only threads that end with their work call this. Failing, it leaves the
-/// priority as it was: the work is the same, only less polite.
-fn lower_this_threads_priority() {
+/// Moves the calling thread to `SCHED_IDLE` (on Linux a thread id names that thread alone).
+/// A waking thread of the normal class preempts an idle-class one at once, and the scheduler
+/// treats a core running only idle-class work as free when it places a wakeup; a lower `nice`
+/// only lowers the share, so a stage woken behind a background thread still waited out the
+/// thread's tick. Where the class is refused, the thread's `nice` is raised by
+/// [`BACKGROUND_NICE`] instead. A thread cannot return to the normal class without
+/// privileges, so only threads that end with their work call this. Failing both, it leaves
+/// the thread as it was: the work is the same, only less polite.
+fn run_this_thread_in_background() {
     #[cfg(target_os = "linux")]
-    // SAFETY: gettid and setpriority take no pointers; the thread id is the caller's own.
+    // SAFETY: gettid, getpriority and setpriority take no pointers; sched_setscheduler reads
+    // the `sched_param` on this stack frame. The thread id is the caller's own.
     unsafe {
         let tid = libc::gettid();
-        let now = libc::getpriority(libc::PRIO_PROCESS, tid as libc::id_t);
-        libc::setpriority(
-            libc::PRIO_PROCESS,
-            tid as libc::id_t,
-            now.saturating_add(BACKGROUND_NICE).min(19),
-        );
+        let param = libc::sched_param { sched_priority: 0 };
+        if libc::sched_setscheduler(tid, libc::SCHED_IDLE, &param) != 0 {
+            let now = libc::getpriority(libc::PRIO_PROCESS, tid as libc::id_t);
+            libc::setpriority(
+                libc::PRIO_PROCESS,
+                tid as libc::id_t,
+                now.saturating_add(BACKGROUND_NICE).min(19),
+            );
+        }
     }
 }
 
