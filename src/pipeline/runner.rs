@@ -735,7 +735,12 @@ pub fn run_recorder(
         }
         // A crash loses at most the last second (issue 5, item 6).
         if last_flush.elapsed() >= Duration::from_secs(1) {
+            let t = Instant::now();
             recorder.flush().map_err(|x| fail(x.to_string()))?;
+            tracing::debug!(
+                "recorder: flushed in {:.1} ms",
+                t.elapsed().as_secs_f64() * 1e3
+            );
             last_flush = Instant::now();
         }
         if recorder.stream_ended() || ctx.stopped() {
