@@ -457,58 +457,64 @@ pub fn prepare_predictions(
     on_own_threads(predictions, |p| PreparedPrediction::new(p, scope, params))
 }
 
-/// [`prepare_predictions`] as background work: each on its own thread under the idle
-/// scheduling class ([`run_this_thread_in_background`]), so that any stage with a frame to
-/// finish takes the core first. The contour stage prepares the next frame's starts the
-/// moment the poses of the last one arrive, which is when the recorder has them to record: at
-/// equal priority the preparation's threads held the recorder off both cores for up to 20 ms
-/// in one frame of ten (60-s soak), and at `nice` +10 still for 10–20 ms in one frame of
-/// twenty (each thread, once picked, ran out its 4-ms tick: `perf sched timehist`).
+/// [`prepare_predictions`] as background work, on [`BACKGROUND_THREADS`] threads at a lower
+/// scheduling priority (`nice` +[`BACKGROUND_NICE`]), so that a stage with a frame to finish
+/// takes the core first. The contour stage prepares the next frame's starts the moment the
+/// poses of the last one arrive, which is when the recorder has them to record: at equal
+/// priority the preparation's threads held the recorder off both cores for up to 20 ms in one
+/// frame of ten (60-s soak). A thread per start (up to eight) still held it off for 10–20 ms
+/// in one frame of twenty: each fresh thread, once picked, ran out its 4-ms tick (`perf sched
+/// timehist`), so two threads take the starts in turn. The idle scheduling class would yield
+/// at once, but a busy machine starves it: with two CPU hogs beside a 60-s soak it dropped
+/// 184 of 431 frames where `nice` +10 dropped 2.
 pub fn prepare_predictions_in_background(
     predictions: &[Prediction],
     scope: &Fluoroscope,
     params: &DetectorParams,
 ) -> Vec<Result<PreparedPrediction, ContourError>> {
-    std::thread::scope(|s| {
-        let handles: Vec<_> = predictions
-            .iter()
-            .map(|p| {
-                s.spawn(move || {
-                    run_this_thread_in_background();
-                    PreparedPrediction::new(p, scope, params)
-                })
-            })
-            .collect();
-        handles.into_iter().map(joined).collect()
-    })
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let work = || {
+        lower_this_threads_priority();
+        let mut done = Vec::new();
+        loop {
+            let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let Some(p) = predictions.get(i) else {
+                return done;
+            };
+            done.push((i, PreparedPrediction::new(p, scope, params)));
+        }
+    };
+    let threads = BACKGROUND_THREADS.min(predictions.len());
+    let mut made: Vec<(usize, Result<PreparedPrediction, ContourError>)> =
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..threads).map(|_| s.spawn(work)).collect();
+            handles.into_iter().flat_map(joined).collect()
+        });
+    made.sort_by_key(|(i, _)| *i);
+    made.into_iter().map(|(_, r)| r).collect()
 }
 
-/// How much lower (nice) background threads run where the idle class is refused.
+/// Threads the background preparation uses: one per core of the machine it was tuned on.
+const BACKGROUND_THREADS: usize = 2;
+
+/// How much lower (nice) background threads run.
 const BACKGROUND_NICE: libc::c_int = 10;
 
-/// Moves the calling thread to `SCHED_IDLE` (on Linux a thread id names that thread alone).
-/// A waking thread of the normal class preempts an idle-class one at once, and the scheduler
-/// treats a core running only idle-class work as free when it places a wakeup; a lower `nice`
-/// only lowers the share, so a stage woken behind a background thread still waited out the
-/// thread's tick. Where the class is refused, the thread's `nice` is raised by
-/// [`BACKGROUND_NICE`] instead. A thread cannot return to the normal class without
-/// privileges, so only threads that end with their work call this. Failing both, it leaves
-/// the thread as it was: the work is the same, only less polite.
-fn run_this_thread_in_background() {
+/// Lowers the calling thread's priority by [`BACKGROUND_NICE`] (on Linux `setpriority` with a
+/// thread id applies to that thread alone). A thread cannot raise it again without
+/// privileges, so only threads that end with their work call this. Failing, it leaves the
+/// priority as it was: the work is the same, only less polite.
+fn lower_this_threads_priority() {
     #[cfg(target_os = "linux")]
-    // SAFETY: gettid, getpriority and setpriority take no pointers; sched_setscheduler reads
-    // the `sched_param` on this stack frame. The thread id is the caller's own.
+    // SAFETY: gettid and setpriority take no pointers; the thread id is the caller's own.
     unsafe {
         let tid = libc::gettid();
-        let param = libc::sched_param { sched_priority: 0 };
-        if libc::sched_setscheduler(tid, libc::SCHED_IDLE, &param) != 0 {
-            let now = libc::getpriority(libc::PRIO_PROCESS, tid as libc::id_t);
-            libc::setpriority(
-                libc::PRIO_PROCESS,
-                tid as libc::id_t,
-                now.saturating_add(BACKGROUND_NICE).min(19),
-            );
-        }
+        let now = libc::getpriority(libc::PRIO_PROCESS, tid as libc::id_t);
+        libc::setpriority(
+            libc::PRIO_PROCESS,
+            tid as libc::id_t,
+            now.saturating_add(BACKGROUND_NICE).min(19),
+        );
     }
 }
 
@@ -2413,6 +2419,44 @@ mod tests {
         eprintln!("tilted plate: bias {off:+.3} px without, {on:+.3} px with the rim correction");
         assert!(off < -0.15, "the plate's rims should be seen inside: {off}");
         assert!(on.abs() < 0.5 * off.abs(), "{on} vs {off}");
+    }
+
+    /// The background preparation (two threads taking the starts in turn) gives, in the
+    /// order asked, what preparing each start on its own thread gives.
+    #[test]
+    fn background_preparation_keeps_the_order_of_the_starts() {
+        let (mesh, pose) = tilted_plate();
+        let p = DetectorParams {
+            tibial_mu_per_mm: crate::synthetic::xray::mu_per_mm::TITANIUM,
+            ..params()
+        };
+        // Five starts (more than the threads), each a different in-plane position.
+        let poses: Vec<Pose> = (0..5)
+            .map(|i| {
+                let shift_px = Vector2::new(12.0 * f64::from(i), -7.0 * f64::from(i));
+                let centroid = pose * mesh.volume_centroid();
+                crate::registration::frame::shifted_in_plane(&pose, &centroid, &shift_px, &scope())
+            })
+            .collect();
+        let predictions: Vec<Prediction> = poses
+            .iter()
+            .map(|&camera_from_model| Prediction {
+                component: Component::Tibial,
+                mesh: &mesh,
+                camera_from_model,
+            })
+            .collect();
+        let background = prepare_predictions_in_background(&predictions, &scope(), &p);
+        let own = prepare_predictions(&predictions, &scope(), &p);
+        assert_eq!(background.len(), 5);
+        for (i, (b, o)) in background.iter().zip(&own).enumerate() {
+            let (b, o) = (b.as_ref().unwrap(), o.as_ref().unwrap());
+            assert!(b.is_for(Component::Tibial, &poses[i], &p), "start {i}");
+            assert_eq!(b.bbox_px, o.bbox_px, "start {i}");
+            assert_eq!(b.boundary.points, o.boundary.points, "start {i}");
+            assert_eq!(b.band, o.band, "start {i}");
+        }
+        assert!(prepare_predictions_in_background(&[], &scope(), &p).is_empty());
     }
 
     /// A preparation moved by a whole-pixel shift stands in for preparing the moved pose: the
