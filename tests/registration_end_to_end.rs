@@ -734,7 +734,7 @@ fn a_refinement_with_its_mirror_fits_made_ahead_matches_one_that_makes_them() {
         let mut cost = RayCost::new(&fx.map, &scope(), points);
         let fits = near_mirror_fits_of(&mut cost, &fit.pose, lambdas, &params, &lm)
             .expect("the mirror restart is on");
-        let ahead = refine_depth_with_fits(&mut cost, &fit.pose, lambdas, &params, &lm, fits);
+        let ahead = refine_depth_with_fits(&mut cost, &fit.pose, lambdas, &params, &lm, Some(fits));
         let bits = |p: &Pose| -> Vec<u64> {
             let t = p.translation.vector;
             let q = p.rotation.coords;

@@ -225,16 +225,17 @@ pub fn refine_depth(
 }
 
 /// [`refine_depth`] with the near mirror fits of `pose` already made ([`near_mirror_fits_of`]
-/// with the same arguments): the same outcome, their evaluations counted in it.
+/// with the same arguments; `None` makes them here): the same outcome, their evaluations
+/// counted in it.
 pub fn refine_depth_with_fits(
     cost: &mut RayCost<'_>,
     pose: &Pose,
     lambdas: &[[f64; 2]],
     params: &DepthParams,
     lm: &LmParams,
-    fits: MirrorFits,
+    fits: Option<MirrorFits>,
 ) -> DepthOutcome {
-    refine_depth_around(cost, pose, lambdas, params, lm, Around::Start(Some(fits)))
+    refine_depth_around(cost, pose, lambdas, params, lm, Around::Start(fits))
 }
 
 /// [`refine_depth`] around `chosen`, a fit [`prior_choice`] took instead of `pose` (no mirror

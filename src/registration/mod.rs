@@ -493,12 +493,14 @@ fn refined_after(
     let (first, found) = std::thread::scope(|s| {
         let first_fits = fits.clone();
         let first = s.spawn(move || {
-            let depth = match first_fits {
-                Some(f) => {
-                    refine_depth_with_fits(&mut own, pose, lambdas, &params.depth, &params.lm, f)
-                }
-                None => refine_depth(&mut own, pose, lambdas, &params.depth, &params.lm),
-            };
+            let depth = refine_depth_with_fits(
+                &mut own,
+                pose,
+                lambdas,
+                &params.depth,
+                &params.lm,
+                first_fits,
+            );
             lm_after_depth(&mut own, pose, depth, iterations, evaluations, params)
         });
         let found = prior_choice(
