@@ -251,6 +251,9 @@ pub struct JtmlFramesArgs {
     /// to the reference with it).
     #[arg(long)]
     pub no_rim_correction: bool,
+    /// Locate the contour points by a fit of the predicted edge profile.
+    #[arg(long)]
+    pub profile_fit: bool,
     /// Attenuation of the femoral material for the rim correction (mm⁻¹).
     #[arg(long)]
     pub femoral_mu_per_mm: Option<f64>,
@@ -272,6 +275,7 @@ pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
     let params = fluorotrack::contours::detect::DetectorParams {
         metal_ratio: args.metal_ratio,
         rim_correction: !args.no_rim_correction,
+        profile_fit: args.profile_fit,
         femoral_mu_per_mm: args.femoral_mu_per_mm.unwrap_or(d.femoral_mu_per_mm),
         tibial_mu_per_mm: args.tibial_mu_per_mm.unwrap_or(d.tibial_mu_per_mm),
         ..d
@@ -292,10 +296,15 @@ pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{}: contours at the reference poses (metal ratio {}, rim correction {}), registration ({:?} weights) from reference + 2 mm / 2° / 10 mm depth:",
+        "{}: contours at the reference poses (metal ratio {}, rim correction {}{}), registration ({:?} weights) from reference + 2 mm / 2° / 10 mm depth:",
         report.data_dir.display(),
         params.metal_ratio,
         if params.rim_correction { "on" } else { "off" },
+        if params.profile_fit {
+            ", profile fit"
+        } else {
+            ""
+        },
         args.robust,
     );
     for r in &report.results {

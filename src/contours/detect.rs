@@ -108,6 +108,13 @@ pub struct DetectorParams {
     /// beyond it, and, with predictions, assigned points for the rim profile and the curvature
     /// of the predicted silhouette.
     pub rim_correction: bool,
+    /// With the rim correction and predictions, locate each assigned point by a least-squares
+    /// fit of the predicted edge profile to the frame across it
+    /// ([`rim::fit_edge_offset_px`]), rather than by the corrected LoG zero crossing. Off by
+    /// default: it locates each point better (`fluorotrack experiment contour-check
+    /// --profile-fit`), but the tracked tibial depth on the synthetic rise is worse with it
+    /// (README, contour detection).
+    pub profile_fit: bool,
     /// Attenuation of the femoral component's material for the rim correction (mm⁻¹; CoCr
     /// by default). 0 turns the correction off for it.
     pub femoral_mu_per_mm: f64,
@@ -138,6 +145,7 @@ impl Default for DetectorParams {
             overlap_margin_px: 3.0,
             normal_tolerance_deg: 60.0,
             rim_correction: true,
+            profile_fit: false,
             femoral_mu_per_mm: crate::synthetic::xray::mu_per_mm::COBALT_CHROMIUM,
             tibial_mu_per_mm: crate::synthetic::xray::mu_per_mm::TITANIUM,
             system_blur_px: 0.75,
@@ -785,15 +793,24 @@ fn detect_banded(
                 Component::Tibial => set.tibial.push(p),
             }
         }
+        // The edge corrections of the two components on two threads (the profile fit reads
+        // ~100 samples per point).
+        let mut jobs: Vec<(&RimTable, &mut Vec<ContourPoint>)> = Vec::new();
+        let (mut femoral, mut tibial) = (Some(&mut set.femoral), Some(&mut set.tibial));
         for p in prepared {
-            if let Some(rim) = &p.rim {
-                let points = match p.component {
-                    Component::Femoral => &mut set.femoral,
-                    Component::Tibial => &mut set.tibial,
-                };
-                stats.faint_rim += rim.correct(points, scope);
+            let points = match p.component {
+                Component::Femoral => femoral.take(),
+                Component::Tibial => tibial.take(),
+            };
+            if let (Some(rim), Some(points)) = (&p.rim, points) {
+                jobs.push((rim, points));
             }
         }
+        stats.faint_rim += on_own_threads_mut(&mut jobs, |(rim, points)| {
+            rim.correct(points, &linear, scope)
+        })
+        .into_iter()
+        .sum::<usize>();
     }
     stats.accepted = set.femoral.len() + set.tibial.len() + set.unassigned.len();
     set.stats = stats;
@@ -1211,6 +1228,7 @@ impl PreparedPrediction {
                 cells: rim.cells.translated(&by),
                 normals: rim.normals.clone(),
                 offsets_px: rim.offsets_px.clone(),
+                profiles: rim.profiles.clone(),
             }),
         })
     }
@@ -1324,7 +1342,22 @@ struct RimTable {
     cells: PointBins,
     normals: Vec<Vector2<f64>>,
     offsets_px: Vec<Option<f64>>,
+    /// With [`DetectorParams::profile_fit`]: the edge profile at each thinned point and the
+    /// boundary's curvature there (1/px).
+    profiles: Vec<Option<(rim::EdgeProfile, f64)>>,
 }
+
+/// The profile fit's samples across an edge reach this far to each side of the start
+/// (pixels): far enough for the levels on both sides to be read through the noise (±4 px gave
+/// 0.31 px RMS on the tibial tray at the default dose, ±5 px 0.29, ±6 px 0.28 but 0.156 px
+/// noise-free against 0.147, as the profile of one point stands for a longer stretch)…
+const FIT_HALF_WIDTH_PX: f64 = 5.0;
+/// …every this many pixels…
+const FIT_STEP_PX: f64 = 0.5;
+/// …on this many lines to each side of the point, one pixel apart along the edge: about the
+/// stretch the LoG's Gaussian averages (three lines each side: 0.283 px at dose but 0.151 px
+/// noise-free on the tray, where its outline turns within them).
+const FIT_ALONG_LINES: i32 = 2;
 
 impl RimTable {
     /// `None` if the model does not project (no correction, nothing dropped).
@@ -1354,10 +1387,22 @@ impl RimTable {
         let sigma_px = rim::crossing_sigma_px(model.log_sigma_px, model.blur_px);
         let reach_px = rim::curvature_reach_px(sigma_px);
         let boundary_bins = PointBins::new(boundary.iter().map(|b| b.pixel).collect(), reach_px);
-        let offset_at = |b: &ContourPoint| -> Option<f64> {
-            let rim_px = match &lengths {
-                Some(lengths) => rim::edge_offset_px(lengths, &b.pixel, &b.normal_px, &model)?,
-                None => 0.0,
+        type Entry = (Option<f64>, Option<(rim::EdgeProfile, f64)>);
+        let entry_at = |b: &ContourPoint| -> Entry {
+            let (rim_px, profile) = match &lengths {
+                Some(lengths) if params.profile_fit => {
+                    match rim::edge_offset_and_profile(lengths, &b.pixel, &b.normal_px, &model) {
+                        Some((offset, profile)) => (offset, Some(profile)),
+                        None => return (None, None),
+                    }
+                }
+                Some(lengths) => {
+                    match rim::edge_offset_px(lengths, &b.pixel, &b.normal_px, &model) {
+                        Some(offset) => (offset, None),
+                        None => return (None, None),
+                    }
+                }
+                None => (0.0, None),
             };
             let mut near = Vec::new();
             boundary_bins.for_each_near(&b.pixel, |k| {
@@ -1365,9 +1410,12 @@ impl RimTable {
                     near.push(&boundary[k]);
                 }
             });
-            let curvature_px = rim::curvature_per_px(&b.pixel, &b.normal_px, near)
-                .map_or(0.0, |kappa| rim::curvature_offset_px(kappa, sigma_px));
-            Some(rim_px + curvature_px)
+            let kappa = rim::curvature_per_px(&b.pixel, &b.normal_px, near);
+            let curvature_px = kappa.map_or(0.0, |k| rim::curvature_offset_px(k, sigma_px));
+            (
+                Some(rim_px + curvature_px),
+                profile.map(|p| (p, kappa.unwrap_or(0.0))),
+            )
         };
         let mut seen = std::collections::HashSet::new();
         let thinned: Vec<&ContourPoint> = boundary
@@ -1379,35 +1427,53 @@ impl RimTable {
                 ))
             })
             .collect();
+        let (offsets_px, profiles) = thinned.iter().map(|b| entry_at(b)).unzip();
         Some(Self {
             cells: PointBins::new(thinned.iter().map(|b| b.pixel).collect(), 4.0 * RIM_CELL_PX),
             normals: thinned.iter().map(|b| b.normal_px).collect(),
-            offsets_px: thinned.iter().map(|b| offset_at(b)).collect(),
+            offsets_px,
+            profiles,
         })
     }
 
     /// Moves each point by minus the offset at its nearest thinned boundary point, along that
-    /// point's normal; drops the points where the profile shows no edge. Returns how many it
-    /// dropped.
-    fn correct(&self, points: &mut Vec<ContourPoint>, scope: &Fluoroscope) -> usize {
+    /// point's normal, and then, where that point has a profile, to where the profile fits
+    /// `linear` (the linearised frame) best; drops the points where the profile shows no
+    /// edge. Returns how many it dropped.
+    fn correct(&self, points: &mut Vec<ContourPoint>, linear: &Roi, scope: &Fluoroscope) -> usize {
         let before = points.len();
+        let samples = (2.0 * FIT_HALF_WIDTH_PX / FIT_STEP_PX).round() as usize + 1;
+        let mut observed = vec![0.0; samples];
         points.retain_mut(|p| {
             let Some(k) = self.cells.nearest_index(&p.pixel) else {
                 return true;
             };
-            match self.offsets_px[k] {
-                Some(delta) => {
-                    let n = self.normals[k];
-                    *p = ContourPoint::from_pixel(
-                        scope,
-                        p.pixel - delta * n,
-                        p.normal_px,
-                        p.strength,
-                    );
-                    true
+            let Some(delta) = self.offsets_px[k] else {
+                return false;
+            };
+            let n = self.normals[k];
+            let mut pixel = p.pixel - delta * n;
+            if let Some((profile, kappa)) = &self.profiles[k] {
+                // Lines across the edge at `u` along it, each shifted by the boundary's sag
+                // −κu²/2 there so that all sample the profile at the same offsets.
+                let t = Vector2::new(-n.y, n.x);
+                observed.iter_mut().for_each(|o| *o = 0.0);
+                for u in -FIT_ALONG_LINES..=FIT_ALONG_LINES {
+                    let u = u as f64;
+                    let base = pixel + u * t - 0.5 * kappa * u * u * n;
+                    for (i, o) in observed.iter_mut().enumerate() {
+                        let s = -FIT_HALF_WIDTH_PX + i as f64 * FIT_STEP_PX;
+                        *o += linear.sample(&(base + s * n)) as f64;
+                    }
                 }
-                None => false,
+                if let Some(d) =
+                    rim::fit_edge_offset_px(profile, &observed, -FIT_HALF_WIDTH_PX, FIT_STEP_PX)
+                {
+                    pixel += d * n;
+                }
             }
+            *p = ContourPoint::from_pixel(scope, pixel, p.normal_px, p.strength);
+            true
         });
         before - points.len()
     }
@@ -2419,6 +2485,74 @@ mod tests {
         eprintln!("tilted plate: bias {off:+.3} px without, {on:+.3} px with the rim correction");
         assert!(off < -0.15, "the plate's rims should be seen inside: {off}");
         assert!(on.abs() < 0.5 * off.abs(), "{on} vs {off}");
+    }
+
+    #[test]
+    fn the_profile_fit_locates_a_tilted_plate_better_and_a_noisy_box_as_well() {
+        let rms = |d: &[f64]| (d.iter().map(|x| x * x).sum::<f64>() / d.len() as f64).sqrt();
+        // The thin tilted titanium plate, noise-free: the rim the zero crossing's correction
+        // models only through its offset.
+        let (mesh, pose) = tilted_plate();
+        let mu = crate::synthetic::xray::mu_per_mm::TITANIUM;
+        let frame = render_one(&mesh, pose, mu, false, 5);
+        let prediction = [Prediction {
+            component: Component::Tibial,
+            mesh: &mesh,
+            camera_from_model: pose,
+        }];
+        let plate = |profile_fit: bool| {
+            let p = DetectorParams {
+                profile_fit,
+                tibial_mu_per_mm: mu,
+                metal_ratio: 0.8,
+                ..params()
+            };
+            let set = detect_contours(&frame, &scope(), &p, &prediction).unwrap();
+            distances(&set.tibial, &mesh, &pose)
+        };
+        let (zero_crossing, fitted) = (plate(false), plate(true));
+        let mean = |d: &[f64]| d.iter().sum::<f64>() / d.len() as f64;
+        eprintln!(
+            "tilted plate: zero crossing bias {:+.3} RMS {:.3} px; fit bias {:+.3} RMS {:.3} px",
+            mean(&zero_crossing),
+            rms(&zero_crossing),
+            mean(&fitted),
+            rms(&fitted)
+        );
+        assert_eq!(
+            zero_crossing.len(),
+            fitted.len(),
+            "the fit moves points, never drops them"
+        );
+        assert!(
+            mean(&fitted).abs() < 0.05,
+            "fit bias {:+.3} px",
+            mean(&fitted)
+        );
+        assert!(rms(&fitted) < rms(&zero_crossing));
+        // The metal box at the default dose: a sharp step, which the zero crossing already
+        // locates without bias; the fit's noise is no larger (measured 0.135 against 0.136 px).
+        let (frame, mesh, pose) = box_frame(true);
+        let prediction = [Prediction {
+            component: Component::Femoral,
+            mesh: &mesh,
+            camera_from_model: pose,
+        }];
+        let boxed = |profile_fit: bool| {
+            let p = DetectorParams {
+                profile_fit,
+                ..params()
+            };
+            let set = detect_contours(&frame, &scope(), &p, &prediction).unwrap();
+            distances(&set.femoral, &mesh, &pose)
+        };
+        let (zero_crossing, fitted) = (boxed(false), boxed(true));
+        eprintln!(
+            "noisy box: zero crossing RMS {:.3} px, fit {:.3} px",
+            rms(&zero_crossing),
+            rms(&fitted)
+        );
+        assert!(rms(&fitted) < 1.05 * rms(&zero_crossing));
     }
 
     /// The background preparation (two threads taking the starts in turn) gives, in the

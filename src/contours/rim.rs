@@ -224,19 +224,27 @@ pub struct EdgeModel {
     pub log_sigma_px: f64,
 }
 
-/// Expected position (pixels along `normal_px`, + outward) of the detected edge relative to
-/// the silhouette point `pixel`, or `None` when the profile has no edge near it.
-pub fn edge_offset_px(
+/// Offset (pixels) from the silhouette point of profile sample `k`: half-step offsets, so a
+/// step edge at s = 0 falls between two samples and its blurred gradient peaks exactly at 0 by
+/// symmetry.
+fn s_of(k: usize) -> f64 {
+    -HALF_LENGTH_PX + (k as f64 + 0.5) * STEP_PX
+}
+
+/// Number of profile samples.
+fn profile_len() -> usize {
+    (2.0 * HALF_LENGTH_PX / STEP_PX).round() as usize
+}
+
+/// The metal's transmission `exp(−μ·L(s))` along the normal `n` (unit) of silhouette point
+/// `pixel`, at the offsets [`s_of`].
+fn transmission_along(
     lengths: &PathLengths,
     pixel: &Point2<f64>,
-    normal_px: &Vector2<f64>,
-    model: &EdgeModel,
-) -> Option<f64> {
-    let n = normal_px.try_normalize(1e-12)?;
-    let count = (2.0 * HALF_LENGTH_PX / STEP_PX).round() as usize;
-    // Samples at half-step offsets, so a step edge at s = 0 falls between two of them and its
-    // blurred gradient peaks exactly at 0 by symmetry.
-    let s_of = |k: usize| -HALF_LENGTH_PX + (k as f64 + 0.5) * STEP_PX;
+    n: &Vector2<f64>,
+    mu_per_mm: f64,
+) -> Vec<f64> {
+    let count = profile_len();
     // Path lengths traced finely (every sample) from 4 px inside to 1 px outside, where the
     // rim's square-root profile lives, and every eighth sample (2 px) beyond, where the path
     // changes slowly; linear in between. A quarter of the rays of a uniform trace; every
@@ -253,25 +261,76 @@ pub fn edge_offset_px(
             *value = l0 + (l1 - l0) * (k - k0) as f64 / (k1 - k0) as f64;
         }
     }
-    let transmission: Vec<f64> = path.iter().map(|l| (-model.mu_per_mm * l).exp()).collect();
-    let sigma = model.blur_px.hypot(model.log_sigma_px) / STEP_PX;
-    let reach = (3.0 * sigma).ceil() as i64;
-    let kernel: Vec<f64> = (-reach..=reach)
+    path.iter().map(|l| (-mu_per_mm * l).exp()).collect()
+}
+
+/// `profile` blurred with a Gaussian of `sigma_px`, held at its end values beyond them, so
+/// that every output is a plain dot product (four running sums: the convolution was half of
+/// the rim offsets' time).
+fn blurred(profile: &[f64], sigma_px: f64) -> Vec<f64> {
+    let count = profile.len();
+    let sigma = (sigma_px / STEP_PX).max(1e-3);
+    let reach = (3.0 * sigma).ceil() as usize;
+    let kernel: Vec<f64> = (-(reach as i64)..=reach as i64)
         .map(|i| (-0.5 * (i as f64 / sigma).powi(2)).exp())
         .collect();
     let ksum: f64 = kernel.iter().sum();
-    // The profile held at its end values beyond them, so that every output is a plain dot
-    // product (four running sums: the convolution was half of this function's time).
-    let r = reach as usize;
-    let padded: Vec<f64> = (0..count + 2 * r)
-        .map(|k| transmission[k.saturating_sub(r).min(count - 1)])
+    let padded: Vec<f64> = (0..count + 2 * reach)
+        .map(|k| profile[k.saturating_sub(reach).min(count - 1)])
         .collect();
-    let smooth: Vec<f64> = (0..count)
+    (0..count)
         .map(|k| dot4(&kernel, &padded[k..k + kernel.len()]) / ksum)
+        .collect()
+}
+
+/// Expected position (pixels along `normal_px`, + outward) of the detected edge relative to
+/// the silhouette point `pixel`, or `None` when the profile has no edge near it.
+pub fn edge_offset_px(
+    lengths: &PathLengths,
+    pixel: &Point2<f64>,
+    normal_px: &Vector2<f64>,
+    model: &EdgeModel,
+) -> Option<f64> {
+    let n = normal_px.try_normalize(1e-12)?;
+    let transmission = transmission_along(lengths, pixel, &n, model.mu_per_mm);
+    zero_crossing_offset_px(&transmission, model)
+}
+
+/// Like [`edge_offset_px`], and also the profile the frame should show across the edge
+/// there ([`EdgeProfile`]), from one trace of the path lengths.
+pub fn edge_offset_and_profile(
+    lengths: &PathLengths,
+    pixel: &Point2<f64>,
+    normal_px: &Vector2<f64>,
+    model: &EdgeModel,
+) -> Option<(f64, EdgeProfile)> {
+    let n = normal_px.try_normalize(1e-12)?;
+    let transmission = transmission_along(lengths, pixel, &n, model.mu_per_mm);
+    let offset = zero_crossing_offset_px(&transmission, model)?;
+    let sigma_px = (model.blur_px * model.blur_px + SAMPLING_VARIANCE_PX2).sqrt();
+    let sharp = blurred(&transmission, sigma_px);
+    let soft = blurred(
+        &transmission,
+        (sigma_px * sigma_px + EXTRA_BLUR_VARIANCE_PX2).sqrt(),
+    );
+    let samples = sharp.iter().map(|&v| v as f32).collect();
+    let softer_by = soft
+        .iter()
+        .zip(&sharp)
+        .map(|(a, b)| (a - b) as f32)
         .collect();
+    Some((offset, EdgeProfile { samples, softer_by }))
+}
+
+/// Where the LoG's zero crossing falls on a traced `transmission` (see [`edge_offset_px`]).
+fn zero_crossing_offset_px(transmission: &[f64], model: &EdgeModel) -> Option<f64> {
+    let count = transmission.len();
+    let sigma_px = model.blur_px.hypot(model.log_sigma_px);
+    let reach = (3.0 * sigma_px / STEP_PX).ceil() as usize;
+    let smooth = blurred(transmission, sigma_px);
     // Gradient (outward = brighter) away from the clamped ends.
-    let lo = reach as usize + 1;
-    let hi = count.saturating_sub(reach as usize + 1);
+    let lo = reach + 1;
+    let hi = count.saturating_sub(reach + 1);
     if hi <= lo + 2 {
         return None;
     }
@@ -309,6 +368,148 @@ pub fn edge_offset_px(
     }
     best.map(|(s, _)| s)
 }
+
+/// What sampling the frame adds to the system blur of an [`EdgeProfile`] (px²): the detector
+/// pixel integrates over a box (variance 1/12), and bilinear interpolation between pixel
+/// centres averages two pixels with weights `(1 − f, f)`, a variance `f·(1 − f)` whose mean
+/// over the sub-pixel phase `f` is 1/6.
+const SAMPLING_VARIANCE_PX2: f64 = 1.0 / 12.0 + 1.0 / 6.0;
+
+/// The metal's transmission across a predicted silhouette point as the frame samples it:
+/// `exp(−μ·L(s))` blurred by the system (and the sampling), 1 in the open, relative to the
+/// tissue behind it. Its shape, not its level, is what locates the edge
+/// ([`fit_edge_offset_px`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EdgeProfile {
+    /// At the offsets [`s_of`] from the silhouette point, along its normal.
+    samples: Vec<f32>,
+    /// What a further blur of [`EXTRA_BLUR_VARIANCE_PX2`] adds to them.
+    softer_by: Vec<f32>,
+}
+
+/// The most blur, beyond the system's, that [`fit_edge_offset_px`] allows a frame to add (px²):
+/// resampling a frame bilinearly (the distortion correction) adds up to ¼ px² where a source
+/// position falls between pixels, varying over the frame, and a model sharper than the frame
+/// moves the fitted position of a rounded rim inward (on the synthetic rise, the femoral depth
+/// 0.4 mm too far from the focus).
+pub const EXTRA_BLUR_VARIANCE_PX2: f64 = 0.3;
+
+impl EdgeProfile {
+    /// The profile at `s_px` from the silhouette point (linear between samples, held beyond
+    /// the ends), and what a further blur of [`EXTRA_BLUR_VARIANCE_PX2`] adds to it there.
+    pub fn at(&self, s_px: f64) -> (f64, f64) {
+        let value = |k: usize| (self.samples[k] as f64, self.softer_by[k] as f64);
+        let x = (s_px + HALF_LENGTH_PX) / STEP_PX - 0.5;
+        let last = self.samples.len() - 1;
+        if x <= 0.0 {
+            return value(0);
+        }
+        let i = x.floor() as usize;
+        if i >= last {
+            return value(last);
+        }
+        let f = x - i as f64;
+        let ((a0, a1), (b0, b1)) = (value(i), value(i + 1));
+        (a0 + f * (b0 - a0), a1 + f * (b1 - a1))
+    }
+}
+
+/// Half the range of silhouette offsets [`fit_edge_offset_px`] searches (pixels).
+pub const FIT_RANGE_PX: f64 = 1.5;
+
+/// The offset `δ` (pixels along the profile's normal) of the silhouette from the point the
+/// `observed` samples were taken around, by least squares of `I(sᵢ) = (c₀ + c₁·sᵢ)·M(sᵢ − δ)`
+/// over `|δ| ≤` [`FIT_RANGE_PX`]: the frame is metal × tissue (Beer–Lambert), the metal's
+/// profile `M` is the [`EdgeProfile`] and the tissue is a level with a slope. `observed[i]`
+/// is the linearised frame at `sᵢ = s0_px + i·step_px`. The LoG zero crossing locates an edge
+/// with a Gaussian wider than the system's blur, which averages in noise; the fit weighs each
+/// sample by how much the modelled edge changes there, and takes the rim's shape and the
+/// tissue's slope into the model rather than correcting for them. `None` when the best fit
+/// lies at the end of the range, or the tissue level comes out non-positive.
+pub fn fit_edge_offset_px(
+    profile: &EdgeProfile,
+    observed: &[f64],
+    s0_px: f64,
+    step_px: f64,
+) -> Option<f64> {
+    let s = |i: usize| s0_px + i as f64 * step_px;
+    let yy: f64 = observed.iter().map(|y| y * y).sum();
+    // Residual sum of squares of the best level and slope for a given δ, and the level. The
+    // frame's own added blur is not known: the best of none, half and all of the allowed
+    // extra is taken (a nuisance parameter, so that it does not move the edge), all three
+    // from one pass over the samples. (A free linear term `c₂·M₁` instead, unbounded, let the
+    // noise in: 0.353 px RMS on the tibial tray at the default dose against 0.298.)
+    const SOFTER: [f64; 3] = [0.0, 0.5, 1.0];
+    let rss = |delta: f64| -> (f64, f64) {
+        let mut sums = [[0.0f64; 5]; 3];
+        for (i, &y) in observed.iter().enumerate() {
+            let si = s(i);
+            let (m0, m1) = profile.at(si - delta);
+            for (sum, softer) in sums.iter_mut().zip(SOFTER) {
+                let m = m0 + softer * m1;
+                let sm = si * m;
+                sum[0] += m * m;
+                sum[1] += m * sm;
+                sum[2] += sm * sm;
+                sum[3] += m * y;
+                sum[4] += sm * y;
+            }
+        }
+        let mut best = (f64::INFINITY, 0.0);
+        for [a11, a12, a22, b1, b2] in sums {
+            let det = a11 * a22 - a12 * a12;
+            if det.abs() <= 1e-18 * (a11 * a22).max(1e-300) {
+                continue;
+            }
+            let c0 = (a22 * b1 - a12 * b2) / det;
+            let c1 = (a11 * b2 - a12 * b1) / det;
+            let r = yy - (c0 * b1 + c1 * b2);
+            if r < best.0 {
+                best = (r, c0);
+            }
+        }
+        best
+    };
+    // The start is the corrected zero crossing, rarely more than a few tenths of a pixel off:
+    // a window of seven offsets around it, walked on while its best is at an end (up to the
+    // range), and a parabola through the best and its neighbours.
+    let mut centre = 0.0;
+    loop {
+        let values: Vec<(f64, f64, f64)> = (-WALK_HALF..=WALK_HALF)
+            .map(|k| {
+                let d = centre + k as f64 * WALK_STEP_PX;
+                let (r, c0) = rss(d);
+                (d, r, c0)
+            })
+            .collect();
+        let (k, &(d, r, c0)) = values
+            .iter()
+            .enumerate()
+            .min_by(|a, b| a.1.1.total_cmp(&b.1.1))?;
+        if k == 0 || k + 1 == values.len() {
+            let next = centre + (k as f64 - WALK_HALF as f64) * WALK_STEP_PX;
+            if next.abs() > FIT_RANGE_PX || !r.is_finite() {
+                return None;
+            }
+            centre = next;
+            continue;
+        }
+        let (ra, rc) = (values[k - 1].1, values[k + 1].1);
+        let den = ra - 2.0 * r + rc;
+        let frac = if den > 0.0 {
+            (0.5 * (ra - rc) / den).clamp(-0.5, 0.5)
+        } else {
+            0.0
+        };
+        let d = d + frac * WALK_STEP_PX;
+        return (c0 > 0.0 && d.abs() < FIT_RANGE_PX).then_some(d);
+    }
+}
+
+/// The search of [`fit_edge_offset_px`]: offsets this far apart (pixels)…
+const WALK_STEP_PX: f64 = 0.2;
+/// …this many to each side of the window's centre.
+const WALK_HALF: i64 = 3;
 
 /// `Σ aᵢ·bᵢ` over the shorter of the two, in four interleaved running sums (independent
 /// additions pipeline; a single running sum waits on each addition).
@@ -545,6 +746,74 @@ mod tests {
         };
         let d = edge_offset_px(&l, &side.pixel, &side.normal_px, &weak).expect("an edge");
         assert!(d < -0.2, "wedge rim offset {d} should lie inside");
+    }
+
+    #[test]
+    fn the_profile_fit_finds_a_moved_rim_on_sloping_tissue_whatever_the_added_blur() {
+        // The rounded rim of a thin titanium plate turned 45°: an asymmetric profile, whose
+        // position a model of the wrong sharpness would move.
+        let s = scope();
+        let tilt = Pose::from_parts(
+            Translation3::new(0.0, 0.0, -800.0),
+            UnitQuaternion::from_euler_angles(0.0, 45f64.to_radians(), 0.0),
+        );
+        let thin = cuboid(Vector3::new(10.0, 10.0, 1.0));
+        let l = PathLengths::new(&thin, &tilt, &s).expect("projects");
+        let sil =
+            crate::synthetic::silhouette::Silhouette::render(&thin, &tilt, &s).expect("renders");
+        let pts = sil.contour_points(&s, crate::synthetic::silhouette::ContourPrecision::Subpixel);
+        let centre = s.image_mm_to_pixel(&Point2::new(0.0, 0.0));
+        let side = pts
+            .iter()
+            .filter(|p| p.normal_px.x.abs() > 0.9)
+            .min_by(|a, b| {
+                (a.pixel.y - centre.y)
+                    .abs()
+                    .total_cmp(&(b.pixel.y - centre.y).abs())
+            })
+            .expect("a side point");
+        let model = EdgeModel {
+            mu_per_mm: crate::synthetic::xray::mu_per_mm::TITANIUM,
+            blur_px: 0.75,
+            log_sigma_px: 1.5,
+        };
+        let (_, profile) =
+            edge_offset_and_profile(&l, &side.pixel, &side.normal_px, &model).expect("an edge");
+        let (start, step, count) = (-5.0, 0.5, 21);
+        // The frame: tissue 0.6 rising 2 % a pixel outward, times the metal's profile moved
+        // by `moved_px` and blurred further by `softer` of the allowed extra.
+        let frame = |moved_px: f64, softer: f64| -> Vec<f64> {
+            (0..count)
+                .map(|i| {
+                    let si = start + i as f64 * step;
+                    let (m0, m1) = profile.at(si - moved_px);
+                    (0.6 + 0.012 * si) * (m0 + softer * m1)
+                })
+                .collect()
+        };
+        for (moved_px, softer, tolerance_px) in [
+            (0.0, 0.0, 0.01),
+            (0.37, 0.5, 0.01),
+            (-0.8, 1.0, 0.01),
+            (1.2, 0.0, 0.01),
+            // Between the fit's levels: still within a few hundredths.
+            (-0.3, 0.25, 0.04),
+        ] {
+            let d = fit_edge_offset_px(&profile, &frame(moved_px, softer), start, step)
+                .expect("a fit within the range");
+            assert!(
+                (d - moved_px).abs() < tolerance_px,
+                "moved {moved_px} px (softer {softer}): fitted {d:+.4} px"
+            );
+        }
+        // Moved beyond the range: no fit, rather than the end of the range.
+        assert_eq!(
+            fit_edge_offset_px(&profile, &frame(2.5, 0.0), start, step),
+            None
+        );
+        // Tissue alone (no edge in the window): no level to fit a metal edge with.
+        let tissue: Vec<f64> = vec![0.6; count];
+        assert_eq!(fit_edge_offset_px(&profile, &tissue, start, step), None);
     }
 
     /// `∫₀^π e^{a·cos θ}·cos(kθ) dθ / π`: the modified Bessel function `I_k(a)`, by the
