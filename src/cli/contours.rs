@@ -34,14 +34,35 @@ pub struct ContourCheckArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Locate the points by the profile fit ([`DetectorParams::profile_fit`]).
+    #[arg(long)]
+    pub profile_fit: bool,
+    /// Predict each component off its true pose (0.6, −0.4 and 3 mm along the camera's x, y,
+    /// z; 0.57°, −0.46°, 0.29° about them, at its centroid) rather than at the truth.
+    #[arg(long)]
+    pub prediction_error: bool,
+    /// Also write every accepted point of the predicted bands (with its signed distance to
+    /// the true boundary) and every true boundary point not found, one per row.
+    #[arg(long)]
+    pub points_csv: Option<PathBuf>,
 }
 
 /// Runs `experiment contour-check`.
 pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
     let n = args.frames.div_ceil(args.every.max(1)) as u64 * 2;
     let bar = progress_bar(n, "detecting");
-    let report = contour_check::contour_check(args.frames, args.every, || bar.inc(1))?;
+    let mut points = args.points_csv.as_ref().map(|_| Vec::new());
+    let options = contour_check::CheckOptions {
+        frames: args.frames,
+        every: args.every,
+        profile_fit: args.profile_fit,
+        prediction_error: args.prediction_error,
+    };
+    let report = contour_check::contour_check(&options, points.as_mut(), || bar.inc(1))?;
     bar.finish_and_clear();
+    if let (Some(path), Some(points)) = (&args.points_csv, &points) {
+        write_point_records(path, points)?;
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());
@@ -75,6 +96,31 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Writes `experiment contour-check --points-csv`.
+fn write_point_records(path: &Path, points: &[contour_check::PointRecord]) -> Result<()> {
+    let mut csv = String::from(
+        "condition,frame,component,kind,x_px,y_px,normal_x,normal_y,strength,error_px\n",
+    );
+    for p in points {
+        let error = p.error_px.map(|e| format!("{e:.5}")).unwrap_or_default();
+        csv.push_str(&format!(
+            "{},{},{},{},{:.4},{:.4},{:.5},{:.5},{:.6},{}\n",
+            p.condition,
+            p.frame,
+            p.component,
+            p.kind,
+            p.x_px,
+            p.y_px,
+            p.normal_x,
+            p.normal_y,
+            p.strength,
+            error
+        ));
+    }
+    // The error names the file.
+    Ok(write_atomically(path, &csv)?)
 }
 
 /// Options of `contours`.
@@ -148,6 +194,10 @@ pub struct FrameSourceArgs {
     /// linear in transmission after `--response-gamma`).
     #[arg(long)]
     pub no_rim_correction: bool,
+    /// Locate the points by a fit of the predicted edge profile rather than by the corrected
+    /// LoG zero crossing (with predictions and the rim correction).
+    #[arg(long)]
+    pub profile_fit: bool,
     /// Attenuation of the femoral material for the rim correction (mm⁻¹; CoCr 1.12).
     #[arg(long)]
     pub femoral_mu_per_mm: Option<f64>,
@@ -186,6 +236,9 @@ impl FrameSourceArgs {
         }
         if self.no_rim_correction {
             p.rim_correction = false;
+        }
+        if self.profile_fit {
+            p.profile_fit = true;
         }
         Ok(input)
     }

@@ -1,5 +1,7 @@
 //! Accuracy and speed of automatic contour detection on synthetic frames, against the exact
-//! silhouettes at the true poses (distortion off, so the detector sees ideal geometry).
+//! silhouettes at the true poses (distortion off, so the detector sees ideal geometry). The
+//! predictions are the true poses too, or with [`CheckOptions::prediction_error`] a fixed
+//! error off them.
 //!
 //! For every accepted point the signed distance to the true boundary is measured along the
 //! exact boundary's normal at the nearest true boundary point (the registration core's
@@ -9,7 +11,7 @@
 
 use std::time::Instant;
 
-use nalgebra::Point2;
+use nalgebra::{Point2, Point3, Translation3, UnitQuaternion};
 use serde::Serialize;
 
 use crate::contours::ContourPoint;
@@ -18,6 +20,7 @@ use crate::contours::detect::{
     detect_contours_prepared, prepare_predictions,
 };
 use crate::model::Component;
+use crate::pose::Pose;
 use crate::synthetic::silhouette::{ContourPrecision, Silhouette, SilhouetteError};
 use crate::synthetic::world::{SynthSettings, SyntheticWorld, WorldError};
 
@@ -90,6 +93,37 @@ pub struct ContourCheckReport {
     pub conditions: Vec<Condition>,
 }
 
+/// One detected point, or one true boundary point that was not found, for a per-point look at
+/// where the figures are lost (`experiment contour-check --points-csv`).
+#[derive(Debug, Clone, Serialize)]
+pub struct PointRecord {
+    /// `noise-free` or `dose N`.
+    pub condition: String,
+    /// Frame of the chair rise.
+    pub frame: usize,
+    /// `femoral` / `tibial`.
+    pub component: &'static str,
+    /// `accepted` (a detected point) or `missed` (a true boundary point not found).
+    pub kind: &'static str,
+    /// Pixel position (detected, or the true point's).
+    pub x_px: f64,
+    /// Pixel position.
+    pub y_px: f64,
+    /// Outward normal (pixel coordinates, rows down).
+    pub normal_x: f64,
+    /// Outward normal.
+    pub normal_y: f64,
+    /// Edge strength (detector units; 1 for a missed true point).
+    pub strength: f64,
+    /// Signed distance to the true boundary (pixels, + outside; empty if no true point lies
+    /// within 3 px, or for a missed point).
+    pub error_px: Option<f64>,
+}
+
+/// Makes a [`PointRecord`] of a point of one frame and component: its kind, the point and
+/// its signed distance to the true boundary.
+type Recorder<'a> = &'a dyn Fn(&'static str, &ContourPoint, Option<f64>) -> PointRecord;
+
 #[derive(Default)]
 struct Tally {
     accepted: usize,
@@ -102,10 +136,21 @@ struct Tally {
 }
 
 impl Tally {
-    fn add(&mut self, detected: &[ContourPoint], truth: &[ContourPoint]) {
+    /// Adds one frame; with `records`, every accepted point and every missed true point
+    /// (`record` fills in the rest of a record).
+    fn add(
+        &mut self,
+        detected: &[ContourPoint],
+        truth: &[ContourPoint],
+        mut records: Option<(&mut Vec<PointRecord>, Recorder<'_>)>,
+    ) {
         self.accepted += detected.len();
         for p in detected {
-            match signed_distance(&p.pixel, truth) {
+            let d = signed_distance(&p.pixel, truth);
+            if let Some((out, record)) = records.as_mut() {
+                out.push(record("accepted", p, d));
+            }
+            match d {
                 Some(d) if d.abs() <= SPURIOUS_PX => {
                     self.sum += d;
                     self.sum2 += d * d;
@@ -115,14 +160,16 @@ impl Tally {
             }
         }
         self.truth += truth.len();
-        self.found += truth
-            .iter()
-            .filter(|t| {
-                detected
-                    .iter()
-                    .any(|p| (p.pixel - t.pixel).norm_squared() <= FOUND_PX * FOUND_PX)
-            })
-            .count();
+        for t in truth {
+            let found = detected
+                .iter()
+                .any(|p| (p.pixel - t.pixel).norm_squared() <= FOUND_PX * FOUND_PX);
+            if found {
+                self.found += 1;
+            } else if let Some((out, record)) = records.as_mut() {
+                out.push(record("missed", t, None));
+            }
+        }
     }
 
     fn result(&self, component: &str) -> ComponentAccuracy {
@@ -156,13 +203,36 @@ fn signed_distance(p: &Point2<f64>, truth: &[ContourPoint]) -> Option<f64> {
     Some((p - t.pixel).dot(&n))
 }
 
+/// What [`contour_check`] runs.
+#[derive(Debug, Clone, Copy)]
+pub struct CheckOptions {
+    /// Frames of the synthetic chair rise.
+    pub frames: usize,
+    /// Every this many frames are evaluated.
+    pub every: usize,
+    /// With [`DetectorParams::profile_fit`].
+    pub profile_fit: bool,
+    /// Predictions off the true poses by [`prediction_error`], not at them.
+    pub prediction_error: bool,
+}
+
+/// A fixed prediction error, to see the detector work from a pose that is not the truth, as a
+/// warm start is not: 0.6, −0.4, 3 mm along the camera's axes and 0.57°, −0.46°, 0.29° about
+/// them, applied about the component's centroid `centroid_in_camera`.
+pub fn prediction_error(camera_from_model: &Pose, centroid_in_camera: &Point3<f64>) -> Pose {
+    let c = Translation3::from(centroid_in_camera.coords);
+    let about = c * UnitQuaternion::from_euler_angles(0.01, -0.008, 0.005) * c.inverse();
+    Translation3::new(0.6, -0.4, 3.0) * about * camera_from_model
+}
+
 /// Runs the check on every `every`-th frame of the chair rise, noise-free and at the default
-/// dose.
+/// dose; with `points`, collects every accepted and missed point of the predicted bands.
 pub fn contour_check(
-    frames: usize,
-    every: usize,
+    options: &CheckOptions,
+    mut points: Option<&mut Vec<PointRecord>>,
     mut on_frame: impl FnMut(),
 ) -> Result<ContourCheckReport, ContourCheckError> {
+    let CheckOptions { frames, every, .. } = *options;
     let base = SynthSettings {
         frames,
         distortion: false,
@@ -171,6 +241,7 @@ pub fn contour_check(
     let params = DetectorParams {
         response_gamma: base.xray.gamma,
         offset_dn: base.xray.offset_dn,
+        profile_fit: options.profile_fit,
         ..DetectorParams::default()
     };
     let mut conditions = Vec::new();
@@ -183,9 +254,22 @@ pub fn contour_check(
         let mut full = Tally::default();
         let (mut full_ms, mut band_ms) = (Vec::new(), Vec::new());
         let (mut prepare_ms, mut prepared_ms) = (Vec::new(), Vec::new());
+        let condition = if noise {
+            format!("dose {}", settings.xray.dose_quanta)
+        } else {
+            "noise-free".into()
+        };
         for k in (0..frames).step_by(every.max(1)) {
             let frame = world.render_frame(k)?;
-            let t = world.truth()[k];
+            let truth_pose = world.truth()[k];
+            let mut t = truth_pose;
+            if options.prediction_error {
+                let predicted = |mesh: &crate::model::TriMesh, pose: &Pose| {
+                    prediction_error(pose, &(pose * mesh.volume_centroid()))
+                };
+                t.camera_from_femoral = predicted(world.femoral_mesh(), &t.camera_from_femoral);
+                t.camera_from_tibial = predicted(world.tibial_mesh(), &t.camera_from_tibial);
+            }
             let predictions = [
                 Prediction {
                     component: Component::Femoral,
@@ -199,8 +283,12 @@ pub fn contour_check(
                 },
             ];
             let mut truth_points = Vec::new();
-            for p in &predictions {
-                let sil = Silhouette::render(p.mesh, &p.camera_from_model, &scope)?;
+            let true_poses = [
+                truth_pose.camera_from_femoral,
+                truth_pose.camera_from_tibial,
+            ];
+            for (p, pose) in predictions.iter().zip(true_poses) {
+                let sil = Silhouette::render(p.mesh, &pose, &scope)?;
                 truth_points.push(sil.contour_points(&scope, ContourPrecision::Subpixel));
             }
             let t0 = Instant::now();
@@ -221,21 +309,33 @@ pub fn contour_check(
                 .zip(&mut tallies)
             {
                 let truth = &truth_points[if *c == Component::Femoral { 0 } else { 1 }];
-                tally.add(banded.of(*c), truth);
+                let name = c.name();
+                let record = |kind, p: &ContourPoint, error_px| PointRecord {
+                    condition: condition.clone(),
+                    frame: k,
+                    component: name,
+                    kind,
+                    x_px: p.pixel.x,
+                    y_px: p.pixel.y,
+                    normal_x: p.normal_px.x,
+                    normal_y: p.normal_px.y,
+                    strength: p.strength,
+                    error_px,
+                };
+                let records = points
+                    .as_deref_mut()
+                    .map(|out| (out, &record as Recorder<'_>));
+                tally.add(banded.of(*c), truth, records);
             }
             let t0 = Instant::now();
             let whole = detect_contours(&frame, &scope, &params, &[])?;
             full_ms.push(t0.elapsed().as_secs_f64() * 1e3);
             let both: Vec<ContourPoint> = truth_points.concat();
-            full.add(&whole.unassigned, &both);
+            full.add(&whole.unassigned, &both, None);
             on_frame();
         }
         conditions.push(Condition {
-            name: if noise {
-                format!("dose {}", settings.xray.dose_quanta)
-            } else {
-                "noise-free".into()
-            },
+            name: condition,
             per_component: vec![tallies[0].result("femoral"), tallies[1].result("tibial")],
             full_frame: full.result("both (full frame)"),
             full_frame_ms: Summary::of(&full_ms),
