@@ -793,8 +793,9 @@ fn detect_banded(
                 Component::Tibial => set.tibial.push(p),
             }
         }
-        // The edge corrections of the two components on two threads (the profile fit reads
-        // ~100 samples per point).
+        // With the profile fit (~100 samples and ~7 fits of 21 per point) the two
+        // components' corrections run on two threads; without it they take ~0.1 ms, less than
+        // starting a thread.
         let mut jobs: Vec<(&RimTable, &mut Vec<ContourPoint>)> = Vec::new();
         let (mut femoral, mut tibial) = (Some(&mut set.femoral), Some(&mut set.tibial));
         for p in prepared {
@@ -806,11 +807,16 @@ fn detect_banded(
                 jobs.push((rim, points));
             }
         }
-        stats.faint_rim += on_own_threads_mut(&mut jobs, |(rim, points)| {
+        let correct = |(rim, points): &mut (&RimTable, &mut Vec<ContourPoint>)| {
             rim.correct(points, &linear, scope)
-        })
-        .into_iter()
-        .sum::<usize>();
+        };
+        stats.faint_rim += if params.profile_fit {
+            on_own_threads_mut(&mut jobs, correct)
+                .into_iter()
+                .sum::<usize>()
+        } else {
+            jobs.iter_mut().map(correct).sum::<usize>()
+        };
     }
     stats.accepted = set.femoral.len() + set.tibial.len() + set.unassigned.len();
     set.stats = stats;

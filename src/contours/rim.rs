@@ -307,19 +307,14 @@ pub fn edge_offset_and_profile(
     let n = normal_px.try_normalize(1e-12)?;
     let transmission = transmission_along(lengths, pixel, &n, model.mu_per_mm);
     let offset = zero_crossing_offset_px(&transmission, model)?;
-    let sigma_px = (model.blur_px * model.blur_px + SAMPLING_VARIANCE_PX2).sqrt();
-    let sharp = blurred(&transmission, sigma_px);
-    let soft = blurred(
-        &transmission,
-        (sigma_px * sigma_px + EXTRA_BLUR_VARIANCE_PX2).sqrt(),
-    );
-    let samples = sharp.iter().map(|&v| v as f32).collect();
-    let softer_by = soft
-        .iter()
-        .zip(&sharp)
-        .map(|(a, b)| (a - b) as f32)
-        .collect();
-    Some((offset, EdgeProfile { samples, softer_by }))
+    let variance_px2 = model.blur_px * model.blur_px + SAMPLING_VARIANCE_PX2;
+    let levels = ADDED_BLUR_PX2.map(|added| {
+        blurred(&transmission, (variance_px2 + added).sqrt())
+            .into_iter()
+            .map(|v| v as f32)
+            .collect()
+    });
+    Some((offset, EdgeProfile { levels }))
 }
 
 /// Where the LoG's zero crossing falls on a traced `transmission` (see [`edge_offset_px`]).
@@ -381,36 +376,37 @@ const SAMPLING_VARIANCE_PX2: f64 = 1.0 / 12.0 + 1.0 / 6.0;
 /// ([`fit_edge_offset_px`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct EdgeProfile {
-    /// At the offsets [`s_of`] from the silhouette point, along its normal.
-    samples: Vec<f32>,
-    /// What a further blur of [`EXTRA_BLUR_VARIANCE_PX2`] adds to them.
-    softer_by: Vec<f32>,
+    /// At the offsets [`s_of`] from the silhouette point, along its normal, with each of the
+    /// [`ADDED_BLUR_PX2`] added.
+    levels: [Vec<f32>; 3],
 }
 
-/// The most blur, beyond the system's, that [`fit_edge_offset_px`] allows a frame to add (px²):
-/// resampling a frame bilinearly (the distortion correction) adds up to ¼ px² where a source
-/// position falls between pixels, varying over the frame, and a model sharper than the frame
-/// moves the fitted position of a rounded rim inward (on the synthetic rise, the femoral depth
-/// 0.4 mm too far from the focus).
-pub const EXTRA_BLUR_VARIANCE_PX2: f64 = 0.3;
+/// Blur the frame may add to the system's (variance, px²), which [`fit_edge_offset_px`] takes
+/// the best of: each bilinear resampling of a frame adds up to ¼ px², varying over the frame
+/// with where its source positions fall between pixels (the distortion correction does one,
+/// and the synthetic world renders its distortion with another), and a model sharper than the
+/// frame moves the fitted position of a rounded rim inward (on the synthetic rise, with only
+/// the sampling's own blur modelled, the femoral depth 0.4 mm too far from the focus).
+pub const ADDED_BLUR_PX2: [f64; 3] = [0.0, 0.25, 0.5];
 
 impl EdgeProfile {
-    /// The profile at `s_px` from the silhouette point (linear between samples, held beyond
-    /// the ends), and what a further blur of [`EXTRA_BLUR_VARIANCE_PX2`] adds to it there.
-    pub fn at(&self, s_px: f64) -> (f64, f64) {
-        let value = |k: usize| (self.samples[k] as f64, self.softer_by[k] as f64);
+    /// The profile at `s_px` from the silhouette point at each of the [`ADDED_BLUR_PX2`]
+    /// (linear between samples, held beyond the ends).
+    pub fn at(&self, s_px: f64) -> [f64; 3] {
         let x = (s_px + HALF_LENGTH_PX) / STEP_PX - 0.5;
-        let last = self.samples.len() - 1;
-        if x <= 0.0 {
-            return value(0);
-        }
-        let i = x.floor() as usize;
-        if i >= last {
-            return value(last);
-        }
-        let f = x - i as f64;
-        let ((a0, a1), (b0, b1)) = (value(i), value(i + 1));
-        (a0 + f * (b0 - a0), a1 + f * (b1 - a1))
+        let last = self.levels[0].len() - 1;
+        let (i, f) = if x <= 0.0 {
+            (0, 0.0)
+        } else if x.floor() as usize >= last {
+            (last, 0.0)
+        } else {
+            (x.floor() as usize, x - x.floor())
+        };
+        let j = (i + 1).min(last);
+        self.levels.each_ref().map(|v| {
+            let (a, b) = (v[i] as f64, v[j] as f64);
+            a + f * (b - a)
+        })
     }
 }
 
@@ -435,18 +431,15 @@ pub fn fit_edge_offset_px(
     let s = |i: usize| s0_px + i as f64 * step_px;
     let yy: f64 = observed.iter().map(|y| y * y).sum();
     // Residual sum of squares of the best level and slope for a given δ, and the level. The
-    // frame's own added blur is not known: the best of none, half and all of the allowed
-    // extra is taken (a nuisance parameter, so that it does not move the edge), all three
-    // from one pass over the samples. (A free linear term `c₂·M₁` instead, unbounded, let the
-    // noise in: 0.353 px RMS on the tibial tray at the default dose against 0.298.)
-    const SOFTER: [f64; 3] = [0.0, 0.5, 1.0];
+    // frame's own added blur is not known: the best of the [`ADDED_BLUR_PX2`] is taken (a
+    // nuisance parameter, so that it does not move the edge), all from one pass over the
+    // samples. (A free linear blur term `c₂·∂M/∂σ²` instead, unbounded, let the noise in:
+    // 0.353 px RMS on the tibial tray at the default dose against 0.298.)
     let rss = |delta: f64| -> (f64, f64) {
         let mut sums = [[0.0f64; 5]; 3];
         for (i, &y) in observed.iter().enumerate() {
             let si = s(i);
-            let (m0, m1) = profile.at(si - delta);
-            for (sum, softer) in sums.iter_mut().zip(SOFTER) {
-                let m = m0 + softer * m1;
+            for (sum, m) in sums.iter_mut().zip(profile.at(si - delta)) {
                 let sm = si * m;
                 sum[0] += m * m;
                 sum[1] += m * sm;
@@ -781,23 +774,26 @@ mod tests {
             edge_offset_and_profile(&l, &side.pixel, &side.normal_px, &model).expect("an edge");
         let (start, step, count) = (-5.0, 0.5, 21);
         // The frame: tissue 0.6 rising 2 % a pixel outward, times the metal's profile moved
-        // by `moved_px` and blurred further by `softer` of the allowed extra.
+        // by `moved_px` and blurred further: `softer` 0, 1, 2 are the fit's levels, 0.5 lies
+        // between the first two (a mean of the profiles).
         let frame = |moved_px: f64, softer: f64| -> Vec<f64> {
             (0..count)
                 .map(|i| {
                     let si = start + i as f64 * step;
-                    let (m0, m1) = profile.at(si - moved_px);
-                    (0.6 + 0.012 * si) * (m0 + softer * m1)
+                    let m = profile.at(si - moved_px);
+                    let k = (softer.floor() as usize).min(1);
+                    let f = softer - k as f64;
+                    (0.6 + 0.012 * si) * (m[k] + f * (m[k + 1] - m[k]))
                 })
                 .collect()
         };
         for (moved_px, softer, tolerance_px) in [
             (0.0, 0.0, 0.01),
-            (0.37, 0.5, 0.01),
-            (-0.8, 1.0, 0.01),
+            (0.37, 1.0, 0.01),
+            (-0.8, 2.0, 0.01),
             (1.2, 0.0, 0.01),
             // Between the fit's levels: still within a few hundredths.
-            (-0.3, 0.25, 0.04),
+            (-0.3, 0.5, 0.04),
         ] {
             let d = fit_edge_offset_px(&profile, &frame(moved_px, softer), start, step)
                 .expect("a fit within the range");
