@@ -163,6 +163,9 @@ pub struct FramesCheckArgs {
     /// Detect contours without the rim correction.
     #[arg(long)]
     pub no_rim_correction: bool,
+    /// Locate contour points by the profile fit.
+    #[arg(long)]
+    pub profile_fit: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -176,6 +179,7 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
         tracking: args.tracking,
         robust: args.robust,
         rim_correction: !args.no_rim_correction,
+        profile_fit: args.profile_fit,
     };
     let report = fluorotrack::experiment::frames_check::frames_check(&options, || bar.inc(1))
         .context("frames-check")?;

@@ -95,6 +95,8 @@ pub struct FramesCheckOptions {
     pub robust: crate::registration::lm::Robust,
     /// Correct the contours' rim bias ([`crate::contours::rim`]).
     pub rim_correction: bool,
+    /// Locate contour points by the profile fit ([`DetectorParams::profile_fit`]).
+    pub profile_fit: bool,
 }
 
 /// What `experiment frames-check` prints.
@@ -152,6 +154,7 @@ pub fn frames_check(
         response_gamma: settings.xray.gamma,
         offset_dn: settings.xray.offset_dn,
         rim_correction: options.rim_correction,
+        profile_fit: options.profile_fit,
         ..DetectorParams::default()
     };
     let map_params = DistanceMapParams::default();
