@@ -2537,7 +2537,7 @@ mod tests {
         );
         assert!(rms(&fitted) < rms(&zero_crossing));
         // The metal box at the default dose: a sharp step, which the zero crossing already
-        // locates without bias; the fit's noise is no larger (measured 0.135 against 0.136 px).
+        // locates without bias; the fit's noise is no smaller (measured 0.140 against 0.136 px).
         let (frame, mesh, pose) = box_frame(true);
         let prediction = [Prediction {
             component: Component::Femoral,
