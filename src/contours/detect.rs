@@ -1354,15 +1354,16 @@ struct RimTable {
 }
 
 /// The profile fit's samples across an edge reach this far to each side of the start
-/// (pixels): far enough for the levels on both sides to be read through the noise (±4 px gave
-/// 0.31 px RMS on the tibial tray at the default dose, ±5 px 0.29, ±6 px 0.28 but 0.156 px
-/// noise-free against 0.147, as the profile of one point stands for a longer stretch)…
+/// (pixels): far enough for the levels on both sides to be read through the noise. Measured on
+/// the tibial tray before the fit had its blur levels, at the default dose / noise-free: ±4 px
+/// 0.31 / 0.139 px RMS, ±5 px 0.29 / 0.147, ±6 px 0.275 / 0.153 (one point's profile then
+/// stands for a longer stretch of a changing edge)…
 const FIT_HALF_WIDTH_PX: f64 = 5.0;
 /// …every this many pixels…
 const FIT_STEP_PX: f64 = 0.5;
 /// …on this many lines to each side of the point, one pixel apart along the edge: about the
-/// stretch the LoG's Gaussian averages (three lines each side: 0.283 px at dose but 0.151 px
-/// noise-free on the tray, where its outline turns within them).
+/// stretch the LoG's Gaussian averages (with ±4 px, three lines each side gave 0.283 px at dose
+/// but 0.151 px noise-free on the tray, where its outline turns within them).
 const FIT_ALONG_LINES: i32 = 2;
 
 impl RimTable {

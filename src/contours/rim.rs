@@ -417,11 +417,11 @@ pub const FIT_RANGE_PX: f64 = 1.5;
 /// `observed` samples were taken around, by least squares of `I(sᵢ) = (c₀ + c₁·sᵢ)·M(sᵢ − δ)`
 /// over `|δ| ≤` [`FIT_RANGE_PX`]: the frame is metal × tissue (Beer–Lambert), the metal's
 /// profile `M` is the [`EdgeProfile`] and the tissue is a level with a slope. `observed[i]`
-/// is the linearised frame at `sᵢ = s0_px + i·step_px`. The LoG zero crossing locates an edge
-/// with a Gaussian wider than the system's blur, which averages in noise; the fit weighs each
-/// sample by how much the modelled edge changes there, and takes the rim's shape and the
-/// tissue's slope into the model rather than correcting for them. `None` when the best fit
-/// lies at the end of the range, or the tissue level comes out non-positive.
+/// is the linearised frame at `sᵢ = s0_px + i·step_px`. Unlike the corrected LoG zero
+/// crossing, the fit takes the rim's shape and the tissue's slope into the model rather than
+/// correcting for them afterwards, which removes the tail where the tissue beyond an edge is
+/// not a straight slope; on a sharp edge in noise it locates no better. `None` when the best
+/// fit lies beyond the range, or the tissue level comes out non-positive.
 pub fn fit_edge_offset_px(
     profile: &EdgeProfile,
     observed: &[f64],
