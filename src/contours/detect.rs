@@ -2464,10 +2464,10 @@ mod tests {
         (mesh, pose)
     }
 
-    #[test]
-    fn rim_correction_removes_most_of_the_bias_of_a_thin_tilted_plate() {
-        // A 2 mm titanium plate turned 45° about the image's vertical axis: at its left and
-        // right ends the path grows from 0 over ~3 px, so the visible edge lies inside.
+    /// The signed distances of the points detected on the noise-free [`tilted_plate`] of
+    /// titanium, predicted at its pose, with `p` (its attenuation and a metal ratio for
+    /// titanium set).
+    fn tilted_plate_distances(p: DetectorParams) -> Vec<f64> {
         let (mesh, pose) = tilted_plate();
         let mu = crate::synthetic::xray::mu_per_mm::TITANIUM;
         let frame = render_one(&mesh, pose, mu, false, 5);
@@ -2476,16 +2476,25 @@ mod tests {
             mesh: &mesh,
             camera_from_model: pose,
         }];
+        let p = DetectorParams {
+            tibial_mu_per_mm: mu,
+            metal_ratio: 0.8,
+            ..p
+        };
+        let set = detect_contours(&frame, &scope(), &p, &prediction).unwrap();
+        assert!(set.tibial.len() > 100, "{:?}", set.stats);
+        distances(&set.tibial, &mesh, &pose)
+    }
+
+    #[test]
+    fn rim_correction_removes_most_of_the_bias_of_a_thin_tilted_plate() {
+        // A 2 mm titanium plate turned 45° about the image's vertical axis: at its left and
+        // right ends the path grows from 0 over ~3 px, so the visible edge lies inside.
         let bias = |rim_correction: bool| {
-            let p = DetectorParams {
+            let d = tilted_plate_distances(DetectorParams {
                 rim_correction,
-                tibial_mu_per_mm: mu,
-                metal_ratio: 0.8,
                 ..params()
-            };
-            let set = detect_contours(&frame, &scope(), &p, &prediction).unwrap();
-            assert!(set.tibial.len() > 100, "{:?}", set.stats);
-            let d = distances(&set.tibial, &mesh, &pose);
+            });
             d.iter().sum::<f64>() / d.len() as f64
         };
         let (off, on) = (bias(false), bias(true));
@@ -2499,23 +2508,11 @@ mod tests {
         let rms = |d: &[f64]| (d.iter().map(|x| x * x).sum::<f64>() / d.len() as f64).sqrt();
         // The thin tilted titanium plate, noise-free: the rim the zero crossing's correction
         // models only through its offset.
-        let (mesh, pose) = tilted_plate();
-        let mu = crate::synthetic::xray::mu_per_mm::TITANIUM;
-        let frame = render_one(&mesh, pose, mu, false, 5);
-        let prediction = [Prediction {
-            component: Component::Tibial,
-            mesh: &mesh,
-            camera_from_model: pose,
-        }];
         let plate = |profile_fit: bool| {
-            let p = DetectorParams {
+            tilted_plate_distances(DetectorParams {
                 profile_fit,
-                tibial_mu_per_mm: mu,
-                metal_ratio: 0.8,
                 ..params()
-            };
-            let set = detect_contours(&frame, &scope(), &p, &prediction).unwrap();
-            distances(&set.tibial, &mesh, &pose)
+            })
         };
         let (zero_crossing, fitted) = (plate(false), plate(true));
         let mean = |d: &[f64]| d.iter().sum::<f64>() / d.len() as f64;

@@ -684,6 +684,34 @@ mod tests {
         assert_eq!(l.length_mm(&(centre + Vector2::new(200.0, 0.0))), 0.0);
     }
 
+    /// A plate 20 × 20 mm and `half_thickness_mm` × 2 thick, turned 45° about the image's
+    /// vertical axis 800 mm from the focus: its path lengths and the silhouette point on its
+    /// left or right side nearest the image centre's row.
+    fn tilted_plate_side(half_thickness_mm: f64) -> (PathLengths, ContourPoint) {
+        let s = scope();
+        let tilt = Pose::from_parts(
+            Translation3::new(0.0, 0.0, -800.0),
+            UnitQuaternion::from_euler_angles(0.0, 45f64.to_radians(), 0.0),
+        );
+        let thin = cuboid(Vector3::new(10.0, 10.0, half_thickness_mm));
+        let l = PathLengths::new(&thin, &tilt, &s).expect("projects");
+        let sil =
+            crate::synthetic::silhouette::Silhouette::render(&thin, &tilt, &s).expect("renders");
+        let pts = sil.contour_points(&s, crate::synthetic::silhouette::ContourPrecision::Subpixel);
+        let centre = s.image_mm_to_pixel(&Point2::new(0.0, 0.0));
+        let side = pts
+            .iter()
+            .filter(|p| p.normal_px.x.abs() > 0.9)
+            .min_by(|a, b| {
+                (a.pixel.y - centre.y)
+                    .abs()
+                    .total_cmp(&(b.pixel.y - centre.y).abs())
+            })
+            .copied()
+            .expect("a side point");
+        (l, side)
+    }
+
     #[test]
     fn opaque_edges_have_no_offset_and_thin_rims_are_seen_inside() {
         let s = scope();
@@ -715,24 +743,7 @@ mod tests {
         assert!(d.abs() < 0.05, "opaque edge offset {d}");
         // The same box turned so its side is a wedge: the path grows linearly from the rim,
         // the transmission falls gradually and the steepest point lies inside.
-        let tilt = Pose::from_parts(
-            Translation3::new(0.0, 0.0, -800.0),
-            UnitQuaternion::from_euler_angles(0.0, 45f64.to_radians(), 0.0),
-        );
-        let thin = cuboid(Vector3::new(10.0, 10.0, 0.5));
-        let l = PathLengths::new(&thin, &tilt, &s).expect("projects");
-        let sil =
-            crate::synthetic::silhouette::Silhouette::render(&thin, &tilt, &s).expect("renders");
-        let pts = sil.contour_points(&s, crate::synthetic::silhouette::ContourPrecision::Subpixel);
-        let side = pts
-            .iter()
-            .filter(|p| p.normal_px.x.abs() > 0.9)
-            .min_by(|a, b| {
-                (a.pixel.y - centre.y)
-                    .abs()
-                    .total_cmp(&(b.pixel.y - centre.y).abs())
-            })
-            .expect("a side point");
+        let (l, side) = tilted_plate_side(0.5);
         let weak = EdgeModel {
             mu_per_mm: 0.1,
             ..model
@@ -745,26 +756,7 @@ mod tests {
     fn the_profile_fit_finds_a_moved_rim_on_sloping_tissue_whatever_the_added_blur() {
         // The rounded rim of a thin titanium plate turned 45°: an asymmetric profile, whose
         // position a model of the wrong sharpness would move.
-        let s = scope();
-        let tilt = Pose::from_parts(
-            Translation3::new(0.0, 0.0, -800.0),
-            UnitQuaternion::from_euler_angles(0.0, 45f64.to_radians(), 0.0),
-        );
-        let thin = cuboid(Vector3::new(10.0, 10.0, 1.0));
-        let l = PathLengths::new(&thin, &tilt, &s).expect("projects");
-        let sil =
-            crate::synthetic::silhouette::Silhouette::render(&thin, &tilt, &s).expect("renders");
-        let pts = sil.contour_points(&s, crate::synthetic::silhouette::ContourPrecision::Subpixel);
-        let centre = s.image_mm_to_pixel(&Point2::new(0.0, 0.0));
-        let side = pts
-            .iter()
-            .filter(|p| p.normal_px.x.abs() > 0.9)
-            .min_by(|a, b| {
-                (a.pixel.y - centre.y)
-                    .abs()
-                    .total_cmp(&(b.pixel.y - centre.y).abs())
-            })
-            .expect("a side point");
+        let (l, side) = tilted_plate_side(1.0);
         let model = EdgeModel {
             mu_per_mm: crate::synthetic::xray::mu_per_mm::TITANIUM,
             blur_px: 0.75,
