@@ -21,6 +21,11 @@
 //! along the normal of its nearest predicted point. The attenuation `μ` is the material's
 //! (settable per component: CoCr, titanium) and the blur the system's (settable, or the
 //! synthetic world's); both describe the imaging chain, not the frame being measured.
+//!
+//! Opt-in ([`crate::contours::detect::DetectorParams::profile_fit`]): rather than moving the
+//! zero crossing by `−δ`, the same traced profile, blurred by the system only
+//! ([`EdgeProfile`]), is fitted to the frame across the point ([`fit_edge_offset_px`]). It
+//! locates the points better, but the tracked tibial depth is worse with it (README).
 
 use nalgebra::{Point2, Point3, Vector2, Vector3};
 
