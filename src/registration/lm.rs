@@ -288,6 +288,28 @@ pub fn solve(
     hints: Hints<'_>,
     params: &LmParams,
 ) -> LmOutcome {
+    solve_confirming(cost, start, hints, params, None, MAX_CONFIRMED_RESTARTS)
+}
+
+/// How often a solve goes on after its final global check found better ray minima
+/// ([`LmParams::final_global_check`]). A basin change is re-fitted at once; what the check
+/// still finds after that is the two ray searches (the warm one LM iterates with and the
+/// sparse global one) disagreeing on a few rays' minima by 1–30 µm (measured on the real
+/// JTML frames). Going on for those ended each re-fit where the last one had, found the same
+/// rays again, and ran every robust registration of those frames, and frames 3 and 9 of the
+/// synthetic rise, into the iteration limit at a settled pose.
+const MAX_CONFIRMED_RESTARTS: usize = 2;
+
+/// [`solve`], in robust phase `phase` (the first of `params.robust` when `None`), going on
+/// after the final check at most `restarts` more times.
+fn solve_confirming(
+    cost: &mut RayCost<'_>,
+    start: &Pose,
+    hints: Hints<'_>,
+    params: &LmParams,
+    phase: Option<Phase>,
+    restarts: usize,
+) -> LmOutcome {
     let aid_available = params.silhouette_aid && cost.has_silhouette_aid();
     let mut coarse = params.lock_depth_first || aid_available;
     let locked = |coarse: bool| params.lock_depth_always || (coarse && params.lock_depth_first);
@@ -298,10 +320,10 @@ pub fn solve(
     let mut ev = Evaluation::default();
     cost.evaluate_stage_into(&pose, hints, aided(coarse), &mut ev);
     let mut evaluations = 1;
-    let mut phase = match params.robust {
+    let mut phase = phase.unwrap_or(match params.robust {
         Robust::None => Phase::Plain,
         Robust::HuberThenTukey => Phase::Huber,
-    };
+    });
     let mut w = Vec::new();
     weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
     let (mut a, mut b, mut f) = normal_equations(&ev, &w, params.residual_cap_mm);
@@ -499,7 +521,11 @@ pub fn solve(
         .any(|(g, l)| g < &(l - 1e-3));
     if improved {
         ev = check;
-        if iterations < params.max_iterations {
+        if restarts == 0 {
+            // The pose stands; its residuals are the check's (the lower minima, at the same
+            // pose), and so are the weights.
+            weights_for(phase, &ev.residuals, params.min_sigma_mm, &mut w);
+        } else if iterations < params.max_iterations {
             let rest = LmParams {
                 max_iterations: params.max_iterations - iterations,
                 lock_depth_first: false,
@@ -507,7 +533,15 @@ pub fn solve(
                 ..*params
             };
             let lambdas = ev.lambdas.clone();
-            let mut again = solve(cost, &pose, Hints::From(&lambdas), &rest);
+            // Re-fitted in the robust phase it ended in: the earlier phases only led there.
+            let mut again = solve_confirming(
+                cost,
+                &pose,
+                Hints::From(&lambdas),
+                &rest,
+                Some(phase),
+                restarts - 1,
+            );
             again.iterations += iterations;
             again.evaluations += evaluations;
             return again;
