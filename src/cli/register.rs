@@ -34,6 +34,13 @@ pub struct RegisterArgs {
     /// Write `DIR/femoral.jts` and `DIR/tibial.jts` (one row each).
     #[arg(long)]
     pub jts_dir: Option<PathBuf>,
+    /// Robust weights of the fits: Huber→Tukey, as the tracker uses, or `none` for the
+    /// paper's plain least squares. Real frames hold edges the model does not explain (bone,
+    /// a wire across the knee): on the three JTML frames plain least squares puts frame
+    /// 0180's tibia 31° off, Huber→Tukey registers all six components within 0.5 mm / 1° of
+    /// the reference (`fluorotrack experiment jtml-frames`).
+    #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::HuberThenTukey)]
+    pub robust: fluorotrack::registration::lm::Robust,
 }
 
 /// Runs `register`.
@@ -92,15 +99,11 @@ pub fn register_cmd(args: RegisterArgs) -> Result<()> {
             start: *start,
         })
         .collect();
+    let mut registration = RegistrationParams::default();
+    registration.lm.robust = args.robust;
     let t0 = Instant::now();
-    let (outcomes, contours) = register_frame(
-        &frame,
-        &scope,
-        &params,
-        &components,
-        &RegistrationParams::default(),
-    )
-    .with_context(|| format!("registration on {}", args.source.frame.display()))?;
+    let (outcomes, contours) = register_frame(&frame, &scope, &params, &components, &registration)
+        .with_context(|| format!("registration on {}", args.source.frame.display()))?;
     println!(
         "{}: contours femoral {} points, tibial {}; {:.0} ms",
         args.source.frame.display(),
@@ -264,9 +267,10 @@ pub struct JtmlFramesArgs {
     /// Attenuation of the tibial material for the rim correction (mm⁻¹).
     #[arg(long)]
     pub tibial_mu_per_mm: Option<f64>,
-    /// Robust weights of the registration (measured on these frames: Huber→Tukey registers 2
-    /// of 6 components, plain least squares 4).
-    #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::None)]
+    /// Robust weights of the registration, as `register` and the tracker use them (measured
+    /// on these frames: Huber→Tukey registers all six components within 0.5 mm / 1° of the
+    /// reference; plain least squares, `none`, puts frame 0180's tibia 31° off).
+    #[arg(long, value_enum, default_value_t = fluorotrack::registration::lm::Robust::HuberThenTukey)]
     pub robust: fluorotrack::registration::lm::Robust,
     /// Print one JSON object instead of a table.
     #[arg(long)]
