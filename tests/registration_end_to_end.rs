@@ -771,3 +771,86 @@ fn a_refinement_with_its_mirror_fits_made_ahead_matches_one_that_makes_them() {
         near_mirror_fits_of(&mut cost, &fit.pose, &fit.evaluation.lambdas, &off, &lm).is_none()
     );
 }
+
+/// The mirror check of a single-frame registration: a mirror-symmetric plate turned 3° out of
+/// the image plane, far from the focus (3.4 m), has a mirror pose 7° away whose silhouette
+/// differs only by the little perspective left (RMSD 0.047 mm on exact contours), and it is
+/// reported; the built-in tray's mirror minimum (view 0 of the sweep at 850 mm: 0.15 mm,
+/// against 0.007 at the truth) and the femoral component's (0.43 mm) are clearly worse and
+/// are not.
+#[test]
+fn a_mirror_pose_is_reported_only_where_it_fits_about_as_well() {
+    use fluorotrack::registration::mirror_ambiguity;
+    let params = RegistrationParams::default();
+    // A 60 × 10 × 40 mm plate, outward oriented.
+    let corner = |i: usize| {
+        Point3::new(
+            if i & 1 != 0 { 30.0 } else { -30.0 },
+            if i & 2 != 0 { 5.0 } else { -5.0 },
+            if i & 4 != 0 { 20.0 } else { -20.0 },
+        )
+    };
+    let quads = [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ];
+    let soup: Vec<[Point3<f64>; 3]> = quads
+        .iter()
+        .flat_map(|q| {
+            [
+                [corner(q[0]), corner(q[1]), corner(q[2])],
+                [corner(q[0]), corner(q[2]), corner(q[3])],
+            ]
+        })
+        .collect();
+    let plate = TriMesh::from_soup(&soup);
+    plate.validate("plate").expect("the plate is closed");
+    let plate_map = DistanceMap::build(
+        &plate,
+        &DistanceMapParams {
+            fine_spacing_mm: 0.25,
+            ..Default::default()
+        },
+    )
+    .expect("plate map");
+    let turned = Pose::from_parts(
+        Translation3::new(10.0, -5.0, -4.0 * DISTANCE_MM),
+        nalgebra::UnitQuaternion::from_euler_angles(0.05, 0.03, 0.1),
+    );
+    let cases: [(&str, &TriMesh, &DistanceMap, Pose, bool); 3] = [
+        ("plate", &plate, &plate_map, turned, true),
+        (
+            "tibial view 0",
+            &fixture(Component::Tibial).mesh,
+            &fixture(Component::Tibial).map,
+            view_pose(Component::Tibial, 0, VIEWS, DISTANCE_MM),
+            false,
+        ),
+        (
+            "femoral view 0",
+            &fixture(Component::Femoral).mesh,
+            &fixture(Component::Femoral).map,
+            view_pose(Component::Femoral, 0, VIEWS, DISTANCE_MM),
+            false,
+        ),
+    ];
+    for (what, mesh, map, truth, expect) in cases {
+        let points = exact_contours(mesh, &truth);
+        let mut cost = RayCost::new(map, &scope(), &points);
+        let reg = register(&mut cost, &truth, Method::Proposed, &params)
+            .unwrap_or_else(|e| panic!("{what}: {e}"));
+        let found = mirror_ambiguity(&mut cost, &reg, &params);
+        match (&found, expect) {
+            (Some(m), true) => assert!(
+                m.angle_deg > 1.0 && m.rmsd_mm <= 1.1 * params.contour_noise_mm.max(reg.rmsd_mm),
+                "{what}: {m:?}"
+            ),
+            (None, false) => {}
+            _ => panic!("{what}: a mirror expected: {expect}, found {found:?}"),
+        }
+    }
+}

@@ -10,8 +10,9 @@ use clap::Args;
 use fluorotrack::imaging::jointtrack::{read_euler312, write_euler312};
 use fluorotrack::model::Component;
 use fluorotrack::pose::euler312_from_pose;
-use fluorotrack::registration::RegistrationParams;
+use fluorotrack::registration::cost::RayCost;
 use fluorotrack::registration::frame::{ComponentInput, register_frame};
+use fluorotrack::registration::{RegistrationParams, mirror_ambiguity};
 
 use super::contours::{FrameInput, FrameSourceArgs};
 
@@ -112,7 +113,7 @@ pub fn register_cmd(args: RegisterArgs) -> Result<()> {
         t0.elapsed().as_secs_f64() * 1e3
     );
     let mut failures = Vec::new();
-    for outcome in outcomes {
+    for (outcome, (_, mesh, map, _)) in outcomes.into_iter().zip(&inputs) {
         let name = outcome.component.name();
         match outcome.result {
             Ok(r) => {
@@ -132,6 +133,11 @@ pub fn register_cmd(args: RegisterArgs) -> Result<()> {
                     std::fs::create_dir_all(dir)
                         .with_context(|| format!("cannot create {}", dir.display()))?;
                     write_euler312(&dir.join(format!("{name}.jts")), &[r.pose])?;
+                }
+                let mut cost = RayCost::new(map, &scope, contours.of(outcome.component))
+                    .with_silhouette_aid(mesh);
+                if let Some(m) = mirror_ambiguity(&mut cost, &r, &registration) {
+                    println!("    {}", mirror_note(&m));
                 }
             }
             Err(e) => failures.push(format!("{name}: not registered: {e}")),
@@ -330,8 +336,13 @@ pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
             (None, Some(f)) => format!("not registered: {f}"),
             (None, None) => String::new(),
         };
+        let mirror = r
+            .mirror
+            .as_ref()
+            .map(|m| format!("; {}", mirror_note(m)))
+            .unwrap_or_default();
         println!(
-            "  {} {:<8} {:4} points, label boundary within 2 px {:5.1} %, RMSD at the reference {:.3} mm;  {fit}",
+            "  {} {:<8} {:4} points, label boundary within 2 px {:5.1} %, RMSD at the reference {:.3} mm;  {fit}{mirror}",
             r.frame,
             r.component,
             r.points,
@@ -340,4 +351,12 @@ pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// What a user is told of a [`MirrorAmbiguity`].
+fn mirror_note(m: &fluorotrack::registration::MirrorAmbiguity) -> String {
+    format!(
+        "a near-mirror pose {:.1}° away ({:.1} mm) fits about as well (RMSD {:.3} against {:.3} mm): this frame alone cannot tell them apart",
+        m.angle_deg, m.centroid_distance_mm, m.rmsd_mm, m.registered_rmsd_mm
+    )
 }

@@ -19,10 +19,10 @@ use crate::imaging::jointtrack::read_calibration;
 use crate::imaging::{FrameError, GrayFrame};
 use crate::model::Component;
 use crate::pose::{Pose, PoseError};
-use crate::registration::RegistrationParams;
 use crate::registration::cost::RayCost;
 use crate::registration::distance_map::{DistanceMap, DistanceMapError, DistanceMapParams};
 use crate::registration::frame::{ComponentInput, register_frame};
+use crate::registration::{MirrorAmbiguity, RegistrationParams, mirror_ambiguity};
 
 /// A label boundary pixel counts as found with an accepted point this near (pixels).
 pub const FOUND_PX: f64 = 2.0;
@@ -76,6 +76,9 @@ pub struct JtmlComponentResult {
     pub rmsd_at_reference_mm: f64,
     /// Contour points the final fit used.
     pub fit_points: usize,
+    /// A near-mirror pose that fits those contours about as well, if there is one
+    /// ([`mirror_ambiguity`]).
+    pub mirror: Option<MirrorAmbiguity>,
     /// Why there is no pose.
     pub failure: Option<String>,
 }
@@ -152,12 +155,10 @@ pub fn jtml_frames(
                 start: offset_start(&reference[c]),
             })
             .collect();
-        let (outcomes, _) =
-            register_frame(&frame, &scope, params, &inputs, registration).map_err(|source| {
-                JtmlFramesError::Contours {
-                    frame: name.to_string(),
-                    source,
-                }
+        let (outcomes, fitted) = register_frame(&frame, &scope, params, &inputs, registration)
+            .map_err(|source| JtmlFramesError::Contours {
+                frame: name.to_string(),
+                source,
             })?;
         for (c, component) in components.iter().enumerate() {
             let label = crate::experiment::jtml::read_label_boundary(
@@ -193,6 +194,7 @@ pub fn jtml_frames(
                     RayCost::new(&maps[c], &scope, points).rmsd_mm(&reference[c])
                 },
                 fit_points: outcome.points,
+                mirror: None,
                 failure: None,
             };
             match &outcome.result {
@@ -203,6 +205,9 @@ pub fn jtml_frames(
                     row.in_plane_mm = Some(e.in_plane_mm());
                     row.max_rotation_deg = Some(d[3].abs().max(d[4].abs()).max(d[5].abs()));
                     row.rmsd_mm = Some(r.rmsd_mm);
+                    let mut cost = RayCost::new(&maps[c], &scope, fitted.of(*component))
+                        .with_silhouette_aid(&data.meshes[c]);
+                    row.mirror = mirror_ambiguity(&mut cost, r, registration);
                 }
                 Err(e) => row.failure = Some(e.to_string()),
             }

@@ -714,6 +714,91 @@ fn finish_stages(
     fine
 }
 
+/// A pose that fits a registration's contours about as well as the registration itself:
+/// the near-mirror ambiguity of a single view ([`mirror_candidates`]), which the image alone
+/// cannot settle. On the real JTML frames the tibial tray's mirror lies 27–31° away (mostly
+/// about the camera's x axis) and fits within a few percent; which of the two a fit from a
+/// start 2° off ends in depends on details of the contours.
+#[derive(Debug, Clone, Serialize)]
+pub struct MirrorAmbiguity {
+    /// The fit from the mirror pose.
+    #[serde(skip)]
+    pub pose: Pose,
+    /// Its RMSD (mm; over the robust inliers when the registration was robust).
+    pub rmsd_mm: f64,
+    /// The registration's RMSD, measured the same way (mm).
+    pub registered_rmsd_mm: f64,
+    /// Rotation between the two (deg).
+    pub angle_deg: f64,
+    /// Distance between the two centroids (mm).
+    pub centroid_distance_mm: f64,
+}
+
+/// A mirror fit within this fraction of the registration's RMSD (floored at the contour
+/// noise, [`RegistrationParams::contour_noise_mm`]) counts as fitting about as well.
+pub const MIRROR_AMBIGUITY_MARGIN: f64 = 0.1;
+
+/// Fits farther than this from the registration (deg) are another minimum, not the same one
+/// reached again.
+const MIRROR_AMBIGUITY_MIN_DEG: f64 = 1.0;
+
+/// Looks for a [`MirrorAmbiguity`] of `registration` on the contours of `cost`: runs LM
+/// from each mirror pose of the registration and reports the best converged fit that is
+/// another minimum and fits about as well ([`MIRROR_AMBIGUITY_MARGIN`]). `None` when every
+/// mirror fit is clearly worse, stops at a limit, or falls back into the registration's own
+/// minimum. Costs an LM per mirror pose (three): for single frames, not tracking.
+pub fn mirror_ambiguity(
+    cost: &mut RayCost<'_>,
+    registration: &Registration,
+    params: &RegistrationParams,
+) -> Option<MirrorAmbiguity> {
+    let robust = params.lm.robust != Robust::None;
+    let own = if robust {
+        registration.inlier_rmsd_mm
+    } else {
+        registration.rmsd_mm
+    };
+    let floor = (params.contour_noise_mm.powi(2) + MAP_ERROR_MM.powi(2)).sqrt();
+    let limit = own.max(floor) * (1.0 + MIRROR_AMBIGUITY_MARGIN);
+    // LM alone from each mirror: a coarse stage from there re-centres the silhouette and
+    // walks back into the registration's own minimum (measured on the built-in tray, views
+    // 0 and 7 of the lateral sweep), as the depth stage's mirror restart found too.
+    let lm = fine_only(&params.lm);
+    let centroid = cost.map().centroid_model();
+    let own_centroid = registration.pose * centroid;
+    mirror_candidates(&registration.pose, &centroid)
+        .iter()
+        .map(|m| lm::solve(cost, m, Hints::Global, &lm))
+        .filter(|out| out.converged())
+        .filter_map(|out| {
+            let rmsd_mm = if robust {
+                inlier_rmsd(&out.evaluation, &out.weights)
+            } else {
+                out.rmsd_mm
+            };
+            let angle_deg = out
+                .pose
+                .rotation
+                .angle_to(&registration.pose.rotation)
+                .to_degrees();
+            tracing::debug!(
+                angle_deg,
+                rmsd_mm,
+                own_mm = own,
+                limit_mm = limit,
+                "mirror fit"
+            );
+            (angle_deg > MIRROR_AMBIGUITY_MIN_DEG && rmsd_mm <= limit).then(|| MirrorAmbiguity {
+                rmsd_mm,
+                registered_rmsd_mm: own,
+                angle_deg,
+                centroid_distance_mm: (out.pose * centroid - own_centroid).norm(),
+                pose: out.pose,
+            })
+        })
+        .min_by(|a, b| a.rmsd_mm.total_cmp(&b.rmsd_mm))
+}
+
 /// The mirror poses of `pose` that a single view cannot tell apart from it for a model that
 /// is nearly mirror-symmetric about a plane through its origin normal to a model axis.
 ///
