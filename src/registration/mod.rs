@@ -716,9 +716,9 @@ fn finish_stages(
 
 /// A pose that fits a registration's contours about as well as the registration itself:
 /// the near-mirror ambiguity of a single view ([`mirror_candidates`]), which the image alone
-/// cannot settle. On the real JTML frames the tibial tray's mirror lies 27–31° away (mostly
-/// about the camera's x axis) and fits within a few percent; which of the two a fit from a
-/// start 2° off ends in depends on details of the contours.
+/// cannot settle. On the real JTML frames the tibial tray's mirror lies 31–33° away (mostly
+/// about the camera's x axis) and, with plain least squares, fits within 2–8 %; which of the
+/// two a fit from a start 2° off ends in depends on details of the contours.
 #[derive(Debug, Clone, Serialize)]
 pub struct MirrorAmbiguity {
     /// The fit from the mirror pose.
