@@ -10,28 +10,11 @@ type Facet = [[f32; 3]; 3];
 
 /// An axis-aligned box of half-extents `h` (mm), outward oriented, as 12 facets.
 fn cuboid(h: [f32; 3]) -> Vec<Facet> {
-    let corner = |i: usize| {
-        [
-            if i & 1 != 0 { h[0] } else { -h[0] },
-            if i & 2 != 0 { h[1] } else { -h[1] },
-            if i & 4 != 0 { h[2] } else { -h[2] },
-        ]
-    };
-    let quads = [
-        [0, 2, 3, 1], // -z
-        [4, 5, 7, 6], // +z
-        [0, 1, 5, 4], // -y
-        [2, 6, 7, 3], // +y
-        [0, 4, 6, 2], // -x
-        [1, 3, 7, 5], // +x
-    ];
-    quads
-        .iter()
-        .flat_map(|q| {
-            [
-                [corner(q[0]), corner(q[1]), corner(q[2])],
-                [corner(q[0]), corner(q[2]), corner(q[3])],
-            ]
+    let mesh = fluorotrack::model::TriMesh::cuboid(nalgebra::Vector3::from(h.map(f64::from)));
+    (0..mesh.triangles.len())
+        .map(|t| {
+            mesh.corners(t)
+                .map(|p| [p.x as f32, p.y as f32, p.z as f32])
         })
         .collect()
 }

@@ -782,32 +782,8 @@ fn a_refinement_with_its_mirror_fits_made_ahead_matches_one_that_makes_them() {
 fn a_mirror_pose_is_reported_only_where_it_fits_about_as_well() {
     use fluorotrack::registration::mirror_ambiguity;
     let params = RegistrationParams::default();
-    // A 60 × 10 × 40 mm plate, outward oriented.
-    let corner = |i: usize| {
-        Point3::new(
-            if i & 1 != 0 { 30.0 } else { -30.0 },
-            if i & 2 != 0 { 5.0 } else { -5.0 },
-            if i & 4 != 0 { 20.0 } else { -20.0 },
-        )
-    };
-    let quads = [
-        [0, 2, 3, 1],
-        [4, 5, 7, 6],
-        [0, 1, 5, 4],
-        [2, 6, 7, 3],
-        [0, 4, 6, 2],
-        [1, 3, 7, 5],
-    ];
-    let soup: Vec<[Point3<f64>; 3]> = quads
-        .iter()
-        .flat_map(|q| {
-            [
-                [corner(q[0]), corner(q[1]), corner(q[2])],
-                [corner(q[0]), corner(q[2]), corner(q[3])],
-            ]
-        })
-        .collect();
-    let plate = TriMesh::from_soup(&soup);
+    // A 60 × 10 × 40 mm plate.
+    let plate = TriMesh::cuboid(Vector3::new(30.0, 5.0, 20.0));
     plate.validate("plate").expect("the plate is closed");
     let plate_map = DistanceMap::build(
         &plate,

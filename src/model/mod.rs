@@ -153,6 +153,36 @@ pub struct MeshReport {
 }
 
 impl TriMesh {
+    /// An axis-aligned box of half-extents `half` (mm) centred on the origin, outward
+    /// oriented: the simplest closed model, for phantoms and tests.
+    pub fn cuboid(half: Vector3<f64>) -> TriMesh {
+        let vertices: Vec<Point3<f64>> = (0..8)
+            .map(|i| {
+                Point3::new(
+                    if i & 1 != 0 { half.x } else { -half.x },
+                    if i & 2 != 0 { half.y } else { -half.y },
+                    if i & 4 != 0 { half.z } else { -half.z },
+                )
+            })
+            .collect();
+        let quads = [
+            [0, 2, 3, 1], // -z
+            [4, 5, 7, 6], // +z
+            [0, 1, 5, 4], // -y
+            [2, 6, 7, 3], // +y
+            [0, 4, 6, 2], // -x
+            [1, 3, 7, 5], // +x
+        ];
+        let triangles = quads
+            .iter()
+            .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
+            .collect();
+        TriMesh {
+            vertices,
+            triangles,
+        }
+    }
+
     /// Builds an indexed mesh from a triangle soup, merging vertices with identical coordinates.
     ///
     /// STL stores every facet's corners separately; bitwise-equal welding (after folding -0.0
@@ -396,34 +426,9 @@ pub fn load_implant(
 pub(crate) mod test_meshes {
     use super::*;
 
-    /// An axis-aligned box, outward oriented.
+    /// An axis-aligned box, outward oriented ([`TriMesh::cuboid`]).
     pub fn cuboid(half: Vector3<f64>) -> TriMesh {
-        let v: Vec<Point3<f64>> = (0..8)
-            .map(|i| {
-                Point3::new(
-                    if i & 1 != 0 { half.x } else { -half.x },
-                    if i & 2 != 0 { half.y } else { -half.y },
-                    if i & 4 != 0 { half.z } else { -half.z },
-                )
-            })
-            .collect();
-        let quads = [
-            [0, 2, 3, 1], // -z
-            [4, 5, 7, 6], // +z
-            [0, 1, 5, 4], // -y
-            [2, 6, 7, 3], // +y
-            [0, 4, 6, 2], // -x
-            [1, 3, 7, 5], // +x
-        ];
-        let mut triangles = Vec::new();
-        for q in quads {
-            triangles.push([q[0], q[1], q[2]]);
-            triangles.push([q[0], q[2], q[3]]);
-        }
-        TriMesh {
-            vertices: v,
-            triangles,
-        }
+        TriMesh::cuboid(half)
     }
 
     /// A UV sphere, outward oriented.

@@ -140,34 +140,10 @@ fn trace_loops(s: &Silhouette) -> Vec<Vec<Point2<f64>>> {
 mod tests {
     use super::*;
     use crate::pose::pose_from_euler312;
-    use nalgebra::{Point3, Vector3};
+    use nalgebra::Vector3;
 
     fn cube(half_mm: f64) -> TriMesh {
-        let v = |x: f64, y: f64, z: f64| Point3::new(x * half_mm, y * half_mm, z * half_mm);
-        let c = [
-            v(-1., -1., -1.),
-            v(1., -1., -1.),
-            v(1., 1., -1.),
-            v(-1., 1., -1.),
-            v(-1., -1., 1.),
-            v(1., -1., 1.),
-            v(1., 1., 1.),
-            v(-1., 1., 1.),
-        ];
-        let quads = [
-            [0, 3, 2, 1],
-            [4, 5, 6, 7],
-            [0, 1, 5, 4],
-            [2, 3, 7, 6],
-            [1, 2, 6, 5],
-            [0, 4, 7, 3],
-        ];
-        let mut soup = Vec::new();
-        for q in quads {
-            soup.push([c[q[0]], c[q[1]], c[q[2]]]);
-            soup.push([c[q[0]], c[q[2]], c[q[3]]]);
-        }
-        TriMesh::from_soup(&soup)
+        TriMesh::cuboid(Vector3::repeat(half_mm))
     }
 
     #[test]
