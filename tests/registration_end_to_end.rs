@@ -497,6 +497,54 @@ fn robust_weights_ignore_spurious_edges_that_pull_least_squares_off() {
     );
 }
 
+/// Robust weights under heavy clutter: a third of the contour moved 3–6 px outwards (a second,
+/// larger outline, as bone or cement edges beside the metal give), the rest jittered by
+/// ±0.4 px. The staged schedule's coarse stage scores every point at full weight in the
+/// silhouette's terms, and the clutter led it, and the fit after it, to a wrong minimum
+/// (view 6: the tray turned over, 157° off; view 8: 5.8 mm in depth and 7.6° off), each
+/// accepted as a pose. LM on Eq. (1) with the robust weights from the same start finds the
+/// truth, and the registration now keeps it.
+#[test]
+fn robust_fits_under_heavy_clutter_are_not_led_off_by_the_coarse_stage() {
+    use fluorotrack::registration::lm::Robust;
+    let fx = fixture(Component::Tibial);
+    let s = scope();
+    for view in [6, 8] {
+        let truth = view_pose(Component::Tibial, view, VIEWS, DISTANCE_MM);
+        let mut points = exact_contours(&fx.mesh, &truth);
+        let mut h: u64 = 12345 + view as u64;
+        for (k, p) in points.iter_mut().enumerate() {
+            h = h
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let u = (h >> 33) as f64 / (1u64 << 31) as f64 - 0.5;
+            let shift = if k % 3 == 0 { 4.5 + 3.0 * u } else { 0.8 * u };
+            *p = ContourPoint::from_pixel(&s, p.pixel + p.normal_px * shift, p.normal_px, 1.0);
+        }
+        let start = apply_camera_increment(
+            &truth,
+            &(truth * fx.map.centroid_model()),
+            &Vector3::new(0.03, -0.03, 0.02),
+            &Vector3::new(2.0, -2.0, 3.0),
+        );
+        let mut params = RegistrationParams::default();
+        params.lm.robust = Robust::HuberThenTukey;
+        let mut cost = RayCost::new(&fx.map, &s, &points).with_silhouette_aid(&fx.mesh);
+        let reg = register(&mut cost, &start, Method::Proposed, &params)
+            .unwrap_or_else(|e| panic!("view {view}: {e}"));
+        let e = PoseError::between(&reg.pose, &truth);
+        assert!(
+            e.in_plane_mm() < 0.1
+                && e.angle_rad().to_degrees() < 0.3
+                && e.translation_mm.z.abs() < 1.0,
+            "view {view}: {:?} (mm, deg), inlier RMSD {:.3} mm, inliers {:.2}",
+            e.as_mm_deg(),
+            reg.inlier_rmsd_mm,
+            reg.inlier_fraction
+        );
+    }
+}
+
 /// Tibial views 0 and 7 (mirror poses 5.3° and 7.2° from the truth), each with its truth, its
 /// exact contours, and the LM fit from the nearest mirror pose, which settles in its own
 /// minimum ~5 mm off in depth.

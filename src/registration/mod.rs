@@ -883,7 +883,9 @@ fn coarse_step(cost: &RayCost<'_>) -> usize {
 /// 1. Coarse stage from the start. If its RMSD says the fit is lost (above
 ///    `gross_rmsd_mm`), coarse stages also run from the start's mirror poses and in-plane
 ///    shifts, and from the coarse fit's mirrors; the best coarse fit goes on.
-/// 2. Fine stages on all rays.
+/// 2. Fine stages on all rays. With robust weights, LM on Eq. (1) alone from the start too,
+///    and the better of the two by the inlier RMSD goes on: the coarse stage weighs every
+///    point fully, and clutter can lead it where the robust fine stage would not have gone.
 /// 3. If the fine fit is suspect ([`RegistrationParams::fit_is_suspect`]), coarse stages run
 ///    from its mirror poses and from rotations about the image-plane axes, and the best coarse
 ///    candidates are finished; the lowest RMSD wins.
@@ -968,6 +970,28 @@ fn lm_with_restarts(
     let mut best = finish_stages(cost, &mut sub, &best_coarse, lmp);
     extra.0 += best.iterations;
     extra.1 += best.evaluations;
+    if robust {
+        // The coarse stage scores every point at full weight in the silhouette's terms, so
+        // clutter beside the silhouette pulls it, and the fine stages after it settle in the
+        // minimum it leads to. Measured (test
+        // `robust_fits_under_heavy_clutter_are_not_led_off_by_the_coarse_stage`): with a third
+        // of the contour a second outline 3–6 px outside, fits from 3 mm / 3° off ended 157°
+        // or 5.8 mm / 7.6° off with inlier RMSDs of 0.4–0.6 mm, while LM with the robust
+        // weights from the same start found the truth (0.06 mm). The direct fit replaces the
+        // staged one only where it fits the contours better by the same score the restarts
+        // rank by.
+        let direct = lm::solve(cost, start, hints, &fine_only(lmp));
+        extra.0 += direct.iterations;
+        extra.1 += direct.evaluations;
+        tracing::debug!(
+            direct_mm = score(&direct),
+            staged_mm = score(&best),
+            "direct fine fit"
+        );
+        if direct.converged() && (!best.converged() || score(&direct) < score(&best)) {
+            best = direct;
+        }
+    }
     for round in 0..r.max_rounds {
         if !suspect(&best) {
             break;
