@@ -884,7 +884,8 @@ fn coarse_step(cost: &RayCost<'_>) -> usize {
 ///    `gross_rmsd_mm`), coarse stages also run from the start's mirror poses and in-plane
 ///    shifts, and from the coarse fit's mirrors; the best coarse fit goes on.
 /// 2. Fine stages on all rays. With robust weights, LM on Eq. (1) alone from the start too,
-///    and the better of the two by the inlier RMSD goes on: the coarse stage weighs every
+///    which goes on instead where its inlier RMSD is lower by more than
+///    [`MIRROR_AMBIGUITY_MARGIN`]: the coarse stage weighs every
 ///    point fully, and clutter can lead it where the robust fine stage would not have gone.
 /// 3. If the fine fit is suspect ([`RegistrationParams::fit_is_suspect`]), coarse stages run
 ///    from its mirror poses and from rotations about the image-plane axes, and the best coarse
@@ -978,7 +979,7 @@ fn lm_with_restarts(
         // of the contour a second outline 3–6 px outside, fits from 3 mm / 3° off ended 157°
         // or 5.8 mm / 7.6° off with inlier RMSDs of 0.4–0.6 mm, while LM with the robust
         // weights from the same start found the truth (0.06 mm). The direct fit replaces the
-        // staged one only where it fits the contours better by the same score the restarts
+        // staged one only where it fits the contours clearly better by the score the restarts
         // rank by.
         let direct = lm::solve(cost, start, hints, &fine_only(lmp));
         extra.0 += direct.iterations;
@@ -988,7 +989,12 @@ fn lm_with_restarts(
             staged_mm = score(&best),
             "direct fine fit"
         );
-        if direct.converged() && (!best.converged() || score(&direct) < score(&best)) {
+        // Clearly better, not merely as good: within the margin two fits fit about as well
+        // (as for the mirror check), and on real frames the two often land a few per cent
+        // apart either way in different poses (measured on the JTML frames: 15 of 18 pairs
+        // within ±1 %, the three trays 30–32 % better direct).
+        let clearly = score(&direct) < (1.0 - MIRROR_AMBIGUITY_MARGIN) * score(&best);
+        if direct.converged() && (!best.converged() || clearly) {
             best = direct;
         }
     }
