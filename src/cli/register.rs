@@ -11,7 +11,7 @@ use fluorotrack::imaging::jointtrack::{read_euler312, write_euler312};
 use fluorotrack::model::Component;
 use fluorotrack::pose::euler312_from_pose;
 use fluorotrack::registration::cost::RayCost;
-use fluorotrack::registration::frame::{ComponentInput, register_frame};
+use fluorotrack::registration::frame::{ComponentInput, FrameRegistrationError, register_frame};
 use fluorotrack::registration::{RegistrationParams, mirror_ambiguity};
 
 use super::contours::{FrameInput, FrameSourceArgs};
@@ -113,6 +113,7 @@ pub fn register_cmd(args: RegisterArgs) -> Result<()> {
         t0.elapsed().as_secs_f64() * 1e3
     );
     let mut failures = Vec::new();
+    let mut too_few_points = false;
     for (outcome, (_, mesh, map, _)) in outcomes.into_iter().zip(&inputs) {
         let name = outcome.component.name();
         match outcome.result {
@@ -140,16 +141,46 @@ pub fn register_cmd(args: RegisterArgs) -> Result<()> {
                     println!("    {}", mirror_note(&m));
                 }
             }
-            Err(e) => failures.push(format!("{name}: not registered: {e}")),
+            Err(e) => {
+                too_few_points |= matches!(e, FrameRegistrationError::TooFewPoints { .. });
+                failures.push(format!("{name}: not registered: {e}"));
+            }
         }
     }
     for f in &failures {
         eprintln!("{f}");
     }
+    if let Some(hint) = metal_ratio_hint(too_few_points, frame.bits, &params, &contours.stats) {
+        eprintln!("hint: {hint}");
+    }
     if !failures.is_empty() {
         bail!("{} of 2 components could not be registered", failures.len());
     }
     Ok(())
+}
+
+/// What to suggest when a component had too few contour points on an 8-bit frame whose edge
+/// crossings mostly failed the metal test: such frames usually carry a display curve that
+/// lifts the metal's grey levels, and the default ratio, made for linear 12-bit frames, then
+/// rejects the implant's own edges (measured on the JTML frames: the tray keeps 18 points at
+/// the default 0.45, 580 at 0.8).
+fn metal_ratio_hint(
+    too_few_points: bool,
+    bits: u8,
+    params: &fluorotrack::contours::detect::DetectorParams,
+    stats: &fluorotrack::contours::detect::DetectionStats,
+) -> Option<String> {
+    let in_band = stats.crossings.saturating_sub(stats.outside_band);
+    (too_few_points && bits <= 8 && params.metal_ratio < 0.8 && 2 * stats.not_metal > in_band).then(
+        || {
+            format!(
+                "{} of the {} edge crossings near the predicted silhouettes failed the metal \
+                 test (--metal-ratio {}); 8-bit frames with a display curve usually need more, \
+                 e.g. --metal-ratio 0.8",
+                stats.not_metal, in_band, params.metal_ratio
+            )
+        },
+    )
 }
 
 /// Options of `experiment frames-check`.
@@ -359,4 +390,39 @@ fn mirror_note(m: &fluorotrack::registration::MirrorAmbiguity) -> String {
         "a near-mirror pose {:.1}° away ({:.1} mm) fits about as well (RMSD {:.3} against {:.3} mm): this frame alone cannot tell them apart",
         m.angle_deg, m.centroid_distance_mm, m.rmsd_mm, m.registered_rmsd_mm
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fluorotrack::contours::detect::{DetectionStats, DetectorParams};
+
+    #[test]
+    fn the_metal_ratio_hint_is_given_only_for_an_8_bit_frame_whose_edges_failed_the_metal_test() {
+        let params = DetectorParams::default();
+        let stats = DetectionStats {
+            crossings: 9108,
+            outside_band: 7586,
+            not_metal: 1190,
+            ..Default::default()
+        };
+        let hint = metal_ratio_hint(true, 8, &params, &stats).unwrap_or_default();
+        assert!(
+            hint.contains("1190 of the 1522") && hint.contains("--metal-ratio 0.8"),
+            "{hint}"
+        );
+        // Enough points, a 12-bit frame, a ratio already raised, or edges mostly metal: none.
+        assert!(metal_ratio_hint(false, 8, &params, &stats).is_none());
+        assert!(metal_ratio_hint(true, 12, &params, &stats).is_none());
+        let raised = DetectorParams {
+            metal_ratio: 0.8,
+            ..params
+        };
+        assert!(metal_ratio_hint(true, 8, &raised, &stats).is_none());
+        let metal = DetectionStats {
+            not_metal: 300,
+            ..stats
+        };
+        assert!(metal_ratio_hint(true, 8, &params, &metal).is_none());
+    }
 }
