@@ -512,12 +512,9 @@ fn robust_fits_under_heavy_clutter_are_not_led_off_by_the_coarse_stage() {
     for view in [6, 8] {
         let truth = view_pose(Component::Tibial, view, VIEWS, DISTANCE_MM);
         let mut points = exact_contours(&fx.mesh, &truth);
-        let mut h: u64 = 12345 + view as u64;
+        let mut rng = fluorotrack::rng::Rng::seed_from_u64(12345 + view as u64);
         for (k, p) in points.iter_mut().enumerate() {
-            h = h
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            let u = (h >> 33) as f64 / (1u64 << 31) as f64 - 0.5;
+            let u = rng.uniform_range(-0.5, 0.5);
             let shift = if k % 3 == 0 { 4.5 + 3.0 * u } else { 0.8 * u };
             *p = ContourPoint::from_pixel(&s, p.pixel + p.normal_px * shift, p.normal_px, 1.0);
         }
