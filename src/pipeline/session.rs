@@ -120,7 +120,9 @@ pub struct TrackingParams {
     /// them (bone edges beside a stem, a tray's inner plate edge), each pixels off, and in
     /// plain least squares they pull the poorly observed tibial depth by several mm (measured:
     /// frames-check-style fits of the mid-rise tibia 5.9 → 1.3 mm). The first frame's cold
-    /// fit stays plain least squares (robust weights with its restarts do not converge).
+    /// fit stays plain least squares: with the cold schedule on synthetic frames it is the
+    /// more accurate (`fluorotrack experiment frames-check [--robust huber-then-tukey]`:
+    /// tibial depth RMSE 0.98 against 1.64 mm).
     pub robust: Robust,
     /// Before its depth curve, the depth stage restarts LM from a mirror pose within this
     /// many degrees of the fit and keeps it if it fits 10 % better
