@@ -991,8 +991,8 @@ fn lm_with_restarts(
         );
         // Clearly better, not merely as good: within the margin two fits fit about as well
         // (as for the mirror check), and on real frames the two often land a few per cent
-        // apart either way in different poses (measured on the JTML frames: 15 of 18 pairs
-        // within ±1 %, the three trays 30–32 % better direct).
+        // apart either way in different poses (measured on the JTML frames: 12 of 16 pairs
+        // within ±1.5 %, one 8 % the other way, three tray fits 30–32 % better direct).
         let clearly = score(&direct) < (1.0 - MIRROR_AMBIGUITY_MARGIN) * score(&best);
         if direct.converged() && (!best.converged() || clearly) {
             best = direct;
