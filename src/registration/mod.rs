@@ -224,13 +224,20 @@ impl RegistrationParams {
         self.fit_is_suspect_weighted(ev, &[])
     }
 
+    /// The RMSD a fit at the true pose leaves (mm): the contour noise and the distance map's
+    /// interpolation error together.
+    fn fit_floor_mm(&self) -> f64 {
+        let noise = self.contour_noise_mm.max(0.0);
+        (noise * noise + MAP_ERROR_MM * MAP_ERROR_MM).sqrt()
+    }
+
     /// [`Self::fit_is_suspect`] over the points the robust `weights` keep as inliers
     /// (weight ≥ 0.5; all points when `weights` is empty or all ones): a robust fit has set
     /// its outliers aside, and judging it by them would send every fit with a few spurious
     /// contour points through the restarts to the iteration limit.
     pub fn fit_is_suspect_weighted(&self, ev: &Evaluation, weights: &[f64]) -> bool {
         let noise = self.contour_noise_mm.max(0.0);
-        let floor = (noise * noise + MAP_ERROR_MM * MAP_ERROR_MM).sqrt();
+        let floor = self.fit_floor_mm();
         let inlier = |i: usize| weights.get(i).copied().unwrap_or(1.0) >= 0.5;
         let mut a: Vec<f64> = ev
             .residuals
@@ -758,8 +765,7 @@ pub fn mirror_ambiguity(
     } else {
         registration.rmsd_mm
     };
-    let floor = (params.contour_noise_mm.powi(2) + MAP_ERROR_MM.powi(2)).sqrt();
-    let limit = own.max(floor) * (1.0 + MIRROR_AMBIGUITY_MARGIN);
+    let limit = own.max(params.fit_floor_mm()) * (1.0 + MIRROR_AMBIGUITY_MARGIN);
     // LM alone from each mirror: a coarse stage from there re-centres the silhouette and
     // walks back into the registration's own minimum (measured on the built-in tray, views
     // 0 and 7 of the lateral sweep), as the depth stage's mirror restart found too.
@@ -771,11 +777,7 @@ pub fn mirror_ambiguity(
         .map(|m| lm::solve(cost, m, Hints::Global, &lm))
         .filter(|out| out.converged())
         .filter_map(|out| {
-            let rmsd_mm = if robust {
-                inlier_rmsd(&out.evaluation, &out.weights)
-            } else {
-                out.rmsd_mm
-            };
+            let rmsd_mm = fit_score(&out, robust);
             let angle_deg = out
                 .pose
                 .rotation
@@ -873,6 +875,16 @@ fn confirmed(cost: &mut RayCost<'_>, fit: lm::LmOutcome, params: &LmParams) -> l
     again
 }
 
+/// How well an LM outcome fits, as fits are ranked and compared: the RMSD over the robust
+/// inliers with robust weights (a robust fit has set its outliers aside), else the RMSD.
+fn fit_score(o: &lm::LmOutcome, robust: bool) -> f64 {
+    if robust {
+        inlier_rmsd(&o.evaluation, &o.weights)
+    } else {
+        o.rmsd_mm
+    }
+}
+
 /// Rays in the coarse stage: every `step`-th.
 fn coarse_step(cost: &RayCost<'_>) -> usize {
     cost.len().div_ceil(COARSE_STAGE_POINTS).max(1)
@@ -914,13 +926,7 @@ fn lm_with_restarts(
     let suspect = |o: &lm::LmOutcome| {
         params.fit_is_suspect_weighted(&o.evaluation, if robust { &o.weights } else { &[] })
     };
-    let score = |o: &lm::LmOutcome| {
-        if robust {
-            inlier_rmsd(&o.evaluation, &o.weights)
-        } else {
-            o.rmsd_mm
-        }
-    };
+    let score = |o: &lm::LmOutcome| fit_score(o, robust);
     let centroid = cost.map().centroid_model();
     let mut sub = cost.subset(coarse_step(cost));
     let mut extra = (0usize, 0usize);
