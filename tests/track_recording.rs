@@ -208,6 +208,7 @@ fn expected_counts(raw: bool) -> Vec<(&'static str, usize)> {
         (topics::TIBIAL_POSE_CONVENTIONAL, FRAMES - 1),
         (topics::GROUND_TRUTH_FEMORAL_POSE, FRAMES),
         (topics::GROUND_TRUTH_TIBIAL_POSE, FRAMES),
+        (topics::GROUND_TRUTH_KINEMATICS, FRAMES),
         (topics::TRANSFORMS, FRAMES),
         (topics::KINEMATICS, FRAMES - 1),
         (topics::DIAGNOSTICS, FRAMES),
@@ -315,6 +316,24 @@ fn a_tracked_session_evaluates_to_the_offsets_it_was_given_and_passes_the_python
     let checked = python_check(&path, &expected_counts(true));
     let first = &checked["topics"][topics::KINEMATICS]["first"];
     assert!(first["flexion_deg"].as_f64().is_some(), "{first}");
+    // The truth's kinematics, frame 0: those of the truth poses, in the same units and
+    // fields as /kinematics (which the results above hold with an offset).
+    let truth = &checked["topics"][topics::GROUND_TRUTH_KINEMATICS]["first"];
+    let t0 = world.truth()[0];
+    let expected = knee_kinematics(&t0.camera_from_femoral, &t0.camera_from_tibial, Side::Right);
+    // (proto3 leaves frame_index 0 out of the decoded fields; the capture time says which.)
+    assert_eq!(
+        truth["capture_time_ns"].as_u64(),
+        Some(world.capture_time_ns(0)),
+        "{truth}"
+    );
+    for (name, value) in KneeKinematics::COLUMNS.iter().zip(expected.as_deg_mm()) {
+        let got = truth[*name].as_f64();
+        assert!(
+            got.is_some_and(|g| (g - value).abs() < 1e-9),
+            "{name}: {got:?} against {value}: {truth}"
+        );
+    }
     let diag = &checked["topics"][topics::DIAGNOSTICS]["first"];
     assert_eq!(diag["stages"].as_array().map(Vec::len), Some(3), "{diag}");
     let ann = &checked["topics"][topics::CORRECTED_ANNOTATIONS]["first"];

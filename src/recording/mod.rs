@@ -45,6 +45,9 @@ pub mod topics {
     pub const GROUND_TRUTH_FEMORAL_POSE: &str = "/ground_truth/femoral/pose";
     /// Ground-truth tibial component pose (`foxglove.PoseInFrame`), synthetic sessions only.
     pub const GROUND_TRUTH_TIBIAL_POSE: &str = "/ground_truth/tibial/pose";
+    /// Grood–Suntay kinematics of the ground-truth poses (`fluorotrack.Kinematics`), written
+    /// beside them by the tracking recorder so a viewer plots `/kinematics` against the truth.
+    pub const GROUND_TRUTH_KINEMATICS: &str = "/ground_truth/kinematics";
     /// Raw frames of the distortion-calibration bead grid (`foxglove.RawImage`).
     pub const CALIBRATION_BEAD_GRID: &str = "/calibration/bead_grid/raw";
     /// Raw frames of the intrinsic-calibration cage (`foxglove.RawImage`).

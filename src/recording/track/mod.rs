@@ -29,6 +29,7 @@
 //! | `/fluoro/corrected/annotations`, `/fluoro/raw/annotations` | `foxglove.ImageAnnotations` | result |
 //! | `/femoral/pose`, `/tibial/pose` (refined), `/…/pose_conventional` | `foxglove.PoseInFrame` | result with that pose |
 //! | `/ground_truth/{femoral,tibial}/pose` | `foxglove.PoseInFrame` | frame with truth |
+//! | `/ground_truth/kinematics` | `fluorotrack.Kinematics` of the truth poses | frame with truth |
 //! | `/tf` | `foxglove.FrameTransforms` (fluoroscope → femoral, → tibial) | result with a pose |
 //! | `/implants` | `foxglove.SceneUpdate` (both meshes, binary STL, mm → m scale) | session |
 //! | `/kinematics` | `fluorotrack.Kinematics` (deg, mm) | result with both poses |
@@ -73,7 +74,7 @@ use super::{RecordingError, SessionWriter, names, topics};
 use crate::imaging::calibration::DistortionCalibration;
 use crate::imaging::jointtrack::format_intcalib;
 use crate::imaging::{CalibrationToml, Fluoroscope, FrameRef};
-use crate::kinematics::{KneeKinematics, Side};
+use crate::kinematics::{KneeKinematics, Side, knee_kinematics};
 use crate::model::TriMesh;
 use crate::model::stl::encode_binary;
 use crate::pose::Pose;
@@ -437,7 +438,9 @@ impl TrackWriter {
     }
 
     /// Ground-truth poses of a synthetic or replayed session on
-    /// `/ground_truth/{femoral,tibial}/pose`, as `fluorotrack synth` writes them.
+    /// `/ground_truth/{femoral,tibial}/pose`, as `fluorotrack synth` writes them, and their
+    /// kinematics on `/ground_truth/kinematics` (the session's side), the same quantities as
+    /// `/kinematics` so that a plot shows the tracker's error frame by frame.
     pub fn write_ground_truth(
         &mut self,
         frame_index: u64,
@@ -453,7 +456,48 @@ impl TrackWriter {
                 .write_pose(topic, capture_time_ns, CAMERA_FRAME_ID, pose)
                 .map_err(|e| with_frame(e, frame_index))?;
         }
-        Ok(())
+        let truth = knee_kinematics(camera_from_femoral, camera_from_tibial, self.side);
+        if !truth.as_deg_mm().iter().all(|v| v.is_finite()) {
+            // Finite poses give finite kinematics; should a degenerate truth not, it must not
+            // cost the frame its results, which are written after it.
+            return Ok(());
+        }
+        self.write_kinematics(
+            topics::GROUND_TRUTH_KINEMATICS,
+            frame_index,
+            capture_time_ns,
+            &truth,
+        )
+    }
+
+    /// One `fluorotrack.Kinematics` message (degrees and mm, the output edge) on `topic`.
+    fn write_kinematics(
+        &mut self,
+        topic: &str,
+        frame_index: u64,
+        capture_time_ns: u64,
+        kin: &KneeKinematics,
+    ) -> Result<(), RecordingError> {
+        let [flexion, varus, rotation, lateral, anterior, distraction] = kin.as_deg_mm();
+        if !kin.as_deg_mm().iter().all(|v| v.is_finite()) {
+            return Err(self.invalid(format!(
+                "frame {frame_index}: kinematics {kin:?} on {topic} are not finite"
+            )));
+        }
+        let msg = KinematicsMessage {
+            frame_index,
+            capture_time_ns,
+            side: side_name(self.side).to_owned(),
+            flexion_deg: flexion,
+            varus_deg: varus,
+            internal_rotation_deg: rotation,
+            lateral_shift_mm: lateral,
+            anterior_drawer_mm: anterior,
+            distraction_mm: distraction,
+        };
+        self.inner
+            .write_message(topic, capture_time_ns, &msg)
+            .map_err(|e| with_frame(e, frame_index))
     }
 
     /// Everything the tracker found on one frame: conventional and refined poses, `/tf`,
@@ -508,24 +552,7 @@ impl TrackWriter {
                 .map_err(|e| with_frame(e, k))?;
         }
         if let Some(kin) = &result.kinematics {
-            let [flexion, varus, rotation, lateral, anterior, distraction] = kin.as_deg_mm();
-            if !kin.as_deg_mm().iter().all(|v| v.is_finite()) {
-                return Err(self.invalid(format!("frame {k}: kinematics {kin:?} are not finite")));
-            }
-            let msg = KinematicsMessage {
-                frame_index: k,
-                capture_time_ns: t,
-                side: side_name(self.side).to_owned(),
-                flexion_deg: flexion,
-                varus_deg: varus,
-                internal_rotation_deg: rotation,
-                lateral_shift_mm: lateral,
-                anterior_drawer_mm: anterior,
-                distraction_mm: distraction,
-            };
-            self.inner
-                .write_message(topics::KINEMATICS, t, &msg)
-                .map_err(|e| with_frame(e, k))?;
+            self.write_kinematics(topics::KINEMATICS, k, t, kin)?;
         }
         let d = &result.diagnostics;
         let diagnostics = DiagnosticsMessage {
