@@ -211,7 +211,37 @@ fn replay_without_a_config_uses_the_built_in_default_outside_the_checkout() {
 
 #[test]
 fn bad_configs_and_busy_outputs_are_refused_with_the_reason() {
-    let (dir, _) = setup();
+    let (dir, config) = setup();
+    // A directory as the recording: refused before any stage starts (it used to run the
+    // whole session, then fail to rename the file into place, and wait out the timeouts).
+    let out_dir = dir.path().join("recordings");
+    std::fs::create_dir(&out_dir).unwrap();
+    for mode in [&["--in-process"][..], &[]] {
+        let started = std::time::Instant::now();
+        let out = Command::new(bin())
+            .args([
+                "run",
+                "--config",
+                config.to_str().unwrap(),
+                "--force",
+                "--out",
+            ])
+            .arg(&out_dir)
+            .args(mode)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{mode:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("recordings") && err.contains("is a directory"),
+            "{err}"
+        );
+        assert!(
+            started.elapsed().as_secs() < 30,
+            "{mode:?}: {:?}",
+            started.elapsed()
+        );
+    }
     // An unknown key, and a value out of range that parses: each refused with the file and
     // the setting.
     for (name, text, setting) in [

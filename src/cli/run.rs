@@ -130,6 +130,13 @@ pub struct StageArgs {
 }
 
 pub(super) fn refuse_existing(out: &Path, force: bool) -> Result<()> {
+    if out.is_dir() {
+        bail!(
+            "{} is a directory; name the recording file itself (e.g. {}/session.mcap)",
+            out.display(),
+            out.display()
+        );
+    }
     if out.exists() && !force {
         bail!("{} exists; pass --force to replace it", out.display());
     }
@@ -196,7 +203,7 @@ fn run_session(
     let streamed_s = clock.0.map(|t| t.elapsed().as_secs_f64());
     let _ = std::fs::remove_dir_all(&dir);
     let mut summary = result.context("running the pipeline")?;
-    if !out.exists() {
+    if !out.is_file() {
         bail!("the recorder did not finish {}", out.display());
     }
     // Frames through the whole pipeline per second: from every stage ready (threads: from

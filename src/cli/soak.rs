@@ -140,9 +140,7 @@ pub fn soak_cmd(args: SoakArgs) -> Result<()> {
     };
     let (out, default_out) = match &args.out {
         Some(p) => {
-            if p.exists() && !args.force {
-                bail!("{} exists; pass --force to replace it", p.display());
-            }
+            super::run::refuse_existing(p, args.force)?;
             (p.clone(), false)
         }
         None => (

@@ -72,6 +72,14 @@ impl SessionWriter {
                 detail: "the recording path has no file name".to_owned(),
             });
         };
+        if path.is_dir() {
+            // Refused now, not at `finish()`, whose rename would fail after the whole session.
+            return Err(RecordingError::InvalidInput {
+                path: path.to_path_buf(),
+                detail: "is a directory; name the recording file itself (e.g. DIR/session.mcap)"
+                    .to_owned(),
+            });
+        }
         let dir = match path.parent() {
             Some(d) if !d.as_os_str().is_empty() => d,
             _ => Path::new("."),
