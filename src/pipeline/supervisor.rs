@@ -34,6 +34,31 @@ const STARTUP_TIMEOUT: Duration = Duration::from_secs(120);
 /// frames that a session configured to wait would have tracked.
 const SHUTDOWN_GRACE: Duration = Duration::from_secs(20);
 
+/// A stage that dies this many times within [`CRASH_LOOP_WINDOW`] is not restarted again:
+/// its failure is not a crash a restart recovers from but one it repeats (a recording it
+/// cannot write, a model it cannot load), and restarting it for ever would hold the session
+/// open with nothing tracked. A `kill -9` now and then is far below this.
+const CRASH_LOOP_DEATHS: usize = 3;
+/// See [`CRASH_LOOP_DEATHS`].
+const CRASH_LOOP_WINDOW: Duration = Duration::from_secs(30);
+
+/// When each stage died recently, to tell a crash loop from a crash.
+#[derive(Debug, Default)]
+struct CrashLoop {
+    deaths: BTreeMap<StageId, Vec<Instant>>,
+}
+
+impl CrashLoop {
+    /// Notes that `stage` died `at`; the number of its deaths within [`CRASH_LOOP_WINDOW`]
+    /// when that reaches [`CRASH_LOOP_DEATHS`] (do not restart it), else `None`.
+    fn died(&mut self, stage: StageId, at: Instant) -> Option<usize> {
+        let recent = self.deaths.entry(stage).or_default();
+        recent.retain(|t| at.saturating_duration_since(*t) < CRASH_LOOP_WINDOW);
+        recent.push(at);
+        (recent.len() >= CRASH_LOOP_DEATHS).then_some(recent.len())
+    }
+}
+
 /// [`SHUTDOWN_GRACE`], or the session's stall timeout if longer.
 fn shutdown_grace(plan: &SessionPlan) -> Duration {
     SHUTDOWN_GRACE.max(Duration::from_millis(plan.config.tracking.stall_timeout_ms))
@@ -263,7 +288,9 @@ pub fn supervise_with(
     let mut stopping_told = false;
     let mut stream_done_at: Option<Instant> = None;
     let grace = shutdown_grace(plan);
-    loop {
+    let mut deaths = CrashLoop::default();
+    let mut gave_up: Option<String> = None;
+    'watch: loop {
         if !ready_told && ready_file(&plan.dir, StageId::Capture).exists() {
             ready_told = true;
             observer.ready();
@@ -317,6 +344,20 @@ pub fn supervise_with(
             }
             let noticed = Instant::now();
             let exit = format!("{status}");
+            if let Some(n) = deaths.died(stage, noticed) {
+                tracing::error!(
+                    "stage {} died {n} times within {} s ({exit}); not restarting it",
+                    stage.name(),
+                    CRASH_LOOP_WINDOW.as_secs()
+                );
+                children.remove(i);
+                gave_up = Some(format!(
+                    "stage {} died {n} times within {} s (last: {exit}); its log above says why",
+                    stage.name(),
+                    CRASH_LOOP_WINDOW.as_secs()
+                ));
+                break 'watch;
+            }
             tracing::warn!("stage {} died ({exit}); restarting it", stage.name());
             // A restart: the recorder salvages its file, the contour stage waits for the
             // last poses.
@@ -372,5 +413,39 @@ pub fn supervise_with(
         let _ = cleanup_dead_nodes(&config);
     }
     remove_shm(&plan.prefix);
-    Ok(report)
+    match gave_up {
+        Some(why) => Err(SessionError::Setup(why)),
+        None => Ok(report),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A stage killed now and then is restarted every time; one that dies again and again
+    /// within the window is given up on, and each stage is counted on its own.
+    #[test]
+    fn only_repeated_deaths_within_the_window_are_a_crash_loop() {
+        let t0 = Instant::now();
+        let at = |s: u64| t0 + Duration::from_secs(s);
+        let mut deaths = CrashLoop::default();
+        let spaced = CRASH_LOOP_WINDOW.as_secs() + 1;
+        for k in 0..5 {
+            assert_eq!(
+                deaths.died(StageId::Recorder, at(k * spaced)),
+                None,
+                "death {k}"
+            );
+        }
+        let late = 10 * spaced;
+        for k in 0..CRASH_LOOP_DEATHS as u64 - 1 {
+            assert_eq!(deaths.died(StageId::Recorder, at(late + k)), None);
+            assert_eq!(deaths.died(StageId::Contours, at(late + k)), None);
+        }
+        assert_eq!(
+            deaths.died(StageId::Recorder, at(late + 5)),
+            Some(CRASH_LOOP_DEATHS)
+        );
+    }
 }
