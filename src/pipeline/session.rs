@@ -188,9 +188,10 @@ impl Default for RecordingParams {
 }
 
 /// The distortion correction: calibrated from the source's bead-grid frame (`"grid"`), none
-/// (`"none"`: frames are already corrected), or a `DistortionCalibration` TOML file.
+/// (`"none"`: frames are already corrected), or a `DistortionCalibration` TOML file, given as
+/// `{ file = "PATH" }` or as the path itself (`"calib/distortion.toml"`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "lowercase", try_from = "DistortionSourceText")]
 pub enum DistortionSource {
     /// Calibrate from the source's grid frame.
     #[default]
@@ -199,6 +200,34 @@ pub enum DistortionSource {
     None,
     /// A calibration file.
     File(PathBuf),
+}
+
+/// How a config may spell a [`DistortionSource`].
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum DistortionSourceText {
+    Word(String),
+    File { file: PathBuf },
+}
+
+impl TryFrom<DistortionSourceText> for DistortionSource {
+    type Error = String;
+
+    fn try_from(text: DistortionSourceText) -> Result<Self, String> {
+        match text {
+            DistortionSourceText::File { file } => Ok(Self::File(file)),
+            DistortionSourceText::Word(w) => match w.as_str() {
+                "grid" => Ok(Self::Grid),
+                "none" => Ok(Self::None),
+                // A path, not a misspelt keyword: a misspelling should be told as such, not
+                // as a missing file.
+                _ if w.contains('/') || w.ends_with(".toml") => Ok(Self::File(w.into())),
+                _ => Err(format!(
+                    "distortion = \"{w}\": expected \"grid\", \"none\" or the path of a `calibrate distortion` TOML"
+                )),
+            },
+        }
+    }
 }
 
 /// A run config (`fluorotrack run --config FILE`).
@@ -263,6 +292,61 @@ impl PipelineConfig {
             return Err(format!(
                 "tracking.mirror_prior_gain_mm = {gain_mm} must be a millimetre figure ≥ 0 (0 for no lateral-shift prior)"
             ));
+        }
+        // Checked here, a bad setting would fail every frame of the session instead.
+        self.detector
+            .validate()
+            .map_err(|e| format!("[detector]: {e}"))?;
+        // The bands become the detector's `band_px` frame by frame.
+        for (name, band_px) in [
+            ("tracking.band_px", self.tracking.band_px),
+            ("tracking.recover_band_px", self.tracking.recover_band_px),
+        ] {
+            let detector = DetectorParams {
+                band_px,
+                ..self.detector
+            };
+            detector.validate().map_err(|_| {
+                format!("{name} = {band_px} must lie in 1..=200 (pixels around the prediction)")
+            })?;
+        }
+        for (name, n) in [
+            ("tracking.max_iterations", self.tracking.max_iterations),
+            (
+                "tracking.recover_iterations",
+                self.tracking.recover_iterations,
+            ),
+        ] {
+            if n == 0 {
+                return Err(format!(
+                    "{name} = 0: every fit would end before its first step"
+                ));
+            }
+        }
+        for (name, spec) in [
+            ("initial.femoral", &self.initial.femoral),
+            ("initial.tibial", &self.initial.tibial),
+        ] {
+            if let Some(p) = spec
+                && !p
+                    .translation_mm
+                    .iter()
+                    .chain(&p.euler312_deg)
+                    .all(|v| v.is_finite())
+            {
+                return Err(format!(
+                    "{name}: translation_mm {:?} and euler312_deg {:?} must be finite numbers",
+                    p.translation_mm, p.euler312_deg
+                ));
+            }
+            if let Some(p) = spec
+                && p.translation_mm[2] >= 0.0
+            {
+                return Err(format!(
+                    "{name}: translation_mm z = {} mm puts the component behind the X-ray focus (the camera looks along −z: z is negative, about minus the source–object distance)",
+                    p.translation_mm[2]
+                ));
+            }
         }
         Ok(())
     }
@@ -715,29 +799,38 @@ pub fn run_in_process(
     let result_timeout = Duration::from_millis(t.result_timeout_ms);
     let stall = Duration::from_millis(t.stall_timeout_ms);
     let record_corrected = plan.config.recording.corrected;
+    // A stage thread that fails ends the session: threads are not restarted, and the others
+    // would wait out their timeouts (the capture up to `stall_timeout_ms`, ten minutes for a
+    // replay) for results that cannot come.
+    let fatal = |r: Result<(), StageError>| {
+        if r.is_err() {
+            stop.store(true, Ordering::Relaxed);
+        }
+        r.map(|_| 0)
+    };
+    let fatal = &fatal;
     std::thread::scope(|s| -> Result<SessionSummary, SessionError> {
         let (bus, ctx) = (&bus, &ctx);
         let mut handles = Vec::new();
-        handles.push(s.spawn(move || run_correction(bus, ctx, &correction).map(|_| 0)));
+        handles.push(s.spawn(move || fatal(run_correction(bus, ctx, &correction))));
         handles.push(s.spawn(move || {
-            run_contours(
+            fatal(run_contours(
                 bus,
                 ctx,
                 &mut contours,
                 &mut predictor,
                 result_timeout,
                 false,
-            )
-            .map(|_| 0)
+            ))
         }));
         for r in regs.iter_mut() {
-            handles.push(s.spawn(move || run_registration(bus, ctx, r).map(|_| 0)));
+            handles.push(s.spawn(move || fatal(run_registration(bus, ctx, r))));
         }
         for d in depths.iter_mut() {
-            handles.push(s.spawn(move || run_depth(bus, ctx, d, result_timeout).map(|_| 0)));
+            handles.push(s.spawn(move || fatal(run_depth(bus, ctx, d, result_timeout))));
         }
         let rec = s.spawn(|| {
-            run_recorder(bus, ctx, &mut recorder, record_corrected)?;
+            fatal(run_recorder(bus, ctx, &mut recorder, record_corrected))?;
             Ok::<_, StageError>((recorder.totals(), recorder.latencies_ns().to_vec()))
         });
         let frames_in = run_capture(bus, ctx, source.as_mut(), w, h, bits, stall);
@@ -875,4 +968,88 @@ const LINGER_MAX: Duration = Duration::from_secs(60);
 /// capture's tells the supervisor the stream is over).
 pub fn ended_file(dir: &Path, stage: StageId) -> PathBuf {
     dir.join(format!("ended-{}", stage.name()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A minimal config with `text` added: top-level keys before the first table, tables
+    /// after `[capture]`.
+    fn parse(text: &str) -> Result<PipelineConfig, SessionError> {
+        let capture = "[capture]\nadapter = \"synthetic\"\nframes = 3\n";
+        let full = if text.starts_with('[') {
+            format!("{capture}{text}")
+        } else {
+            format!("{text}\n{capture}")
+        };
+        PipelineConfig::parse(&full, Path::new("test.toml"))
+    }
+
+    /// Every spelling the config's comments promise, and the plan's JSON round trip (how the
+    /// stage processes read it).
+    #[test]
+    fn the_distortion_source_takes_a_keyword_a_table_or_a_path() {
+        for (text, expected) in [
+            ("distortion = \"grid\"", DistortionSource::Grid),
+            ("distortion = \"none\"", DistortionSource::None),
+            (
+                "distortion = { file = \"d.toml\" }",
+                DistortionSource::File("d.toml".into()),
+            ),
+            (
+                "distortion = \"calib/distortion.toml\"",
+                DistortionSource::File("calib/distortion.toml".into()),
+            ),
+        ] {
+            let config = match parse(text) {
+                Ok(c) => c,
+                Err(e) => panic!("{text}: {e}"),
+            };
+            assert_eq!(config.distortion, expected, "{text}");
+            let json = serde_json::to_string(&config.distortion).unwrap_or_default();
+            let back: Result<DistortionSource, _> = serde_json::from_str(&json);
+            assert_eq!(back.ok(), Some(expected), "{json}");
+        }
+        let err = parse("distortion = \"gird\"")
+            .map(|_| ())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("test.toml") && err.contains("gird"), "{err}");
+    }
+
+    /// Settings that parse but would fail every frame, or put the start behind the focus,
+    /// are refused when the config is read, naming the setting.
+    #[test]
+    fn settings_that_would_fail_every_frame_are_refused_at_load() {
+        for (text, setting) in [
+            ("[tracking]\nband_px = nan", "tracking.band_px"),
+            (
+                "[tracking]\nrecover_band_px = -5.0",
+                "tracking.recover_band_px",
+            ),
+            ("[tracking]\nmax_iterations = 0", "tracking.max_iterations"),
+            ("[detector]\nsigma_px = 0.1", "sigma_px"),
+            (
+                "[initial.femoral]\ntranslation_mm = [0.0, nan, -840.0]\neuler312_deg = [0.0, 0.0, 0.0]",
+                "initial.femoral",
+            ),
+            (
+                "[initial.tibial]\ntranslation_mm = [0.0, 0.0, 840.0]\neuler312_deg = [0.0, 0.0, 0.0]",
+                "behind the X-ray focus",
+            ),
+        ] {
+            match parse(text) {
+                Ok(_) => panic!("{text}: accepted"),
+                Err(e) => {
+                    let e = e.to_string();
+                    assert!(
+                        e.contains("test.toml") && e.contains(setting),
+                        "{text}: {e}"
+                    );
+                }
+            }
+        }
+        assert!(parse("[tracking]\nband_px = 20.0").is_ok());
+    }
 }
