@@ -466,8 +466,23 @@ fn raw_image(k: u16, data_ok: bool) -> RawImage {
 
 /// An MCAP with only a `/fluoro/raw` channel and the given images at 100 ms intervals.
 fn write_raw_frames(path: &Path, images: &[RawImage]) -> TestResult {
+    write_raw_frames_with(path, images, None)
+}
+
+/// [`write_raw_frames`], with a `JT_INTCALIB` calibration attachment if given (it states no
+/// size: the reader sizes it from the frames).
+fn write_raw_frames_with(path: &Path, images: &[RawImage], intcalib: Option<&str>) -> TestResult {
     let file = std::fs::File::create(path)?;
     let mut w = mcap::WriteOptions::new().create(std::io::BufWriter::new(file))?;
+    if let Some(text) = intcalib {
+        w.attach(&mcap::Attachment {
+            log_time: 0,
+            create_time: 0,
+            name: fluorotrack::recording::names::CALIBRATION_ATTACHMENT.into(),
+            media_type: "text/plain".into(),
+            data: std::borrow::Cow::Borrowed(text.as_bytes()),
+        })?;
+    }
     let schema = RawImage::get_schema().ok_or("schema")?;
     let sid = w.add_schema(&schema.name, &schema.encoding, &schema.data)?;
     let ch = w.add_channel(sid, topics::RAW_FRAMES, "protobuf", &BTreeMap::new())?;
@@ -516,6 +531,33 @@ fn an_undecodable_frame_is_skipped_and_the_replay_goes_on() -> TestResult {
         pixels,
         [test_frame(1, 16).pixels[0], test_frame(3, 16).pixels[0]]
     );
+    Ok(())
+}
+
+/// A recording whose first frame does not decode, or has another size, is still sized by
+/// its other frames: that frame is the one skipped, with its reason, not the session refused
+/// or every later frame skipped.
+#[test]
+fn a_bad_or_odd_first_frame_is_skipped_not_taken_for_the_session() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let mut odd = raw_image(1, true);
+    odd.width = 8;
+    odd.height = 32;
+    for (name, first) in [("undecodable", raw_image(1, false)), ("odd", odd)] {
+        let path = dir.path().join(format!("{name}.mcap"));
+        let rest: Vec<RawImage> = (2..5).map(|k| raw_image(k, true)).collect();
+        let images: Vec<RawImage> = std::iter::once(first).chain(rest).collect();
+        write_raw_frames_with(&path, &images, Some("JT_INTCALIB\n1050\n0\n0\n0.3\n"))?;
+        let mut source = open_source(&mcap(&path, topics::RAW_FRAMES), &OpenOptions::default())?;
+        let scope = source.session_context().scope.ok_or("a calibration")?;
+        assert_eq!((scope.width_px, scope.height_px), (16, 16), "{name}");
+        let items = drain(&mut *source)?;
+        assert!(
+            matches!(&items[0], CaptureItem::Bad { frame_index: 0, .. }),
+            "{name}"
+        );
+        assert_eq!(items.iter().filter_map(frame_of).count(), 3, "{name}");
+    }
     Ok(())
 }
 

@@ -26,6 +26,9 @@ pub struct RecordedSession {
     frames_topic: TopicInfo,
 }
 
+/// How many decodable frames [`RecordedSession::frame_size`] looks at.
+const SIZE_SAMPLE_FRAMES: usize = 5;
+
 impl RecordedSession {
     /// Opens `path` and checks that `frames_topic` carries `foxglove.RawImage` messages (the
     /// error lists the image topics the file does have).
@@ -134,11 +137,7 @@ impl RecordedSession {
         let Some(text) = self.text_attachment(names::CALIBRATION_ATTACHMENT)? else {
             return Ok(None);
         };
-        let (w, h) = match self.frames()?.next() {
-            Some(Ok(f)) => (f.frame.width, f.frame.height),
-            Some(Err(e)) => return Err(e),
-            None => return Err(self.invalid("the calibration has no frames to size it".into())),
-        };
+        let (w, h) = self.frame_size()?;
         let where_ = self.reader.path().join(names::CALIBRATION_ATTACHMENT);
         parse_intcalib(&text, &where_, w, h)
             .map(Some)
@@ -159,19 +158,50 @@ impl RecordedSession {
             .map_err(|e| {
                 self.invalid(format!("attachment {}: {e}", names::DISTORTION_ATTACHMENT))
             })?;
-        if let Some(Ok(f)) = self.frames()?.next()
-            && (f.frame.width, f.frame.height) != (file.width_px, file.height_px)
-        {
+        let (w, h) = self.frame_size()?;
+        if (w, h) != (file.width_px, file.height_px) {
             return Err(self.invalid(format!(
-                "attachment {} describes {}×{} images but the frames are {}×{}",
+                "attachment {} describes {}×{} images but the frames are {w}×{h}",
                 names::DISTORTION_ATTACHMENT,
                 file.width_px,
                 file.height_px,
-                f.frame.width,
-                f.frame.height
             )));
         }
         Ok(Some(file))
+    }
+
+    /// The session's frame size: the most common among the first [`SIZE_SAMPLE_FRAMES`]
+    /// frames that decode (the first such on a tie). One bad or odd-sized first frame then
+    /// neither stops the session nor sizes it: the replay skips it and reports why.
+    pub fn frame_size(&self) -> Result<(u32, u32), RecordingError> {
+        let mut sizes: Vec<((u32, u32), usize)> = Vec::new();
+        let mut first_error = None;
+        let mut decoded = 0;
+        for f in self.frames()? {
+            match f {
+                Ok(f) => {
+                    let size = (f.frame.width, f.frame.height);
+                    match sizes.iter_mut().find(|(s, _)| *s == size) {
+                        Some((_, n)) => *n += 1,
+                        None => sizes.push((size, 1)),
+                    }
+                    decoded += 1;
+                    if decoded == SIZE_SAMPLE_FRAMES {
+                        break;
+                    }
+                }
+                Err(e) => {
+                    first_error.get_or_insert(e);
+                }
+            }
+        }
+        // `max_by_key` keeps the last of equal counts: go from the back for the first.
+        match sizes.iter().rev().max_by_key(|(_, n)| *n) {
+            Some((size, _)) => Ok(*size),
+            None => Err(first_error.unwrap_or_else(|| {
+                self.invalid("there are no frames to size the calibration".into())
+            })),
+        }
     }
 
     /// The implant model stored with the session; `None` if the file has none.

@@ -84,7 +84,11 @@ impl ImageSource {
         if files.is_empty() {
             return Err(CaptureError::NoFrames {
                 what: o.path.to_string(),
-                detail: if as_dir.is_dir() {
+                detail: if index.is_some() {
+                    format!(
+                        "its {FRAMES_INDEX} lists no frames (without it every .tif, .tiff or .png file in the directory is taken)"
+                    )
+                } else if as_dir.is_dir() {
                     "the directory holds no .tif, .tiff or .png files".into()
                 } else {
                     "the pattern matches no .tif, .tiff or .png files".into()
@@ -107,6 +111,7 @@ impl ImageSource {
             }
         };
         let context = lab_context(&o, session_dir.as_deref(), &files)?;
+        let shape = shape.with_size(context.scope.map(|s| (s.width_px, s.height_px)));
         let description = format!(
             "images: {} ({} frames{})",
             o.path,
@@ -341,7 +346,21 @@ fn lab_context(
         ..SourceContext::default()
     };
     if let Some(path) = pick(o.calibration, "calibration.txt") {
-        context.scope = Some(read_scope(&path, first_frame_size(files))?);
+        let common = common_frame_size(files);
+        let scope = read_scope(&path, common.unwrap_or((1024, 1024)))?;
+        // A calibration that states a size no frame has is the file at fault, not the frames.
+        if let Some((w, h)) = common
+            && (scope.width_px, scope.height_px) != (w, h)
+        {
+            return Err(CaptureError::File {
+                path,
+                detail: format!(
+                    "the calibration is for {}×{} pixel frames but the frames are {w}×{h}",
+                    scope.width_px, scope.height_px
+                ),
+            });
+        }
+        context.scope = Some(scope);
     }
     let grid_path = o.grid_frame.map(Path::to_path_buf).or_else(|| {
         ["bead_grid.tif", "bead_grid.tiff", "bead_grid.png"]
@@ -417,10 +436,18 @@ fn lab_context(
 
 /// The size of the first frame that loads (JointTrack calibrations carry no image size);
 /// 1024² if none does (those frames will all be Bad anyway).
-fn first_frame_size(files: &[PathBuf]) -> (u32, u32) {
-    files
-        .iter()
-        .find_map(|f| GrayFrame::load(f).ok())
-        .map(|f| (f.width, f.height))
-        .unwrap_or((1024, 1024))
+/// The size most of the frames have (the first such on a tie; read from the file headers;
+/// `None` if no header reads), which a `JT_INTCALIB` calibration, which states none, is taken
+/// for: one odd or unreadable first frame is then the one reported, not every frame after it.
+fn common_frame_size(files: &[PathBuf]) -> Option<(u32, u32)> {
+    let mut sizes: Vec<((u32, u32), usize)> = Vec::new();
+    for f in files {
+        if let Ok(size) = image::image_dimensions(f) {
+            match sizes.iter_mut().find(|(s, _)| *s == size) {
+                Some((_, n)) => *n += 1,
+                None => sizes.push((size, 1)),
+            }
+        }
+    }
+    sizes.iter().rev().max_by_key(|(_, n)| *n).map(|(s, _)| *s)
 }

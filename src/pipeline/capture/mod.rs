@@ -574,6 +574,13 @@ impl ShapeCheck {
         })
     }
 
+    /// Frames must be `size` (the calibration's, where it says) rather than the first good
+    /// frame's: an odd first frame is then the one reported, not every frame after it.
+    fn with_size(mut self, size: Option<(u32, u32)>) -> Self {
+        self.size = size.or(self.size);
+        self
+    }
+
     /// The frame relabelled to the session's bit depth, or why it does not fit the session.
     fn check(&mut self, mut frame: GrayFrame) -> Result<GrayFrame, String> {
         if let Some((w, h)) = self.size

@@ -92,7 +92,8 @@ impl RecordingSource {
             truth,
             pacing,
             options,
-            shape: ShapeCheck::default(),
+            shape: ShapeCheck::default()
+                .with_size(context.scope.map(|s| (s.width_px, s.height_px))),
             next: 0,
             origin: None,
             failed: false,
