@@ -300,6 +300,21 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
         args.jts_dir.join("tibial.jts"),
     ];
     refuse_existing(&args.out, args.force)?;
+    if args.jts_dir.exists() && !args.jts_dir.is_dir() {
+        bail!(
+            "--jts-dir {} is not a directory (the pose files go into it)",
+            args.jts_dir.display()
+        );
+    }
+    // Read now, not after the whole sequence is tracked: a bad reference file is an error
+    // before any work, not after it.
+    let references = [&args.reference_femoral, &args.reference_tibial].map(|r| {
+        r.as_ref()
+            .map(|p| read_euler312_rows(p).map(|rows| (p.clone(), rows)))
+            .transpose()
+    });
+    let [ref_femoral, ref_tibial] = references;
+    let references = [ref_femoral?, ref_tibial?];
     for p in &jts {
         if p.exists() && !args.force {
             bail!("{} exists; pass --force to replace it", p.display());
@@ -423,7 +438,7 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
     };
     spinner.finish_and_clear();
     let pipeline = result.context("running the pipeline")?;
-    if !args.out.exists() {
+    if !args.out.is_file() {
         bail!("the recorder did not finish {}", args.out.display());
     }
 
@@ -435,13 +450,6 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
         .into_iter()
         .map(|f| (f.frame_index, f))
         .collect();
-    let references = [&args.reference_femoral, &args.reference_tibial].map(|r| {
-        r.as_ref()
-            .map(|p| read_euler312_rows(p).map(|rows| (p.clone(), rows)))
-            .transpose()
-    });
-    let [ref_femoral, ref_tibial] = references;
-    let references = [ref_femoral?, ref_tibial?];
 
     let component_row = |k: usize, c: Option<&RecordedComponent>, i: usize| -> ComponentRow {
         let Some(c) = c else {
