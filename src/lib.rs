@@ -20,6 +20,7 @@ pub mod contours;
 pub mod depth;
 pub mod evaluate;
 pub mod experiment;
+pub mod files;
 pub mod imaging;
 pub mod kinematics;
 pub mod model;

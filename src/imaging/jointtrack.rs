@@ -56,9 +56,11 @@ fn parse_err(path: &Path, line: usize, message: impl Into<String>) -> JointTrack
 }
 
 fn read_text(path: &Path) -> Result<String, JointTrackError> {
-    std::fs::read_to_string(path).map_err(|source| JointTrackError::Io {
-        path: path.to_path_buf(),
-        source,
+    crate::files::read_text_bounded(path, crate::files::MAX_TEXT_BYTES).map_err(|source| {
+        JointTrackError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
     })
 }
 

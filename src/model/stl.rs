@@ -8,10 +8,13 @@ use super::{MeshError, TriMesh};
 
 /// Reads an STL file of either flavour.
 pub fn read_stl(path: &Path) -> Result<TriMesh, MeshError> {
-    let bytes = std::fs::read(path).map_err(|source| MeshError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let bytes =
+        crate::files::read_bounded(path, crate::files::MAX_MESH_BYTES).map_err(|source| {
+            MeshError::Io {
+                path: path.to_path_buf(),
+                source,
+            }
+        })?;
     parse_stl(&bytes, path)
 }
 

@@ -259,10 +259,13 @@ pub struct PipelineConfig {
 impl PipelineConfig {
     /// Reads a config file.
     pub fn load(path: &Path) -> Result<Self, SessionError> {
-        let text = std::fs::read_to_string(path).map_err(|e| SessionError::Config {
-            path: path.to_path_buf(),
-            detail: format!("cannot read: {e}"),
-        })?;
+        let text =
+            crate::files::read_text_bounded(path, crate::files::MAX_TEXT_BYTES).map_err(|e| {
+                SessionError::Config {
+                    path: path.to_path_buf(),
+                    detail: format!("cannot read: {e}"),
+                }
+            })?;
         Self::parse(&text, path)
     }
 

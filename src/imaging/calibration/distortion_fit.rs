@@ -394,10 +394,12 @@ impl DistortionCalibration {
 
     /// Reads a calibration file (errors name the file).
     pub fn load(path: &Path) -> Result<Self, CalibrationError> {
-        let text = std::fs::read_to_string(path).map_err(|source| CalibrationError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::files::read_text_bounded(path, crate::files::MAX_TEXT_BYTES).map_err(
+            |source| CalibrationError::Io {
+                path: path.to_path_buf(),
+                source,
+            },
+        )?;
         let cal: Self = toml::from_str(&text).map_err(|e| CalibrationError::File {
             path: path.to_path_buf(),
             why: format!("not a distortion calibration: {}", e.message()),

@@ -85,10 +85,12 @@ impl CageGeometry {
     /// `diameter_mm` and `position_in_phantom_mm` (the `calibration_cage.json` the synthetic
     /// world writes; other fields are ignored).
     pub fn load(path: &Path) -> Result<Self, CalibrationError> {
-        let text = std::fs::read_to_string(path).map_err(|source| CalibrationError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::files::read_text_bounded(path, crate::files::MAX_TEXT_BYTES).map_err(
+            |source| CalibrationError::Io {
+                path: path.to_path_buf(),
+                source,
+            },
+        )?;
         let g: Self = serde_json::from_str(&text).map_err(|e| CalibrationError::File {
             path: path.to_path_buf(),
             why: format!("not a cage geometry (JSON with a beads array): {e}"),

@@ -1,0 +1,62 @@
+//! Bounded reads of input files: a device (`/dev/zero`, `/dev/urandom`) or a file far larger
+//! than any model, calibration or pose file would otherwise be read until memory runs out.
+
+use std::fs::File;
+use std::io::{self, Read};
+use std::os::unix::fs::FileTypeExt;
+use std::path::Path;
+
+/// Largest text input (calibration, pose, config files): 64 MiB, thousands of times a real one.
+pub const MAX_TEXT_BYTES: u64 = 64 << 20;
+
+/// Largest mesh file: 1 GiB, a binary STL of 20 million triangles.
+pub const MAX_MESH_BYTES: u64 = 1 << 30;
+
+/// The bytes of `path`, refused (`InvalidData`) if it is a device or holds more than
+/// `max_bytes`.
+pub fn read_bounded(path: &Path, max_bytes: u64) -> io::Result<Vec<u8>> {
+    let file = File::open(path)?;
+    let kind = file.metadata()?.file_type();
+    if kind.is_char_device() || kind.is_block_device() {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidData,
+            "is a device, not a file",
+        ));
+    }
+    let mut bytes = Vec::new();
+    file.take(max_bytes + 1).read_to_end(&mut bytes)?;
+    if bytes.len() as u64 > max_bytes {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidData,
+            format!("is larger than {} MiB", max_bytes >> 20),
+        ));
+    }
+    Ok(bytes)
+}
+
+/// [`read_bounded`] as UTF-8 text.
+pub fn read_text_bounded(path: &Path, max_bytes: u64) -> io::Result<String> {
+    String::from_utf8(read_bounded(path, max_bytes)?)
+        .map_err(|_| io::Error::new(io::ErrorKind::InvalidData, "is not UTF-8 text"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn devices_and_oversized_files_are_refused_and_others_read() {
+        let dev = read_bounded(Path::new("/dev/zero"), MAX_TEXT_BYTES);
+        assert!(dev.is_err_and(|e| e.to_string().contains("device")));
+        let dir = std::env::temp_dir().join(format!("ft-files-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("a.txt");
+        std::fs::write(&p, "0123456789").unwrap();
+        assert_eq!(
+            read_text_bounded(&p, 10).ok().as_deref(),
+            Some("0123456789")
+        );
+        assert!(read_bounded(&p, 9).is_err_and(|e| e.to_string().contains("larger")));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
