@@ -466,12 +466,17 @@ fn raw_image(k: u16, data_ok: bool) -> RawImage {
 
 /// An MCAP with only a `/fluoro/raw` channel and the given images at 100 ms intervals.
 fn write_raw_frames(path: &Path, images: &[RawImage]) -> TestResult {
-    write_raw_frames_with(path, images, None)
+    write_raw_frames_with(path, images, None, None)
 }
 
 /// [`write_raw_frames`], with a `JT_INTCALIB` calibration attachment if given (it states no
-/// size: the reader sizes it from the frames).
-fn write_raw_frames_with(path: &Path, images: &[RawImage], intcalib: Option<&str>) -> TestResult {
+/// size: the reader sizes it from the frames), at the given log times if given.
+fn write_raw_frames_with(
+    path: &Path,
+    images: &[RawImage],
+    intcalib: Option<&str>,
+    times_ns: Option<&[u64]>,
+) -> TestResult {
     let file = std::fs::File::create(path)?;
     let mut w = mcap::WriteOptions::new().create(std::io::BufWriter::new(file))?;
     if let Some(text) = intcalib {
@@ -489,7 +494,7 @@ fn write_raw_frames_with(path: &Path, images: &[RawImage], intcalib: Option<&str
     for (seq, img) in images.iter().enumerate() {
         let mut buf = Vec::new();
         img.encode(&mut buf)?;
-        let t = 1_000 + seq as u64 * 100_000_000;
+        let t = times_ns.map_or(1_000 + seq as u64 * 100_000_000, |t| t[seq]);
         let header = mcap::records::MessageHeader {
             channel_id: ch,
             sequence: seq as u32,
@@ -547,7 +552,7 @@ fn a_bad_or_odd_first_frame_is_skipped_not_taken_for_the_session() -> TestResult
         let path = dir.path().join(format!("{name}.mcap"));
         let rest: Vec<RawImage> = (2..5).map(|k| raw_image(k, true)).collect();
         let images: Vec<RawImage> = std::iter::once(first).chain(rest).collect();
-        write_raw_frames_with(&path, &images, Some("JT_INTCALIB\n1050\n0\n0\n0.3\n"))?;
+        write_raw_frames_with(&path, &images, Some("JT_INTCALIB\n1050\n0\n0\n0.3\n"), None)?;
         let mut source = open_source(&mcap(&path, topics::RAW_FRAMES), &OpenOptions::default())?;
         let scope = source.session_context().scope.ok_or("a calibration")?;
         assert_eq!((scope.width_px, scope.height_px), (16, 16), "{name}");
@@ -558,6 +563,33 @@ fn a_bad_or_odd_first_frame_is_skipped_not_taken_for_the_session() -> TestResult
         );
         assert_eq!(items.iter().filter_map(frame_of).count(), 3, "{name}");
     }
+    Ok(())
+}
+
+/// Recorded pacing keeps each recorded interval, but no pause longer than 5 s: a corrupt
+/// timestamp (here a frame recorded 1000 s late) must not hold the replay that long.
+#[test]
+fn recorded_pacing_caps_a_long_gap() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("gap.mcap");
+    let s = 1_000_000_000u64;
+    let times = [s, s + s / 10, 1000 * s, 1000 * s + s / 10];
+    let images: Vec<RawImage> = (1..5).map(|k| raw_image(k, true)).collect();
+    write_raw_frames_with(&path, &images, None, Some(&times))?;
+    let config = CaptureConfig::Mcap {
+        path,
+        topic: topics::RAW_FRAMES.into(),
+        pacing: Pacing::Recorded,
+    };
+    let clock = Arc::new(ManualClock::new(5_000));
+    let mut source = open_source(&config, &manual(&clock))?;
+    let arrivals: Vec<u64> = drain(&mut *source)?
+        .iter()
+        .filter_map(frame_of)
+        .map(|f| f.arrival_ns)
+        .collect();
+    let gaps: Vec<u64> = arrivals.windows(2).map(|w| w[1] - w[0]).collect();
+    assert_eq!(gaps, [s / 10, 5 * s, s / 10]);
     Ok(())
 }
 

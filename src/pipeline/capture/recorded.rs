@@ -20,6 +20,10 @@ use crate::pipeline::capture::{
 use crate::pose::Pose;
 use crate::recording::{RecordedSession, RecordingError, TimedFrame, names, topics};
 
+/// Longest pause a paced replay makes between two frames (5 s): a recording paused that long
+/// or a corrupt timestamp (one frame 1000 s off) would otherwise hold the replay as long.
+const MAX_PACED_GAP_NS: u64 = 5_000_000_000;
+
 /// See the module doc.
 pub(super) struct RecordingSource {
     path: PathBuf,
@@ -29,7 +33,8 @@ pub(super) struct RecordingSource {
     options: OpenOptions,
     shape: ShapeCheck,
     next: u64,
-    /// (clock reading, log time) of the first frame, the origin of recorded pacing.
+    /// (clock reading when due, log time) of the last paced frame: recorded pacing keeps the
+    /// recorded interval to the frame before, at most [`MAX_PACED_GAP_NS`].
     origin: Option<(u64, u64)>,
     failed: bool,
     context: SourceContext,
@@ -148,10 +153,18 @@ impl FrameSource for RecordingSource {
         };
         let clock = &*self.options.clock;
         if self.pacing == Pacing::Recorded {
-            let (clock0, log0) = *self
-                .origin
-                .get_or_insert_with(|| (clock.now_ns(), timed.log_time_ns));
-            let due = clock0.saturating_add(timed.log_time_ns.saturating_sub(log0));
+            let (due_before, log_before) =
+                self.origin.unwrap_or((clock.now_ns(), timed.log_time_ns));
+            let gap_ns = timed.log_time_ns.saturating_sub(log_before);
+            if gap_ns > MAX_PACED_GAP_NS {
+                tracing::warn!(
+                    "{source}: recorded {:.1} s after the frame before; replayed {:.0} s after it",
+                    gap_ns as f64 * 1e-9,
+                    MAX_PACED_GAP_NS as f64 * 1e-9
+                );
+            }
+            let due = due_before.saturating_add(gap_ns.min(MAX_PACED_GAP_NS));
+            self.origin = Some((due, timed.log_time_ns));
             if !sleep_until(clock, due, &self.options.stop) {
                 return Ok(None);
             }
