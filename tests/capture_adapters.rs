@@ -594,6 +594,19 @@ fn recorded_pacing_caps_a_long_gap() -> TestResult {
 }
 
 fn watch(dir: &Path, existing: bool) -> CaptureConfig {
+    watch_session(dir, existing, None, None)
+}
+
+/// [`watch`] with a calibration and the side files of a synthetic image sequence `seq`
+/// (models; start poses when `init` says which: femoral, tibial).
+fn watch_session(
+    dir: &Path,
+    existing: bool,
+    seq: Option<&Path>,
+    init: Option<[bool; 2]>,
+) -> CaptureConfig {
+    let side = |name: &str| seq.map(|s| s.join(name));
+    let [f, t] = init.unwrap_or([false, false]);
     CaptureConfig::Watch {
         dir: dir.to_path_buf(),
         pattern: "frame_*".into(),
@@ -602,8 +615,41 @@ fn watch(dir: &Path, existing: bool) -> CaptureConfig {
         idle_timeout_s: 0.6,
         unreadable_timeout_s: 1.0,
         bits: None,
-        calibration: None,
+        calibration: side("calibration.txt"),
+        femoral: side("femoral.stl"),
+        tibial: side("tibial.stl"),
+        init_femoral: side("fem.jts").filter(|_| f),
+        init_tibial: side("tib.jts").filter(|_| t),
     }
+}
+
+/// A watched folder's session takes its models, start poses and calibration from the config,
+/// as a run needs them (the frame grabber's folder holds only frames).
+#[test]
+fn watch_reads_the_models_and_start_poses_it_is_given() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let seq = dir.path().join("seq");
+    let mut world = SyntheticWorld::new(small_world())?;
+    export::write_image_sequence(&mut world, &seq, ImageFormat::Tiff, false, || {})?;
+    let grabbed = dir.path().join("grabbed");
+    std::fs::create_dir(&grabbed)?;
+    let config = watch_session(&grabbed, true, Some(&seq), Some([true, true]));
+    let source = open_source(&config, &OpenOptions::default())?;
+    let context = source.session_context();
+    assert!(context.scope.is_some());
+    assert!(context.femoral_mesh.is_some() && context.tibial_mesh.is_some());
+    let start = context.initial_poses.ok_or("start poses")?;
+    let truth = world.truth()[0].camera_from_femoral.translation.vector;
+    assert!((start.camera_from_femoral.translation.vector - truth).norm() < 1e-3);
+    // One start pose without the other is refused, naming both settings.
+    let e = open_err(&watch_session(
+        &grabbed,
+        true,
+        Some(&seq),
+        Some([true, false]),
+    ))?;
+    assert!(e.contains("init_femoral / init_tibial"), "{e}");
+    Ok(())
 }
 
 #[test]

@@ -1021,6 +1021,34 @@ mod tests {
         assert!(err.contains("test.toml") && err.contains("gird"), "{err}");
     }
 
+    /// Every run config the repository ships parses and passes the load checks (a template's
+    /// paths are the user's to fill in, so only their spelling is checked here).
+    #[test]
+    fn the_shipped_run_configs_load() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        for name in [
+            "chair_rise_live.toml",
+            "chair_rise_cycles.toml",
+            "replay.toml",
+            "image_sequence.toml",
+            "watch_folder.toml",
+        ] {
+            let path = dir.join(name);
+            if let Err(e) = PipelineConfig::load(&path) {
+                panic!("{name}: {e}");
+            }
+        }
+        let watch = PipelineConfig::load(&dir.join("watch_folder.toml")).ok();
+        assert!(matches!(
+            watch.map(|c| c.capture),
+            Some(CaptureConfig::Watch {
+                femoral: Some(_),
+                init_tibial: Some(_),
+                ..
+            })
+        ));
+    }
+
     /// Settings that parse but would fail every frame, or put the start behind the focus,
     /// are refused when the config is read, naming the setting.
     #[test]

@@ -409,13 +409,31 @@ fn lab_context(
         let text = String::from_utf8_lossy(&read_bytes(&settings)?).into_owned();
         context.response = Some(settings_response(&text, &settings)?);
     }
-    if let Some(path) = pick(o.femoral, "femoral.stl") {
-        context.femoral_mesh = Some(mesh(&read_bytes(&path)?, &path)?);
+    implants_context(
+        &mut context,
+        [
+            pick(o.femoral, "femoral.stl").as_deref(),
+            pick(o.tibial, "tibial.stl").as_deref(),
+        ],
+        [o.init_femoral, o.init_tibial],
+    )?;
+    Ok(context)
+}
+
+/// The implant models (binary or ASCII STL) and first-frame start poses (the first row of
+/// each `JT_EULER_312` file, both or neither) a lab source names, into `context`.
+pub(super) fn implants_context(
+    context: &mut SourceContext,
+    [femoral, tibial]: [Option<&Path>; 2],
+    [init_femoral, init_tibial]: [Option<&Path>; 2],
+) -> Result<(), CaptureError> {
+    if let Some(path) = femoral {
+        context.femoral_mesh = Some(mesh(&read_bytes(path)?, path)?);
     }
-    if let Some(path) = pick(o.tibial, "tibial.stl") {
-        context.tibial_mesh = Some(mesh(&read_bytes(&path)?, &path)?);
+    if let Some(path) = tibial {
+        context.tibial_mesh = Some(mesh(&read_bytes(path)?, path)?);
     }
-    match (o.init_femoral, o.init_tibial) {
+    match (init_femoral, init_tibial) {
         (Some(f), Some(t)) => {
             context.initial_poses = Some(FrameTruth {
                 camera_from_femoral: first_pose(f)?,
@@ -431,11 +449,9 @@ fn lab_context(
             });
         }
     }
-    Ok(context)
+    Ok(())
 }
 
-/// The size of the first frame that loads (JointTrack calibrations carry no image size);
-/// 1024² if none does (those frames will all be Bad anyway).
 /// The size most of the frames have (the first such on a tie; read from the file headers;
 /// `None` if no header reads), which a `JT_INTCALIB` calibration, which states none, is taken
 /// for: one odd or unreadable first frame is then the one reported, not every frame after it.

@@ -293,6 +293,18 @@ pub enum CaptureConfig {
         /// `JT_INTCALIB` or TOML calibration of the frames.
         #[serde(default)]
         calibration: Option<PathBuf>,
+        /// Femoral component STL, mm, outward-wound.
+        #[serde(default)]
+        femoral: Option<PathBuf>,
+        /// Tibial component STL.
+        #[serde(default)]
+        tibial: Option<PathBuf>,
+        /// `JT_EULER_312` start pose of the femoral component (first row).
+        #[serde(default)]
+        init_femoral: Option<PathBuf>,
+        /// `JT_EULER_312` start pose of the tibial component (first row).
+        #[serde(default)]
+        init_tibial: Option<PathBuf>,
     },
 }
 
@@ -515,6 +527,10 @@ pub fn open_source(
             unreadable_timeout_s,
             bits,
             calibration,
+            femoral,
+            tibial,
+            init_femoral,
+            init_tibial,
         } => Box::new(watch::WatchSource::open(
             watch::WatchOptions {
                 dir: dir.clone(),
@@ -525,6 +541,8 @@ pub fn open_source(
                 unreadable_timeout_s: *unreadable_timeout_s,
                 bits: *bits,
                 calibration: calibration.as_deref(),
+                models: [femoral.as_deref(), tibial.as_deref()],
+                init: [init_femoral.as_deref(), init_tibial.as_deref()],
             },
             options.clone(),
         )?),

@@ -37,6 +37,8 @@ pub(super) struct WatchOptions<'a> {
     pub unreadable_timeout_s: f64,
     pub bits: Option<u8>,
     pub calibration: Option<&'a Path>,
+    pub models: [Option<&'a Path>; 2],
+    pub init: [Option<&'a Path>; 2],
 }
 
 /// A name ordered naturally, so a `BTreeMap` of them is in delivery order.
@@ -155,6 +157,7 @@ impl WatchSource {
             // form carries its size).
             source.context.scope = Some(read_scope(path, (1024, 1024))?);
         }
+        super::images::implants_context(&mut source.context, o.models, o.init)?;
         Ok(source)
     }
 
