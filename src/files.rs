@@ -1,5 +1,6 @@
-//! Bounded reads of input files: a device (`/dev/zero`, `/dev/urandom`) or a file far larger
-//! than any model, calibration or pose file would otherwise be read until memory runs out.
+//! Bounded reads of input files (a device such as `/dev/zero`, or a file far larger than any
+//! model, calibration or pose file, would otherwise be read until memory runs out) and atomic
+//! writes of output files.
 
 use std::fs::File;
 use std::io::{self, Read};
@@ -40,6 +41,22 @@ pub fn read_text_bounded(path: &Path, max_bytes: u64) -> io::Result<String> {
         .map_err(|_| io::Error::new(io::ErrorKind::InvalidData, "is not UTF-8 text"))
 }
 
+/// Writes `bytes` to `path` through a temporary file beside it and a rename, so a reader
+/// never sees a half-written file. A failed write or rename (the target a directory, a full
+/// disk) leaves no temporary file behind.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    let tmp = path.with_extension(format!(
+        "{}.tmp{}",
+        path.extension().and_then(|e| e.to_str()).unwrap_or(""),
+        std::process::id()
+    ));
+    let written = std::fs::write(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, path));
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -57,6 +74,18 @@ mod tests {
             Some("0123456789")
         );
         assert!(read_bounded(&p, 9).is_err_and(|e| e.to_string().contains("larger")));
+        // Onto a directory: refused, and nothing left beside it.
+        let target = dir.join("sub");
+        std::fs::create_dir(&target).unwrap();
+        assert!(write_atomically(&target, b"x").is_err());
+        let left: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name())
+            .collect();
+        assert_eq!(left.len(), 2, "{left:?}");
+        write_atomically(&dir.join("b.txt"), b"ok").unwrap();
+        assert_eq!(std::fs::read(dir.join("b.txt")).unwrap(), b"ok");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -71,13 +71,7 @@ pub fn write_atomically(path: &Path, text: &str) -> Result<(), JointTrackError> 
         path: path.to_path_buf(),
         source,
     };
-    let tmp = path.with_extension(format!(
-        "{}.tmp{}",
-        path.extension().and_then(|e| e.to_str()).unwrap_or(""),
-        std::process::id()
-    ));
-    std::fs::write(&tmp, text).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    crate::files::write_atomically(path, text.as_bytes()).map_err(io)
 }
 
 /// Parses `JT_INTCALIB` text; `width_px`/`height_px` come from the frames, not the file.

@@ -230,9 +230,7 @@ pub fn write_binary(path: &Path, mesh: &TriMesh, header: &str) -> Result<(), Mes
         path: path.to_path_buf(),
         source,
     };
-    let tmp = path.with_extension(format!("stl.tmp{}", std::process::id()));
-    std::fs::write(&tmp, encode_binary(mesh, header)).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    crate::files::write_atomically(path, &encode_binary(mesh, header)).map_err(io)
 }
 
 #[cfg(test)]

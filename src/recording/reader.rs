@@ -99,10 +99,20 @@ impl SessionReader {
             source,
         };
         let file = File::open(path).map_err(|e| io("cannot open the recording", e))?;
-        let len = file
+        let meta = file
             .metadata()
-            .map_err(|e| io("cannot read the file size", e))?
-            .len();
+            .map_err(|e| io("cannot read the file size", e))?;
+        if !meta.is_file() {
+            return Err(RecordingError::NotMcap {
+                path: path.to_path_buf(),
+                detail: if meta.is_dir() {
+                    "it is a directory".to_owned()
+                } else {
+                    "it is not a regular file".to_owned()
+                },
+            });
+        }
+        let len = meta.len();
         if len == 0 {
             return Err(RecordingError::NotMcap {
                 path: path.to_path_buf(),
