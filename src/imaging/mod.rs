@@ -236,6 +236,20 @@ fn max_value_for_bits(bits: u8) -> u16 {
     }
 }
 
+/// The frame size that occurs most often in `sizes` (the first such on a tie), `None` for
+/// none: what a session is sized by, so that one odd frame is the odd one out.
+pub fn most_common_size(sizes: impl IntoIterator<Item = (u32, u32)>) -> Option<(u32, u32)> {
+    let mut counts: Vec<((u32, u32), usize)> = Vec::new();
+    for size in sizes {
+        match counts.iter_mut().find(|(s, _)| *s == size) {
+            Some((_, n)) => *n += 1,
+            None => counts.push((size, 1)),
+        }
+    }
+    // `max_by_key` keeps the last of equal counts: from the back, that is the first seen.
+    counts.iter().rev().max_by_key(|(_, n)| *n).map(|(s, _)| *s)
+}
+
 impl GrayFrame {
     /// A borrowed view of the samples.
     pub fn view(&self) -> FrameRef<'_> {
@@ -348,6 +362,14 @@ pub struct CalibrationToml {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_most_common_size_wins_and_a_tie_goes_to_the_first() {
+        let (a, b) = ((700, 500), (1024, 1024));
+        assert_eq!(most_common_size([a, b, b, b]), Some(b));
+        assert_eq!(most_common_size([a, b, b, a]), Some(a));
+        assert_eq!(most_common_size([]), None);
+    }
 
     fn scope() -> Fluoroscope {
         Fluoroscope {

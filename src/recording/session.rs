@@ -174,34 +174,24 @@ impl RecordedSession {
     /// frames that decode (the first such on a tie). One bad or odd-sized first frame then
     /// neither stops the session nor sizes it: the replay skips it and reports why.
     pub fn frame_size(&self) -> Result<(u32, u32), RecordingError> {
-        let mut sizes: Vec<((u32, u32), usize)> = Vec::new();
+        let mut sizes = Vec::new();
         let mut first_error = None;
-        let mut decoded = 0;
         for f in self.frames()? {
             match f {
-                Ok(f) => {
-                    let size = (f.frame.width, f.frame.height);
-                    match sizes.iter_mut().find(|(s, _)| *s == size) {
-                        Some((_, n)) => *n += 1,
-                        None => sizes.push((size, 1)),
-                    }
-                    decoded += 1;
-                    if decoded == SIZE_SAMPLE_FRAMES {
-                        break;
-                    }
-                }
+                Ok(f) => sizes.push((f.frame.width, f.frame.height)),
                 Err(e) => {
                     first_error.get_or_insert(e);
                 }
             }
+            if sizes.len() == SIZE_SAMPLE_FRAMES {
+                break;
+            }
         }
-        // `max_by_key` keeps the last of equal counts: go from the back for the first.
-        match sizes.iter().rev().max_by_key(|(_, n)| *n) {
-            Some((size, _)) => Ok(*size),
-            None => Err(first_error.unwrap_or_else(|| {
+        crate::imaging::most_common_size(sizes).ok_or_else(|| {
+            first_error.unwrap_or_else(|| {
                 self.invalid("there are no frames to size the calibration".into())
-            })),
-        }
+            })
+        })
     }
 
     /// The implant model stored with the session; `None` if the file has none.

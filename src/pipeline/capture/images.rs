@@ -456,14 +456,5 @@ pub(super) fn implants_context(
 /// `None` if no header reads), which a `JT_INTCALIB` calibration, which states none, is taken
 /// for: one odd or unreadable first frame is then the one reported, not every frame after it.
 fn common_frame_size(files: &[PathBuf]) -> Option<(u32, u32)> {
-    let mut sizes: Vec<((u32, u32), usize)> = Vec::new();
-    for f in files {
-        if let Ok(size) = image::image_dimensions(f) {
-            match sizes.iter_mut().find(|(s, _)| *s == size) {
-                Some((_, n)) => *n += 1,
-                None => sizes.push((size, 1)),
-            }
-        }
-    }
-    sizes.iter().rev().max_by_key(|(_, n)| *n).map(|(s, _)| *s)
+    crate::imaging::most_common_size(files.iter().filter_map(|f| image::image_dimensions(f).ok()))
 }
