@@ -330,21 +330,19 @@ impl PipelineConfig {
             ("initial.femoral", &self.initial.femoral),
             ("initial.tibial", &self.initial.tibial),
         ] {
-            if let Some(p) = spec
-                && !p
-                    .translation_mm
-                    .iter()
-                    .chain(&p.euler312_deg)
-                    .all(|v| v.is_finite())
+            let Some(p) = spec else { continue };
+            if !p
+                .translation_mm
+                .iter()
+                .chain(&p.euler312_deg)
+                .all(|v| v.is_finite())
             {
                 return Err(format!(
                     "{name}: translation_mm {:?} and euler312_deg {:?} must be finite numbers",
                     p.translation_mm, p.euler312_deg
                 ));
             }
-            if let Some(p) = spec
-                && p.translation_mm[2] >= 0.0
-            {
+            if p.translation_mm[2] >= 0.0 {
                 return Err(format!(
                     "{name}: translation_mm z = {} mm puts the component behind the X-ray focus (the camera looks along −z: z is negative, about minus the source–object distance)",
                     p.translation_mm[2]
