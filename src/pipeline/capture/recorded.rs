@@ -35,7 +35,7 @@ pub(super) struct RecordingSource {
     next: u64,
     /// (clock reading when due, log time) of the last paced frame: recorded pacing keeps the
     /// recorded interval to the frame before, at most [`MAX_PACED_GAP_NS`].
-    origin: Option<(u64, u64)>,
+    last_paced: Option<(u64, u64)>,
     failed: bool,
     context: SourceContext,
     description: String,
@@ -100,7 +100,7 @@ impl RecordingSource {
             shape: ShapeCheck::default()
                 .with_size(context.scope.map(|s| (s.width_px, s.height_px))),
             next: 0,
-            origin: None,
+            last_paced: None,
             failed: false,
             context,
             description,
@@ -153,8 +153,9 @@ impl FrameSource for RecordingSource {
         };
         let clock = &*self.options.clock;
         if self.pacing == Pacing::Recorded {
-            let (due_before, log_before) =
-                self.origin.unwrap_or((clock.now_ns(), timed.log_time_ns));
+            let (due_before, log_before) = self
+                .last_paced
+                .unwrap_or((clock.now_ns(), timed.log_time_ns));
             let gap_ns = timed.log_time_ns.saturating_sub(log_before);
             if gap_ns > MAX_PACED_GAP_NS {
                 tracing::warn!(
@@ -164,7 +165,7 @@ impl FrameSource for RecordingSource {
                 );
             }
             let due = due_before.saturating_add(gap_ns.min(MAX_PACED_GAP_NS));
-            self.origin = Some((due, timed.log_time_ns));
+            self.last_paced = Some((due, timed.log_time_ns));
             if !sleep_until(clock, due, &self.options.stop) {
                 return Ok(None);
             }

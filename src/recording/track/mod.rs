@@ -478,8 +478,9 @@ impl TrackWriter {
         capture_time_ns: u64,
         kin: &KneeKinematics,
     ) -> Result<(), RecordingError> {
-        let [flexion, varus, rotation, lateral, anterior, distraction] = kin.as_deg_mm();
-        if !kin.as_deg_mm().iter().all(|v| v.is_finite()) {
+        let values = kin.as_deg_mm();
+        let [flexion, varus, rotation, lateral, anterior, distraction] = values;
+        if !values.iter().all(|v| v.is_finite()) {
             return Err(self.invalid(format!(
                 "frame {frame_index}: kinematics {kin:?} on {topic} are not finite"
             )));
