@@ -17,7 +17,7 @@ use crate::experiment::stats::{ErrorStats, PerDof, percentile};
 use crate::kinematics::{KneeKinematics, Side, knee_kinematics};
 use crate::model::Component;
 use crate::pose::{Pose, PoseError};
-use crate::recording::{RecordingError, TrackedRecording, topics};
+use crate::recording::{RecordingError, TrackedRecording, poses_by_time, topics};
 
 /// Why a recording cannot be evaluated. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
@@ -218,11 +218,7 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
         });
     }
     let truth_of = |c| -> Result<HashMap<u64, Pose>, EvaluateError> {
-        Ok(rec
-            .ground_truth(c)?
-            .into_iter()
-            .map(|p| (p.log_time_ns, p.pose))
-            .collect())
+        Ok(poses_by_time(rec.ground_truth(c)?))
     };
     let truth = [truth_of(Component::Femoral)?, truth_of(Component::Tibial)?];
     if truth.iter().all(HashMap::is_empty) {

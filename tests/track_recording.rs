@@ -600,3 +600,54 @@ fn bad_recordings_give_errors_that_name_the_file_and_the_fault() {
         other => panic!("expected NoPoses, got {other:?}"),
     }
 }
+
+/// Results are joined to their frame by capture time. A replay skips a second frame recorded
+/// at the same instant as the one before, but that frame's diagnostics still share the time:
+/// the poses and kinematics there belong to the first frame, and the skipped one must neither
+/// take them nor be counted as tracked.
+#[test]
+fn a_second_frame_at_one_capture_time_takes_none_of_the_first_frames_results() {
+    let dir = tmp();
+    let path = dir.path().join("same_instant.mcap");
+    let world = new_world();
+    let mut w = ok(TrackWriter::create(&path, &info(&world, false)));
+    let first = result(&world, 0);
+    let truth = world.truth()[0];
+    ok(w.write_ground_truth(
+        0,
+        first.capture_time_ns,
+        &truth.camera_from_femoral,
+        &truth.camera_from_tibial,
+    ));
+    ok(w.write_frame_result(&first));
+    let mut skipped = result(&world, 0);
+    skipped.frame_index = 1;
+    for c in [&mut skipped.femoral, &mut skipped.tibial] {
+        c.refined = None;
+        c.conventional = None;
+        c.failure = Some("frame skipped: the same instant as frame 0".to_owned());
+    }
+    skipped.kinematics = None;
+    ok(w.write_frame_result(&skipped));
+    ok(w.finish());
+
+    let frames = ok(ok(TrackedRecording::open(&path)).frames());
+    assert_eq!(frames.len(), 2);
+    assert_eq!(frames[0].frame_index, 0);
+    assert!(frames[0].femoral.refined.is_some() && frames[0].kinematics.is_some());
+    assert_eq!(frames[1].frame_index, 1);
+    for c in [&frames[1].femoral, &frames[1].tibial] {
+        assert!(c.refined.is_none() && c.conventional.is_none());
+    }
+    assert!(frames[1].kinematics.is_none());
+    let report = ok(evaluate_recording(&path));
+    for c in &report.components {
+        assert_eq!(
+            (c.frames_tracked, c.frames_failed),
+            (1, 1),
+            "{}",
+            c.component
+        );
+    }
+    assert_eq!(report.kinematics.map(|k| k.frames), Some(1));
+}

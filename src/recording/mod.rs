@@ -169,6 +169,19 @@ pub struct TimedPose {
     pub pose: Pose,
 }
 
+/// The poses of `poses` by log time, the first one where several share a time.
+///
+/// A recording files each frame's results and truth at its capture time, and a replay skips a
+/// second frame at one instant (`pipeline::capture`), so the first message at a time is the
+/// one that belongs to the frame tracked there.
+pub fn poses_by_time(poses: Vec<TimedPose>) -> std::collections::HashMap<u64, Pose> {
+    let mut by_time = std::collections::HashMap::with_capacity(poses.len());
+    for p in poses {
+        by_time.entry(p.log_time_ns).or_insert(p.pose);
+    }
+    by_time
+}
+
 /// Why a recording could not be written or read. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {

@@ -1,7 +1,7 @@
 //! Reading a tracking session back: poses, kinematics and diagnostics per frame, for
 //! `fluorotrack evaluate`, the tests and replay comparisons.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::Path;
 use std::sync::OnceLock;
 
@@ -17,7 +17,7 @@ use crate::model::Component;
 use crate::pose::Pose;
 use crate::recording::convert::WireEncoding;
 use crate::recording::reader::{POSE_SCHEMA, TopicBatch, timed_pose};
-use crate::recording::{RecordingError, SessionReader, TimedPose, names, topics};
+use crate::recording::{RecordingError, SessionReader, TimedPose, names, poses_by_time, topics};
 
 /// One component of a [`RecordedFrame`].
 #[derive(Debug, Clone, PartialEq)]
@@ -211,31 +211,32 @@ impl TrackedRecording {
             DIAGNOSTICS_SCHEMA,
             |wire, _, data| decode_protobuf::<DiagnosticsMessage>(wire, data),
         )?;
-        let by_time = |poses: Vec<TimedPose>| -> HashMap<u64, Pose> {
-            poses.into_iter().map(|p| (p.log_time_ns, p.pose)).collect()
-        };
         let refined = [
-            by_time(self.refined_poses(Component::Femoral)?),
-            by_time(self.refined_poses(Component::Tibial)?),
+            poses_by_time(self.refined_poses(Component::Femoral)?),
+            poses_by_time(self.refined_poses(Component::Tibial)?),
         ];
         let conventional = [
-            by_time(self.conventional_poses(Component::Femoral)?),
-            by_time(self.conventional_poses(Component::Tibial)?),
+            poses_by_time(self.conventional_poses(Component::Femoral)?),
+            poses_by_time(self.conventional_poses(Component::Tibial)?),
         ];
-        let kinematics: HashMap<u64, KneeKinematics> = self
-            .kinematics()?
-            .into_iter()
-            .map(|(_, t, k)| (t, k))
-            .collect();
+        let mut kinematics: HashMap<u64, KneeKinematics> = HashMap::new();
+        for (_, t, k) in self.kinematics()? {
+            kinematics.entry(t).or_insert(k);
+        }
+        // The results at a capture time belong to the first frame recorded there; a later
+        // frame at the same instant (a replay skips it, naming the frame before) has none.
+        let mut seen = HashSet::new();
         Ok(diagnostics
             .into_iter()
             .map(|d| {
                 let t = d.capture_time_ns;
+                let first = seen.insert(t);
                 let component = |m: &Option<ComponentDiagnosticsMessage>, i: usize| {
                     let m = m.clone().unwrap_or_default();
+                    let at = |poses: &HashMap<u64, Pose>| poses.get(&t).copied().filter(|_| first);
                     RecordedComponent {
-                        refined: refined[i].get(&t).copied(),
-                        conventional: conventional[i].get(&t).copied(),
+                        refined: at(&refined[i]),
+                        conventional: at(&conventional[i]),
                         rmsd_mm: m.rmsd_mm,
                         conventional_rmsd_mm: m.conventional_rmsd_mm,
                         iterations: m.iterations,
@@ -250,7 +251,7 @@ impl TrackedRecording {
                     capture_time_ns: t,
                     femoral: component(&d.femoral, 0),
                     tibial: component(&d.tibial, 1),
-                    kinematics: kinematics.get(&t).copied(),
+                    kinematics: kinematics.get(&t).copied().filter(|_| first),
                     diagnostics: FrameDiagnostics {
                         stage_latency_ns: d
                             .stages
