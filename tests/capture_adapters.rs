@@ -328,6 +328,50 @@ fn an_empty_folder_or_glob_is_an_error_that_names_it() -> TestResult {
     Ok(())
 }
 
+/// A frame index whose times do not increase in the order the frames are taken (name order),
+/// or that lists a file twice, is refused naming the index and the frames: results are
+/// filed by capture time.
+#[test]
+fn a_frame_index_out_of_time_order_or_listing_a_file_twice_is_refused() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let d = dir.path();
+    for k in 1..4 {
+        save(&test_frame(k, 16), &d.join(format!("frame_{k}.png")))?;
+    }
+    let index = d.join("frames.csv");
+    let cases = [
+        (
+            "frame,file,capture_time_ns\n0,frame_1.png,0\n1,frame_2.png,200\n2,frame_3.png,200\n",
+            "frame_3.png is taken after frame_2.png",
+        ),
+        (
+            "frame,file,capture_time_ns\n0,frame_1.png,300\n1,frame_2.png,100\n",
+            "frame_2.png is taken after frame_1.png",
+        ),
+        (
+            "frame,file,capture_time_ns\n0,frame_1.png,0\n1,frame_1.png,100\n",
+            "line 3: frame_1.png is listed a second time",
+        ),
+    ];
+    for (text, expected) in cases {
+        std::fs::write(&index, text)?;
+        let e = open_err(&images(&d.to_string_lossy(), None))?;
+        assert!(e.contains("frames.csv") && e.contains(expected), "{e}");
+    }
+    std::fs::write(
+        &index,
+        "frame,file,capture_time_ns\n0,frame_1.png,0\n1,frame_2.png,100\n2,frame_3.png,250\n",
+    )?;
+    let mut source = open_source(&images(&d.to_string_lossy(), None), &OpenOptions::default())?;
+    let times: Vec<u64> = drain(&mut *source)?
+        .iter()
+        .filter_map(frame_of)
+        .map(|f| f.capture_time_ns)
+        .collect();
+    assert_eq!(times, [0, 100, 250]);
+    Ok(())
+}
+
 #[test]
 fn a_synth_image_sequence_replays_with_its_times_and_side_files() -> TestResult {
     let dir = tempfile::tempdir()?;
@@ -477,8 +521,20 @@ fn write_raw_frames_with(
     intcalib: Option<&str>,
     times_ns: Option<&[u64]>,
 ) -> TestResult {
+    write_raw_frames_as(mcap::WriteOptions::new(), path, images, intcalib, times_ns)
+}
+
+/// [`write_raw_frames_with`] with the writer's `options` (e.g. no chunks: a file read in
+/// file order).
+fn write_raw_frames_as(
+    options: mcap::WriteOptions,
+    path: &Path,
+    images: &[RawImage],
+    intcalib: Option<&str>,
+    times_ns: Option<&[u64]>,
+) -> TestResult {
     let file = std::fs::File::create(path)?;
-    let mut w = mcap::WriteOptions::new().create(std::io::BufWriter::new(file))?;
+    let mut w = options.create(std::io::BufWriter::new(file))?;
     if let Some(text) = intcalib {
         w.attach(&mcap::Attachment {
             log_time: 0,
@@ -590,6 +646,58 @@ fn recorded_pacing_caps_a_long_gap() -> TestResult {
         .collect();
     let gaps: Vec<u64> = arrivals.windows(2).map(|w| w[1] - w[0]).collect();
     assert_eq!(gaps, [s / 10, 5 * s, s / 10]);
+    Ok(())
+}
+
+/// Results are matched to frames and truth by capture time, so a recording's frames must come
+/// in time order: a frame at the same instant as the one before (indexed, read in log-time
+/// order) or before it (unindexed, read in file order) is skipped with its reason, and only
+/// that frame: the one after a corrupt timestamp is compared with its own predecessor.
+#[test]
+fn a_frame_not_after_the_one_before_is_skipped_and_named() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let s = 1_000_000_000u64;
+    let images: Vec<RawImage> = (1..6).map(|k| raw_image(k, true)).collect();
+    let cases = [
+        (
+            "indexed",
+            mcap::WriteOptions::new(),
+            [s, s, 2 * s, 3 * s, 4 * s],
+            vec![0, 2, 3, 4],
+        ),
+        (
+            "unindexed",
+            mcap::WriteOptions::new().use_chunks(false),
+            [s, 3 * s, 2 * s, 4 * s, 4 * s],
+            vec![0, 1, 3],
+        ),
+    ];
+    for (name, options, times, kept) in cases {
+        let path = dir.path().join(format!("{name}.mcap"));
+        write_raw_frames_as(options, &path, &images, None, Some(&times))?;
+        let mut source = open_source(&mcap(&path, topics::RAW_FRAMES), &OpenOptions::default())?;
+        let items = drain(&mut *source)?;
+        let good: Vec<u64> = items
+            .iter()
+            .filter_map(frame_of)
+            .map(|f| f.frame_index)
+            .collect();
+        assert_eq!(good, kept, "{name}");
+        for item in &items {
+            if let CaptureItem::Bad {
+                frame_index,
+                reason,
+                ..
+            } = item
+            {
+                let j = frame_index - 1;
+                assert!(
+                    reason.contains(&format!("frame {j}")) && reason.contains("time order"),
+                    "{name}: {reason}"
+                );
+            }
+        }
+    }
     Ok(())
 }
 

@@ -95,7 +95,7 @@ impl ImageSource {
                 },
             });
         }
-        let times_ns = match (&index, o.fps) {
+        let times_ns: Vec<u64> = match (&index, o.fps) {
             (Some(index), None) => files
                 .iter()
                 .map(|f| {
@@ -110,6 +110,25 @@ impl ImageSource {
                     .collect()
             }
         };
+        // Results are filed by capture time, and frames are taken in name order.
+        if let (Some(dir), Some(_), None) = (&session_dir, &index, o.fps) {
+            for (w, t) in files.windows(2).zip(times_ns.windows(2)) {
+                if t[1] <= t[0] {
+                    let name =
+                        |f: &PathBuf| f.file_name().map(|n| n.to_string_lossy().into_owned());
+                    return Err(CaptureError::File {
+                        path: dir.join(FRAMES_INDEX),
+                        detail: format!(
+                            "{} is taken after {} (name order) but its capture time {} ns is not later than {} ns",
+                            name(&w[1]).unwrap_or_default(),
+                            name(&w[0]).unwrap_or_default(),
+                            t[1],
+                            t[0]
+                        ),
+                    });
+                }
+            }
+        }
         let context = lab_context(&o, session_dir.as_deref(), &files)?;
         let shape = shape.with_size(context.scope.map(|s| (s.width_px, s.height_px)));
         let description = format!(
@@ -272,7 +291,12 @@ fn read_index(path: &Path) -> Result<HashMap<String, u64>, CaptureError> {
                 ),
             });
         }
-        index.insert((*file).to_string(), time);
+        if index.insert((*file).to_string(), time).is_some() {
+            return Err(CaptureError::File {
+                path: path.to_path_buf(),
+                detail: format!("line {}: {file} is listed a second time", n + 1),
+            });
+        }
     }
     Ok(index)
 }

@@ -17,8 +17,7 @@ use crate::pipeline::capture::{
     CaptureError, CaptureItem, CapturedFrame, FrameSource, FrameTruth, GridShot, OpenOptions,
     Pacing, ShapeCheck, SourceContext, sleep_until,
 };
-use crate::pose::Pose;
-use crate::recording::{RecordedSession, RecordingError, TimedFrame, names, topics};
+use crate::recording::{RecordedSession, RecordingError, TimedFrame, names, poses_by_time, topics};
 
 /// Longest pause a paced replay makes between two frames (5 s): a recording paused that long
 /// or a corrupt timestamp (one frame 1000 s off) would otherwise hold the replay as long.
@@ -36,6 +35,8 @@ pub(super) struct RecordingSource {
     /// (clock reading when due, log time) of the last paced frame: recorded pacing keeps the
     /// recorded interval to the frame before, at most [`MAX_PACED_GAP_NS`].
     last_paced: Option<(u64, u64)>,
+    /// (sequence number, log time) of the frame read before, whatever became of it.
+    previous: Option<(u64, u64)>,
     failed: bool,
     context: SourceContext,
     description: String,
@@ -101,6 +102,7 @@ impl RecordingSource {
                 .with_size(context.scope.map(|s| (s.width_px, s.height_px))),
             next: 0,
             last_paced: None,
+            previous: None,
             failed: false,
             context,
             description,
@@ -139,6 +141,31 @@ impl FrameSource for RecordingSource {
                 return Err(e.into());
             }
         };
+        // Results are filed by capture time: a second frame at the same instant (or, in a file
+        // without a chunk index, read in file order, an earlier one) would share or reorder the
+        // times its results and truth are matched by. Compared with the frame read just before,
+        // so that one corrupt timestamp costs one frame, not every frame after it.
+        let previous = self.previous.replace((k, timed.log_time_ns));
+        if let Some((j, before_ns)) = previous
+            && timed.log_time_ns <= before_ns
+        {
+            let reason = format!(
+                "recorded at {} ns, {} frame {j} ({before_ns} ns): frames must come in time order",
+                timed.log_time_ns,
+                if timed.log_time_ns == before_ns {
+                    "the same instant as"
+                } else {
+                    "before"
+                }
+            );
+            tracing::warn!("{source}: frame skipped: {reason}");
+            return Ok(Some(CaptureItem::Bad {
+                frame_index: k,
+                capture_time_ns: timed.log_time_ns,
+                source,
+                reason,
+            }));
+        }
         let frame = match self.shape.check(timed.frame) {
             Ok(f) => f,
             Err(reason) => {
@@ -195,21 +222,16 @@ impl FrameSource for RecordingSource {
 
 /// Both components' truth by log time (only instants where both are recorded).
 fn ground_truth(session: &RecordedSession) -> Result<HashMap<u64, FrameTruth>, CaptureError> {
-    let femoral: HashMap<u64, Pose> = session
-        .ground_truth(Component::Femoral)?
+    let femoral = poses_by_time(session.ground_truth(Component::Femoral)?);
+    Ok(poses_by_time(session.ground_truth(Component::Tibial)?)
         .into_iter()
-        .map(|p| (p.log_time_ns, p.pose))
-        .collect();
-    Ok(session
-        .ground_truth(Component::Tibial)?
-        .into_iter()
-        .filter_map(|t| {
-            femoral.get(&t.log_time_ns).map(|f| {
+        .filter_map(|(t, tibial)| {
+            femoral.get(&t).map(|f| {
                 (
-                    t.log_time_ns,
+                    t,
                     FrameTruth {
                         camera_from_femoral: *f,
-                        camera_from_tibial: t.pose,
+                        camera_from_tibial: tibial,
                     },
                 )
             })
