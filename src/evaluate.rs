@@ -196,6 +196,9 @@ pub struct EvaluationReport {
     pub kinematics: Option<KinematicsEvaluation>,
     /// Pipeline figures.
     pub pipeline: PipelineSummary,
+    /// What the figures cannot show: result topics the recording lacks altogether (a
+    /// component whose refined poses are missing counts every frame as failed).
+    pub notes: Vec<String>,
 }
 
 /// Evaluates the tracked recording at `path` against its ground truth.
@@ -268,6 +271,20 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
         })
         .collect();
 
+    // A topic missing altogether is the recording's fault, not the tracker's: say so beside
+    // the counts it turns into failures.
+    let notes: Vec<String> = [
+        (topics::FEMORAL_POSE, "refined femoral"),
+        (topics::TIBIAL_POSE, "refined tibial"),
+        (topics::FEMORAL_POSE_CONVENTIONAL, "conventional femoral"),
+        (topics::TIBIAL_POSE_CONVENTIONAL, "conventional tibial"),
+        (topics::KINEMATICS, "kinematics"),
+    ]
+    .into_iter()
+    .filter(|(topic, _)| !rec.has_messages(topic))
+    .map(|(topic, what)| format!("the recording has no {topic} messages: no {what} results"))
+    .collect();
+
     let with_truth: Vec<u64> = truth[0]
         .keys()
         .filter(|t| truth[1].contains_key(t))
@@ -300,6 +317,7 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
             dropped_frames_total: last.map_or(0, |d| d.dropped_frames_total),
             lost_frames_total: last.map_or(0, |d| d.lost_frames_total),
         },
+        notes,
     })
 }
 
@@ -365,6 +383,9 @@ impl EvaluationReport {
             self.frames_without_result,
             crate::recording::track::side_name(self.side)
         );
+        for note in &self.notes {
+            let _ = writeln!(s, "note: {note}");
+        }
         let header = |s: &mut String, cols: &[&str]| {
             let _ = write!(
                 s,

@@ -651,3 +651,36 @@ fn a_second_frame_at_one_capture_time_takes_none_of_the_first_frames_results() {
     }
     assert_eq!(report.kinematics.map(|k| k.frames), Some(1));
 }
+
+/// A result topic missing from the whole recording (here the refined femoral poses) is named
+/// beside the figures, which count its frames as failed.
+#[test]
+fn a_missing_result_topic_is_named_in_the_evaluation() {
+    let dir = tmp();
+    let path = dir.path().join("no_refined_femur.mcap");
+    let world = new_world();
+    let mut w = ok(TrackWriter::create(&path, &info(&world, false)));
+    for k in 0..2 {
+        let mut r = result(&world, k);
+        r.femoral.refined = None;
+        let truth = world.truth()[k];
+        ok(w.write_ground_truth(
+            k as u64,
+            r.capture_time_ns,
+            &truth.camera_from_femoral,
+            &truth.camera_from_tibial,
+        ));
+        ok(w.write_frame_result(&r));
+    }
+    ok(w.finish());
+    let report = ok(evaluate_recording(&path));
+    assert_eq!(
+        report.notes,
+        [format!(
+            "the recording has no {} messages: no refined femoral results",
+            topics::FEMORAL_POSE
+        )]
+    );
+    assert_eq!(report.components[0].frames_failed, 2);
+    assert!(report.to_table().contains(&report.notes[0]));
+}
