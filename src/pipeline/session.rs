@@ -481,7 +481,12 @@ pub fn prepare(
     for (m, p) in meshes.iter().zip(&stls) {
         stl::write_binary(p, m, "fluorotrack session model").map_err(setup)?;
     }
-    let initial = initial_poses(config, &ctx.initial_poses)?;
+    let starts = initial_poses(config, &ctx.initial_poses)?;
+    for ((c, (pose, from)), mesh) in Component::BOTH.iter().zip(&starts).zip(&meshes) {
+        start_in_view(&scope, mesh, pose)
+            .map_err(|why| setup(format!("{from}: the {} start pose {why}", c.name())))?;
+    }
+    let initial = [starts[0].0, starts[1].0];
     let cache_dir = default_cache_dir();
     for m in &meshes {
         DistanceMap::load_or_build(m, &DistanceMapParams::default(), cache_dir.as_deref())
@@ -522,14 +527,39 @@ pub fn prepare(
     Ok(plan)
 }
 
+/// Whether a start pose puts the model where the fluoroscope sees it: its centre between the
+/// focus and the detector and projected into the image. A start elsewhere (a JTS file in
+/// metres, or of another session) would fail every frame with nothing to find.
+fn start_in_view(scope: &Fluoroscope, mesh: &TriMesh, pose: &Pose) -> Result<(), String> {
+    let (lo, hi) = mesh.bounding_box();
+    let centre = pose * nalgebra::center(&lo, &hi);
+    let distance_mm = -centre.z;
+    if !(distance_mm > 0.0 && distance_mm < scope.principal_distance_mm) {
+        return Err(format!(
+            "puts the model's centre {distance_mm:.0} mm in front of the focus, outside the {:.0} mm between the focus and the detector",
+            scope.principal_distance_mm
+        ));
+    }
+    let (w, h) = (scope.width_px as f64, scope.height_px as f64);
+    match scope.project_to_pixel(&centre) {
+        Some(px) if (0.0..w).contains(&px.x) && (0.0..h).contains(&px.y) => Ok(()),
+        Some(px) => Err(format!(
+            "puts the model's centre at pixel ({:.0}, {:.0}), outside the {w}×{h} image",
+            px.x, px.y
+        )),
+        None => Err("puts the model's centre behind the focus".into()),
+    }
+}
+
 fn initial_poses(
     config: &PipelineConfig,
     from_source: &Option<super::capture::FrameTruth>,
-) -> Result<[Pose; 2], SessionError> {
+) -> Result<[(Pose, String); 2], SessionError> {
     let i = &config.initial;
+    // Each start pose with where it came from, for the error that refuses it.
     let one = |spec: &Option<PoseSpec>, jts: &Option<PathBuf>, c: Component, src: Option<Pose>| {
         if let Some(s) = spec {
-            return Ok(s.pose());
+            return Ok((s.pose(), format!("[initial.{}]", c.name())));
         }
         if let Some(p) = jts {
             let text =
@@ -537,10 +567,27 @@ fn initial_poses(
             let poses = jointtrack::parse_euler312(&text, p).map_err(setup)?;
             return poses
                 .first()
-                .copied()
+                .map(|pose| (*pose, p.display().to_string()))
                 .ok_or_else(|| setup(format!("{}: no pose rows", p.display())));
         }
-        src.ok_or_else(|| {
+        let given = match (&config.capture, c) {
+            (
+                CaptureConfig::Images { init_femoral, .. }
+                | CaptureConfig::Watch { init_femoral, .. },
+                Component::Femoral,
+            ) => init_femoral.as_ref(),
+            (
+                CaptureConfig::Images { init_tibial, .. }
+                | CaptureConfig::Watch { init_tibial, .. },
+                Component::Tibial,
+            ) => init_tibial.as_ref(),
+            _ => None,
+        };
+        let from = given.map_or_else(
+            || "the source's start pose".to_owned(),
+            |p| p.display().to_string(),
+        );
+        src.map(|pose| (pose, from)).ok_or_else(|| {
             setup(format!(
                 "no start pose for the {} component: give [initial] {0} or {0}_jts in the config",
                 c.name()
@@ -1080,5 +1127,30 @@ mod tests {
             }
         }
         assert!(parse("[tracking]\nband_px = 20.0").is_ok());
+    }
+
+    /// A start pose must put the model where the fluoroscope sees it: between the focus and
+    /// the detector, and inside the image.
+    #[test]
+    fn a_start_pose_out_of_the_fluoroscopes_view_is_refused() {
+        let scope = Fluoroscope::paper_simulation();
+        let mesh = TriMesh::cuboid(nalgebra::Vector3::new(30.0, 20.0, 10.0));
+        let at = |x: f64, z: f64| {
+            Pose::from_parts(
+                nalgebra::Translation3::new(x, 0.0, z),
+                nalgebra::UnitQuaternion::identity(),
+            )
+        };
+        assert_eq!(start_in_view(&scope, &mesh, &at(10.0, -850.0)), Ok(()));
+        for (pose, expected) in [
+            (at(0.0, -5000.0), "5000 mm in front of the focus"),
+            (at(0.0, 5.0), "-5 mm in front of the focus"),
+            (at(400.0, -850.0), "outside the 1024×1024 image"),
+        ] {
+            match start_in_view(&scope, &mesh, &pose) {
+                Ok(()) => panic!("{pose:?} accepted"),
+                Err(e) => assert!(e.contains(expected), "{e}"),
+            }
+        }
     }
 }
