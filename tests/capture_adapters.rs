@@ -350,7 +350,7 @@ fn a_frame_index_out_of_time_order_or_listing_a_file_twice_is_refused() -> TestR
         ),
         (
             "frame,file,capture_time_ns\n0,frame_1.png,0\n1,frame_1.png,100\n",
-            "line 3: frame_1.png is listed a second time",
+            "line 3: \"frame_1.png\" is listed a second time",
         ),
     ];
     for (text, expected) in cases {
@@ -649,31 +649,45 @@ fn recorded_pacing_caps_a_long_gap() -> TestResult {
     Ok(())
 }
 
-/// Results are matched to frames and truth by capture time, so a recording's frames must come
-/// in time order: a frame at the same instant as the one before (indexed, read in log-time
-/// order) or before it (unindexed, read in file order) is skipped with its reason, and only
-/// that frame: the one after a corrupt timestamp is compared with its own predecessor.
+/// Results are matched to frames and truth by capture time, so a recording's frames must have
+/// distinct times: a frame at the instant of any frame before it (indexed files are read in
+/// log-time order, unindexed ones in file order), decodable or not, is skipped with its reason,
+/// and only that frame.
 #[test]
-fn a_frame_not_after_the_one_before_is_skipped_and_named() -> TestResult {
+fn a_frame_at_the_instant_of_an_earlier_one_is_skipped_and_named() -> TestResult {
     let dir = tempfile::tempdir()?;
     let s = 1_000_000_000u64;
     let images: Vec<RawImage> = (1..6).map(|k| raw_image(k, true)).collect();
+    let mut undecodable_first: Vec<RawImage> = (1..5).map(|k| raw_image(k, true)).collect();
+    undecodable_first[1] = raw_image(2, false);
     let cases = [
         (
             "indexed",
             mcap::WriteOptions::new(),
-            [s, s, 2 * s, 3 * s, 4 * s],
+            images.clone(),
+            vec![s, s, 2 * s, 3 * s, 4 * s],
             vec![0, 2, 3, 4],
+            vec![(1, 0)],
         ),
         (
             "unindexed",
             mcap::WriteOptions::new().use_chunks(false),
-            [s, 3 * s, 2 * s, 4 * s, 4 * s],
-            vec![0, 1, 3],
+            images.clone(),
+            vec![s, 3 * s, 2 * s, 3 * s, 4 * s],
+            vec![0, 1, 2, 4],
+            vec![(3, 1)],
+        ),
+        (
+            "after an undecodable frame",
+            mcap::WriteOptions::new().use_chunks(false),
+            undecodable_first,
+            vec![s, 2 * s, 2 * s, 3 * s],
+            vec![0, 3],
+            vec![(2, 1)],
         ),
     ];
-    for (name, options, times, kept) in cases {
-        let path = dir.path().join(format!("{name}.mcap"));
+    for (name, options, images, times, kept, repeats) in cases {
+        let path = dir.path().join(format!("{}.mcap", name.replace(' ', "_")));
         write_raw_frames_as(options, &path, &images, None, Some(&times))?;
         let mut source = open_source(&mcap(&path, topics::RAW_FRAMES), &OpenOptions::default())?;
         let items = drain(&mut *source)?;
@@ -683,18 +697,13 @@ fn a_frame_not_after_the_one_before_is_skipped_and_named() -> TestResult {
             .map(|f| f.frame_index)
             .collect();
         assert_eq!(good, kept, "{name}");
-        for item in &items {
-            if let CaptureItem::Bad {
-                frame_index,
-                reason,
-                ..
-            } = item
-            {
-                let j = frame_index - 1;
-                assert!(
-                    reason.contains(&format!("frame {j}")) && reason.contains("time order"),
+        for (k, first) in repeats {
+            match &items[k] {
+                CaptureItem::Bad { reason, .. } => assert!(
+                    reason.contains(&format!("the same instant as frame {first}")),
                     "{name}: {reason}"
-                );
+                ),
+                CaptureItem::Frame(_) => panic!("{name}: frame {k} was kept"),
             }
         }
     }

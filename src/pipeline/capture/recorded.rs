@@ -35,8 +35,8 @@ pub(super) struct RecordingSource {
     /// (clock reading when due, log time) of the last paced frame: recorded pacing keeps the
     /// recorded interval to the frame before, at most [`MAX_PACED_GAP_NS`].
     last_paced: Option<(u64, u64)>,
-    /// (sequence number, log time) of the frame read before, whatever became of it.
-    previous: Option<(u64, u64)>,
+    /// Sequence number of the first frame read at each log time, whatever became of it.
+    first_at: HashMap<u64, u64>,
     failed: bool,
     context: SourceContext,
     description: String,
@@ -102,7 +102,7 @@ impl RecordingSource {
                 .with_size(context.scope.map(|s| (s.width_px, s.height_px))),
             next: 0,
             last_paced: None,
-            previous: None,
+            first_at: HashMap::new(),
             failed: false,
             context,
             description,
@@ -128,6 +128,7 @@ impl FrameSource for RecordingSource {
                 detail,
                 ..
             }) => {
+                self.first_at.entry(log_time_ns).or_insert(k);
                 tracing::warn!("{source}: frame skipped: {detail}");
                 return Ok(Some(CaptureItem::Bad {
                     frame_index: k,
@@ -141,22 +142,15 @@ impl FrameSource for RecordingSource {
                 return Err(e.into());
             }
         };
-        // Results are filed by capture time: a second frame at the same instant (or, in a file
-        // without a chunk index, read in file order, an earlier one) would share or reorder the
-        // times its results and truth are matched by. Compared with the frame read just before,
-        // so that one corrupt timestamp costs one frame, not every frame after it.
-        let previous = self.previous.replace((k, timed.log_time_ns));
-        if let Some((j, before_ns)) = previous
-            && timed.log_time_ns <= before_ns
-        {
+        // Results and truth are filed by capture time, so two frames at one instant would
+        // share them: the second is skipped. (Times that merely go backwards, in a file without
+        // a chunk index read in file order, are left as they are: the tracker goes by frame
+        // order, and distinct times keep every frame's results apart.)
+        let first = *self.first_at.entry(timed.log_time_ns).or_insert(k);
+        if first != k {
             let reason = format!(
-                "recorded at {} ns, {} frame {j} ({before_ns} ns): frames must come in time order",
-                timed.log_time_ns,
-                if timed.log_time_ns == before_ns {
-                    "the same instant as"
-                } else {
-                    "before"
-                }
+                "recorded at {} ns, the same instant as frame {first}: a recording's frames must have distinct times",
+                timed.log_time_ns
             );
             tracing::warn!("{source}: frame skipped: {reason}");
             return Ok(Some(CaptureItem::Bad {

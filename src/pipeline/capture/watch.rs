@@ -80,6 +80,8 @@ pub(super) struct WatchSource {
     pending: BTreeMap<Name, Pending>,
     last_news: Instant,
     next_index: u64,
+    /// Capture time of the last item delivered (ns since the epoch).
+    last_capture_ns: Option<u64>,
     shape: ShapeCheck,
     options: OpenOptions,
     context: SourceContext,
@@ -131,6 +133,7 @@ impl WatchSource {
             pending: BTreeMap::new(),
             last_news: Instant::now(),
             next_index: 0,
+            last_capture_ns: None,
             shape: ShapeCheck::new(o.bits)?,
             options,
             context: SourceContext::default(),
@@ -225,10 +228,15 @@ impl WatchSource {
         }
         let path = self.dir.join(&name.0);
         let source = path.display().to_string();
-        let capture_time_ns = SystemTime::now()
+        // Results are filed by capture time, so times must be distinct: a wall clock stepped
+        // back (NTP) or too coarse must not give two frames one time.
+        let now_ns = SystemTime::now()
             .duration_since(SystemTime::UNIX_EPOCH)
             .map(|d| d.as_nanos() as u64)
             .unwrap_or(0);
+        let capture_time_ns = self
+            .last_capture_ns
+            .map_or(now_ns, |t| now_ns.max(t.saturating_add(1)));
         let item = match GrayFrame::load(&path) {
             Ok(frame) => match self.shape.check(frame) {
                 Ok(frame) => CaptureItem::Frame(CapturedFrame {
@@ -272,6 +280,7 @@ impl WatchSource {
         self.pending.remove(&name);
         self.done.insert(name.0);
         self.next_index += 1;
+        self.last_capture_ns = Some(capture_time_ns);
         self.last_news = Instant::now();
         Some(item)
     }
