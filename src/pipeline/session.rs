@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use nalgebra::Vector3;
+use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::capture::{CaptureConfig, FrameSource, OpenOptions, StopSignal, open_source};
@@ -528,27 +528,54 @@ pub fn prepare(
 }
 
 /// Whether a start pose puts the model where the fluoroscope sees it: its centre between the
-/// focus and the detector and projected into the image. A start elsewhere (a JTS file in
-/// metres, or of another session) would fail every frame with nothing to find.
+/// focus and the detector, and some of its bounding box projected into the image (a component
+/// may start partly out of view). A start elsewhere (a JTS file in metres, or of another
+/// session) would fail every frame with nothing to find.
 fn start_in_view(scope: &Fluoroscope, mesh: &TriMesh, pose: &Pose) -> Result<(), String> {
     let (lo, hi) = mesh.bounding_box();
     let centre = pose * nalgebra::center(&lo, &hi);
     let distance_mm = -centre.z;
-    if !(distance_mm > 0.0 && distance_mm < scope.principal_distance_mm) {
+    if distance_mm <= 0.0 {
         return Err(format!(
-            "puts the model's centre {distance_mm:.0} mm in front of the focus, outside the {:.0} mm between the focus and the detector",
+            "puts the model's centre {:.0} mm behind the X-ray focus (camera z must be negative)",
+            -distance_mm
+        ));
+    }
+    if distance_mm >= scope.principal_distance_mm {
+        return Err(format!(
+            "puts the model's centre {distance_mm:.0} mm from the focus, beyond the detector at {:.0} mm (a pose of another session, or in other units?)",
             scope.principal_distance_mm
         ));
     }
-    let (w, h) = (scope.width_px as f64, scope.height_px as f64);
-    match scope.project_to_pixel(&centre) {
-        Some(px) if (0.0..w).contains(&px.x) && (0.0..h).contains(&px.y) => Ok(()),
-        Some(px) => Err(format!(
-            "puts the model's centre at pixel ({:.0}, {:.0}), outside the {w}×{h} image",
-            px.x, px.y
-        )),
-        None => Err("puts the model's centre behind the focus".into()),
+    let corners = (0..8).map(|i| {
+        let pick = |bit: usize, a: f64, b: f64| if i & bit == 0 { a } else { b };
+        Point3::new(
+            pick(1, lo.x, hi.x),
+            pick(2, lo.y, hi.y),
+            pick(4, lo.z, hi.z),
+        )
+    });
+    let (mut min, mut max) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for corner in corners {
+        // A corner at or behind the focus projects nowhere; the box then reaches past the
+        // image's edges in every direction, so it cannot miss the image.
+        let Some(px) = scope.project_to_pixel(&(pose * corner)) else {
+            return Ok(());
+        };
+        for (k, v) in [px.x, px.y].into_iter().enumerate() {
+            min[k] = min[k].min(v);
+            max[k] = max[k].max(v);
+        }
     }
+    let (w, h) = (scope.width_px as f64, scope.height_px as f64);
+    if max[0] < 0.0 || min[0] > w || max[1] < 0.0 || min[1] > h {
+        let px = scope.project_to_pixel(&centre).unwrap_or_default();
+        return Err(format!(
+            "puts the whole model outside the {w}×{h} image (its centre at pixel ({:.0}, {:.0}))",
+            px.x, px.y
+        ));
+    }
+    Ok(())
 }
 
 fn initial_poses(
@@ -1142,10 +1169,19 @@ mod tests {
             )
         };
         assert_eq!(start_in_view(&scope, &mesh, &at(10.0, -850.0)), Ok(()));
+        // Partly in view: the centre beyond the image's right edge (at 850 mm the image's
+        // half-width of 153.6 mm covers 124 mm), the box's left end inside it.
+        assert_eq!(start_in_view(&scope, &mesh, &at(140.0, -850.0)), Ok(()));
         for (pose, expected) in [
-            (at(0.0, -5000.0), "5000 mm in front of the focus"),
-            (at(0.0, 5.0), "-5 mm in front of the focus"),
-            (at(400.0, -850.0), "outside the 1024×1024 image"),
+            (
+                at(0.0, -5000.0),
+                "5000 mm from the focus, beyond the detector",
+            ),
+            (at(0.0, 5.0), "5 mm behind the X-ray focus"),
+            (
+                at(400.0, -850.0),
+                "the whole model outside the 1024×1024 image",
+            ),
         ] {
             match start_in_view(&scope, &mesh, &pose) {
                 Ok(()) => panic!("{pose:?} accepted"),
