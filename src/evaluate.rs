@@ -271,8 +271,8 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
         })
         .collect();
 
-    // A topic missing altogether is the recording's fault, not the tracker's: say so beside
-    // the counts it turns into failures.
+    // A topic missing altogether turns every frame into a failure: say so beside the counts,
+    // as the cause may be the recording (written without it, cut) as well as the tracker.
     let notes: Vec<String> = [
         (topics::FEMORAL_POSE, "refined femoral"),
         (topics::TIBIAL_POSE, "refined tibial"),
@@ -282,7 +282,11 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
     ]
     .into_iter()
     .filter(|(topic, _)| !rec.has_messages(topic))
-    .map(|(topic, what)| format!("the recording has no {topic} messages: no {what} results"))
+    .map(|(topic, what)| {
+        format!(
+            "the recording has no {topic} messages: no {what} results (not recorded, or none came out)"
+        )
+    })
     .collect();
 
     let with_truth: Vec<u64> = truth[0]

@@ -677,7 +677,7 @@ fn a_missing_result_topic_is_named_in_the_evaluation() {
     assert_eq!(
         report.notes,
         [format!(
-            "the recording has no {} messages: no refined femoral results",
+            "the recording has no {} messages: no refined femoral results (not recorded, or none came out)",
             topics::FEMORAL_POSE
         )]
     );

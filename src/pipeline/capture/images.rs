@@ -119,7 +119,7 @@ impl ImageSource {
                     return Err(CaptureError::File {
                         path: dir.join(FRAMES_INDEX),
                         detail: format!(
-                            "{} is taken after {} (name order) but its capture time {} ns is not later than {} ns",
+                            "{} is taken after {} (name order) but its capture time {} ns is not later than {} ns (give `fps` to time the frames at a fixed rate instead)",
                             name(&w[1]).unwrap_or_default(),
                             name(&w[0]).unwrap_or_default(),
                             t[1],
@@ -294,7 +294,7 @@ fn read_index(path: &Path) -> Result<HashMap<String, u64>, CaptureError> {
         if index.insert((*file).to_string(), time).is_some() {
             return Err(CaptureError::File {
                 path: path.to_path_buf(),
-                detail: format!("line {}: {file} is listed a second time", n + 1),
+                detail: format!("line {}: {file:?} is listed a second time", n + 1),
             });
         }
     }
