@@ -269,6 +269,12 @@ pub fn run_capture(
         if resume_after.is_some_and(|r| index <= r) {
             continue;
         }
+        // A live source returns at the frame's instant, up to a frame period after the credits
+        // were last read: read them again, or a frame is dropped for frames that have been
+        // recorded meanwhile (frame 5 was, every time the first frame's cold fit took 0.55 s).
+        while let Some(p) = progress.try_recv(|h, _| *h).map_err(&e)? {
+            recorded = recorded.max(p.frames_recorded);
+        }
         if live && published.saturating_sub(recorded) >= MAX_IN_FLIGHT {
             dropped_busy += 1;
             tracing::debug!("capture: frame {index} dropped, the pipeline is busy");
@@ -755,5 +761,123 @@ pub fn run_recorder(
             return Ok(());
         }
         inbox.wait(IDLE_WAIT).map_err(&e)?;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::imaging::GrayFrame;
+    use crate::pipeline::capture::{CaptureError, CapturedFrame, SourceContext};
+    use crate::pipeline::transport::local::LocalBus;
+
+    const PERIOD: Duration = Duration::from_millis(100);
+    const FRAMES: u64 = 10;
+
+    /// A live camera: frame k at k periods after the first request.
+    struct LiveFrames {
+        start: Option<Instant>,
+        next: u64,
+        context: SourceContext,
+    }
+
+    impl FrameSource for LiveFrames {
+        fn next_item(&mut self) -> Result<Option<CaptureItem>, CaptureError> {
+            let k = self.next;
+            if k >= FRAMES {
+                return Ok(None);
+            }
+            let start = *self.start.get_or_insert_with(Instant::now);
+            let due = start + PERIOD * k as u32;
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+            self.next += 1;
+            Ok(Some(CaptureItem::Frame(CapturedFrame {
+                frame_index: k,
+                capture_time_ns: k * PERIOD.as_nanos() as u64,
+                arrival_ns: monotonic_ns(),
+                frame: GrayFrame::zeros(4, 4, 12),
+                source: format!("live test frame {k}"),
+                truth: None,
+            })))
+        }
+        fn is_live(&self) -> bool {
+            true
+        }
+        fn describe(&self) -> String {
+            "live test frames".into()
+        }
+        fn session_context(&self) -> &SourceContext {
+            &self.context
+        }
+    }
+
+    /// A first frame that takes 4.3 frame periods (the cold fit) fills the pipeline with the
+    /// four frames behind it, but it is recorded 0.7 periods before the fifth arrives, and
+    /// the frames behind it right after: nothing is dropped. The capture once judged the fifth
+    /// by the credits it had read before it slept until that frame's instant, and dropped it.
+    #[test]
+    fn a_slow_first_frame_recorded_before_the_next_arrives_costs_no_frame() {
+        let local = LocalBus::new();
+        let ctx = LoopContext {
+            topics: Topics::new(4, 4, false),
+            stop: Arc::new(AtomicBool::new(false)),
+            ready_file: None,
+        };
+        let (raw_topic, progress_topic) = (ctx.topics.raw.clone(), ctx.topics.progress.clone());
+        let recorder_bus = Bus::Local(local.clone());
+        // Wired before the capture publishes, as a session's stages are.
+        let (ready_tx, ready_rx) = crossbeam_channel::bounded(1);
+        // The recorder's side: frame 0 is done 4.3 periods after it arrives, each later one
+        // 1 ms after it arrives or after the one before.
+        let recorder = std::thread::spawn(move || -> Result<u64, TransportError> {
+            let bus = recorder_bus;
+            let mut raw = bus.subscriber::<FrameHeader, u16>(&raw_topic, StageId::Recorder)?;
+            let mut progress = bus.publisher::<ProgressHeader, u8>(&progress_topic)?;
+            let mut inbox = bus.inbox(StageId::Recorder)?;
+            let _ = ready_tx.send(());
+            let mut recorded = 0u64;
+            let mut done = Instant::now();
+            loop {
+                while let Some(h) = raw.try_recv(|h, _| *h)? {
+                    let busy = if h.frame_index == 0 {
+                        PERIOD.mul_f64(4.3)
+                    } else {
+                        Duration::from_millis(1)
+                    };
+                    done = done.max(Instant::now()) + busy;
+                    if let Some(wait) = done.checked_duration_since(Instant::now()) {
+                        std::thread::sleep(wait);
+                    }
+                    let end = h.status() == Status::End;
+                    recorded += u64::from(!end);
+                    progress.send(
+                        &ProgressHeader {
+                            frame_index: h.frame_index,
+                            frames_recorded: recorded,
+                            finished: u32::from(end),
+                            ..Default::default()
+                        },
+                        &[],
+                    )?;
+                    if end {
+                        return Ok(recorded);
+                    }
+                }
+                inbox.wait(Duration::from_millis(5))?;
+            }
+        });
+        let _ = ready_rx.recv_timeout(Duration::from_secs(5));
+        let bus = Bus::Local(local);
+        let mut source = LiveFrames {
+            start: None,
+            next: 0,
+            context: SourceContext::default(),
+        };
+        let published = run_capture(&bus, &ctx, &mut source, 4, 4, 12, Duration::from_secs(5));
+        let recorded = recorder.join().map_err(|_| "the recorder thread panicked");
+        assert_eq!(published.ok(), Some(FRAMES), "a frame was dropped");
+        assert!(matches!(recorded, Ok(Ok(FRAMES))), "{recorded:?}");
     }
 }
