@@ -145,12 +145,9 @@ impl Session {
             "fluorotrack run failed:\n{}",
             self.stderr()
         );
-        // stdout is the JSON summary, then a `recording: …` line.
-        serde_json::Deserializer::from_str(&stdout)
-            .into_iter::<serde_json::Value>()
-            .next()
-            .and_then(Result::ok)
-            .unwrap_or_else(|| panic!("no JSON summary in:\n{stdout}"))
+        // With --json stdout is the one JSON summary, nothing else.
+        serde_json::from_str(&stdout)
+            .unwrap_or_else(|e| panic!("stdout is not one JSON object ({e}):\n{stdout}"))
     }
 }
 

@@ -231,10 +231,13 @@ fn run_session(
         }
         Err(e) => tracing::warn!("no accuracy summary: {e}"),
     }
+    // With --json stdout holds the one JSON object, so a consumer can parse it whole.
     if json {
+        summary["recording"] = serde_json::json!(out);
         println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!("recording: {}", out.display());
     }
-    println!("recording: {}", out.display());
     Ok(())
 }
 
