@@ -294,7 +294,7 @@ impl GrayFrame {
             path: path.to_path_buf(),
             why,
         };
-        let img = image::open(path).map_err(|e| err(e.to_string()))?;
+        let img = image::open(path).map_err(|e| err(describe_image_error(e)))?;
         let (width, height) = (img.width(), img.height());
         if width < 16 || height < 16 {
             return Err(err(format!(
@@ -359,9 +359,64 @@ pub struct CalibrationToml {
     pub fluoroscope: Fluoroscope,
 }
 
+/// What a decoder's failure means for a frame file, in the reader's terms: the decoders speak
+/// of buffers and colour types ("failed to fill whole buffer" is a file cut short).
+fn describe_image_error(e: image::ImageError) -> String {
+    use image::ImageError;
+    match e {
+        ImageError::IoError(io) if io.kind() == std::io::ErrorKind::UnexpectedEof => format!(
+            "the file ends before its image data does (cut short, or its header is wrong): {io}"
+        ),
+        ImageError::Unsupported(u) => format!(
+            "not a frame this reader takes ({u}); frames are 8- or 16-bit greyscale TIFF or PNG"
+        ),
+        ImageError::Decoding(d) => format!("not a readable TIFF or PNG image: {d}"),
+        ImageError::Limits(l) => format!("the image is larger than this reader allows: {l}"),
+        other => other.to_string(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A frame file cut short, or not an image at all, is reported in the reader's terms with
+    /// the file's name, not only as the decoder's "failed to fill whole buffer".
+    #[test]
+    fn a_cut_or_foreign_frame_file_says_what_is_wrong_with_it()
+    -> Result<(), Box<dyn std::error::Error>> {
+        let dir = tempfile::tempdir()?;
+        let frame = GrayFrame {
+            width: 32,
+            height: 32,
+            bits: 16,
+            pixels: (0..1024u16).map(|v| v * 60).collect(),
+        };
+        let whole = dir.path().join("whole.png");
+        frame.to_image16().ok_or("a 16-bit image")?.save(&whole)?;
+        let bytes = std::fs::read(&whole)?;
+        let cut = dir.path().join("cut.png");
+        std::fs::write(&cut, &bytes[..bytes.len() / 2])?;
+        let text = dir.path().join("notes.tif");
+        std::fs::write(&text, b"not an image")?;
+        assert_eq!(GrayFrame::load(&whole)?.pixels, frame.pixels);
+        for (path, expected) in [
+            (&cut, "the file ends before its image data does"),
+            (&text, "not a readable TIFF or PNG image"),
+        ] {
+            match GrayFrame::load(path) {
+                Ok(_) => panic!("{} loaded", path.display()),
+                Err(e) => {
+                    let m = e.to_string();
+                    assert!(
+                        m.contains(expected) && m.contains(&*path.to_string_lossy()),
+                        "{m}"
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
 
     #[test]
     fn the_most_common_size_wins_and_a_tie_goes_to_the_first() {
