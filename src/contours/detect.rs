@@ -98,7 +98,7 @@ pub struct DetectorParams {
     /// Points nearer than this to both predicted boundaries are dropped (pixels).
     pub overlap_margin_px: f64,
     /// With predictions, a point is kept only if its normal lies within this angle (deg) of
-    /// the normal of a predicted boundary point near it (within [`NORMAL_SLACK_PX`] of the
+    /// the normal of a predicted boundary point near it (within `NORMAL_SLACK_PX` of the
     /// nearest). An edge that crosses the band, such as a bone or cement edge meeting a
     /// stem's tip, passes the metal test where it touches the metal but runs across the
     /// silhouette; a tracked prediction is off by a few degrees. 180 turns the test off.
@@ -465,8 +465,8 @@ pub fn prepare_predictions(
     on_own_threads(predictions, |p| PreparedPrediction::new(p, scope, params))
 }
 
-/// [`prepare_predictions`] as background work, on [`BACKGROUND_THREADS`] threads at a lower
-/// scheduling priority (`nice` +[`BACKGROUND_NICE`]), so that a stage with a frame to finish
+/// [`prepare_predictions`] as background work, on `BACKGROUND_THREADS` threads at a lower
+/// scheduling priority (`nice` +`BACKGROUND_NICE`), so that a stage with a frame to finish
 /// takes the core first. The contour stage prepares the next frame's starts the moment the
 /// poses of the last one arrive, which is when the recorder has them to record: at equal
 /// priority the preparation's threads held the recorder off both cores for up to 20 ms in one
@@ -508,7 +508,7 @@ const BACKGROUND_THREADS: usize = 2;
 /// How much lower (nice) background threads run.
 const BACKGROUND_NICE: libc::c_int = 10;
 
-/// Lowers the calling thread's priority by [`BACKGROUND_NICE`] (on Linux `setpriority` with a
+/// Lowers the calling thread's priority by `BACKGROUND_NICE` (on Linux `setpriority` with a
 /// thread id applies to that thread alone). A thread cannot raise it again without
 /// privileges, so only threads that end with their work call this. Failing, it leaves the
 /// priority as it was: the work is the same, only less polite.

@@ -627,7 +627,7 @@ pub fn curvature_per_px<'a>(
 /// `r − R ≈ σ²/(2R)` away from the centre of curvature (Berzins 1984): outward on convex metal,
 /// inward in a notch. On the femoral component this shift, 0.05–0.2 px where the condyles
 /// curve, reads as a 0.05 % larger silhouette and put the model 0.5 mm too near the focus.
-/// Corners sharper than [`MIN_RADIUS_SIGMAS`] σ get the offset of that radius.
+/// Corners sharper than `MIN_RADIUS_SIGMAS` σ get the offset of that radius.
 pub fn curvature_offset_px(curvature_per_px: f64, sigma_px: f64) -> f64 {
     let max_curvature = 1.0 / (MIN_RADIUS_SIGMAS * sigma_px);
     0.5 * sigma_px * sigma_px * curvature_per_px.clamp(-max_curvature, max_curvature)

@@ -131,7 +131,7 @@ impl OutlineEdges {
     }
 
     /// Mean contrast across the outline `camera_from_model` predicts on `frame`: per
-    /// outline edge, `(I_out − I_in) / (I_out + I_in)` from samples [`SIDE_PX`] either side
+    /// outline edge, `(I_out − I_in) / (I_out + I_in)` from samples `SIDE_PX` either side
     /// of its midpoint, weighted by the edge's projected length. Metal is dark, so an outline
     /// on its silhouette scores well above zero and one off it near zero (measured on the
     /// synthetic rise: ~0.5 femoral, ~0.3 tibial at the truth; ≥ 0.8 of that within 5 px,
@@ -156,8 +156,8 @@ impl OutlineEdges {
     /// where searching the frame's detected edges
     /// ([`crate::registration::frame::align_in_plane`]) needs a wide contour detection
     /// first. The shifts are scored with the whole outline (with half its edges the tray's
-    /// second peak near standing fell off the grid) on a [`SHIFT_GRID_PX`] grid (the support
-    /// peak is ~6 px wide, [`SIDE_PX`] either side), and the grid's best few local maxima
+    /// second peak near standing fell off the grid) on a `SHIFT_GRID_PX` grid (the support
+    /// peak is ~6 px wide, `SIDE_PX` either side), and the grid's best few local maxima
     /// climbed to their pixel maximum. `None` as for `support`.
     pub fn best_shift(
         &self,
@@ -309,7 +309,7 @@ struct OutlineSample {
     length_px: f64,
 }
 
-/// An outline's samples ([`SIDE_PX`] outside and inside each edge) prepared for shifts by
+/// An outline's samples (`SIDE_PX` outside and inside each edge) prepared for shifts by
 /// whole pixels, which move each sample's bilinear cell and keep its weights: a shift then
 /// costs eight pixel reads per edge (the ±32-px search scores ~300 shifts and climbs).
 struct ShiftTaps {

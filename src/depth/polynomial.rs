@@ -1,4 +1,4 @@
-//! Least-squares polynomial fitting (Eq. 4) and Durand–Kerner root finding ([19] in the paper).
+//! Least-squares polynomial fitting (Eq. 4) and Durand–Kerner root finding (the paper's ref. 19).
 
 use nalgebra::{DMatrix, DVector};
 use num_complex::Complex64;

@@ -1,5 +1,5 @@
 //! The stage loops: each wraps a stage's logic in its transport, identical for threads
-//! (crossbeam) and processes (iceoryx2). A loop sleeps in its [`Inbox`](super::transport::Inbox)
+//! (crossbeam) and processes (iceoryx2). A loop sleeps in its [`Inbox`]
 //! until a publisher feeding it sends, drains its subscribers, and ends when the end of the
 //! stream has passed through it or its stop flag is set.
 

@@ -170,7 +170,7 @@ impl RecordedSession {
         Ok(Some(file))
     }
 
-    /// The session's frame size: the most common among the first [`SIZE_SAMPLE_FRAMES`]
+    /// The session's frame size: the most common among the first `SIZE_SAMPLE_FRAMES`
     /// frames that decode (the first such on a tie). One bad or odd-sized first frame then
     /// neither stops the session nor sizes it: the replay skips it and reports why.
     pub fn frame_size(&self) -> Result<(u32, u32), RecordingError> {

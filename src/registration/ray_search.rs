@@ -333,7 +333,7 @@ impl MapView<'_> {
 
     /// Global minimum along the ray over the coarse field, pruned by brick lower bounds.
     /// Returns the best `(value, t)` and, if another basin comes within
-    /// [`BASIN_MARGIN_MM`] of it, the best of that basin too.
+    /// `BASIN_MARGIN_MM` of it, the best of that basin too.
     pub fn coarse_global(
         &self,
         o: &Point3<f64>,
@@ -408,7 +408,7 @@ impl MapView<'_> {
     }
 
     /// The lowest of the descents from several starting parameters (NaN entries are skipped,
-    /// and starts within [`BASIN_SEPARATION_MM`] of an earlier one are not repeated), with the
+    /// and starts within `BASIN_SEPARATION_MM` of an earlier one are not repeated), with the
     /// runner-up basin kept for the next search. The global search runs if no descent
     /// succeeds.
     pub fn ray_minimum_from(

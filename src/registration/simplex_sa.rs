@@ -1,5 +1,5 @@
-//! The baseline of Table I: the downhill simplex method (Nelder & Mead, [20]) modified by
-//! simulated annealing ([21]).
+//! The baseline of Table I: the downhill simplex method (Nelder & Mead, the paper's ref. 20)
+//! modified by simulated annealing (ref. 21).
 //!
 //! As in the paper (Sec. III-B1): a transition that lowers the cost is always accepted, one
 //! that raises it by ΔE with probability `exp(-ΔE/T)`, and the temperature falls as

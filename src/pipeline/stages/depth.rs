@@ -112,8 +112,8 @@ impl LateralShiftPrior {
     }
 
     /// The reference for `frame_index`: the median lateral shift of the newest
-    /// [`PRIOR_REFERENCE_FRAMES`] earlier frames (within [`PRIOR_HISTORY_FRAMES`]) with both
-    /// poses; `None` with fewer than [`PRIOR_MIN_FRAMES`] of them.
+    /// `PRIOR_REFERENCE_FRAMES` earlier frames (within `PRIOR_HISTORY_FRAMES`) with both
+    /// poses; `None` with fewer than `PRIOR_MIN_FRAMES` of them.
     pub fn reference_mm(&self, frame_index: u64) -> Option<f64> {
         let mut shifts: Vec<f64> = self
             .tibial
