@@ -121,6 +121,15 @@ impl FrameSource for RecordingSource {
         let k = self.next;
         self.next += 1;
         let source = format!("mcap:{}#{k}", self.path.display());
+        let skip = |capture_time_ns: u64, source: String, reason: String| {
+            tracing::warn!("{source}: frame skipped: {reason}");
+            Ok(Some(CaptureItem::Bad {
+                frame_index: k,
+                capture_time_ns,
+                source,
+                reason,
+            }))
+        };
         let timed = match item {
             Ok(t) => t,
             Err(RecordingError::BadMessage {
@@ -129,13 +138,7 @@ impl FrameSource for RecordingSource {
                 ..
             }) => {
                 self.first_at.entry(log_time_ns).or_insert(k);
-                tracing::warn!("{source}: frame skipped: {detail}");
-                return Ok(Some(CaptureItem::Bad {
-                    frame_index: k,
-                    capture_time_ns: log_time_ns,
-                    source,
-                    reason: detail,
-                }));
+                return skip(log_time_ns, source, detail);
             }
             Err(e) => {
                 self.failed = true;
@@ -152,25 +155,11 @@ impl FrameSource for RecordingSource {
                 "recorded at {} ns, the same instant as frame {first}: a recording's frames must have distinct times",
                 timed.log_time_ns
             );
-            tracing::warn!("{source}: frame skipped: {reason}");
-            return Ok(Some(CaptureItem::Bad {
-                frame_index: k,
-                capture_time_ns: timed.log_time_ns,
-                source,
-                reason,
-            }));
+            return skip(timed.log_time_ns, source, reason);
         }
         let frame = match self.shape.check(timed.frame) {
             Ok(f) => f,
-            Err(reason) => {
-                tracing::warn!("{source}: frame skipped: {reason}");
-                return Ok(Some(CaptureItem::Bad {
-                    frame_index: k,
-                    capture_time_ns: timed.log_time_ns,
-                    source,
-                    reason,
-                }));
-            }
+            Err(reason) => return skip(timed.log_time_ns, source, reason),
         };
         let clock = &*self.options.clock;
         if self.pacing == Pacing::Recorded {
