@@ -529,8 +529,8 @@ pub fn prepare(
 
 /// Whether a start pose puts the model where the fluoroscope sees it: its centre between the
 /// focus and the detector, and some of its bounding box projected into the image (a component
-/// may start partly out of view). A start elsewhere (a JTS file in metres, or of another
-/// session) would fail every frame with nothing to find.
+/// may start partly out of view), the whole box in front of the focus. A start elsewhere (a
+/// JTS file in metres, or of another session) would fail every frame with nothing to find.
 fn start_in_view(scope: &Fluoroscope, mesh: &TriMesh, pose: &Pose) -> Result<(), String> {
     let (lo, hi) = mesh.bounding_box();
     let centre = pose * nalgebra::center(&lo, &hi);
@@ -557,10 +557,12 @@ fn start_in_view(scope: &Fluoroscope, mesh: &TriMesh, pose: &Pose) -> Result<(),
     });
     let (mut min, mut max) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
     for corner in corners {
-        // A corner at or behind the focus projects nowhere; the box then reaches past the
-        // image's edges in every direction, so it cannot miss the image.
+        // An implant a metre from the source lies wholly in front of the focus; a box reaching
+        // behind it is a pose in metres (centre ~1 mm away) or otherwise not this session's.
         let Some(px) = scope.project_to_pixel(&(pose * corner)) else {
-            return Ok(());
+            return Err(format!(
+                "puts part of the model behind the X-ray focus, its centre {distance_mm:.1} mm in front of it (a translation in metres?)"
+            ));
         };
         for (k, v) in [px.x, px.y].into_iter().enumerate() {
             min[k] = min[k].min(v);
@@ -1178,6 +1180,7 @@ mod tests {
                 "5000 mm from the focus, beyond the detector",
             ),
             (at(0.0, 5.0), "5 mm behind the X-ray focus"),
+            (at(0.01, -0.85), "part of the model behind the X-ray focus"),
             (
                 at(400.0, -850.0),
                 "the whole model outside the 1024×1024 image",
