@@ -182,6 +182,16 @@ fn linger_until_recorded(
     }
 }
 
+/// The most frames the recorder has said it recorded in the progress messages waiting (0 if
+/// none wait).
+fn latest_credits(progress: &mut Subscriber<ProgressHeader, u8>) -> Result<u64, TransportError> {
+    let mut recorded = 0;
+    while let Some(p) = progress.try_recv(|h, _| *h)? {
+        recorded = recorded.max(p.frames_recorded);
+    }
+    Ok(recorded)
+}
+
 /// Capture: pulls items from the source and publishes them as raw frames, keeping at most
 /// [`MAX_IN_FLIGHT`] frames between capture and recorder. A live source is never blocked:
 /// a frame that finds the pipeline full is dropped and counted. A replay source waits for
@@ -229,9 +239,7 @@ pub fn run_capture(
     };
     let mut last_index = 0u64;
     loop {
-        while let Some(p) = progress.try_recv(|h, _| *h).map_err(&e)? {
-            recorded = recorded.max(p.frames_recorded);
-        }
+        recorded = recorded.max(latest_credits(&mut progress).map_err(&e)?);
         if ctx.stopped() {
             break;
         }
@@ -248,9 +256,7 @@ pub fn run_capture(
                     break;
                 }
                 inbox.wait(IDLE_WAIT).map_err(&e)?;
-                while let Some(p) = progress.try_recv(|h, _| *h).map_err(&e)? {
-                    recorded = recorded.max(p.frames_recorded);
-                }
+                recorded = recorded.max(latest_credits(&mut progress).map_err(&e)?);
             }
         }
         let item = match source.next_item() {
@@ -272,9 +278,7 @@ pub fn run_capture(
         // A live source returns at the frame's instant, up to a frame period after the credits
         // were last read: read them again, or a frame is dropped for frames that have been
         // recorded meanwhile (frame 5 was, every time the first frame's cold fit took 0.55 s).
-        while let Some(p) = progress.try_recv(|h, _| *h).map_err(&e)? {
-            recorded = recorded.max(p.frames_recorded);
-        }
+        recorded = recorded.max(latest_credits(&mut progress).map_err(&e)?);
         if live && published.saturating_sub(recorded) >= MAX_IN_FLIGHT {
             dropped_busy += 1;
             tracing::debug!("capture: frame {index} dropped, the pipeline is busy");
