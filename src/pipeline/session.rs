@@ -1103,6 +1103,7 @@ mod tests {
         for name in [
             "chair_rise_live.toml",
             "chair_rise_cycles.toml",
+            "chair_rise_ml_motion.toml",
             "replay.toml",
             "image_sequence.toml",
             "watch_folder.toml",

@@ -7,7 +7,8 @@
 //!   after TKA starts at ≈ 82–84°, Farquhar et al. 2009).
 //! * Tibial internal rotation follows flexion with a screw-home at the end, varus stays near
 //!   1°, the femur rolls back on the tibia in flexion (medial-pivot/roll-back pattern), with a
-//!   small medio-lateral shift and 2 Hz-limited jitter of 0.2°/0.1 mm.
+//!   medio-lateral shift (by default a small arc over the rise; settable, so that a trial can
+//!   move across the knee by millimetres) and 2 Hz-limited jitter of 0.2°/0.1 mm.
 //! * The femur rests on the insert: the distraction along the tibial axis is set each frame
 //!   so that the lowest point of the femoral component touches the insert surface.
 //! * World motion: the ankle is fixed, the shank tilts forward towards seat-off and back to
@@ -49,6 +50,14 @@ pub struct ChairRise {
     pub axial_wobble_deg: f64,
     /// Amplitude of the leg's abduction wobble, which moves the knee in depth (degrees).
     pub abduction_wobble_deg: f64,
+    /// Peak of the lateral shift's arc over the rise, zero seated and standing (mm).
+    pub lateral_shift_arc_mm: f64,
+    /// Change of the lateral shift from seated to standing, along the flexion's profile (mm).
+    /// Zero by default: the benchmark's knee hardly moves across itself, which a trial that
+    /// tests how the tracker follows mediolateral motion sets otherwise.
+    pub lateral_shift_change_mm: f64,
+    /// RMS of the lateral shift's 2 Hz-limited jitter (mm), when `jitter` is on.
+    pub lateral_shift_jitter_mm: f64,
     /// Add 2 Hz-limited kinematic jitter.
     pub jitter: bool,
 }
@@ -65,6 +74,9 @@ impl Default for ChairRise {
             insert_thickness_mm: 10.0,
             axial_wobble_deg: 3.0,
             abduction_wobble_deg: 1.5,
+            lateral_shift_arc_mm: 0.5,
+            lateral_shift_change_mm: 0.0,
+            lateral_shift_jitter_mm: 0.1,
             jitter: true,
         }
     }
@@ -195,6 +207,26 @@ impl ChairRise {
             self.abduction_wobble_deg,
             (0.0..=20.0).contains(&self.abduction_wobble_deg),
             "must be 0 to 20°",
+        )?;
+        // A knee replacement's insert holds the femur on the tibia to within millimetres
+        // across the knee; more would take the condyles off the insert.
+        check(
+            "lateral_shift_arc_mm",
+            self.lateral_shift_arc_mm,
+            (-10.0..=10.0).contains(&self.lateral_shift_arc_mm),
+            "must be −10 to 10 mm",
+        )?;
+        check(
+            "lateral_shift_change_mm",
+            self.lateral_shift_change_mm,
+            (-10.0..=10.0).contains(&self.lateral_shift_change_mm),
+            "must be −10 to 10 mm",
+        )?;
+        check(
+            "lateral_shift_jitter_mm",
+            self.lateral_shift_jitter_mm,
+            (0.0..=2.0).contains(&self.lateral_shift_jitter_mm),
+            "must be 0 to 2 mm",
         )
     }
 
@@ -267,7 +299,9 @@ impl ChairRise {
                     flexion_rad,
                     varus_rad,
                     internal_rotation_rad,
-                    lateral_shift_mm: 0.5 * arc + 0.1 * j(3),
+                    lateral_shift_mm: self.lateral_shift_arc_mm * arc
+                        + self.lateral_shift_change_mm * s
+                        + self.lateral_shift_jitter_mm * j(3),
                     // Roll-back: the femur sits posterior on the tibia in flexion, i.e. the
                     // tibia is anterior of the femur.
                     anterior_drawer_mm: 4.0 * flexion_deg / 90.0 + 0.1 * j(4),
@@ -371,6 +405,78 @@ mod tests {
             let d = w[1].kinematics.flexion_rad - w[0].kinematics.flexion_rad;
             assert!(d < 0.5f64.to_radians(), "flexion rose by {d} rad");
         }
+    }
+
+    /// The lateral shift follows its settings: the default trial's knee hardly moves across
+    /// itself, a trial with a change moves by it from seated to standing, and a shift that
+    /// would take the condyles off the insert is refused.
+    #[test]
+    fn the_lateral_shift_follows_its_arc_change_and_jitter_settings() {
+        let fem = femoral_component(Detail::default());
+        let shifts = |rise: ChairRise| -> Vec<f64> {
+            rise.frames(29, 7.5, 1, &fem)
+                .unwrap()
+                .iter()
+                .map(|f| f.kinematics.lateral_shift_mm)
+                .collect()
+        };
+        let range = |v: &[f64]| {
+            v.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+                - v.iter().cloned().fold(f64::INFINITY, f64::min)
+        };
+        let default = shifts(ChairRise::default());
+        assert!(range(&default) < 1.0, "{default:?}");
+        let still = ChairRise {
+            jitter: false,
+            ..ChairRise::default()
+        };
+        let moving = ChairRise {
+            lateral_shift_change_mm: -2.5,
+            ..still
+        };
+        let (a, b) = (shifts(still), shifts(moving));
+        assert!(
+            a[0].abs() < 1e-9 && b[0].abs() < 1e-9,
+            "seated: {} {}",
+            a[0],
+            b[0]
+        );
+        assert!(
+            (b[28] - a[28] + 2.5).abs() < 1e-3,
+            "standing: {} {}",
+            a[28],
+            b[28]
+        );
+        let jittery = ChairRise {
+            lateral_shift_jitter_mm: 0.3,
+            ..ChairRise::default()
+        };
+        let smooth = shifts(ChairRise {
+            lateral_shift_jitter_mm: 0.0,
+            ..ChairRise::default()
+        });
+        let wobble: Vec<f64> = shifts(jittery)
+            .iter()
+            .zip(&smooth)
+            .map(|(j, d)| j - d)
+            .collect();
+        let rms = (wobble.iter().map(|w| w * w).sum::<f64>() / wobble.len() as f64).sqrt();
+        assert!(rms > 0.15 && rms < 0.45, "jitter adds {rms} mm RMS");
+        // The other kinematics do not depend on the lateral shift's settings.
+        let (fa, fb) = (
+            still.frames(29, 7.5, 1, &fem).unwrap(),
+            moving.frames(29, 7.5, 1, &fem).unwrap(),
+        );
+        assert!(fa.iter().zip(&fb).all(|(x, y)| {
+            (x.kinematics.flexion_rad - y.kinematics.flexion_rad).abs() < 1e-12
+                && x.camera_from_tibial == y.camera_from_tibial
+        }));
+        let off = ChairRise {
+            lateral_shift_change_mm: 20.0,
+            ..ChairRise::default()
+        };
+        let err = off.frames(5, 7.5, 1, &fem).unwrap_err();
+        assert_eq!(err.name, "lateral_shift_change_mm");
     }
 
     #[test]
