@@ -290,6 +290,9 @@ pub struct JtmlFramesArgs {
     /// more than the default).
     #[arg(long, default_value_t = 0.8)]
     pub metal_ratio: f64,
+    /// σ of the LoG (pixels; the detector's default when omitted).
+    #[arg(long)]
+    pub sigma_px: Option<f64>,
     /// Turn the model-based rim correction off (these 8-bit frames carry an unknown display
     /// curve, so the edge model only approximates them; measured: the tibial fits are closer
     /// to the reference with it).
@@ -319,6 +322,7 @@ pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
     let d = fluorotrack::contours::detect::DetectorParams::default();
     let params = fluorotrack::contours::detect::DetectorParams {
         metal_ratio: args.metal_ratio,
+        sigma_px: args.sigma_px.unwrap_or(d.sigma_px),
         rim_correction: !args.no_rim_correction,
         profile_fit: args.profile_fit,
         femoral_mu_per_mm: args.femoral_mu_per_mm.unwrap_or(d.femoral_mu_per_mm),
@@ -341,8 +345,9 @@ pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{}: contours at the reference poses (metal ratio {}, rim correction {}{}), registration ({:?} weights) from reference + 2 mm / 2° / 10 mm depth:",
+        "{}: contours at the reference poses (LoG σ {} px, metal ratio {}, rim correction {}{}), registration ({:?} weights) from reference + 2 mm / 2° / 10 mm depth:",
         report.data_dir.display(),
+        params.sigma_px,
         params.metal_ratio,
         if params.rim_correction { "on" } else { "off" },
         if params.profile_fit {
