@@ -875,3 +875,74 @@ fn a_mirror_pose_is_reported_only_where_it_fits_about_as_well() {
         }
     }
 }
+
+/// A tracked tray seen edge-on at standing, whose conventional fit left some rays' minimisers
+/// in the wrong one of two close minima, is not replaced by its mirror pose 4 mm away.
+///
+/// `tests/data/standing_tray_rays.json` holds what the tibial depth stage received for frame
+/// 532 of `configs/chair_rise_ml_motion.toml` (the session's fluoroscope, the conventional
+/// pose and its iterations, each ray's image point and minimisers), and the frame's true
+/// pose. The start's RMSD, with those minimisers, is 0.185 mm; its mirror fits at 0.167 mm,
+/// more than the margin better; the start's own minimum, with its rays searched afresh, is
+/// 0.164 mm. Before the start got that re-fit the depth stage took the mirror, 4.2 mm off.
+#[test]
+fn a_standing_tray_with_stale_ray_minimisers_keeps_its_own_minimum() {
+    use fluorotrack::registration::lm::Robust;
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/standing_tray_rays.json"
+    );
+    let text = std::fs::read_to_string(path).expect("the fixture is in the repository");
+    let v: serde_json::Value = serde_json::from_str(&text).expect("the fixture is JSON");
+    let scope: Fluoroscope = serde_json::from_value(v["scope"].clone()).expect("a fluoroscope");
+    let numbers = |x: &serde_json::Value| -> Vec<f64> {
+        x.as_array()
+            .expect("an array")
+            .iter()
+            .map(|n| n.as_f64().unwrap_or(f64::NAN))
+            .collect()
+    };
+    let pose_of = |t: &serde_json::Value, q: &serde_json::Value| {
+        let (t, q) = (numbers(t), numbers(q));
+        Pose::from_parts(
+            Translation3::new(t[0], t[1], t[2]),
+            nalgebra::UnitQuaternion::from_quaternion(Quaternion::new(q[3], q[0], q[1], q[2])),
+        )
+    };
+    let start = pose_of(&v["pose_translation_mm"], &v["pose_rotation_ijkw"]);
+    let truth = pose_of(&v["truth"]["translation_mm"], &v["truth"]["rotation_ijkw"]);
+    let rays: Vec<Vec<f64>> = v["rays"]
+        .as_array()
+        .expect("rays")
+        .iter()
+        .map(numbers)
+        .collect();
+    let points: Vec<ContourPoint> = rays
+        .iter()
+        .map(|r| ContourPoint {
+            pixel: nalgebra::Point2::new(r[0], r[1]),
+            image_mm: nalgebra::Point2::new(r[2], r[3]),
+            normal_px: nalgebra::Vector2::zeros(),
+            strength: 1.0,
+        })
+        .collect();
+    let lambdas: Vec<[f64; 2]> = rays.iter().map(|r| [r[4], r[5]]).collect();
+    let iterations = v["iterations"].as_u64().expect("iterations") as usize;
+    // The tracker's map and depth-stage settings (`[tracking]` defaults).
+    let mesh = parametric::tibial_component(Default::default());
+    let map = DistanceMap::build(&mesh, &DistanceMapParams::default()).expect("map");
+    let mut params = RegistrationParams::tracking();
+    params.lm.max_iterations = 60;
+    params.lm.robust = Robust::HuberThenTukey;
+    params.depth.mirror_max_deg = Some(6.0);
+    let mut cost = RayCost::new(&map, &scope, &points);
+    let r = refine_registration(&mut cost, &start, &lambdas, iterations, 0, &params, None)
+        .expect("the refinement is accepted");
+    let e = PoseError::between(&r.pose, &truth);
+    let mirrored = r.depth.as_ref().and_then(|d| d.mirrored);
+    assert!(
+        mirrored.is_none() && e.translation_mm.z.abs() < 1.0,
+        "mirrored {mirrored:?}, error against the truth {:?} (mm, deg)",
+        e.as_mm_deg()
+    );
+}

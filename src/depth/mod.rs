@@ -195,7 +195,8 @@ type Fit = (f64, Pose, Vec<[f64; 2]>);
 /// the same for the first look and a second one with a prior (same start, rays and hints).
 #[derive(Debug, Clone)]
 pub struct MirrorFits {
-    /// RMSD at the start (mm).
+    /// RMSD of the start (mm): at the start, or, where a mirror fit beats that by the
+    /// margin, of the start re-fitted with its rays searched afresh if that is lower.
     start_rmsd: f64,
     /// The converged fits no worse than the start by more than the margin.
     fits: Vec<Fit>,
@@ -563,14 +564,7 @@ fn restart_fits(
     lm: &LmParams,
     evaluations: &mut usize,
 ) -> Vec<Fit> {
-    let restart_lm = LmParams {
-        max_iterations: params.mirror_iterations.max(1),
-        lock_depth_first: false,
-        lock_depth_always: false,
-        silhouette_aid: false,
-        stop_after_coarse: false,
-        ..*lm
-    };
+    let restart_lm = restart_lm(params, lm);
     let run = |cost: &mut RayCost<'_>, starts: &[(Pose, Vector3<f64>)]| -> Vec<LmOutcome> {
         starts
             .iter()
@@ -602,6 +596,18 @@ fn restart_fits(
     fits
 }
 
+/// The LM of a restart: `params.mirror_iterations`, all six DOF, no coarse stage.
+fn restart_lm(params: &DepthParams, lm: &LmParams) -> LmParams {
+    LmParams {
+        max_iterations: params.mirror_iterations.max(1),
+        lock_depth_first: false,
+        lock_depth_always: false,
+        silhouette_aid: false,
+        stop_after_coarse: false,
+        ..*lm
+    }
+}
+
 /// Largest depth move (mm) of a start the prior suggests: the mirror poses of the synthetic
 /// tray lie 3–6 mm apart; a suggestion beyond this comes from a prior that is itself off.
 const PRIOR_MAX_MOVE_MM: f64 = 10.0;
@@ -611,7 +617,9 @@ const PRIOR_MAX_MOVE_MM: f64 = 10.0;
 const PRIOR_TILT_RAD: f64 = 1.0 * std::f64::consts::PI / 180.0;
 
 /// LM from each near mirror pose of `pose` within `max_rad` ([`near_mirrors`]), on `cost`
-/// (the curve's rays) with the start's ray minimisers `hints`.
+/// (the curve's rays) with the start's ray minimisers `hints`; where one beats the start by
+/// the margin, the start is first re-fitted with its rays searched afresh (below), so that
+/// a mirror wins on the image only against the start's own minimum.
 fn near_mirror_fits(
     cost: &mut RayCost<'_>,
     pose: &Pose,
@@ -625,10 +633,10 @@ fn near_mirror_fits(
         .map(|m| (m, Vector3::zeros()))
         .collect();
     let mut evaluations = 1;
-    let start_rmsd = cost
+    let mut start_rmsd = cost
         .evaluate(pose, Hints::Shifted(hints, Vector3::zeros()), false)
         .rmsd_mm();
-    let fits = restart_fits(
+    let mut fits = restart_fits(
         cost,
         &mirrors,
         hints,
@@ -637,6 +645,38 @@ fn near_mirror_fits(
         lm,
         &mut evaluations,
     );
+    if fits
+        .iter()
+        .any(|f| f.0 < start_rmsd * (1.0 - params.mirror_margin))
+    {
+        // Before a mirror replaces the start, the start gets the same chance: LM from it
+        // with the ray minimisers searched afresh (sparse global search). A tracking fit
+        // follows each ray's minimisers from the frame before and ends at a loose tolerance;
+        // near standing, where the tray is seen edge-on and a ray grazing the thin plate has
+        // two minima close together, some of them can be left in the wrong one, and the
+        // start's RMSD then overstates its basin's (measured on the synthetic chair rise: a
+        // start at 0.179 mm whose minimum, searched afresh, is 0.145 mm, beside its mirror
+        // at 0.149 mm, 4.2 mm away in depth). LM with the old minimisers does not find it
+        // (0.179 after 20 iterations). The result is only compared, not taken: converged or
+        // not, it bounds the start's own minimum from above.
+        let own = solve(
+            cost,
+            pose,
+            Hints::Sparse(Some(hints)),
+            &restart_lm(params, lm),
+        );
+        evaluations += own.evaluations;
+        tracing::debug!(
+            start_rmsd_mm = start_rmsd,
+            searched_afresh_mm = own.rmsd_mm,
+            mirror_rmsd_mm = ?fits.iter().map(|f| f.0).collect::<Vec<_>>(),
+            "a mirror fit beats the start: the start re-fitted with its rays searched afresh"
+        );
+        if own.rmsd_mm < start_rmsd {
+            start_rmsd = own.rmsd_mm;
+            fits.retain(|f| f.0 <= start_rmsd * (1.0 + params.mirror_margin));
+        }
+    }
     MirrorFits {
         start_rmsd,
         fits,
