@@ -304,3 +304,41 @@ fn preparing_the_next_frame_changes_no_result_and_is_used() {
         "{hits} of 18 component detections used a preparation"
     );
 }
+
+/// A tracked fit uses at most `[tracking] max_fit_points` of a component's contour points,
+/// every k-th; the first frame's cold fit uses them all, and a component with fewer keeps
+/// them all.
+#[test]
+fn a_tracked_fit_uses_at_most_the_configured_points_and_the_first_frame_all() {
+    use fluorotrack::pipeline::session::MAX_FIT_POINTS;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let plan = plan(dir.path());
+    let correction = plan.correction_stage().expect("correction stage");
+    let mut stages = stages(&plan);
+    let mut world = chair_rise();
+    let mut corrected = vec![0u16; correction.output_len()];
+    let mut femoral_capped = 0;
+    for k in 0..4u64 {
+        let header = corrected_frame(&mut world, &correction, k, &mut corrected);
+        let (contours, points, _) = stages.track(&header, &corrected);
+        for (ci, &c) in COMPONENTS.iter().enumerate() {
+            let n = points.iter().filter(|p| p.component as usize == ci).count();
+            let (conventional, _) = stages.registrations[ci].process(&contours, &points);
+            let used = conventional.points as usize;
+            let expected = if k == 0 || n <= MAX_FIT_POINTS {
+                n
+            } else {
+                n.div_ceil(n.div_ceil(MAX_FIT_POINTS))
+            };
+            assert_eq!(used, expected, "frame {k} {c:?}: {n} contour points");
+            if c == Component::Femoral && k > 0 && used < n {
+                femoral_capped += 1;
+            }
+        }
+    }
+    // The built-in femoral component's outline has more points than the cap.
+    assert_eq!(
+        femoral_capped, 3,
+        "the tracked femoral fits were not capped"
+    );
+}

@@ -67,6 +67,8 @@ pub struct Schedules {
     /// The very first frame, from the configured pose, which may be several millimetres
     /// and degrees off: the cold schedule with coarse stages and restarts (once per session).
     pub cold: RegistrationParams,
+    /// Most contour points a tracked fit uses (`[tracking] max_fit_points`); `None` for all.
+    pub tracking_max_points: Option<usize>,
 }
 
 /// Previous frame's rays, for ray-search hints.
@@ -187,6 +189,17 @@ impl RegistrationStage {
                 "the start pose is not a rigid motion".into(),
             );
         };
+        let contour_points = mine.len();
+        let tracked = prediction.recovering == 0 && prediction.from_frame != u64::MAX;
+        let mine = match self.schedules.tracking_max_points {
+            Some(cap) if tracked && mine.len() > cap => {
+                // Evenly along the contours, which come chain by chain.
+                let step = mine.len().div_ceil(cap);
+                mine.into_iter().step_by(step).collect()
+            }
+            _ => mine,
+        };
+        header.points = mine.len() as u32;
         let mut cost = RayCost::new(&self.map, &self.scope, &mine).with_silhouette_aid(&self.mesh);
         // The previous frame's minimisers, mapped to this frame's rays by image proximity.
         let hints = self
@@ -216,7 +229,7 @@ impl RegistrationStage {
                     return fail(header, Status::Failed, why);
                 }
                 if prediction.needs_search(contours.frame_index)
-                    && let Some(why) = self.uncovered(&r.pose, mine.len())
+                    && let Some(why) = self.uncovered(&r.pose, contour_points)
                 {
                     self.previous = None;
                     return fail(header, Status::Failed, why);
