@@ -125,19 +125,46 @@ fn corrected_frame(
     correction.process(&header, &raw.pixels, corrected)
 }
 
+/// A fresh session over the synthetic chair rise: its stages and a frame source that renders
+/// and corrects frame `k` into its buffer.
+struct Rig {
+    _dir: tempfile::TempDir,
+    correction: CorrectionStage,
+    stages: Stages,
+    world: SyntheticWorld,
+    corrected: Vec<u16>,
+}
+
+impl Rig {
+    fn new() -> Self {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let plan = plan(dir.path());
+        let correction = plan.correction_stage().expect("correction stage");
+        let stages = stages(&plan);
+        let corrected = vec![0u16; correction.output_len()];
+        Self {
+            _dir: dir,
+            correction,
+            stages,
+            world: chair_rise(),
+            corrected,
+        }
+    }
+
+    /// Frame `k` through the stages ([`Stages::track`]).
+    fn track(&mut self, k: u64) -> (ContourHeader, Vec<ContourPointWire>, Vec<PoseHeader>) {
+        let header = corrected_frame(&mut self.world, &self.correction, k, &mut self.corrected);
+        self.stages.track(&header, &self.corrected)
+    }
+}
+
 /// Runs the stages over the synthetic chair rise without the frames in `lost`.
 fn track_without(lost: std::ops::RangeInclusive<u64>) -> Vec<Row> {
-    let dir = tempfile::tempdir().expect("temp dir");
-    let plan = plan(dir.path());
-    let correction = plan.correction_stage().expect("correction stage");
-    let mut stages = stages(&plan);
-    let mut world = chair_rise();
-    let mut corrected = vec![0u16; correction.output_len()];
+    let mut rig = Rig::new();
     let mut rows = Vec::new();
     for k in (0..FRAMES as u64).filter(|k| !lost.contains(k)) {
-        let header = corrected_frame(&mut world, &correction, k, &mut corrected);
-        let truth = world.truth()[k as usize];
-        let (_, _, refined) = stages.track(&header, &corrected);
+        let (_, _, refined) = rig.track(k);
+        let truth = rig.world.truth()[k as usize];
         for (&c, refined) in COMPONENTS.iter().zip(&refined) {
             let truth = match c {
                 Component::Femoral => truth.camera_from_femoral,
@@ -311,19 +338,13 @@ fn preparing_the_next_frame_changes_no_result_and_is_used() {
 #[test]
 fn a_tracked_fit_uses_at_most_the_configured_points_and_the_first_frame_all() {
     use fluorotrack::pipeline::session::MAX_FIT_POINTS;
-    let dir = tempfile::tempdir().expect("temp dir");
-    let plan = plan(dir.path());
-    let correction = plan.correction_stage().expect("correction stage");
-    let mut stages = stages(&plan);
-    let mut world = chair_rise();
-    let mut corrected = vec![0u16; correction.output_len()];
+    let mut rig = Rig::new();
     let mut femoral_capped = 0;
     for k in 0..4u64 {
-        let header = corrected_frame(&mut world, &correction, k, &mut corrected);
-        let (contours, points, _) = stages.track(&header, &corrected);
+        let (contours, points, _) = rig.track(k);
         for (ci, &c) in COMPONENTS.iter().enumerate() {
             let n = points.iter().filter(|p| p.component as usize == ci).count();
-            let (conventional, _) = stages.registrations[ci].process(&contours, &points);
+            let (conventional, _) = rig.stages.registrations[ci].process(&contours, &points);
             let used = conventional.points as usize;
             let expected = if k == 0 || n <= MAX_FIT_POINTS {
                 n
