@@ -190,9 +190,10 @@ impl RegistrationStage {
             );
         };
         let contour_points = mine.len();
-        let tracked = prediction.recovering == 0 && prediction.from_frame != u64::MAX;
+        let recovering = prediction.recovering != 0;
+        let cold = !recovering && prediction.from_frame == u64::MAX;
         let mine = match self.schedules.tracking_max_points {
-            Some(cap) if tracked && mine.len() > cap => {
+            Some(cap) if !recovering && !cold && mine.len() > cap => {
                 // Evenly along the contours, which come chain by chain.
                 let step = mine.len().div_ceil(cap);
                 mine.into_iter().step_by(step).collect()
@@ -210,9 +211,9 @@ impl RegistrationStage {
                 let prev = RayCost::new(&self.map, &self.scope, &p.points);
                 cost.hints_from_nearest(&prev, &p.lambdas)
             });
-        let (params, hints) = if prediction.recovering != 0 {
+        let (params, hints) = if recovering {
             (&self.schedules.recovery, Hints::Global)
-        } else if prediction.from_frame == u64::MAX {
+        } else if cold {
             (&self.schedules.cold, Hints::Global)
         } else {
             (&self.schedules.tracking, Hints::Sparse(hints.as_deref()))
