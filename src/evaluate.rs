@@ -17,6 +17,7 @@ use crate::experiment::stats::{ErrorStats, PerDof, percentile};
 use crate::kinematics::{KneeKinematics, Side, knee_kinematics};
 use crate::model::Component;
 use crate::pose::{Pose, PoseError};
+use crate::recording::track::RecordedFrame;
 use crate::recording::{RecordingError, TrackedRecording, poses_by_time, topics};
 
 /// Why a recording cannot be evaluated. Every variant names the file.
@@ -194,6 +195,8 @@ pub struct EvaluationReport {
     pub components: Vec<ComponentEvaluation>,
     /// Kinematics accuracy (`None`: no frame with kinematics and truth).
     pub kinematics: Option<KinematicsEvaluation>,
+    /// Accuracy of `/kinematics/filtered` (`None`: the recording has none with truth).
+    pub kinematics_filtered: Option<KinematicsEvaluation>,
     /// Pipeline figures.
     pub pipeline: PipelineSummary,
     /// What the figures cannot show: result topics the recording lacks altogether (a
@@ -261,15 +264,19 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
         });
     }
 
-    let errors: Vec<[f64; 6]> = frames
-        .iter()
-        .filter_map(|f| {
-            let k = f.kinematics?;
-            let fem = truth[0].get(&f.capture_time_ns)?;
-            let tib = truth[1].get(&f.capture_time_ns)?;
-            Some(kinematics_error(&k, &knee_kinematics(fem, tib, side)))
-        })
-        .collect();
+    let errors_of = |pick: fn(&RecordedFrame) -> Option<KneeKinematics>| -> Vec<[f64; 6]> {
+        frames
+            .iter()
+            .filter_map(|f| {
+                let k = pick(f)?;
+                let fem = truth[0].get(&f.capture_time_ns)?;
+                let tib = truth[1].get(&f.capture_time_ns)?;
+                Some(kinematics_error(&k, &knee_kinematics(fem, tib, side)))
+            })
+            .collect()
+    };
+    let errors = errors_of(|f| f.kinematics);
+    let errors_filtered = errors_of(|f| f.kinematics_filtered);
 
     // A topic missing altogether turns every frame into a failure: say so beside the counts,
     // as the cause may be the recording (written without it, cut) as well as the tracker.
@@ -312,6 +319,7 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
             .count(),
         components,
         kinematics: kinematics_stats(&errors),
+        kinematics_filtered: kinematics_stats(&errors_filtered),
         pipeline: PipelineSummary {
             latency_ms: (!latencies_ms.is_empty()).then(|| LatencySummary {
                 p50: percentile(&latencies_ms, 50.0),
@@ -436,36 +444,18 @@ impl EvaluationReport {
                 }
             }
         }
-        let _ = writeln!(
-            s,
-            "\nkinematics (Grood–Suntay) against the truth poses' kinematics"
-        );
-        match &self.kinematics {
-            None => s.push_str("  no frame with kinematics and ground truth\n"),
-            Some(k) => {
-                let _ = write!(s, "{:<14} {:>6} |", "", "frames");
-                for c in KneeKinematics::COLUMNS {
-                    let _ = write!(s, " {c:>22}");
-                }
-                s.push('\n');
-                for (name, row) in [
-                    ("mean ± SD", None),
-                    ("RMSE", Some(k.rmse)),
-                    ("max |error|", Some(k.max_abs)),
-                ] {
-                    let _ = write!(s, "{name:<14} {:>6} |", k.frames);
-                    for i in 0..6 {
-                        let cell = match row {
-                            None => {
-                                format!("{:+.3} ± {:.3}", k.mean.to_array()[i], k.sd.to_array()[i])
-                            }
-                            Some(r) => format!("{:.3}", r.to_array()[i]),
-                        };
-                        let _ = write!(s, " {cell:>22}");
-                    }
-                    s.push('\n');
-                }
-            }
+        for (title, kinematics) in [
+            (
+                "kinematics (Grood–Suntay, /kinematics) against the truth poses' kinematics",
+                &self.kinematics,
+            ),
+            (
+                "filtered kinematics (/kinematics/filtered) against the truth poses' kinematics",
+                &self.kinematics_filtered,
+            ),
+        ] {
+            let _ = writeln!(s, "\n{title}");
+            kinematics_table(&mut s, kinematics);
         }
         let p = &self.pipeline;
         match &p.latency_ms {
@@ -479,6 +469,38 @@ impl EvaluationReport {
             None => s.push_str("\npipeline: no frames\n"),
         }
         s
+    }
+}
+
+/// One kinematics accuracy table (mean ± SD, RMSE, max |error| per quantity) into `s`.
+fn kinematics_table(s: &mut String, kinematics: &Option<KinematicsEvaluation>) {
+    use std::fmt::Write;
+    match kinematics {
+        None => s.push_str("  no frame with these kinematics and ground truth\n"),
+        Some(k) => {
+            let _ = write!(s, "{:<14} {:>6} |", "", "frames");
+            for c in KneeKinematics::COLUMNS {
+                let _ = write!(s, " {c:>22}");
+            }
+            s.push('\n');
+            for (name, row) in [
+                ("mean ± SD", None),
+                ("RMSE", Some(k.rmse)),
+                ("max |error|", Some(k.max_abs)),
+            ] {
+                let _ = write!(s, "{name:<14} {:>6} |", k.frames);
+                for i in 0..6 {
+                    let cell = match row {
+                        None => {
+                            format!("{:+.3} ± {:.3}", k.mean.to_array()[i], k.sd.to_array()[i])
+                        }
+                        Some(r) => format!("{:.3}", r.to_array()[i]),
+                    };
+                    let _ = write!(s, " {cell:>22}");
+                }
+                s.push('\n');
+            }
+        }
     }
 }
 

@@ -7,6 +7,7 @@ mod support;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use fluorotrack::kinematics::{KinematicsFilter, KinematicsFilterParams};
 use fluorotrack::model::Component;
 use fluorotrack::recording::track::TrackedRecording;
 
@@ -114,6 +115,20 @@ fn threads_and_processes_track_a_short_stream_into_a_valid_recording() {
         );
         // The femoral component is tracked on every frame of the short stream.
         assert_eq!(rec.refined_poses(Component::Femoral).unwrap().len(), 4);
+        // `/kinematics/filtered` is the default filter run over `/kinematics`, frame by frame
+        // (the recorded degrees give back the radians to ~1e-15).
+        let measured = rec.kinematics().unwrap();
+        let filtered = rec.filtered_kinematics().unwrap();
+        assert!(!measured.is_empty());
+        assert_eq!(measured.len(), filtered.len(), "{}", f.display());
+        let mut filter = KinematicsFilter::new(&KinematicsFilterParams::default());
+        for ((k, t, m), (kf, tf, got)) in measured.iter().zip(&filtered) {
+            assert_eq!((k, t), (kf, tf));
+            let want = filter.update(*t, m).as_rad_mm();
+            for (w, g) in want.iter().zip(got.as_rad_mm()) {
+                assert!((w - g).abs() < 1e-9, "frame {k}: {want:?} against {got:?}");
+            }
+        }
     }
     // Same inputs, same stage code: threads and processes agree exactly.
     assert_eq!(poses(&threads), poses(&processes));
@@ -259,6 +274,11 @@ fn bad_configs_and_busy_outputs_are_refused_with_the_reason() {
             "gain.toml",
             "[capture]\nadapter = \"synthetic\"\nframes = 3\n[tracking]\nmirror_prior_gain_mm = -1.0\n",
             "mirror_prior_gain_mm",
+        ),
+        (
+            "filter.toml",
+            "[capture]\nadapter = \"synthetic\"\nframes = 3\n[kinematics_filter.lateral_shift_mm]\nmeasurement_sd = 0.5\nacceleration_sd = -10.0\n",
+            "lateral_shift_mm.acceleration_sd",
         ),
     ] {
         let config = dir.path().join(name);

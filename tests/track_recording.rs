@@ -32,6 +32,8 @@ const CONVENTIONAL_T_MM: [[f64; 3]; 2] = [[0.10, 0.00, 3.00], [0.00, -0.10, -4.0
 const CONVENTIONAL_R_RAD: [[f64; 3]; 2] = [[0.0, 0.004, 0.0], [0.005, 0.0, 0.0]];
 /// Offset given to the recorded kinematics: flexion, varus, rotation (rad), translations (mm).
 const KINEMATICS_OFFSET: [f64; 6] = [0.01, -0.004, 0.002, 0.3, -0.2, 0.1];
+/// Lateral-shift offset (mm) of the recorded filtered kinematics (the rest as `/kinematics`).
+const FILTERED_LATERAL_OFFSET_MM: f64 = -0.15;
 
 fn tmp() -> tempfile::TempDir {
     match tempfile::tempdir() {
@@ -132,6 +134,11 @@ fn result(world: &SyntheticWorld, k: usize) -> FrameResult {
         femoral,
         tibial,
         kinematics,
+        kinematics_filtered: kinematics.map(|k| KneeKinematics {
+            lateral_shift_mm: k.lateral_shift_mm - KINEMATICS_OFFSET[3]
+                + FILTERED_LATERAL_OFFSET_MM,
+            ..k
+        }),
         diagnostics: FrameDiagnostics {
             stage_latency_ns: vec![
                 ("correction".to_owned(), 2_000_000),
@@ -211,6 +218,7 @@ fn expected_counts(raw: bool) -> Vec<(&'static str, usize)> {
         (topics::GROUND_TRUTH_KINEMATICS, FRAMES),
         (topics::TRANSFORMS, FRAMES),
         (topics::KINEMATICS, FRAMES - 1),
+        (topics::KINEMATICS_FILTERED, FRAMES - 1),
         (topics::DIAGNOSTICS, FRAMES),
         (topics::CORRECTED_ANNOTATIONS, FRAMES),
         (topics::RAW_ANNOTATIONS, FRAMES),
@@ -280,6 +288,17 @@ fn a_tracked_session_evaluates_to_the_offsets_it_was_given_and_passes_the_python
         close(kin.mean.to_array()[k], *x, "kinematics mean");
         close(kin.max_abs.to_array()[k], x.abs(), "kinematics max");
     }
+    // The filtered channel is evaluated on its own: its lateral shift has its own offset.
+    let Some(filtered) = report.kinematics_filtered else {
+        panic!("no filtered kinematics evaluation")
+    };
+    assert_eq!(filtered.frames, FRAMES - 1);
+    let mut expected_filtered = expected;
+    expected_filtered[3] = FILTERED_LATERAL_OFFSET_MM;
+    for (k, x) in expected_filtered.iter().enumerate() {
+        close(filtered.mean.to_array()[k], *x, "filtered kinematics mean");
+    }
+    assert!(report.to_table().contains("/kinematics/filtered"));
     let Some(latency) = report.pipeline.latency_ms else {
         panic!("no latency")
     };
@@ -303,6 +322,17 @@ fn a_tracked_session_evaluates_to_the_offsets_it_was_given_and_passes_the_python
         assert_eq!(f.tibial.failure, r.tibial.failure);
         assert_eq!(f.femoral.start, r.femoral.start);
         assert_eq!(f.tibial.refined.is_some(), r.tibial.refined.is_some());
+        assert_eq!(
+            f.kinematics_filtered.is_some(),
+            r.kinematics_filtered.is_some()
+        );
+        if let (Some(a), Some(b)) = (f.kinematics_filtered, r.kinematics_filtered) {
+            close(
+                a.lateral_shift_mm,
+                b.lateral_shift_mm,
+                "filtered lateral shift",
+            );
+        }
         if let (Some(a), Some(b)) = (f.femoral.refined, r.femoral.refined) {
             close(
                 (a.translation.vector - b.translation.vector).norm(),
@@ -591,6 +621,7 @@ fn bad_recordings_give_errors_that_name_the_file_and_the_fault() {
         c.failure = Some("lost".to_owned());
     }
     r.kinematics = None;
+    r.kinematics_filtered = None;
     ok(w.write_frame_result(&r));
     ok(w.finish());
     match evaluate_recording(&no_poses) {
@@ -628,6 +659,7 @@ fn a_second_frame_at_one_capture_time_takes_none_of_the_first_frames_results() {
         c.failure = Some("frame skipped: the same instant as frame 0".to_owned());
     }
     skipped.kinematics = None;
+    skipped.kinematics_filtered = None;
     ok(w.write_frame_result(&skipped));
     ok(w.finish());
 
@@ -639,7 +671,7 @@ fn a_second_frame_at_one_capture_time_takes_none_of_the_first_frames_results() {
     for c in [&frames[1].femoral, &frames[1].tibial] {
         assert!(c.refined.is_none() && c.conventional.is_none());
     }
-    assert!(frames[1].kinematics.is_none());
+    assert!(frames[1].kinematics.is_none() && frames[1].kinematics_filtered.is_none());
     let report = ok(evaluate_recording(&path));
     for c in &report.components {
         assert_eq!(

@@ -33,7 +33,7 @@ use crate::imaging::calibration::distortion_fit::{
 };
 use crate::imaging::correction::Undistorter;
 use crate::imaging::jointtrack;
-use crate::kinematics::Side;
+use crate::kinematics::{KinematicsFilterParams, Side};
 use crate::model::{Component, TriMesh, stl};
 use crate::pose::{Pose, pose_from_euler312};
 use crate::recording::track::{TrackSessionInfo, TrackWriter};
@@ -266,6 +266,9 @@ pub struct PipelineConfig {
     /// Recording settings.
     #[serde(default)]
     pub recording: RecordingParams,
+    /// The causal filter behind `/kinematics/filtered`.
+    #[serde(default)]
+    pub kinematics_filter: KinematicsFilterParams,
 }
 
 impl PipelineConfig {
@@ -338,6 +341,7 @@ impl PipelineConfig {
                 ));
             }
         }
+        self.kinematics_filter.check()?;
         let (cap, floor) = (self.tracking.max_fit_points, self.tracking.min_points);
         if cap != 0 && cap < floor.max(6) {
             return Err(format!(
@@ -817,14 +821,14 @@ impl SessionPlan {
                     report.salvaged_files
                 );
             }
-            Ok(RecorderStage::resuming(
-                w,
-                self.config.side,
-                &report.frame_indices,
-            ))
+            Ok(
+                RecorderStage::resuming(w, self.config.side, &report.frame_indices)
+                    .with_kinematics_filter(&self.config.kinematics_filter),
+            )
         } else {
             let writer = TrackWriter::create(&self.out, &info).map_err(setup)?;
-            Ok(RecorderStage::new(writer, self.config.side, None))
+            Ok(RecorderStage::new(writer, self.config.side, None)
+                .with_kinematics_filter(&self.config.kinematics_filter))
         }
     }
 

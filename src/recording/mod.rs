@@ -72,6 +72,9 @@ pub mod topics {
     pub const IMPLANTS: &str = "/implants";
     /// Grood–Suntay knee kinematics per frame (`fluorotrack.Kinematics`).
     pub const KINEMATICS: &str = "/kinematics";
+    /// Knee kinematics through the causal filter of [`crate::kinematics::filter`] (the
+    /// lateral shift smoothed by default, the rest as on [`KINEMATICS`]).
+    pub const KINEMATICS_FILTERED: &str = "/kinematics/filtered";
     /// Per-frame tracker diagnostics (`fluorotrack.Diagnostics`).
     pub const DIAGNOSTICS: &str = "/diagnostics";
     /// Log lines of the pipeline's stages (`foxglove.Log`).

@@ -15,7 +15,7 @@ use std::path::PathBuf;
 use nalgebra::Point2;
 
 use crate::imaging::FrameRef;
-use crate::kinematics::{Side, knee_kinematics};
+use crate::kinematics::{KinematicsFilter, KinematicsFilterParams, Side, knee_kinematics};
 use crate::pipeline::messages::{
     COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseHeader, ProgressHeader, StageId,
     Status, component_index, monotonic_ns,
@@ -92,6 +92,8 @@ pub struct RecorderStage {
     /// Last frame of the salvaged file of a restarted recorder, until the first frame after
     /// it is written (the frames in between died with the old recorder).
     resumed_after: Option<u64>,
+    /// The filter of `/kinematics/filtered`; `None` writes none.
+    kinematics_filter: Option<KinematicsFilter>,
 }
 
 impl RecorderStage {
@@ -108,7 +110,15 @@ impl RecorderStage {
             totals: RecorderTotals::default(),
             latencies_ns: Vec::new(),
             resumed_after: None,
+            kinematics_filter: None,
         }
+    }
+
+    /// Also writes `/kinematics/filtered`, through a filter with `params` (none if they
+    /// say `enabled = false`). A restarted recorder starts its filter afresh.
+    pub fn with_kinematics_filter(mut self, params: &KinematicsFilterParams) -> Self {
+        self.kinematics_filter = params.enabled.then(|| KinematicsFilter::new(params));
+        self
     }
 
     /// A restarted recorder whose earlier file held the frames `salvaged`: they
@@ -408,6 +418,17 @@ impl RecorderStage {
                 }
             })
             .collect();
+        // A re-initialised track's poses start afresh: the filter must not pull them back
+        // towards the poses it lost.
+        if !recovering.is_empty()
+            && let Some(f) = &mut self.kinematics_filter
+        {
+            f.reset();
+        }
+        let kinematics_filtered = match (&mut self.kinematics_filter, &kinematics) {
+            (Some(f), Some(k)) => Some(f.update(p.capture_time_ns, k)),
+            _ => None,
+        };
         let note = if let Some((a, b)) = gap {
             Some(format!(
                 "frames {a}–{b} lost: the recorder restarted before writing them"
@@ -448,6 +469,7 @@ impl RecorderStage {
             femoral,
             tibial,
             kinematics,
+            kinematics_filtered,
             diagnostics: FrameDiagnostics {
                 stage_latency_ns,
                 capture_to_record_ns: latency,

@@ -33,6 +33,7 @@
 //! | `/tf` | `foxglove.FrameTransforms` (fluoroscope → femoral, → tibial) | result with a pose |
 //! | `/implants` | `foxglove.SceneUpdate` (both meshes, binary STL, mm → m scale) | session |
 //! | `/kinematics` | `fluorotrack.Kinematics` (deg, mm) | result with both poses |
+//! | `/kinematics/filtered` | `fluorotrack.Kinematics`, causally filtered ([`crate::kinematics::filter`]) | result with both poses, filter on |
 //! | `/diagnostics` | `fluorotrack.Diagnostics` | result |
 //! | `/log` | `foxglove.Log` | log line |
 //!
@@ -180,6 +181,9 @@ pub struct FrameResult {
     pub tibial: ComponentResult,
     /// Knee kinematics at the refined poses; `None` when either refined pose is missing.
     pub kinematics: Option<KneeKinematics>,
+    /// The same through the session's kinematics filter; `None` without kinematics or with
+    /// the filter off.
+    pub kinematics_filtered: Option<KneeKinematics>,
     /// Pipeline figures.
     pub diagnostics: FrameDiagnostics,
 }
@@ -554,6 +558,9 @@ impl TrackWriter {
         }
         if let Some(kin) = &result.kinematics {
             self.write_kinematics(topics::KINEMATICS, k, t, kin)?;
+        }
+        if let Some(kin) = &result.kinematics_filtered {
+            self.write_kinematics(topics::KINEMATICS_FILTERED, k, t, kin)?;
         }
         let d = &result.diagnostics;
         let diagnostics = DiagnosticsMessage {

@@ -56,6 +56,8 @@ pub struct RecordedFrame {
     pub tibial: RecordedComponent,
     /// Kinematics as recorded (`/kinematics`, back in radians).
     pub kinematics: Option<KneeKinematics>,
+    /// Filtered kinematics as recorded (`/kinematics/filtered`), if the session wrote them.
+    pub kinematics_filtered: Option<KneeKinematics>,
     /// Pipeline figures.
     pub diagnostics: FrameDiagnostics,
 }
@@ -68,13 +70,14 @@ pub struct TrackedRecording {
 }
 
 /// The topics [`TrackedRecording`] reads.
-const RESULT_TOPICS: [&str; 8] = [
+const RESULT_TOPICS: [&str; 9] = [
     topics::DIAGNOSTICS,
     topics::FEMORAL_POSE,
     topics::TIBIAL_POSE,
     topics::FEMORAL_POSE_CONVENTIONAL,
     topics::TIBIAL_POSE_CONVENTIONAL,
     topics::KINEMATICS,
+    topics::KINEMATICS_FILTERED,
     topics::GROUND_TRUTH_FEMORAL_POSE,
     topics::GROUND_TRUTH_TIBIAL_POSE,
 ];
@@ -178,17 +181,24 @@ impl TrackedRecording {
     /// `(frame index, capture time, kinematics)` of every `/kinematics` message, log-time
     /// order; empty if the topic is absent.
     pub fn kinematics(&self) -> Result<Vec<(u64, u64, KneeKinematics)>, RecordingError> {
-        if !self
-            .reader
-            .topics()
-            .iter()
-            .any(|t| t.topic == topics::KINEMATICS)
-        {
+        self.kinematics_on(topics::KINEMATICS)
+    }
+
+    /// The same for `/kinematics/filtered`; empty if the session wrote none.
+    pub fn filtered_kinematics(&self) -> Result<Vec<(u64, u64, KneeKinematics)>, RecordingError> {
+        self.kinematics_on(topics::KINEMATICS_FILTERED)
+    }
+
+    fn kinematics_on(
+        &self,
+        topic: &str,
+    ) -> Result<Vec<(u64, u64, KneeKinematics)>, RecordingError> {
+        if !self.reader.topics().iter().any(|t| t.topic == topic) {
             return Ok(Vec::new());
         }
         self.reader.decode_batch(
             self.results()?,
-            topics::KINEMATICS,
+            topic,
             KINEMATICS_SCHEMA,
             |wire, _, data| {
                 let m: KinematicsMessage = decode_protobuf(wire, data)?;
@@ -219,10 +229,15 @@ impl TrackedRecording {
             poses_by_time(self.conventional_poses(Component::Femoral)?),
             poses_by_time(self.conventional_poses(Component::Tibial)?),
         ];
-        let mut kinematics: HashMap<u64, KneeKinematics> = HashMap::new();
-        for (_, t, k) in self.kinematics()? {
-            kinematics.entry(t).or_insert(k);
-        }
+        let by_time = |list: Vec<(u64, u64, KneeKinematics)>| {
+            let mut map: HashMap<u64, KneeKinematics> = HashMap::new();
+            for (_, t, k) in list {
+                map.entry(t).or_insert(k);
+            }
+            map
+        };
+        let kinematics = by_time(self.kinematics()?);
+        let kinematics_filtered = by_time(self.filtered_kinematics()?);
         // The results at a capture time belong to the first frame recorded there; a later
         // frame at the same instant (a replay skips it, naming the frame before) has none.
         let mut seen = HashSet::new();
@@ -252,6 +267,7 @@ impl TrackedRecording {
                     femoral: component(&d.femoral, 0),
                     tibial: component(&d.tibial, 1),
                     kinematics: kinematics.get(&t).copied().filter(|_| first),
+                    kinematics_filtered: kinematics_filtered.get(&t).copied().filter(|_| first),
                     diagnostics: FrameDiagnostics {
                         stage_latency_ns: d
                             .stages

@@ -48,6 +48,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::pose::Pose;
 
+pub mod filter;
+
+pub use filter::{KinematicsFilter, KinematicsFilterParams};
+
 /// Which knee the components are in.
 ///
 /// The implant frames use the same right-handed axes on both sides, so +X points laterally on
@@ -114,6 +118,31 @@ impl KneeKinematics {
     /// CSV header line (no newline) matching [`KneeKinematics::as_deg_mm`].
     pub const CSV_HEADER: &'static str = "flexion_deg,varus_deg,internal_rotation_deg,\
                                           lateral_shift_mm,anterior_drawer_mm,distraction_mm";
+
+    /// The six components in internal units, in [`KneeKinematics::COLUMNS`] order (radians
+    /// for the angles, mm).
+    pub fn as_rad_mm(&self) -> [f64; 6] {
+        [
+            self.flexion_rad,
+            self.varus_rad,
+            self.internal_rotation_rad,
+            self.lateral_shift_mm,
+            self.anterior_drawer_mm,
+            self.distraction_mm,
+        ]
+    }
+
+    /// The inverse of [`KneeKinematics::as_rad_mm`].
+    pub fn from_rad_mm(v: [f64; 6]) -> Self {
+        Self {
+            flexion_rad: v[0],
+            varus_rad: v[1],
+            internal_rotation_rad: v[2],
+            lateral_shift_mm: v[3],
+            anterior_drawer_mm: v[4],
+            distraction_mm: v[5],
+        }
+    }
 
     /// The six components for output edges (degrees appear only there):
     /// `[flexion_deg, varus_deg, internal_rotation_deg, lateral_shift_mm, anterior_drawer_mm,
