@@ -5,7 +5,8 @@ An analysis behind the README's lateral-shift paragraph, not part of the tracker
 `/kinematics` and `/ground_truth/kinematics` of FILE.mcap with the official reader
 (`pip install mcap mcap-protobuf-support numpy`) and prints, per DOF, the raw RMSE, the lag-1
 autocorrelation of the error, and the RMSE after causal means of the last k frames, an α–β
-filter, and centred (offline) means.
+filter, and centred (offline) means; and, when the session wrote it, the RMSE of its own
+`/kinematics/filtered` (the tracker's constant-velocity Kalman filter, `src/kinematics/filter.rs`).
 
     python3 docs/kinematics_filters.py chair_rise_ml_motion.mcap
 """
@@ -16,11 +17,11 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-MEASURED, TRUTH = "/kinematics", "/ground_truth/kinematics"
+MEASURED, TRUTH, FILTERED = "/kinematics", "/ground_truth/kinematics", "/kinematics/filtered"
 
 
 def read(path):
-    by_topic = {MEASURED: {}, TRUTH: {}}
+    by_topic = {MEASURED: {}, TRUTH: {}, FILTERED: {}}
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _, channel, message, decoded in reader.iter_decoded_messages(topics=list(by_topic)):
@@ -66,6 +67,8 @@ def main():
         for k in [1, 2, 3]:
             f = np.array([m[max(0, i - k):i + k + 1].mean() for i in range(len(m))])
             print(f"  centred mean of {2 * k + 1} (offline): {rmse(f, g):.3f}")
+        if by_topic[FILTERED]:
+            print(f"  recorded {FILTERED}: {rmse(series(FILTERED, name), g):.3f}")
 
 
 if __name__ == "__main__":
