@@ -202,6 +202,35 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
         femoral_rows.iter().all(Option::is_some),
         "femoral lost a frame"
     );
+    // kinematics.csv: a row per frame, flexion near the truth's (the synthetic folder's own
+    // kinematics.csv: frame, time, then the same six columns), the same from processes.
+    let csv = std::fs::read_to_string(f.path("threads/kinematics.csv")).expect("kinematics.csv");
+    assert_eq!(
+        csv,
+        std::fs::read_to_string(f.path("processes/kinematics.csv")).unwrap(),
+        "kinematics.csv: threads and processes differ"
+    );
+    let truth = std::fs::read_to_string(f.images.join("kinematics.csv")).expect("truth CSV");
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), FRAMES + 1, "{csv}");
+    assert!(
+        lines[0].starts_with("frame,file,flexion_deg,")
+            && lines[0].contains("filtered_lateral_shift_mm")
+    );
+    for (row, truth) in lines[1..].iter().zip(truth.lines().skip(1)) {
+        let cells: Vec<&str> = row.split(',').collect();
+        let truth: Vec<&str> = truth.split(',').collect();
+        assert_eq!(cells[0], truth[0], "{row}");
+        if cells[2].is_empty() {
+            continue; // a frame without both poses (at most one, as above)
+        }
+        let flexion: f64 = cells[2].parse().expect("flexion");
+        let true_flexion: f64 = truth[2].parse().expect("true flexion");
+        assert!(
+            (flexion - true_flexion).abs() < 1.0,
+            "{row} against {truth:?}"
+        );
+    }
     let rec = TrackedRecording::open(&f.path("threads.mcap")).expect("recording opens");
     assert_eq!(rec.frames().unwrap().len(), FRAMES);
 }
@@ -237,6 +266,9 @@ fn unreadable_frames_are_refused_or_kept_as_not_optimized_rows() {
             .starts_with("NOT_OPTIMIZED,"),
         "{text}"
     );
+    let csv = std::fs::read_to_string(f.path("skipped/kinematics.csv")).unwrap();
+    let frame1 = csv.lines().nth(2).unwrap();
+    assert_eq!(frame1, "1,frame_0001.tif,,,,,,,,,,,,", "{csv}");
 }
 
 #[test]

@@ -21,8 +21,9 @@ use indicatif::ProgressBar;
 use serde::Serialize;
 
 use fluorotrack::evaluate::evaluate_recording;
+use fluorotrack::files::write_atomically;
 use fluorotrack::imaging::jointtrack::{read_euler312_rows, write_euler312_rows};
-use fluorotrack::kinematics::Side;
+use fluorotrack::kinematics::{KinematicsRow, Side, kinematics_csv};
 use fluorotrack::model::{self, Component, LengthUnit, Winding, stl};
 use fluorotrack::pipeline::capture::{CaptureConfig, CaptureItem, OpenOptions, open_source};
 use fluorotrack::pipeline::session::{DistortionSource, prepare, run_in_process};
@@ -57,7 +58,8 @@ pub struct TrackArgs {
     /// Output recording (MCAP).
     #[arg(long)]
     pub out: PathBuf,
-    /// Write `DIR/femoral.jts` and `DIR/tibial.jts` here (one row per frame).
+    /// Write `DIR/femoral.jts` and `DIR/tibial.jts` (one row per frame) and
+    /// `DIR/kinematics.csv` (per-frame and filtered knee kinematics) here.
     #[arg(long)]
     pub jts_dir: PathBuf,
     /// Which knee (default: the config's).
@@ -184,6 +186,7 @@ struct TrackSummary {
     recording: PathBuf,
     femoral_jts: PathBuf,
     tibial_jts: PathBuf,
+    kinematics_csv: PathBuf,
     frames: usize,
     femoral_tracked: usize,
     tibial_tracked: usize,
@@ -299,6 +302,7 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
         args.jts_dir.join("femoral.jts"),
         args.jts_dir.join("tibial.jts"),
     ];
+    let kinematics_csv_path = args.jts_dir.join("kinematics.csv");
     refuse_existing(&args.out, args.force)?;
     if args.jts_dir.exists() && !args.jts_dir.is_dir() {
         bail!(
@@ -315,7 +319,7 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
     });
     let [ref_femoral, ref_tibial] = references;
     let references = [ref_femoral?, ref_tibial?];
-    for p in &jts {
+    for p in jts.iter().chain([&kinematics_csv_path]) {
         if p.exists() && !args.force {
             bail!("{} exists; pass --force to replace it", p.display());
         }
@@ -485,6 +489,7 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
         }
     };
     let mut rows = Vec::new();
+    let mut kinematics_rows = Vec::new();
     let mut poses: [Vec<Option<Pose>>; 2] = [Vec::new(), Vec::new()];
     for (k, f) in frames.iter().enumerate() {
         let rec = recorded.get(&f.index);
@@ -500,6 +505,12 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
         }
         poses[0].push(rec.and_then(|r| r.femoral.refined));
         poses[1].push(rec.and_then(|r| r.tibial.refined));
+        kinematics_rows.push(KinematicsRow {
+            frame: f.index,
+            file: file.clone(),
+            measured: rec.and_then(|r| r.kinematics),
+            filtered: rec.and_then(|r| r.kinematics_filtered),
+        });
         rows.push(FrameRow {
             frame: f.index,
             file,
@@ -512,6 +523,11 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
     for (p, rows) in jts.iter().zip(&poses) {
         write_euler312_rows(p, rows).with_context(|| format!("writing {}", p.display()))?;
     }
+    write_atomically(
+        &kinematics_csv_path,
+        kinematics_csv(&kinematics_rows).as_bytes(),
+    )
+    .with_context(|| format!("writing {}", kinematics_csv_path.display()))?;
 
     let reference: Vec<ReferenceSummary> = [Component::Femoral, Component::Tibial]
         .into_iter()
@@ -536,6 +552,7 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
         recording: args.out.clone(),
         femoral_jts: jts[0].clone(),
         tibial_jts: jts[1].clone(),
+        kinematics_csv: kinematics_csv_path,
         frames: frames.len(),
         femoral_tracked: tracked(0),
         tibial_tracked: tracked(1),
@@ -665,9 +682,10 @@ fn print_summary(s: &TrackSummary) {
         );
     }
     println!(
-        "poses: {}, {}; recording: {}",
+        "poses: {}, {}; kinematics: {}; recording: {}",
         s.femoral_jts.display(),
         s.tibial_jts.display(),
+        s.kinematics_csv.display(),
         s.recording.display()
     );
 }

@@ -159,6 +159,58 @@ impl KneeKinematics {
     }
 }
 
+/// One row of [`kinematics_csv`]: a frame, its image file, and its kinematics per frame and
+/// filtered (either `None` where the frame has none).
+#[derive(Debug, Clone, PartialEq)]
+pub struct KinematicsRow {
+    /// Frame index.
+    pub frame: u64,
+    /// The frame's file name (empty for a stream without files).
+    pub file: String,
+    /// Per-frame kinematics (`/kinematics`).
+    pub measured: Option<KneeKinematics>,
+    /// Filtered kinematics (`/kinematics/filtered`).
+    pub filtered: Option<KneeKinematics>,
+}
+
+/// The kinematics of a tracked sequence as CSV for a spreadsheet: `frame,file`, the six
+/// per-frame columns ([`KneeKinematics::CSV_HEADER`], degrees and mm), then the same six
+/// prefixed `filtered_`. A frame without kinematics keeps its row with empty cells, so row
+/// `k` is always frame `k`'s. A file name with a comma, quote or line break is quoted
+/// (RFC 4180).
+pub fn kinematics_csv(rows: &[KinematicsRow]) -> String {
+    let filtered: Vec<String> = KneeKinematics::COLUMNS
+        .iter()
+        .map(|c| format!("filtered_{c}"))
+        .collect();
+    let mut s = format!(
+        "frame,file,{},{}\n",
+        KneeKinematics::CSV_HEADER,
+        filtered.join(",")
+    );
+    let cells = |k: &Option<KneeKinematics>| -> Vec<String> {
+        match k {
+            Some(k) => k.as_deg_mm().iter().map(|v| format!("{v:.6}")).collect(),
+            None => vec![String::new(); 6],
+        }
+    };
+    for r in rows {
+        let file = if r.file.contains([',', '"', '\n', '\r']) {
+            format!("\"{}\"", r.file.replace('"', "\"\""))
+        } else {
+            r.file.clone()
+        };
+        s.push_str(&format!(
+            "{},{},{},{}\n",
+            r.frame,
+            file,
+            cells(&r.measured).join(","),
+            cells(&r.filtered).join(",")
+        ));
+    }
+    s
+}
+
 /// Below this `‖e3 × e1‖` the floating axis is undefined (varus ±90°, not an anatomical pose).
 const GIMBAL_EPS: f64 = 1e-12;
 
@@ -275,6 +327,44 @@ mod tests {
     use super::*;
     use crate::rng::Rng;
     use nalgebra::{Matrix3, Point3};
+
+    #[test]
+    fn the_kinematics_csv_keeps_a_row_per_frame_in_degrees_and_quotes_odd_file_names() {
+        let k = KneeKinematics {
+            flexion_rad: 0.5,
+            lateral_shift_mm: 1.25,
+            ..Default::default()
+        };
+        let rows = [
+            KinematicsRow {
+                frame: 0,
+                file: "a.tif".into(),
+                measured: Some(k),
+                filtered: Some(KneeKinematics {
+                    lateral_shift_mm: 1.0,
+                    ..k
+                }),
+            },
+            KinematicsRow {
+                frame: 1,
+                file: "b,\"c\".tif".into(),
+                measured: None,
+                filtered: None,
+            },
+        ];
+        let csv = kinematics_csv(&rows);
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines.len(), 3);
+        let header: Vec<&str> = lines[0].split(',').collect();
+        assert_eq!(header.len(), 14);
+        assert_eq!(header[5], "lateral_shift_mm");
+        assert_eq!(header[11], "filtered_lateral_shift_mm");
+        let row: Vec<&str> = lines[1].split(',').collect();
+        assert_eq!(row.len(), 14);
+        assert_eq!(row[2].parse::<f64>().ok(), Some(28.647890));
+        assert_eq!((row[5], row[11]), ("1.250000", "1.000000"));
+        assert_eq!(lines[2], "1,\"b,\"\"c\"\".tif\",,,,,,,,,,,,");
+    }
 
     const SIDES: [Side; 2] = [Side::Right, Side::Left];
 
