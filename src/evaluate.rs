@@ -444,18 +444,18 @@ impl EvaluationReport {
                 }
             }
         }
-        for (title, kinematics) in [
-            (
-                "kinematics (Grood–Suntay, /kinematics) against the truth poses' kinematics",
-                &self.kinematics,
-            ),
-            (
-                "filtered kinematics (/kinematics/filtered) against the truth poses' kinematics",
-                &self.kinematics_filtered,
-            ),
-        ] {
-            let _ = writeln!(s, "\n{title}");
-            kinematics_table(&mut s, kinematics);
+        let _ = writeln!(
+            s,
+            "\nkinematics (Grood–Suntay, /kinematics) against the truth poses' kinematics"
+        );
+        kinematics_table(&mut s, &self.kinematics);
+        // Only where the session wrote the channel (older recordings, the filter off).
+        if self.kinematics_filtered.is_some() {
+            let _ = writeln!(
+                s,
+                "\nfiltered kinematics (/kinematics/filtered) against the truth poses' kinematics"
+            );
+            kinematics_table(&mut s, &self.kinematics_filtered);
         }
         let p = &self.pipeline;
         match &p.latency_ms {
@@ -476,7 +476,7 @@ impl EvaluationReport {
 fn kinematics_table(s: &mut String, kinematics: &Option<KinematicsEvaluation>) {
     use std::fmt::Write;
     match kinematics {
-        None => s.push_str("  no frame with these kinematics and ground truth\n"),
+        None => s.push_str("  no frame with kinematics and ground truth\n"),
         Some(k) => {
             let _ = write!(s, "{:<14} {:>6} |", "", "frames");
             for c in KneeKinematics::COLUMNS {

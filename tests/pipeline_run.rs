@@ -118,7 +118,7 @@ fn threads_and_processes_track_a_short_stream_into_a_valid_recording() {
         // `/kinematics/filtered` is the default filter run over `/kinematics`, frame by frame
         // (the recorded degrees give back the radians to ~1e-15).
         let measured = rec.kinematics().unwrap();
-        let filtered = rec.filtered_kinematics().unwrap();
+        let filtered = rec.kinematics_filtered().unwrap();
         assert!(!measured.is_empty());
         assert_eq!(measured.len(), filtered.len(), "{}", f.display());
         let mut filter = KinematicsFilter::new(&KinematicsFilterParams::default());

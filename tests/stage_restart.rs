@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use fluorotrack::kinematics::{KinematicsFilter, KinematicsFilterParams};
 use fluorotrack::recording::topics;
 use fluorotrack::recording::track::{RecordedFrame, TrackedRecording};
 
@@ -217,6 +218,42 @@ fn is_lost(f: &RecordedFrame) -> bool {
     })
 }
 
+/// `/kinematics/filtered` across the kill: the session's filter over `/kinematics`, bridging
+/// the lost frames and restarted where a frame's note says its warm start was re-initialised
+/// (the recorder ran throughout).
+fn check_filtered_kinematics(frames: &[RecordedFrame]) {
+    let mut filter = KinematicsFilter::new(&KinematicsFilterParams::default());
+    let mut compared = 0;
+    for f in frames {
+        if f.diagnostics
+            .note
+            .as_deref()
+            .is_some_and(|n| n.contains("re-initialised"))
+        {
+            filter.reset();
+        }
+        assert_eq!(
+            f.kinematics.is_some(),
+            f.kinematics_filtered.is_some(),
+            "frame {}",
+            f.frame_index
+        );
+        let (Some(measured), Some(got)) = (f.kinematics, f.kinematics_filtered) else {
+            continue;
+        };
+        let want = filter.update(f.capture_time_ns, &measured).as_rad_mm();
+        for (w, g) in want.iter().zip(got.as_rad_mm()) {
+            assert!(
+                (w - g).abs() < 1e-9,
+                "frame {}: filtered {got:?}, expected {want:?}",
+                f.frame_index
+            );
+        }
+        compared += 1;
+    }
+    assert!(compared > 0, "no frame with filtered kinematics");
+}
+
 struct Outcome {
     frames: Vec<RecordedFrame>,
     /// Messages on the raw-frame topic.
@@ -345,6 +382,7 @@ fn check_lost_and_resumed(o: &Outcome, name: &str) {
         "after the lost frames {lost:?}: {tracked_after} of {} frames tracked",
         after.len()
     );
+    check_filtered_kinematics(&o.frames);
 }
 
 #[test]

@@ -230,7 +230,20 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
             (flexion - true_flexion).abs() < 1.0,
             "{row} against {truth:?}"
         );
+        // Filtered cells wherever there are per-frame ones; flexion passes through.
+        assert!(cells[8..14].iter().all(|c| !c.is_empty()), "{row}");
+        assert_eq!(cells[2], cells[8], "{row}");
     }
+    // The lateral shift is filtered: once the filter has a rate, it differs from the frame's.
+    let differs = lines[1..]
+        .iter()
+        .map(|r| r.split(',').collect::<Vec<_>>())
+        .filter(|c| !c[5].is_empty() && c[5] != c[11])
+        .count();
+    assert!(
+        differs > 0,
+        "no filtered lateral shift differs from its frame's: {csv}"
+    );
     let rec = TrackedRecording::open(&f.path("threads.mcap")).expect("recording opens");
     assert_eq!(rec.frames().unwrap().len(), FRAMES);
 }

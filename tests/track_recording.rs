@@ -298,7 +298,11 @@ fn a_tracked_session_evaluates_to_the_offsets_it_was_given_and_passes_the_python
     for (k, x) in expected_filtered.iter().enumerate() {
         close(filtered.mean.to_array()[k], *x, "filtered kinematics mean");
     }
-    assert!(report.to_table().contains("/kinematics/filtered"));
+    assert!(
+        report
+            .to_table()
+            .contains("filtered kinematics (/kinematics/filtered)")
+    );
     let Some(latency) = report.pipeline.latency_ms else {
         panic!("no latency")
     };
@@ -682,6 +686,8 @@ fn a_second_frame_at_one_capture_time_takes_none_of_the_first_frames_results() {
         );
     }
     assert_eq!(report.kinematics.map(|k| k.frames), Some(1));
+    // The one filtered frame is frame 0's.
+    assert_eq!(report.kinematics_filtered.map(|k| k.frames), Some(1));
 }
 
 /// A result topic missing from the whole recording (here the refined femoral poses) is named
@@ -695,6 +701,8 @@ fn a_missing_result_topic_is_named_in_the_evaluation() {
     for k in 0..2 {
         let mut r = result(&world, k);
         r.femoral.refined = None;
+        // Written with the kinematics filter off.
+        r.kinematics_filtered = None;
         let truth = world.truth()[k];
         ok(w.write_ground_truth(
             k as u64,
@@ -715,4 +723,8 @@ fn a_missing_result_topic_is_named_in_the_evaluation() {
     );
     assert_eq!(report.components[0].frames_failed, 2);
     assert!(report.to_table().contains(&report.notes[0]));
+    // Without a filtered channel there is no filtered table (an absent channel is not an
+    // empty one).
+    assert!(report.kinematics_filtered.is_none());
+    assert!(!report.to_table().contains("filtered kinematics"));
 }

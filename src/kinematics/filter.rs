@@ -3,14 +3,17 @@
 //!
 //! Why one quantity and not all six: in a single-plane view the knee's medio-lateral axis
 //! lies along the camera's line of sight, so the lateral shift is the difference of the two
-//! components' depths, the poorly observed DOF of Sec. III. Its error is frame-to-frame
-//! noise, which a filter of the last frames averages out. The other five quantities are
-//! read from in-plane observations; their errors of a few hundredths of a mm or degree are
-//! systematic (they persist over frames), and a filter would only add its lag. Over the ten
-//! realisations of `configs/chair_rise_cycles.toml` a constant-velocity filter lowers the
-//! lateral shift's RMSE from 0.55 to 0.43 mm and leaves every other quantity no better
-//! (flexion, varus, internal rotation, drawer, distraction: the same or worse at every
-//! setting tried); `docs/kinematics_filters.py` repeats that analysis on any recording.
+//! components' depths, the poorly observed DOF of Sec. III. Its per-frame noise (0.55 mm RMS
+//! on the synthetic chair rise, nearly white: lag-1 autocorrelation 0.13) exceeds the knee's
+//! own motion between frames (the truth's frame-to-frame steps: SD 0.31 mm on the moving-knee
+//! trial), so averaging frames gains more than the filter's lag costs. The other five come
+//! from in-plane observations, and their noise is a fraction of their motion between frames
+//! (internal rotation 0.18° against 0.37°, flexion 0.03° against 4°): there the lag costs
+//! about what the averaging gains. Over both trials (`configs/chair_rise_cycles.toml`,
+//! `configs/chair_rise_ml_motion.toml`) a constant-velocity filter takes the lateral shift's
+//! RMSE from 0.55 to 0.43 mm and from 0.57 to 0.47 mm, and no setting tried improved any other
+//! quantity by more than 0.004 (internal rotation, the moving knee); `docs/kinematics_filters.py`
+//! repeats that analysis, and prints this filter's responses, on any recording.
 //!
 //! The filter per quantity is the constant-velocity Kalman filter with piecewise-constant
 //! white acceleration (Bar-Shalom, Li & Kirubarajan, *Estimation with Applications to
@@ -37,7 +40,7 @@ pub struct DofFilterParams {
 }
 
 /// Default per-frame SD of the lateral shift (mm): its error SD on the synthetic chair rise
-/// (0.53 mm over ten realisations).
+/// (0.54 mm over ten realisations).
 pub const LATERAL_SHIFT_SD_MM: f64 = 0.5;
 
 /// Default acceleration SD of the lateral shift (mm/s²). Chosen between the still knee of
@@ -48,7 +51,10 @@ pub const LATERAL_SHIFT_SD_MM: f64 = 0.5;
 pub const LATERAL_SHIFT_ACCELERATION_MM_S2: f64 = 10.0;
 
 /// `[kinematics_filter]` of a run config: which quantities `/kinematics/filtered` smooths.
-/// A quantity without a table passes through unchanged.
+/// The lateral shift is filtered with the defaults above unless its table says otherwise;
+/// any other quantity only with a table of its own, and passes through unchanged without
+/// one. `enabled = false` writes no filtered channel (without the lateral shift's filter it
+/// would repeat `/kinematics`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct KinematicsFilterParams {
@@ -102,23 +108,25 @@ impl KinematicsFilterParams {
         ]
     }
 
-    /// Settings a filter cannot run with, named as the config spells them.
+    /// Settings a filter cannot run with, named as the config spells them. The bounds keep
+    /// every variance the filter forms finite (a measurement SD of 1e200 would square to
+    /// infinity and turn the output into NaN mid-session).
     pub fn check(&self) -> Result<(), String> {
-        if !(self.max_gap_s.is_finite() && self.max_gap_s > 0.0) {
+        if !(self.max_gap_s.is_finite() && self.max_gap_s > 0.0 && self.max_gap_s <= MAX_GAP_S) {
             return Err(format!(
-                "kinematics_filter.max_gap_s = {} must be a positive number of seconds",
+                "kinematics_filter.max_gap_s = {} must be a number of seconds in (0, {MAX_GAP_S}]",
                 self.max_gap_s
             ));
         }
         for (name, p) in KneeKinematics::COLUMNS.iter().zip(self.per_dof()) {
             let Some(p) = p else { continue };
-            for (what, v) in [
-                ("measurement_sd", p.measurement_sd),
-                ("acceleration_sd", p.acceleration_sd),
+            for (what, v, max) in [
+                ("measurement_sd", p.measurement_sd, MAX_MEASUREMENT_SD),
+                ("acceleration_sd", p.acceleration_sd, MAX_ACCELERATION_SD),
             ] {
-                if !(v.is_finite() && v > 0.0) {
+                if !(v.is_finite() && v > 0.0 && v <= max) {
                     return Err(format!(
-                        "kinematics_filter.{name}.{what} = {v} must be a positive number"
+                        "kinematics_filter.{name}.{what} = {v} must lie in (0, {max}]"
                     ));
                 }
             }
@@ -126,6 +134,14 @@ impl KinematicsFilterParams {
         Ok(())
     }
 }
+
+/// Largest `max_gap_s` (s): an hour; beyond it a session has ended.
+const MAX_GAP_S: f64 = 3600.0;
+/// Largest measurement SD (deg or mm): far beyond any tracker's noise.
+const MAX_MEASUREMENT_SD: f64 = 100.0;
+/// Largest acceleration SD (deg/s² or mm/s²): beyond it the filter passes measurements
+/// through (gain ≈ 1), so more means nothing.
+const MAX_ACCELERATION_SD: f64 = 1e5;
 
 /// One quantity's constant-velocity Kalman filter (module doc), in internal units (rad, mm).
 #[derive(Debug, Clone, Copy)]
@@ -211,11 +227,15 @@ pub struct KinematicsFilter {
 }
 
 impl KinematicsFilter {
-    /// A filter with `params` (checked by [`KinematicsFilterParams::check`]; a setting that
-    /// fails it would give non-finite output, not a panic).
+    /// A filter with `params`, which [`KinematicsFilterParams::check`] should have passed: a
+    /// setting it refuses gives non-finite output (never a panic), and a `max_gap_s` it
+    /// refuses restarts the filter on every frame.
     pub fn new(params: &KinematicsFilterParams) -> Self {
         let per_dof = params.per_dof();
-        let dofs = std::array::from_fn(|i| per_dof[i].map(|p| ConstantVelocity::new(p, i < 3)));
+        let dofs = std::array::from_fn(|i| {
+            let angle = KneeKinematics::COLUMNS[i].ends_with("_deg");
+            per_dof[i].map(|p| ConstantVelocity::new(p, angle))
+        });
         Self {
             dofs,
             max_gap_ns: (params.max_gap_s * 1e9) as u64,
@@ -233,11 +253,12 @@ impl KinematicsFilter {
     }
 
     /// The filtered kinematics of the frame captured at `time_ns` whose per-frame kinematics
-    /// are `measured`. A frame not later than the last one, or after a gap longer than the
-    /// settings' `max_gap_s`, restarts the filter.
+    /// are `measured`. A frame earlier than the last one (a new session in one stream), or
+    /// after a gap longer than the settings' `max_gap_s`, restarts the filter; one at the
+    /// same instant is a second measurement of it.
     pub fn update(&mut self, time_ns: u64, measured: &KneeKinematics) -> KneeKinematics {
         let dt_ns = match self.last_time_ns {
-            Some(last) if time_ns > last && time_ns - last <= self.max_gap_ns => time_ns - last,
+            Some(last) if time_ns >= last && time_ns - last <= self.max_gap_ns => time_ns - last,
             _ => {
                 self.reset();
                 0
@@ -369,6 +390,9 @@ mod tests {
         );
         // Time going backwards (a new session in one stream) restarts it too.
         assert_eq!(f.update(0, &lateral(5.0)).lateral_shift_mm, 5.0);
+        // A second measurement of the same instant is averaged in, not a restart.
+        let same = f.update(0, &lateral(7.0)).lateral_shift_mm;
+        assert!(same > 5.0 && same < 7.0, "{same}");
     }
 
     #[test]
@@ -404,6 +428,12 @@ mod tests {
         });
         let e = p.check().unwrap_err();
         assert!(e.contains("lateral_shift_mm.measurement_sd"), "{e}");
+        // Large enough to square to infinity: refused rather than NaN later.
+        p.lateral_shift_mm = Some(DofFilterParams {
+            measurement_sd: 1e200,
+            acceleration_sd: 10.0,
+        });
+        assert!(p.check().is_err());
         let p = KinematicsFilterParams {
             max_gap_s: f64::NAN,
             ..Default::default()

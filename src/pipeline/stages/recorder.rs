@@ -429,20 +429,22 @@ impl RecorderStage {
             (Some(f), Some(k)) => Some(f.update(p.capture_time_ns, k)),
             _ => None,
         };
-        let note = if let Some((a, b)) = gap {
-            Some(format!(
+        let mut notes = Vec::new();
+        if let Some((a, b)) = gap {
+            notes.push(format!(
                 "frames {a}–{b} lost: the recorder restarted before writing them"
-            ))
+            ));
         } else if lost {
-            Some("frame lost in the pipeline (a stage stopped or restarted)".to_owned())
-        } else if !recovering.is_empty() {
-            Some(format!(
+            notes.push("frame lost in the pipeline (a stage stopped or restarted)".to_owned());
+        }
+        // Said even of a lost frame: the kinematics filter restarts here, visibly.
+        if !recovering.is_empty() {
+            notes.push(format!(
                 "track lost, warm start re-initialised ({})",
                 recovering.join("; ")
-            ))
-        } else {
-            None
-        };
+            ));
+        }
+        let note = (!notes.is_empty()).then(|| notes.join("; "));
         if tracing::enabled!(tracing::Level::DEBUG) {
             let timeline: Vec<String> = StageId::ALL
                 .iter()

@@ -185,7 +185,7 @@ impl TrackedRecording {
     }
 
     /// The same for `/kinematics/filtered`; empty if the session wrote none.
-    pub fn filtered_kinematics(&self) -> Result<Vec<(u64, u64, KneeKinematics)>, RecordingError> {
+    pub fn kinematics_filtered(&self) -> Result<Vec<(u64, u64, KneeKinematics)>, RecordingError> {
         self.kinematics_on(topics::KINEMATICS_FILTERED)
     }
 
@@ -237,7 +237,7 @@ impl TrackedRecording {
             map
         };
         let kinematics = by_time(self.kinematics()?);
-        let kinematics_filtered = by_time(self.filtered_kinematics()?);
+        let kinematics_filtered = by_time(self.kinematics_filtered()?);
         // The results at a capture time belong to the first frame recorded there; a later
         // frame at the same instant (a replay skips it, naming the frame before) has none.
         let mut seen = HashSet::new();
