@@ -15,6 +15,7 @@ use super::silhouette_aid::CoarseSilhouette;
 use crate::contours::ContourPoint;
 use crate::imaging::Fluoroscope;
 use crate::model::TriMesh;
+use crate::parallel::joined;
 use crate::pose::Pose;
 
 /// The rays [`Hints::Sparse`] searches, chosen in image space (the first point in each
@@ -211,6 +212,45 @@ pub struct RayCost<'m> {
     sparse_searched: Vec<u32>,
     /// Each ray's two nearest rays among those.
     sparse_neighbours: Vec<[u32; 2]>,
+    /// Threads an evaluation splits its rays over ([`RayCost::with_threads`]).
+    threads: usize,
+}
+
+/// Fewest rays per thread worth a thread of their own: a scoped thread costs ~20 µs to start,
+/// a ray search ~0.5–1 µs (tracking) to ~10 µs (global).
+const MIN_RAYS_PER_THREAD: usize = 200;
+
+/// `f(i, scratch)` for `i` in `0..n`, in order, over up to `threads` scoped threads (the
+/// calling one included) each with its own scratch. Each ray's search depends on its index
+/// alone, so the result is the same as on one thread, bit for bit.
+fn map_rays<T: Send>(
+    n: usize,
+    threads: usize,
+    scratch: &mut SearchScratch,
+    f: &(dyn Fn(usize, &mut SearchScratch) -> T + Sync),
+) -> Vec<T> {
+    let threads = threads.min(n / MIN_RAYS_PER_THREAD).max(1);
+    if threads == 1 {
+        return (0..n).map(|i| f(i, scratch)).collect();
+    }
+    let chunk = n.div_ceil(threads);
+    std::thread::scope(|s| {
+        let rest: Vec<_> = (1..threads)
+            .map(|t| {
+                s.spawn(move || {
+                    let mut own = SearchScratch::default();
+                    (t * chunk..((t + 1) * chunk).min(n))
+                        .map(|i| f(i, &mut own))
+                        .collect::<Vec<T>>()
+                })
+            })
+            .collect();
+        let mut out: Vec<T> = (0..chunk.min(n)).map(|i| f(i, scratch)).collect();
+        for h in rest {
+            out.extend(joined(h));
+        }
+        out
+    })
 }
 
 impl<'m> RayCost<'m> {
@@ -249,6 +289,7 @@ impl<'m> RayCost<'m> {
             .as_ref()
             .map(|(scope, px)| (*scope, px.iter().step_by(step).copied().collect()));
         sub.aid_mesh = self.aid_mesh;
+        sub.threads = self.threads;
         sub
     }
 
@@ -292,7 +333,16 @@ impl<'m> RayCost<'m> {
             aid_mesh: None,
             sparse_searched: Vec::new(),
             sparse_neighbours: Vec::new(),
+            threads: 1,
         }
+    }
+
+    /// Splits each evaluation's ray searches over `threads` threads (at least 200 rays each;
+    /// 1, the default, for none). For a stage on the pipeline's critical path whose partner
+    /// has finished and left a core idle; the results are the same, bit for bit.
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.threads = threads.max(1);
+        self
     }
 
     /// The distance map.
@@ -349,22 +399,34 @@ impl<'m> RayCost<'m> {
         {
             (self.sparse_searched, self.sparse_neighbours) = sparse_plan(px);
         }
+        let Self {
+            view,
+            directions_camera,
+            scratch,
+            sparse_searched,
+            sparse_neighbours,
+            threads,
+            ..
+        } = self;
+        let (view, directions_camera, sparse_neighbours) =
+            (&*view, &*directions_camera, &*sparse_neighbours);
         let mut searched: Vec<[f64; 2]> = Vec::new();
         if let Hints::Sparse(_) = hints
-            && self.sparse_neighbours.len() == n
+            && sparse_neighbours.len() == n
         {
             searched = vec![[f64::NAN; 2]; n];
-            for &i in &self.sparse_searched {
-                let i = i as usize;
-                let e = rot_t * self.directions_camera[i];
-                let m = self
-                    .view
-                    .global_minimum_probed(&origin_model, &e, &mut self.scratch);
-                searched[i] = [m.lambda_mm, m.other_lambda_mm];
+            let found = map_rays(sparse_searched.len(), *threads, scratch, &|k, scratch| {
+                let e = rot_t * directions_camera[sparse_searched[k] as usize];
+                let m = view.global_minimum_probed(&origin_model, &e, scratch);
+                [m.lambda_mm, m.other_lambda_mm]
+            });
+            for (&i, m) in sparse_searched.iter().zip(found) {
+                searched[i as usize] = m;
             }
         }
-        for i in 0..n {
-            let d = self.directions_camera[i];
+        let searched = &searched;
+        let minimum = |i: usize, scratch: &mut SearchScratch| {
+            let d = directions_camera[i];
             let e = rot_t * d;
             let hint = match hints {
                 Hints::Global | Hints::Sparse(_) => None,
@@ -375,45 +437,36 @@ impl<'m> RayCost<'m> {
                     .filter(|t| t[0].is_finite())
                     .map(|t| t.map(|x| x + s.dot(&d))),
             };
-            let m = match hints {
+            match hints {
                 // Without image positions there are no neighbours to borrow from: search all.
-                Hints::Sparse(_) if self.sparse_neighbours.len() != n => self
-                    .view
-                    .global_minimum_probed(&origin_model, &e, &mut self.scratch),
+                Hints::Sparse(_) if sparse_neighbours.len() != n => {
+                    view.global_minimum_probed(&origin_model, &e, scratch)
+                }
                 Hints::Sparse(own) if searched.len() == n => {
                     if searched[i][0].is_finite() {
                         // Repeat the searched ray's minimum from its basin (exact, cheap).
-                        self.view.ray_minimum_from(
-                            &origin_model,
-                            &e,
-                            &searched[i],
-                            &mut self.scratch,
-                        )
+                        view.ray_minimum_from(&origin_model, &e, &searched[i], scratch)
                     } else {
-                        let [a, b] = self.sparse_neighbours.get(i).copied().unwrap_or([NONE; 2]);
+                        let [a, b] = sparse_neighbours.get(i).copied().unwrap_or([NONE; 2]);
                         let own = own.and_then(|h| h.get(i)).copied().unwrap_or([f64::NAN; 2]);
                         let basin =
                             |k: u32| searched.get(k as usize).copied().unwrap_or([f64::NAN; 2]);
                         let (a, b) = (basin(a), basin(b));
                         let starts = [a[0], b[0], a[1], b[1], own[0], own[1]];
                         if starts.iter().any(|t| t.is_finite()) {
-                            self.view.ray_minimum_from(
-                                &origin_model,
-                                &e,
-                                &starts,
-                                &mut self.scratch,
-                            )
+                            view.ray_minimum_from(&origin_model, &e, &starts, scratch)
                         } else {
                             // No searched ray nearby and no hint: search this one too.
-                            self.view
-                                .global_minimum_probed(&origin_model, &e, &mut self.scratch)
+                            view.global_minimum_probed(&origin_model, &e, scratch)
                         }
                     }
                 }
-                _ => self
-                    .view
-                    .ray_minimum(&origin_model, &e, hint, &mut self.scratch),
-            };
+                _ => view.ray_minimum(&origin_model, &e, hint, scratch),
+            }
+        };
+        let minima = map_rays(n, *threads, scratch, &minimum);
+        for (i, m) in minima.into_iter().enumerate() {
+            let d = directions_camera[i];
             match m.source {
                 FieldSource::Fine => out.fine_rays += 1,
                 FieldSource::Coarse => out.coarse_rays += 1,
@@ -667,6 +720,45 @@ mod tests {
             }
         }
         (map, scope, pose, pts)
+    }
+
+    #[test]
+    fn rays_split_over_threads_give_the_one_thread_evaluation_bit_for_bit() {
+        let (_, map, scope, pose, pts) = setup();
+        // Enough rays for three threads of MIN_RAYS_PER_THREAD (repeats are rays too).
+        let many: Vec<ContourPoint> = pts
+            .iter()
+            .cycle()
+            .take(3 * MIN_RAYS_PER_THREAD + 17)
+            .copied()
+            .collect();
+        let mut one = RayCost::new(&map, &scope, &many);
+        let mut three = RayCost::new(&map, &scope, &many).with_threads(3);
+        let moved = Pose::from_parts(
+            (pose.translation.vector + Vector3::new(0.4, -0.3, 2.0)).into(),
+            pose.rotation,
+        );
+        let first = one.evaluate(&pose, Hints::Global, true);
+        for hints in [
+            Hints::Global,
+            Hints::Sparse(None),
+            Hints::Sparse(Some(&first.lambdas)),
+            Hints::From(&first.lambdas),
+            Hints::Shifted(&first.lambdas, Vector3::new(0.1, 0.0, 1.0)),
+        ] {
+            let a = one.evaluate(&moved, hints, true);
+            let b = three.evaluate(&moved, hints, true);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a.residuals), bits(&b.residuals));
+            let flat = |v: &[[f64; 2]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(flat(&a.lambdas), flat(&b.lambdas));
+            let jac = |v: &[[f64; 6]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(jac(&a.jacobian), jac(&b.jacobian));
+            assert_eq!(
+                (a.fine_rays, a.coarse_rays, a.outside_rays),
+                (b.fine_rays, b.coarse_rays, b.outside_rays)
+            );
+        }
     }
 
     #[test]
