@@ -146,6 +146,11 @@ pub struct TrackingParams {
     /// and take 8 ms less at p50 of the fit and 2.6 ms less of the depth stage; the tray's
     /// ~800, whose depth is the poorly observed one, stay whole.
     pub max_fit_points: usize,
+    /// Threads the tibial depth stage splits its ray searches over (1 for none). That stage
+    /// ends every frame, after the femoral chain has finished and left a core idle; with 2,
+    /// p99 latency fell from 73.1 / 73.9 to 65.5 / 67.4 ms over two alternating pairs of 90-s
+    /// soaks, the poses bit-identical.
+    pub tibial_depth_threads: usize,
     /// LM iterations per fit while tracking.
     pub max_iterations: usize,
     /// How long contours wait for the previous frame's poses (ms).
@@ -169,6 +174,7 @@ impl Default for TrackingParams {
             mirror_prior_gain_mm: MIRROR_PRIOR_GAIN_MM,
             min_points: 30,
             max_fit_points: MAX_FIT_POINTS,
+            tibial_depth_threads: 2,
             max_iterations: 60,
             result_timeout_ms: 1500,
             stall_timeout_ms: 3000,
@@ -327,6 +333,12 @@ impl PipelineConfig {
             detector.validate().map_err(|_| {
                 format!("{name} = {band_px} must lie in 1..=200 (pixels around the prediction)")
             })?;
+        }
+        let threads = self.tracking.tibial_depth_threads;
+        if !(1..=16).contains(&threads) {
+            return Err(format!(
+                "tracking.tibial_depth_threads = {threads} must lie in 1..=16 (1 for no split)"
+            ));
         }
         for (name, n) in [
             ("tracking.max_iterations", self.tracking.max_iterations),
@@ -781,7 +793,10 @@ impl SessionPlan {
         let map = self.map(&mesh)?;
         let tracking = self.registration_schedules().tracking;
         let t = &self.config.tracking;
-        let stage = DepthStage::new(c, self.scope, map, tracking, t.divergence);
+        let mut stage = DepthStage::new(c, self.scope, map, tracking, t.divergence);
+        if c == Component::Tibial {
+            stage = stage.with_ray_threads(t.tibial_depth_threads);
+        }
         let gain_mm = t.mirror_prior_gain_mm;
         Ok(
             if c == Component::Tibial && gain_mm > 0.0 && tracking.depth.mirror_max_deg.is_some() {

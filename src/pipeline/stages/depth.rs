@@ -144,6 +144,8 @@ pub struct DepthStage {
     params: RegistrationParams,
     limits: DivergenceLimits,
     prior: Option<LateralShiftPrior>,
+    /// Threads each cost evaluation splits its rays over ([`Self::with_ray_threads`]).
+    ray_threads: usize,
 }
 
 impl DepthStage {
@@ -162,7 +164,15 @@ impl DepthStage {
             params,
             limits,
             prior: None,
+            ray_threads: 1,
         }
+    }
+
+    /// Splits each cost evaluation's ray searches over `threads` threads
+    /// ([`RayCost::with_threads`]; the same results, bit for bit).
+    pub fn with_ray_threads(mut self, threads: usize) -> Self {
+        self.ray_threads = threads.max(1);
+        self
     }
 
     /// Chooses between near mirror fits by the knee's lateral shift (the tibial stage; it
@@ -238,7 +248,7 @@ impl DepthStage {
             })
             .collect();
         let lambdas: Vec<[f64; 2]> = rays.iter().map(|r| r.lambda).collect();
-        let mut cost = RayCost::new(&self.map, &self.scope, &points);
+        let mut cost = RayCost::new(&self.map, &self.scope, &points).with_threads(self.ray_threads);
         let k = conventional.frame_index;
         let state = self.prior.as_mut().map(RefCell::new);
         let reference = state.as_ref().and_then(|s| s.borrow().reference_mm(k));
