@@ -148,14 +148,11 @@ impl KneeKinematics {
     /// `[flexion_deg, varus_deg, internal_rotation_deg, lateral_shift_mm, anterior_drawer_mm,
     /// distraction_mm]`.
     pub fn as_deg_mm(&self) -> [f64; 6] {
-        [
-            self.flexion_rad.to_degrees(),
-            self.varus_rad.to_degrees(),
-            self.internal_rotation_rad.to_degrees(),
-            self.lateral_shift_mm,
-            self.anterior_drawer_mm,
-            self.distraction_mm,
-        ]
+        let mut v = self.as_rad_mm();
+        for angle in &mut v[..3] {
+            *angle = angle.to_degrees();
+        }
+        v
     }
 }
 
