@@ -12,7 +12,8 @@
 //! # Frames and axes
 //!
 //! Both component frames are right-handed with X medio-lateral, Y anterior, Z proximal (see
-//! [`crate::model::parametric`]); X points laterally on a right knee and medially on a left
+//! [`crate::model::parametric`]; a lab model built in other coordinates gets its anatomical
+//! frame from the config, [`frames`]); X points laterally on a right knee and medially on a left
 //! one, which is why the functions take a [`Side`]. With the femoral axes `I, J, K`, origin
 //! `O_F`, and the tibial axes `i, j, k`, origin `O_T`, all in one common frame:
 //!
@@ -49,8 +50,10 @@ use serde::{Deserialize, Serialize};
 use crate::pose::Pose;
 
 pub mod filter;
+pub mod frames;
 
 pub use filter::{KinematicsFilter, KinematicsFilterParams};
+pub use frames::{AnatomicalAxes, ImplantFrames, KneeJoint};
 
 /// Which knee the components are in.
 ///
