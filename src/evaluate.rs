@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use crate::experiment::stats::{ErrorStats, PerDof, percentile};
-use crate::kinematics::{KneeKinematics, Side, knee_kinematics};
+use crate::kinematics::{KneeKinematics, Side};
 use crate::model::Component;
 use crate::pose::{Pose, PoseError};
 use crate::recording::track::RecordedFrame;
@@ -230,7 +230,9 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
     if truth.iter().all(HashMap::is_empty) {
         return Err(EvaluateError::NoGroundTruth { path: file });
     }
-    let side = rec.side()?.unwrap_or_default();
+    // The truth's kinematics in the same implant frames as the tracker's.
+    let knee = rec.knee_joint()?;
+    let side = knee.side();
 
     let mut components = Vec::new();
     for (i, name) in ["femoral", "tibial"].into_iter().enumerate() {
@@ -271,7 +273,7 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
                 let k = pick(f)?;
                 let fem = truth[0].get(&f.capture_time_ns)?;
                 let tib = truth[1].get(&f.capture_time_ns)?;
-                Some(kinematics_error(&k, &knee_kinematics(fem, tib, side)))
+                Some(kinematics_error(&k, &knee.kinematics(fem, tib)))
             })
             .collect()
     };

@@ -10,7 +10,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use fluorotrack::evaluate::{EvaluateError, evaluate_recording};
-use fluorotrack::kinematics::{KneeKinematics, Side, knee_kinematics};
+use fluorotrack::kinematics::{ImplantFrames, KneeJoint, KneeKinematics, Side, knee_kinematics};
+use fluorotrack::pipeline::capture::{CaptureConfig, OpenOptions, Pacing, open_source};
 use fluorotrack::pose::Pose;
 use fluorotrack::recording::{
     ComponentResult, FrameDiagnostics, FrameResult, LogLevel, SessionReader, SessionWriter,
@@ -77,12 +78,21 @@ fn with_offset(k: &KneeKinematics) -> KneeKinematics {
 }
 
 fn info<'a>(world: &'a SyntheticWorld, outlines: bool) -> TrackSessionInfo<'a> {
+    info_in_frames(world, outlines, ImplantFrames::default())
+}
+
+fn info_in_frames<'a>(
+    world: &'a SyntheticWorld,
+    outlines: bool,
+    implant_frames: ImplantFrames,
+) -> TrackSessionInfo<'a> {
     TrackSessionInfo {
         scope: world.renderer().scope(),
         distortion: None,
         femoral_mesh: world.femoral_mesh(),
         tibial_mesh: world.tibial_mesh(),
         side: Side::Right,
+        implant_frames,
         config_toml: "[tracker]\nwarm_start = \"constant_velocity\"\n",
         source: "synthetic",
         metadata: BTreeMap::from([("test".to_owned(), "track_recording".to_owned())]),
@@ -94,6 +104,12 @@ fn info<'a>(world: &'a SyntheticWorld, outlines: bool) -> TrackSessionInfo<'a> {
 /// The result the fake tracker reports for frame `k`: truth plus the known offsets, contour
 /// points from the true outline's neighbourhood, one tibial failure.
 fn result(world: &SyntheticWorld, k: usize) -> FrameResult {
+    result_of_knee(world, k, &KneeJoint::in_model_frames(Side::Right))
+}
+
+/// [`result`] with the kinematics (and their offsets) read in `knee`'s implant frames, as the
+/// recorder would.
+fn result_of_knee(world: &SyntheticWorld, k: usize, knee: &KneeJoint) -> FrameResult {
     let truth = world.truth()[k];
     let t = world.capture_time_ns(k);
     let component = |i: usize, pose: &Pose| ComponentResult {
@@ -122,11 +138,7 @@ fn result(world: &SyntheticWorld, k: usize) -> FrameResult {
         };
     }
     let kinematics = (tibial.refined.is_some()).then(|| {
-        with_offset(&knee_kinematics(
-            &truth.camera_from_femoral,
-            &truth.camera_from_tibial,
-            Side::Right,
-        ))
+        with_offset(&knee.kinematics(&truth.camera_from_femoral, &truth.camera_from_tibial))
     });
     FrameResult {
         frame_index: k as u64,
@@ -160,6 +172,17 @@ fn write_frames(
     range: std::ops::Range<usize>,
     raw: bool,
 ) {
+    let knee = KneeJoint::in_model_frames(Side::Right);
+    write_frames_of_knee(w, world, range, raw, &knee);
+}
+
+fn write_frames_of_knee(
+    w: &mut TrackWriter,
+    world: &mut SyntheticWorld,
+    range: std::ops::Range<usize>,
+    raw: bool,
+    knee: &KneeJoint,
+) {
     for k in range {
         let t = world.capture_time_ns(k);
         if raw {
@@ -176,7 +199,7 @@ fn write_frames(
             &truth.camera_from_femoral,
             &truth.camera_from_tibial,
         ));
-        ok(w.write_frame_result(&result(world, k)));
+        ok(w.write_frame_result(&result_of_knee(world, k, knee)));
         ok(w.write_log(
             t,
             LogLevel::Info,
@@ -727,4 +750,100 @@ fn a_missing_result_topic_is_named_in_the_evaluation() {
     // empty one).
     assert!(report.kinematics_filtered.is_none());
     assert!(!report.to_table().contains("filtered kinematics"));
+}
+
+/// A lab model's anatomical frames are kept in the recording's metadata, and `evaluate` reads
+/// the truth's kinematics in them: results recorded in those frames evaluate to exactly their
+/// offsets, where the models' own axes read the same poses tens of degrees apart.
+#[test]
+fn the_implant_frames_are_recorded_and_the_truth_is_evaluated_in_them() {
+    let dir = tmp();
+    let path = dir.path().join("frames.mcap");
+    let frames = ok(ImplantFrames::parse_toml(
+        "[femoral]\norigin_mm = [2, -20, 1]\nanterior = [-1, 0, 0]\nproximal = [0, 1, 0]\n\
+         [tibial]\norigin_mm = [0, 3, 0]\nanterior = [-1, 0, 0]\nproximal = [0, 1, 0]\n",
+    ));
+    let knee = KneeJoint::new(Side::Right, &frames);
+    let mut world = new_world();
+    let world_info = new_world();
+    let mut w = ok(TrackWriter::create(
+        &path,
+        &info_in_frames(&world_info, false, frames),
+    ));
+    write_frames_of_knee(&mut w, &mut world, 0..FRAMES, true, &knee);
+    let path = ok(w.finish());
+
+    let rec = ok(TrackedRecording::open(&path));
+    assert_eq!(ok(rec.implant_frames()), Some(frames));
+    assert_eq!(ok(rec.knee_joint()), knee);
+    // A replay of the recording is given the same frames by its source.
+    let source = ok(open_source(
+        &CaptureConfig::Mcap {
+            path: path.clone(),
+            topic: topics::RAW_FRAMES.into(),
+            pacing: Pacing::Asap,
+        },
+        &OpenOptions::default(),
+    ));
+    assert_eq!(source.session_context().implant_frames, Some(frames));
+    // /tf carries each component's anatomical frame below it, for a viewer.
+    let checked = python_check(&path, &[(topics::TRANSFORMS, FRAMES)]);
+    let tf = &checked["topics"][topics::TRANSFORMS]["first"]["transforms"];
+    let children: Vec<&str> = tf
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|t| t["child_frame_id"].as_str())
+                .collect()
+        })
+        .unwrap_or_default();
+    assert_eq!(
+        children,
+        [
+            "femoral",
+            "femoral_anatomical",
+            "tibial",
+            "tibial_anatomical"
+        ],
+        "{tf}"
+    );
+    let tibial_origin_m = tf[3]["translation"]["y"].as_f64();
+    assert!(
+        tibial_origin_m.is_some_and(|y| (y - 0.003).abs() < 1e-12),
+        "{tf}"
+    );
+    let report = ok(evaluate_recording(&path));
+    let Some(kin) = report.kinematics else {
+        panic!("no kinematics evaluation")
+    };
+    let o = KINEMATICS_OFFSET;
+    let expected = [
+        o[0].to_degrees(),
+        o[1].to_degrees(),
+        o[2].to_degrees(),
+        o[3],
+        o[4],
+        o[5],
+    ];
+    for (k, x) in expected.iter().enumerate() {
+        close(kin.mean.to_array()[k], *x, "kinematics mean");
+    }
+    // The control: the same truth in the models' own axes is another knee altogether.
+    let t0 = world.truth()[0];
+    let own = knee_kinematics(&t0.camera_from_femoral, &t0.camera_from_tibial, Side::Right);
+    let anatomical = knee.kinematics(&t0.camera_from_femoral, &t0.camera_from_tibial);
+    let apart = own
+        .as_rad_mm()
+        .iter()
+        .zip(anatomical.as_rad_mm())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(apart > 0.2, "{own:?} vs {anatomical:?}");
+    // A session in the models' own frames reads back as such.
+    let plain = dir.path().join("plain.mcap");
+    let plain = write_session(&plain, false, false);
+    assert_eq!(
+        ok(ok(TrackedRecording::open(&plain)).knee_joint()),
+        KneeJoint::in_model_frames(Side::Right)
+    );
 }

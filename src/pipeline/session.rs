@@ -33,7 +33,7 @@ use crate::imaging::calibration::distortion_fit::{
 };
 use crate::imaging::correction::Undistorter;
 use crate::imaging::jointtrack;
-use crate::kinematics::{KinematicsFilterParams, Side};
+use crate::kinematics::{ImplantFrames, KinematicsFilterParams, KneeJoint, Side};
 use crate::model::{Component, TriMesh, stl};
 use crate::pose::{Pose, pose_from_euler312};
 use crate::recording::track::{TrackSessionInfo, TrackWriter};
@@ -257,6 +257,11 @@ pub struct PipelineConfig {
     /// Which knee.
     #[serde(default)]
     pub side: Side,
+    /// Each model's anatomical frame (`[implant_frames.femoral]`, `[implant_frames.tibial]`),
+    /// the axes of the kinematics. Unset: the source's (a replayed recording's), else the
+    /// models' own coordinates (right for the built-in components).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub implant_frames: Option<ImplantFrames>,
     /// Start poses of the first frame.
     #[serde(default)]
     pub initial: InitialPoses,
@@ -409,6 +414,8 @@ pub struct SessionPlan {
     pub distortion: Option<PathBuf>,
     /// Femoral model (binary STL in `dir`).
     pub femoral_stl: PathBuf,
+    /// The models' anatomical frames the kinematics use (the config's, else the source's).
+    pub implant_frames: ImplantFrames,
     /// Tibial model.
     pub tibial_stl: PathBuf,
     /// Start poses (femoral, tibial) as translation (mm) + quaternion `[i, j, k, w]`.
@@ -550,6 +557,10 @@ pub fn prepare(
         distortion,
         femoral_stl: stls[0].clone(),
         tibial_stl: stls[1].clone(),
+        implant_frames: config
+            .implant_frames
+            .or(ctx.implant_frames)
+            .unwrap_or_default(),
         initial: [wire(&initial[0]), wire(&initial[1])],
         detector,
         out: out.to_path_buf(),
@@ -691,6 +702,11 @@ impl SessionPlan {
         )
     }
 
+    /// The knee the kinematics refer to: the config's side and the session's implant frames.
+    pub fn knee_joint(&self) -> KneeJoint {
+        KneeJoint::new(self.config.side, &self.implant_frames)
+    }
+
     /// A mesh of the session.
     pub fn mesh(&self, c: Component) -> Result<TriMesh, SessionError> {
         let p = match c {
@@ -800,7 +816,7 @@ impl SessionPlan {
         let gain_mm = t.mirror_prior_gain_mm;
         Ok(
             if c == Component::Tibial && gain_mm > 0.0 && tracking.depth.mirror_max_deg.is_some() {
-                stage.with_prior(LateralShiftPrior::new(self.config.side, gain_mm))
+                stage.with_prior(LateralShiftPrior::new(self.knee_joint(), gain_mm))
             } else {
                 stage
             },
@@ -818,6 +834,7 @@ impl SessionPlan {
             femoral_mesh: &femoral,
             tibial_mesh: &tibial,
             side: self.config.side,
+            implant_frames: self.implant_frames,
             config_toml: &self.config_toml,
             source: &self.source,
             metadata: [("session".to_owned(), self.id.clone())]
@@ -837,12 +854,12 @@ impl SessionPlan {
                 );
             }
             Ok(
-                RecorderStage::resuming(w, self.config.side, &report.frame_indices)
+                RecorderStage::resuming(w, self.knee_joint(), &report.frame_indices)
                     .with_kinematics_filter(&self.config.kinematics_filter),
             )
         } else {
             let writer = TrackWriter::create(&self.out, &info).map_err(setup)?;
-            Ok(RecorderStage::new(writer, self.config.side, None)
+            Ok(RecorderStage::new(writer, self.knee_joint(), None)
                 .with_kinematics_filter(&self.config.kinematics_filter))
         }
     }
@@ -1131,6 +1148,36 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("test.toml") && err.contains("gird"), "{err}");
+    }
+
+    /// `[implant_frames]` reads into the config (and the shipped JTML frames file in the form
+    /// `track --implant-frames` reads); a frame with skewed axes is refused naming the table.
+    #[test]
+    fn implant_frames_are_read_from_the_config_and_bad_ones_refused() {
+        let config =
+            match parse("[implant_frames.tibial]\nanterior = [-1, 0, 0]\nproximal = [0, 1, 0]\n") {
+                Ok(c) => c,
+                Err(e) => panic!("{e}"),
+            };
+        let frames = config.implant_frames.unwrap_or_default();
+        assert!(frames.femoral.is_model_frame() && !frames.tibial.is_model_frame());
+        assert_eq!(parse("").ok().and_then(|c| c.implant_frames), None);
+        let err = parse("[implant_frames.femoral]\nproximal = [0, 1, 0]\n")
+            .map(|_| ())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("test.toml") && err.contains("perpendicular"),
+            "{err}"
+        );
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/jtml_kneel1_frames.toml");
+        let text = std::fs::read_to_string(&shipped).unwrap_or_default();
+        let jtml = ImplantFrames::parse_toml(&text);
+        assert!(
+            jtml.is_ok_and(|f| !f.femoral.is_model_frame() && !f.tibial.is_model_frame()),
+            "{}",
+            shipped.display()
+        );
     }
 
     /// Every run config the repository ships parses and passes the load checks (a template's

@@ -13,7 +13,7 @@ use nalgebra::{Point2, Vector2};
 use crate::contours::ContourPoint;
 use crate::depth::{MirrorChoice, MirrorPrior};
 use crate::imaging::Fluoroscope;
-use crate::kinematics::{Side, knee_kinematics};
+use crate::kinematics::KneeJoint;
 use crate::model::Component;
 use crate::pipeline::messages::{PoseHeader, PoseWire, RayWire, Reason, Status};
 use crate::pipeline::stages::registration::DivergenceLimits;
@@ -46,7 +46,7 @@ const PRIOR_MIN_FRAMES: usize = 3;
 /// plausible one. Only poses the image cannot separate are chosen this way.
 #[derive(Debug, Clone)]
 pub struct LateralShiftPrior {
-    side: Side,
+    knee: KneeJoint,
     min_gain_mm: f64,
     /// Good refined poses of the femoral component and of this stage's tibia, newest last.
     femoral: VecDeque<(u64, Pose)>,
@@ -54,11 +54,11 @@ pub struct LateralShiftPrior {
 }
 
 impl LateralShiftPrior {
-    /// A prior for a `side` knee that replaces a fit by its mirror when the mirror's lateral
+    /// A prior for `knee` that replaces a fit by its mirror when the mirror's lateral
     /// shift lies at least `min_gain_mm` nearer the reference.
-    pub fn new(side: Side, min_gain_mm: f64) -> Self {
+    pub fn new(knee: KneeJoint, min_gain_mm: f64) -> Self {
         Self {
-            side,
+            knee,
             min_gain_mm,
             femoral: VecDeque::new(),
             tibial: VecDeque::new(),
@@ -108,7 +108,7 @@ impl LateralShiftPrior {
 
     /// The lateral shift (mm) of `tibial` against `femoral`.
     pub fn lateral_shift_mm(&self, femoral: &Pose, tibial: &Pose) -> f64 {
-        knee_kinematics(femoral, tibial, self.side).lateral_shift_mm
+        self.knee.kinematics(femoral, tibial).lateral_shift_mm
     }
 
     /// The reference for `frame_index`: the median lateral shift of the newest
@@ -336,7 +336,10 @@ mod tests {
     /// origin's x minus the femoral one's.
     #[test]
     fn the_reference_is_the_median_shift_of_the_recent_frames_with_both_poses() {
-        let mut prior = LateralShiftPrior::new(Side::Right, 1.5);
+        let mut prior = LateralShiftPrior::new(
+            KneeJoint::in_model_frames(crate::kinematics::Side::Right),
+            1.5,
+        );
         assert!((prior.lateral_shift_mm(&at(10.0), &at(12.5)) - 2.5).abs() < 1e-12);
         // Frames 0–9: shifts 0.1·k, except a failed femur on frame 5 and a wild frame 7.
         for k in 0..10u64 {

@@ -15,7 +15,7 @@ use std::path::PathBuf;
 use nalgebra::Point2;
 
 use crate::imaging::FrameRef;
-use crate::kinematics::{KinematicsFilter, KinematicsFilterParams, Side, knee_kinematics};
+use crate::kinematics::{KinematicsFilter, KinematicsFilterParams, KneeJoint};
 use crate::pipeline::messages::{
     COMPONENTS, ContourHeader, ContourPointWire, FrameHeader, PoseHeader, ProgressHeader, StageId,
     Status, component_index, monotonic_ns,
@@ -81,7 +81,7 @@ pub struct RecorderTotals {
 /// The recorder stage.
 pub struct RecorderStage {
     writer: Option<TrackWriter>,
-    side: Side,
+    knee: KneeJoint,
     pending: BTreeMap<u64, Pending>,
     /// Frames already written (a restarted capture may resend one).
     written_up_to: Option<u64>,
@@ -99,10 +99,10 @@ pub struct RecorderStage {
 impl RecorderStage {
     /// A recorder writing with `writer`; `already_written` is the last frame a salvaged
     /// earlier recording of this session holds.
-    pub fn new(writer: TrackWriter, side: Side, already_written: Option<u64>) -> Self {
+    pub fn new(writer: TrackWriter, knee: KneeJoint, already_written: Option<u64>) -> Self {
         Self {
             writer: Some(writer),
-            side,
+            knee,
             pending: BTreeMap::new(),
             written_up_to: already_written,
             raw_ended: false,
@@ -124,9 +124,9 @@ impl RecorderStage {
     /// A restarted recorder whose earlier file held the frames `salvaged`: they
     /// count as recorded (the capture stage's credits continue), and the frames between the
     /// last of them and the first this recorder writes are recorded as lost.
-    pub fn resuming(writer: TrackWriter, side: Side, salvaged: &BTreeSet<u64>) -> Self {
+    pub fn resuming(writer: TrackWriter, knee: KneeJoint, salvaged: &BTreeSet<u64>) -> Self {
         let last = salvaged.last().copied();
-        let mut r = Self::new(writer, side, last);
+        let mut r = Self::new(writer, knee, last);
         r.totals.frames_recorded = salvaged.len() as u64;
         r.resumed_after = last;
         r
@@ -378,7 +378,7 @@ impl RecorderStage {
         let tibial = components.pop().unwrap_or_default();
         let femoral = components.pop().unwrap_or_default();
         let kinematics = match (&femoral.refined, &tibial.refined) {
-            (Some(f), Some(t)) => Some(knee_kinematics(f, t, self.side)),
+            (Some(f), Some(t)) => Some(self.knee.kinematics(f, t)),
             _ => None,
         };
         let lost = !complete && p.skipped.is_none();

@@ -30,7 +30,7 @@
 //! | `/femoral/pose`, `/tibial/pose` (refined), `/…/pose_conventional` | `foxglove.PoseInFrame` | result with that pose |
 //! | `/ground_truth/{femoral,tibial}/pose` | `foxglove.PoseInFrame` | frame with truth |
 //! | `/ground_truth/kinematics` | `fluorotrack.Kinematics` of the truth poses | frame with truth |
-//! | `/tf` | `foxglove.FrameTransforms` (fluoroscope → femoral, → tibial) | result with a pose |
+//! | `/tf` | `foxglove.FrameTransforms` (fluoroscope → femoral, → tibial; femoral → femoral_anatomical, tibial → tibial_anatomical where `implant_frames` are given) | result with a pose |
 //! | `/implants` | `foxglove.SceneUpdate` (both meshes, binary STL, mm → m scale) | session |
 //! | `/kinematics` | `fluorotrack.Kinematics` (deg, mm) | result with both poses |
 //! | `/kinematics/filtered` | `fluorotrack.Kinematics`, causally filtered ([`crate::kinematics::filter`]) | result with both poses, filter on |
@@ -56,7 +56,7 @@ mod salvage;
 pub mod schema;
 
 pub use outline::{OUTLINE_POINT_BUDGET, projected_outline};
-pub use read::{RecordedComponent, RecordedFrame, TrackedRecording};
+pub use read::{RecordedComponent, RecordedFrame, TrackedRecording, recorded_implant_frames};
 pub use salvage::ResumeReport;
 
 use std::collections::BTreeMap;
@@ -75,9 +75,9 @@ use super::{RecordingError, SessionWriter, names, topics};
 use crate::imaging::calibration::DistortionCalibration;
 use crate::imaging::jointtrack::format_intcalib;
 use crate::imaging::{CalibrationToml, Fluoroscope, FrameRef};
-use crate::kinematics::{KneeKinematics, Side, knee_kinematics};
-use crate::model::TriMesh;
+use crate::kinematics::{ImplantFrames, KneeJoint, KneeKinematics, Side};
 use crate::model::stl::encode_binary;
+use crate::model::{Component, TriMesh};
 use crate::pose::Pose;
 use schema::{
     ComponentDiagnosticsMessage, DiagnosticsMessage, KinematicsMessage, StageLatencyMessage,
@@ -90,6 +90,11 @@ pub const CAMERA_FRAME_ID: &str = crate::synthetic::export::DETECTOR_FRAME_ID;
 pub const FEMORAL_FRAME_ID: &str = "femoral";
 /// Frame id of the tibial component.
 pub const TIBIAL_FRAME_ID: &str = "tibial";
+/// Frame id of the femoral component's anatomical frame (child of [`FEMORAL_FRAME_ID`] in
+/// `/tf`, only where the model is built in other coordinates).
+pub const FEMORAL_ANATOMICAL_FRAME_ID: &str = "femoral_anatomical";
+/// Frame id of the tibial component's anatomical frame.
+pub const TIBIAL_ANATOMICAL_FRAME_ID: &str = "tibial_anatomical";
 
 /// Millimetres per metre (Foxglove's 3-D schemas are in metres).
 const MM_PER_M: f64 = 1000.0;
@@ -112,12 +117,15 @@ pub struct TrackSessionInfo<'a> {
     pub tibial_mesh: &'a TriMesh,
     /// Which knee (signs of the kinematics).
     pub side: Side,
+    /// Each component's anatomical frame in its model's coordinates (the kinematics'
+    /// axes), kept in the metadata so that `evaluate` and `replay` use the same.
+    pub implant_frames: ImplantFrames,
     /// The resolved run configuration, attached verbatim.
     pub config_toml: &'a str,
     /// Where the frames come from, e.g. `synthetic`, `images:/path`, `mcap:/path`.
     pub source: &'a str,
     /// Extra session metadata (added to the `fluorotrack.track` record; keys must not clash
-    /// with its own: `generator`, `version`, `source`, `side`).
+    /// with its own: `generator`, `version`, `source`, `side`, `implant_frames`).
     pub metadata: BTreeMap<String, String>,
     /// Session start on the capture clock (ns): log time of `/implants` and the attachments
     /// (e.g. the first frame's capture time; never the wall clock).
@@ -226,7 +234,7 @@ pub struct TrackWriter {
     distortion: Option<DistortionCalibration>,
     femoral_mesh: TriMesh,
     tibial_mesh: TriMesh,
-    side: Side,
+    knee: KneeJoint,
     annotate_outlines: bool,
 }
 
@@ -286,6 +294,7 @@ impl TrackWriter {
             ("version".to_owned(), env!("CARGO_PKG_VERSION").to_owned()),
             ("source".to_owned(), info.source.to_owned()),
             ("side".to_owned(), side_name(info.side).to_owned()),
+            ("implant_frames".to_owned(), info.implant_frames.to_json()),
         ]);
         for (k, v) in &info.metadata {
             if record.contains_key(k) {
@@ -388,7 +397,7 @@ impl TrackWriter {
             distortion: info.distortion.cloned(),
             femoral_mesh: info.femoral_mesh.clone(),
             tibial_mesh: info.tibial_mesh.clone(),
-            side: info.side,
+            knee: KneeJoint::new(info.side, &info.implant_frames),
             annotate_outlines: info.annotate_outlines,
         })
     }
@@ -443,7 +452,7 @@ impl TrackWriter {
 
     /// Ground-truth poses of a synthetic or replayed session on
     /// `/ground_truth/{femoral,tibial}/pose`, as `fluorotrack synth` writes them, and their
-    /// kinematics on `/ground_truth/kinematics` (the session's side), the same quantities as
+    /// kinematics on `/ground_truth/kinematics` (the session's side and implant frames), the same quantities as
     /// `/kinematics` so that a plot shows the tracker's error frame by frame.
     pub fn write_ground_truth(
         &mut self,
@@ -460,7 +469,9 @@ impl TrackWriter {
                 .write_pose(topic, capture_time_ns, CAMERA_FRAME_ID, pose)
                 .map_err(|e| with_frame(e, frame_index))?;
         }
-        let truth = knee_kinematics(camera_from_femoral, camera_from_tibial, self.side);
+        let truth = self
+            .knee
+            .kinematics(camera_from_femoral, camera_from_tibial);
         if !truth.as_deg_mm().iter().all(|v| v.is_finite()) {
             // Finite poses give finite kinematics; should a degenerate truth not, it must not
             // cost the frame its results, which are written after it.
@@ -492,7 +503,7 @@ impl TrackWriter {
         let msg = KinematicsMessage {
             frame_index,
             capture_time_ns,
-            side: side_name(self.side).to_owned(),
+            side: side_name(self.knee.side()).to_owned(),
             flexion_deg: flexion,
             varus_deg: varus,
             internal_rotation_deg: rotation,
@@ -535,22 +546,38 @@ impl TrackWriter {
             }
         }
         let timestamp = stamp(&self.inner, topics::TRANSFORMS, t)?;
-        let transforms: Vec<FrameTransform> = [
-            (FEMORAL_FRAME_ID, &result.femoral.refined),
-            (TIBIAL_FRAME_ID, &result.tibial.refined),
-        ]
-        .into_iter()
-        .filter_map(|(child, pose)| {
-            let p = pose_in_frame_from_pose(pose.as_ref()?, CAMERA_FRAME_ID, timestamp)?.pose?;
+        let transform = |parent: &str, child: &str, pose: &Pose| {
+            let p = pose_in_frame_from_pose(pose, CAMERA_FRAME_ID, timestamp)?.pose?;
             Some(FrameTransform {
                 timestamp: Some(timestamp),
-                parent_frame_id: CAMERA_FRAME_ID.to_owned(),
+                parent_frame_id: parent.to_owned(),
                 child_frame_id: child.to_owned(),
                 translation: p.position,
                 rotation: p.orientation,
             })
-        })
-        .collect();
+        };
+        let mut transforms = Vec::new();
+        for (c, child, anatomical, pose) in [
+            (
+                Component::Femoral,
+                FEMORAL_FRAME_ID,
+                FEMORAL_ANATOMICAL_FRAME_ID,
+                &result.femoral.refined,
+            ),
+            (
+                Component::Tibial,
+                TIBIAL_FRAME_ID,
+                TIBIAL_ANATOMICAL_FRAME_ID,
+                &result.tibial.refined,
+            ),
+        ] {
+            let Some(pose) = pose else { continue };
+            transforms.extend(transform(CAMERA_FRAME_ID, child, pose));
+            // A lab model's anatomical axes, so a viewer shows what the kinematics measure.
+            if let Some(m) = self.knee.model_from_anatomical(c) {
+                transforms.extend(transform(child, anatomical, &m));
+            }
+        }
         if !transforms.is_empty() {
             self.inner
                 .write_message(topics::TRANSFORMS, t, &FrameTransforms { transforms })

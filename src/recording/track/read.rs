@@ -12,7 +12,7 @@ use super::schema::{
     KinematicsMessage,
 };
 use super::{FrameDiagnostics, side_name};
-use crate::kinematics::{KneeKinematics, Side};
+use crate::kinematics::{ImplantFrames, KneeJoint, KneeKinematics, Side};
 use crate::model::Component;
 use crate::pose::Pose;
 use crate::recording::convert::WireEncoding;
@@ -140,6 +140,22 @@ impl TrackedRecording {
                 ),
             }),
         }
+    }
+
+    /// The implant frames recorded in the session metadata (`fluorotrack.track`), if any
+    /// (recordings before they were recorded have none: their kinematics used the models'
+    /// own frames).
+    pub fn implant_frames(&self) -> Result<Option<ImplantFrames>, RecordingError> {
+        recorded_implant_frames(&self.reader)
+    }
+
+    /// The knee the recording's kinematics refer to: its side and implant frames (a right
+    /// knee in the models' frames where the metadata says nothing).
+    pub fn knee_joint(&self) -> Result<KneeJoint, RecordingError> {
+        Ok(KneeJoint::new(
+            self.side()?.unwrap_or_default(),
+            &self.implant_frames()?.unwrap_or_default(),
+        ))
     }
 
     /// Refined poses of a component in log-time order; empty if the topic is absent.
@@ -306,4 +322,26 @@ fn kinematics_from_message(m: &KinematicsMessage) -> KneeKinematics {
         anterior_drawer_mm: m.anterior_drawer_mm,
         distraction_mm: m.distraction_mm,
     }
+}
+
+/// The implant frames in a recording's `fluorotrack.track` metadata, if it has them.
+pub fn recorded_implant_frames(
+    reader: &SessionReader,
+) -> Result<Option<ImplantFrames>, RecordingError> {
+    let metadata = reader.metadata()?;
+    let Some(text) = metadata
+        .get(names::TRACK_METADATA)
+        .and_then(|m| m.get("implant_frames"))
+    else {
+        return Ok(None);
+    };
+    ImplantFrames::from_json(text)
+        .map(Some)
+        .map_err(|e| RecordingError::InvalidInput {
+            path: reader.path().to_path_buf(),
+            detail: format!(
+                "metadata {} has implant_frames {text:?}: {e}",
+                names::TRACK_METADATA
+            ),
+        })
 }
