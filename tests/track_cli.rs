@@ -246,6 +246,70 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
     );
     let rec = TrackedRecording::open(&f.path("threads.mcap")).expect("recording opens");
     assert_eq!(rec.frames().unwrap().len(), FRAMES);
+
+    // --implant-frames: the tibial origin 5 mm up its proximal axis leaves the poses alone and
+    // reads 5 mm less distraction, every other column as before.
+    let frames = f.path("frames.toml");
+    std::fs::write(&frames, "[tibial]\norigin_mm = [0.0, 0.0, 5.0]\n").unwrap();
+    let (ref_fem, ref_tib) = (f.images.join("fem.jts"), f.images.join("tib.jts"));
+    let out = ok(
+        f.track(
+            &f.images,
+            "framed",
+            &[
+                "--in-process",
+                "--json",
+                "--implant-frames",
+                frames.to_str().unwrap(),
+                "--reference-femoral",
+                ref_fem.to_str().unwrap(),
+                "--reference-tibial",
+                ref_tib.to_str().unwrap(),
+            ],
+        ),
+        "track --implant-frames",
+    );
+    // The references' kinematics are read in the same frames: the 5 mm do not show as error.
+    let summary: serde_json::Value =
+        serde_json::from_slice(&out.stdout).expect("--json prints JSON");
+    let vs = &summary["kinematics_vs_reference"];
+    assert!(vs["frames_compared"].as_u64().unwrap_or(0) + 1 >= FRAMES as u64, "{vs}");
+    let (flexion_rmse, distraction_mean) = (vs["rmse"][0].as_f64(), vs["mean"][5].as_f64());
+    assert!(flexion_rmse.is_some_and(|r| r < 1.0), "{vs}");
+    assert!(distraction_mean.is_some_and(|m| m.abs() < 2.0), "{vs}");
+    for file in ["femoral.jts", "tibial.jts"] {
+        assert_eq!(
+            std::fs::read_to_string(f.path("framed").join(file)).unwrap(),
+            std::fs::read_to_string(f.path("threads").join(file)).unwrap(),
+            "{file}: the implant frames changed the poses"
+        );
+    }
+    let framed = std::fs::read_to_string(f.path("framed/kinematics.csv")).unwrap();
+    for (row, plain) in framed.lines().skip(1).zip(lines[1..].iter()) {
+        let cells: Vec<&str> = row.split(',').collect();
+        let plain: Vec<&str> = plain.split(',').collect();
+        for (col, (a, b)) in cells.iter().zip(&plain).enumerate().skip(2) {
+            if b.is_empty() {
+                assert!(a.is_empty(), "{row}");
+                continue;
+            }
+            let (a, b): (f64, f64) = (a.parse().unwrap(), b.parse().unwrap());
+            // Columns 7 and 13: distraction and filtered distraction.
+            let want = if col == 7 || col == 13 { b - 5.0 } else { b };
+            assert!(
+                (a - want).abs() < 1e-5,
+                "column {col}: {row} against {plain:?}"
+            );
+        }
+    }
+    assert_eq!(
+        TrackedRecording::open(&f.path("framed.mcap"))
+            .and_then(|r| r.implant_frames())
+            .ok()
+            .flatten()
+            .map(|fr| fr.tibial.model_from_anatomical().translation.vector.z),
+        Some(5.0)
+    );
 }
 
 #[test]
@@ -324,6 +388,21 @@ fn bad_inputs_are_refused_with_an_error_naming_the_file() {
     std::fs::create_dir(&empty).unwrap();
     let err = failed(&f.track(&empty, "empty", &["--in-process"]), "empty folder");
     assert!(err.contains("empty") && err.contains("no frames"), "{err}");
+    // Implant frames whose axes are not perpendicular.
+    let skewed = f.path("skewed_frames.toml");
+    std::fs::write(&skewed, "[femoral]\nanterior = [0, 1, 1]\n").unwrap();
+    let err = failed(
+        &f.track(
+            &f.images,
+            "skewed",
+            &["--in-process", "--implant-frames", skewed.to_str().unwrap()],
+        ),
+        "track with skewed implant frames",
+    );
+    assert!(
+        err.contains("skewed_frames.toml") && err.contains("perpendicular"),
+        "{err}"
+    );
     // Existing outputs are kept unless --force.
     let dir = f.path("existing");
     std::fs::create_dir(&dir).unwrap();

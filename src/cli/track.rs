@@ -23,7 +23,7 @@ use serde::Serialize;
 use fluorotrack::evaluate::evaluate_recording;
 use fluorotrack::files::write_atomically;
 use fluorotrack::imaging::jointtrack::{read_euler312_rows, write_euler312_rows};
-use fluorotrack::kinematics::{KinematicsRow, Side, kinematics_csv};
+use fluorotrack::kinematics::{ImplantFrames, KinematicsRow, KneeKinematics, Side, kinematics_csv};
 use fluorotrack::model::{self, Component, LengthUnit, Winding, stl};
 use fluorotrack::pipeline::capture::{CaptureConfig, CaptureItem, OpenOptions, open_source};
 use fluorotrack::pipeline::session::{DistortionSource, prepare, run_in_process};
@@ -65,6 +65,13 @@ pub struct TrackArgs {
     /// Which knee (default: the config's).
     #[arg(long, value_enum)]
     pub side: Option<Side>,
+    /// The models' anatomical frames, the axes of the kinematics: a TOML file with tables
+    /// `[femoral]` and `[tibial]`, each with `origin_mm`, `anterior` and `proximal` in model
+    /// coordinates (mm after `--units`), e.g. `configs/jtml_kneel1_frames.toml`. Default: the
+    /// config's `[implant_frames]`, else the models' own axes (X medio-lateral, Y anterior,
+    /// Z proximal). The JTS poses are in model coordinates either way.
+    #[arg(long)]
+    pub implant_frames: Option<PathBuf>,
     /// Tracking settings (default: the built-in `configs/image_sequence.toml`).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -180,6 +187,18 @@ struct ReferenceSummary {
     rotation_max_deg: f64,
 }
 
+/// Per-frame kinematics against those of the reference poses (both components' rows), in the
+/// recording's implant frames.
+#[derive(Debug, Clone, Serialize)]
+struct KinematicsReference {
+    frames_compared: usize,
+    /// RMSE of tracked − reference per quantity, in [`KneeKinematics::COLUMNS`] order
+    /// (degrees, mm).
+    rmse: [f64; 6],
+    /// Mean of tracked − reference (degrees, mm).
+    mean: [f64; 6],
+}
+
 /// What `track --json` prints.
 #[derive(Debug, Serialize)]
 struct TrackSummary {
@@ -194,6 +213,8 @@ struct TrackSummary {
     pipeline: serde_json::Value,
     rows: Vec<FrameRow>,
     reference: Vec<ReferenceSummary>,
+    /// With both reference files.
+    kinematics_vs_reference: Option<KinematicsReference>,
 }
 
 /// A frame file as the capture adapter lists it.
@@ -335,6 +356,19 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
     }
     if let Some(side) = args.side {
         config.side = side;
+    }
+    if let Some(p) = &args.implant_frames {
+        let text = fluorotrack::files::read_text_bounded(p, fluorotrack::files::MAX_TEXT_BYTES)
+            .with_context(|| format!("reading the implant frames {}", p.display()))?;
+        let frames = ImplantFrames::parse_toml(&text)
+            .map_err(|e| anyhow::anyhow!("implant frames {}: {e}", p.display()))?;
+        config.implant_frames = Some(frames);
+    }
+    if config.implant_frames.is_none() {
+        tracing::info!(
+            "kinematics in the models' own axes (X medio-lateral, Y anterior, Z proximal); \
+             give --implant-frames if the models are built in other coordinates"
+        );
     }
     if let Some(d) = &args.distortion {
         config.distortion = distortion_source(d);
@@ -488,6 +522,11 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
                 .map(|(t, r)| difference(t, r)),
         }
     };
+    // The references' kinematics read in the same implant frames as the tracker's.
+    let knee = recording
+        .knee_joint()
+        .with_context(|| format!("reading back {}", args.out.display()))?;
+    let mut kinematics_errors: Vec<[f64; 6]> = Vec::new();
     let mut rows = Vec::new();
     let mut kinematics_rows = Vec::new();
     let mut poses: [Vec<Option<Pose>>; 2] = [Vec::new(), Vec::new()];
@@ -505,6 +544,26 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
         }
         poses[0].push(rec.and_then(|r| r.femoral.refined));
         poses[1].push(rec.and_then(|r| r.tibial.refined));
+        let reference_of = |i: usize| {
+            references[i]
+                .as_ref()
+                .and_then(|(_, rows)| rows.get(k).copied().flatten())
+        };
+        if let (Some(measured), Some(f_ref), Some(t_ref)) = (
+            rec.and_then(|r| r.kinematics),
+            reference_of(0),
+            reference_of(1),
+        ) {
+            let truth = knee.kinematics(&f_ref, &t_ref).as_deg_mm();
+            let mut e = measured.as_deg_mm();
+            for (q, (v, t)) in e.iter_mut().zip(truth).enumerate() {
+                *v -= t;
+                if q < 3 {
+                    *v = (*v + 180.0).rem_euclid(360.0) - 180.0;
+                }
+            }
+            kinematics_errors.push(e);
+        }
         kinematics_rows.push(KinematicsRow {
             frame: f.index,
             file: file.clone(),
@@ -560,6 +619,15 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
         pipeline,
         rows,
         reference,
+        kinematics_vs_reference: (!kinematics_errors.is_empty()).then(|| {
+            let n = kinematics_errors.len() as f64;
+            KinematicsReference {
+                frames_compared: kinematics_errors.len(),
+                rmse: [0, 1, 2, 3, 4, 5].map(|q| rms(kinematics_errors.iter().map(|e| e[q]))),
+                mean: [0, 1, 2, 3, 4, 5]
+                    .map(|q| kinematics_errors.iter().map(|e| e[q]).sum::<f64>() / n),
+            }
+        }),
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
@@ -679,6 +747,18 @@ fn print_summary(s: &TrackSummary) {
             r.euler312_rmse_deg[1],
             r.euler312_rmse_deg[2],
             r.rotation_max_deg
+        );
+    }
+    if let Some(k) = &s.kinematics_vs_reference {
+        let cells: Vec<String> = KneeKinematics::COLUMNS
+            .iter()
+            .zip(k.rmse.iter().zip(k.mean))
+            .map(|(name, (rmse, mean))| format!("{name} {rmse:.2} ({mean:+.2})"))
+            .collect();
+        println!(
+            "kinematics vs the references' ({} frames), RMSE (mean): {}",
+            k.frames_compared,
+            cells.join(", ")
         );
     }
     println!(
