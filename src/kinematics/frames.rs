@@ -10,10 +10,14 @@
 //! anatomical frame, as `camera_from_anatomical = camera_from_model · model_from_anatomical`.
 //!
 //! A frame is given as the model-coordinate directions of the anterior and proximal axes and
-//! the origin; X is `anterior × proximal`, lateral on a right knee and medial on a left one,
-//! as for the built-in components. Proximal is kept as given (it becomes the tibial
-//! axial-rotation axis `e3`) and anterior is made perpendicular to it; directions more than
-//! [`MAX_SKEW_DEG`] from perpendicular are refused as a mistake rather than silently bent.
+//! the origin. X is not given: it is `anterior × proximal`, lateral on a right knee and medial
+//! on a left one, as for the built-in components, and the knee's side (`side = "left"`) turns
+//! the signs of varus, internal rotation and lateral shift into anatomical ones. (Flipping an
+//! axis to make X lateral on a left knee would turn the frame 180° and misread rotation.)
+//! Proximal is kept as given (it becomes the tibial axial-rotation axis `e3`) and anterior is
+//! made perpendicular to it; directions more than [`MAX_SKEW_DEG`] from perpendicular are
+//! refused as a mistake rather than silently bent. The origins set the translations (lateral
+//! shift, drawer, distraction) and nothing else.
 
 use nalgebra::{Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -30,14 +34,14 @@ pub const MAX_SKEW_DEG: f64 = 5.0;
 /// a unit mistake (m for mm) or another model's frame.
 pub const MAX_ORIGIN_MM: f64 = 1000.0;
 
-/// One component's anatomical frame in its model's coordinates (validated: unit,
-/// perpendicular axes and a finite origin).
+/// One component's anatomical frame in its model's coordinates, as given (validated: finite
+/// origin, non-zero axes near perpendicular). The given numbers are kept and the unit axes
+/// derived from them, so the frame survives a round trip through `session.json` or a
+/// recording's metadata bit for bit.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "AxesSpec", into = "AxesSpec")]
 pub struct AnatomicalAxes {
-    origin_mm: Vector3<f64>,
-    anterior: Vector3<f64>,
-    proximal: Vector3<f64>,
+    spec: AxesSpec,
 }
 
 /// The config form of [`AnatomicalAxes`]; missing fields take the model's own axes.
@@ -64,9 +68,11 @@ impl Default for AnatomicalAxes {
     /// The model's own axes: Y anterior, Z proximal, origin at the model origin.
     fn default() -> Self {
         Self {
-            origin_mm: Vector3::zeros(),
-            anterior: Vector3::y(),
-            proximal: Vector3::z(),
+            spec: AxesSpec {
+                origin_mm: [0.0; 3],
+                anterior: model_y(),
+                proximal: model_z(),
+            },
         }
     }
 }
@@ -80,12 +86,36 @@ impl TryFrom<AxesSpec> for AnatomicalAxes {
 
 impl From<AnatomicalAxes> for AxesSpec {
     fn from(a: AnatomicalAxes) -> Self {
-        Self {
-            origin_mm: a.origin_mm.into(),
-            anterior: a.anterior.into(),
-            proximal: a.proximal.into(),
-        }
+        a.spec
     }
+}
+
+/// The unit anterior axis made perpendicular to the unit proximal one, and that.
+fn unit_axes(
+    anterior: [f64; 3],
+    proximal: [f64; 3],
+) -> Result<(Vector3<f64>, Vector3<f64>), String> {
+    let unit = |name: &str, v: [f64; 3]| {
+        let n = Vector3::from(v).norm();
+        if n.is_finite() && n > 1e-9 {
+            Ok(Vector3::from(v) / n)
+        } else {
+            Err(format!(
+                "{name} = {v:?} must be a finite, non-zero direction"
+            ))
+        }
+    };
+    let proximal = unit("proximal", proximal)?;
+    let anterior = unit("anterior", anterior)?;
+    let cos = anterior.dot(&proximal).clamp(-1.0, 1.0);
+    if cos.asin().abs().to_degrees() > MAX_SKEW_DEG {
+        return Err(format!(
+            "anterior and proximal are {:.1}° apart; they must be perpendicular (within {MAX_SKEW_DEG}°)",
+            cos.acos().to_degrees()
+        ));
+    }
+    // Gram–Schmidt with proximal fixed: the tibial proximal axis is the JCS's e3.
+    Ok(((anterior - proximal * cos).normalize(), proximal))
 }
 
 impl AnatomicalAxes {
@@ -103,38 +133,13 @@ impl AnatomicalAxes {
                 "origin_mm = {origin_mm:?} must be finite and within {MAX_ORIGIN_MM} mm of the model origin"
             ));
         }
-        let unit = |name: &str, v: [f64; 3]| {
-            let v = Vector3::from(v);
-            let n = v.norm();
-            if n.is_finite() && n > 1e-9 {
-                Ok(v / n)
-            } else {
-                Err(format!(
-                    "{name} = {:?} must be a finite, non-zero direction",
-                    <[f64; 3]>::from(v)
-                ))
-            }
-        };
-        let proximal = unit("proximal", proximal)?;
-        let anterior = unit("anterior", anterior)?;
-        let skew_deg = anterior
-            .dot(&proximal)
-            .clamp(-1.0, 1.0)
-            .asin()
-            .abs()
-            .to_degrees();
-        if skew_deg > MAX_SKEW_DEG {
-            return Err(format!(
-                "anterior and proximal are {:.1}° apart; they must be perpendicular (within {MAX_SKEW_DEG}°)",
-                90.0 - skew_deg
-            ));
-        }
-        // Gram–Schmidt with proximal fixed: the tibial proximal axis is the JCS's e3.
-        let anterior = (anterior - proximal * anterior.dot(&proximal)).normalize();
+        unit_axes(anterior, proximal)?;
         Ok(Self {
-            origin_mm: origin,
-            anterior,
-            proximal,
+            spec: AxesSpec {
+                origin_mm,
+                anterior,
+                proximal,
+            },
         })
     }
 
@@ -146,14 +151,16 @@ impl AnatomicalAxes {
     /// `model_from_anatomical`: maps anatomical coordinates (X medio-lateral, Y anterior,
     /// Z proximal) into the model's.
     pub fn model_from_anatomical(&self) -> Pose {
-        let x = self.anterior.cross(&self.proximal);
+        // Checked when the frame was made.
+        let (anterior, proximal) = unit_axes(self.spec.anterior, self.spec.proximal)
+            .unwrap_or((Vector3::y(), Vector3::z()));
         let r = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[
-            x,
-            self.anterior,
-            self.proximal,
+            anterior.cross(&proximal),
+            anterior,
+            proximal,
         ]));
         Pose::from_parts(
-            Translation3::from(self.origin_mm),
+            Translation3::from(Vector3::from(self.spec.origin_mm)),
             UnitQuaternion::from_rotation_matrix(&r),
         )
     }
@@ -179,8 +186,8 @@ impl ImplantFrames {
     }
 
     /// One line of JSON, as the recording's metadata keeps it.
-    pub fn to_json(&self) -> String {
-        serde_json::to_string(self).unwrap_or_default()
+    pub fn to_json(&self) -> Result<String, String> {
+        serde_json::to_string(self).map_err(|e| e.to_string())
     }
 
     /// The inverse of [`ImplantFrames::to_json`].
@@ -285,7 +292,8 @@ mod tests {
         let m = a.model_from_anatomical();
         assert!((m.rotation * Vector3::y() - Vector3::y()).norm() < 1e-12);
         for (anterior, proximal, want) in [
-            ([0.0, 0.3, 1.0], [0.0, 0.0, 1.0], "perpendicular"),
+            ([0.0, 0.3, 1.0], [0.0, 0.0, 1.0], "16.7° apart"),
+            ([0.0, -1.0, -1.0], [0.0, 0.0, 1.0], "135.0° apart"),
             ([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], "anterior"),
             ([0.0, 1.0, 0.0], [0.0, f64::NAN, 1.0], "proximal"),
         ] {
@@ -306,7 +314,24 @@ mod tests {
         .unwrap();
         assert_eq!(f.femoral, jtml_like());
         assert_eq!(f.tibial.model_from_anatomical().translation.vector.y, 3.0);
-        assert_eq!(ImplantFrames::from_json(&f.to_json()), Ok(f));
+        assert_eq!(
+            f.to_json().and_then(|j| ImplantFrames::from_json(&j)),
+            Ok(f)
+        );
+        // Oblique axes come back bit for bit (the numbers given are kept, not re-normalised).
+        let oblique = ImplantFrames {
+            femoral: AnatomicalAxes::new([0.1, -2.3, 7.7], [0.3, 0.9, 0.01], [0.7, -0.2, 0.4])
+                .unwrap_or_default(),
+            tibial: AnatomicalAxes::new([1.0 / 3.0, 0.0, 0.0], [0.0, 1.0, 0.1], [0.0, -0.1, 1.0])
+                .unwrap_or_default(),
+        };
+        assert!(!oblique.femoral.is_model_frame() && !oblique.tibial.is_model_frame());
+        let back = oblique.to_json().and_then(|j| ImplantFrames::from_json(&j));
+        assert_eq!(back, Ok(oblique));
+        assert_eq!(
+            back.map(|b| b.femoral.model_from_anatomical()),
+            Ok(oblique.femoral.model_from_anatomical())
+        );
         assert_eq!(ImplantFrames::parse_toml(""), Ok(ImplantFrames::default()));
         let e = ImplantFrames::parse_toml("[femoral]\nanterior = [0, 0, 1]\n").unwrap_err();
         assert!(e.contains("perpendicular"), "{e}");

@@ -56,7 +56,9 @@ mod salvage;
 pub mod schema;
 
 pub use outline::{OUTLINE_POINT_BUDGET, projected_outline};
-pub use read::{RecordedComponent, RecordedFrame, TrackedRecording, recorded_implant_frames};
+pub use read::{
+    RecordedComponent, RecordedFrame, TrackedRecording, recorded_implant_frames, recorded_side,
+};
 pub use salvage::ResumeReport;
 
 use std::collections::BTreeMap;
@@ -294,7 +296,12 @@ impl TrackWriter {
             ("version".to_owned(), env!("CARGO_PKG_VERSION").to_owned()),
             ("source".to_owned(), info.source.to_owned()),
             ("side".to_owned(), side_name(info.side).to_owned()),
-            ("implant_frames".to_owned(), info.implant_frames.to_json()),
+            (
+                "implant_frames".to_owned(),
+                info.implant_frames
+                    .to_json()
+                    .map_err(|e| invalid(format!("implant frames: {e}")))?,
+            ),
         ]);
         for (k, v) in &info.metadata {
             if record.contains_key(k) {
