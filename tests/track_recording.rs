@@ -78,12 +78,13 @@ fn with_offset(k: &KneeKinematics) -> KneeKinematics {
 }
 
 fn info<'a>(world: &'a SyntheticWorld, outlines: bool) -> TrackSessionInfo<'a> {
-    info_in_frames(world, outlines, ImplantFrames::default())
+    info_of_knee(world, outlines, Side::Right, ImplantFrames::default())
 }
 
-fn info_in_frames<'a>(
+fn info_of_knee<'a>(
     world: &'a SyntheticWorld,
     outlines: bool,
+    side: Side,
     implant_frames: ImplantFrames,
 ) -> TrackSessionInfo<'a> {
     TrackSessionInfo {
@@ -91,7 +92,7 @@ fn info_in_frames<'a>(
         distortion: None,
         femoral_mesh: world.femoral_mesh(),
         tibial_mesh: world.tibial_mesh(),
-        side: Side::Right,
+        side,
         implant_frames,
         config_toml: "[tracker]\nwarm_start = \"constant_velocity\"\n",
         source: "synthetic",
@@ -752,9 +753,10 @@ fn a_missing_result_topic_is_named_in_the_evaluation() {
     assert!(!report.to_table().contains("filtered kinematics"));
 }
 
-/// A lab model's anatomical frames are kept in the recording's metadata, and `evaluate` reads
-/// the truth's kinematics in them: results recorded in those frames evaluate to exactly their
-/// offsets, where the models' own axes read the same poses tens of degrees apart.
+/// A lab model's anatomical frames (of a left knee here) are kept in the recording's metadata,
+/// and `evaluate` reads the truth's kinematics in them: results recorded in those frames
+/// evaluate to exactly their offsets, where the models' own axes read the same poses tens of
+/// degrees apart. A replay's source hands the side and the frames on.
 #[test]
 fn the_implant_frames_are_recorded_and_the_truth_is_evaluated_in_them() {
     let dir = tmp();
@@ -763,12 +765,12 @@ fn the_implant_frames_are_recorded_and_the_truth_is_evaluated_in_them() {
         "[femoral]\norigin_mm = [2, -20, 1]\nanterior = [-1, 0, 0]\nproximal = [0, 1, 0]\n\
          [tibial]\norigin_mm = [0, 3, 0]\nanterior = [-1, 0, 0]\nproximal = [0, 1, 0]\n",
     ));
-    let knee = KneeJoint::new(Side::Right, &frames);
+    let knee = KneeJoint::new(Side::Left, &frames);
     let mut world = new_world();
     let world_info = new_world();
     let mut w = ok(TrackWriter::create(
         &path,
-        &info_in_frames(&world_info, false, frames),
+        &info_of_knee(&world_info, false, Side::Left, frames),
     ));
     write_frames_of_knee(&mut w, &mut world, 0..FRAMES, true, &knee);
     let path = ok(w.finish());
@@ -786,6 +788,7 @@ fn the_implant_frames_are_recorded_and_the_truth_is_evaluated_in_them() {
         &OpenOptions::default(),
     ));
     assert_eq!(source.session_context().implant_frames, Some(frames));
+    assert_eq!(source.session_context().side, Some(Side::Left));
     // /tf carries each component's anatomical frame below it, for a viewer.
     let checked = python_check(&path, &[(topics::TRANSFORMS, FRAMES)]);
     let tf = &checked["topics"][topics::TRANSFORMS]["first"]["transforms"];
@@ -830,7 +833,7 @@ fn the_implant_frames_are_recorded_and_the_truth_is_evaluated_in_them() {
     }
     // The control: the same truth in the models' own axes is another knee altogether.
     let t0 = world.truth()[0];
-    let own = knee_kinematics(&t0.camera_from_femoral, &t0.camera_from_tibial, Side::Right);
+    let own = knee_kinematics(&t0.camera_from_femoral, &t0.camera_from_tibial, Side::Left);
     let anatomical = knee.kinematics(&t0.camera_from_femoral, &t0.camera_from_tibial);
     let apart = own
         .as_rad_mm()

@@ -67,7 +67,9 @@ pub struct TrackArgs {
     pub side: Option<Side>,
     /// The models' anatomical frames, the axes of the kinematics: a TOML file with tables
     /// `[femoral]` and `[tibial]`, each with `origin_mm`, `anterior` and `proximal` in model
-    /// coordinates (mm after `--units`), e.g. `configs/jtml_kneel1_frames.toml`. Default: the
+    /// coordinates (mm after `--units`), e.g. `configs/jtml_kneel1_frames.toml`. X is not
+    /// given: it is anterior × proximal, lateral on a right knee and medial on a left one (set
+    /// `--side left`; never flip an axis). The origins set the translations. Default: the
     /// config's `[implant_frames]`, else the models' own axes (X medio-lateral, Y anterior,
     /// Z proximal). The JTS poses are in model coordinates either way.
     #[arg(long)]
@@ -192,11 +194,17 @@ struct ReferenceSummary {
 #[derive(Debug, Clone, Serialize)]
 struct KinematicsReference {
     frames_compared: usize,
-    /// RMSE of tracked − reference per quantity, in [`KneeKinematics::COLUMNS`] order
-    /// (degrees, mm).
-    rmse: [f64; 6],
-    /// Mean of tracked − reference (degrees, mm).
-    mean: [f64; 6],
+    /// One per quantity, in [`KneeKinematics::COLUMNS`] order.
+    quantities: Vec<QuantityDifference>,
+}
+
+/// Tracked − reference of one kinematic quantity over the frames compared.
+#[derive(Debug, Clone, Serialize)]
+struct QuantityDifference {
+    /// Column name, with its unit (`flexion_deg`, `lateral_shift_mm`, …).
+    quantity: &'static str,
+    rmse: f64,
+    mean: f64,
 }
 
 /// What `track --json` prints.
@@ -355,7 +363,7 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
         }
     }
     if let Some(side) = args.side {
-        config.side = side;
+        config.side = Some(side);
     }
     if let Some(p) = &args.implant_frames {
         let text = fluorotrack::files::read_text_bounded(p, fluorotrack::files::MAX_TEXT_BYTES)
@@ -623,9 +631,15 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
             let n = kinematics_errors.len() as f64;
             KinematicsReference {
                 frames_compared: kinematics_errors.len(),
-                rmse: [0, 1, 2, 3, 4, 5].map(|q| rms(kinematics_errors.iter().map(|e| e[q]))),
-                mean: [0, 1, 2, 3, 4, 5]
-                    .map(|q| kinematics_errors.iter().map(|e| e[q]).sum::<f64>() / n),
+                quantities: KneeKinematics::COLUMNS
+                    .iter()
+                    .enumerate()
+                    .map(|(q, &quantity)| QuantityDifference {
+                        quantity,
+                        rmse: rms(kinematics_errors.iter().map(|e| e[q])),
+                        mean: kinematics_errors.iter().map(|e| e[q]).sum::<f64>() / n,
+                    })
+                    .collect(),
             }
         }),
     };
@@ -750,10 +764,10 @@ fn print_summary(s: &TrackSummary) {
         );
     }
     if let Some(k) = &s.kinematics_vs_reference {
-        let cells: Vec<String> = KneeKinematics::COLUMNS
+        let cells: Vec<String> = k
+            .quantities
             .iter()
-            .zip(k.rmse.iter().zip(k.mean))
-            .map(|(name, (rmse, mean))| format!("{name} {rmse:.2} ({mean:+.2})"))
+            .map(|q| format!("{} {:.2} ({:+.2})", q.quantity, q.rmse, q.mean))
             .collect();
         println!(
             "kinematics vs the references' ({} frames), RMSE (mean): {}",

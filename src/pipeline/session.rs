@@ -254,9 +254,10 @@ impl TryFrom<DistortionSourceText> for DistortionSource {
 pub struct PipelineConfig {
     /// The capture adapter.
     pub capture: CaptureConfig,
-    /// Which knee.
-    #[serde(default)]
-    pub side: Side,
+    /// Which knee. Unset: the source's (a replayed recording's; the synthetic world's right
+    /// knee), else right.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub side: Option<Side>,
     /// Each model's anatomical frame (`[implant_frames.femoral]`, `[implant_frames.tibial]`),
     /// the axes of the kinematics. Unset: the source's (a replayed recording's), else the
     /// models' own coordinates (right for the built-in components).
@@ -416,6 +417,8 @@ pub struct SessionPlan {
     pub femoral_stl: PathBuf,
     /// The models' anatomical frames the kinematics use (the config's, else the source's).
     pub implant_frames: ImplantFrames,
+    /// Which knee (the config's, else the source's, else right).
+    pub side: Side,
     /// Tibial model.
     pub tibial_stl: PathBuf,
     /// Start poses (femoral, tibial) as translation (mm) + quaternion `[i, j, k, w]`.
@@ -528,6 +531,29 @@ pub fn prepare(
             .map_err(|why| setup(format!("{from}: the {} start pose {why}", c.name())))?;
     }
     let initial = [starts[0].0, starts[1].0];
+    // The config describes the knee where it says so; a replay otherwise keeps the
+    // recording's description, so its kinematics read as the original's.
+    for (what, differs) in [
+        (
+            "implant_frames",
+            config.implant_frames.is_some()
+                && ctx.implant_frames.is_some()
+                && config.implant_frames != ctx.implant_frames,
+        ),
+        (
+            "side",
+            config.side.is_some() && ctx.side.is_some() && config.side != ctx.side,
+        ),
+    ] {
+        if differs {
+            tracing::warn!("{describe}: the config's {what} replaces the one the source records");
+        }
+    }
+    let implant_frames = config
+        .implant_frames
+        .or(ctx.implant_frames)
+        .unwrap_or_default();
+    let side = config.side.or(ctx.side).unwrap_or_default();
     let cache_dir = default_cache_dir();
     for m in &meshes {
         DistanceMap::load_or_build(m, &DistanceMapParams::default(), cache_dir.as_deref())
@@ -557,10 +583,8 @@ pub fn prepare(
         distortion,
         femoral_stl: stls[0].clone(),
         tibial_stl: stls[1].clone(),
-        implant_frames: config
-            .implant_frames
-            .or(ctx.implant_frames)
-            .unwrap_or_default(),
+        implant_frames,
+        side,
         initial: [wire(&initial[0]), wire(&initial[1])],
         detector,
         out: out.to_path_buf(),
@@ -704,7 +728,7 @@ impl SessionPlan {
 
     /// The knee the kinematics refer to: the config's side and the session's implant frames.
     pub fn knee_joint(&self) -> KneeJoint {
-        KneeJoint::new(self.config.side, &self.implant_frames)
+        KneeJoint::new(self.side, &self.implant_frames)
     }
 
     /// A mesh of the session.
@@ -833,7 +857,7 @@ impl SessionPlan {
             distortion: distortion.as_ref(),
             femoral_mesh: &femoral,
             tibial_mesh: &tibial,
-            side: self.config.side,
+            side: self.side,
             implant_frames: self.implant_frames,
             config_toml: &self.config_toml,
             source: &self.source,

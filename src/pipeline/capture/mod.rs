@@ -45,7 +45,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering as AtomicOrdering};
 use serde::{Deserialize, Serialize};
 
 use crate::imaging::{Fluoroscope, GrayFrame};
-use crate::kinematics::ImplantFrames;
+use crate::kinematics::{ImplantFrames, Side};
 use crate::model::TriMesh;
 use crate::pose::Pose;
 use crate::recording::{RecordingError, topics};
@@ -169,6 +169,8 @@ pub struct SourceContext {
     pub tibial_mesh: Option<TriMesh>,
     /// The models' anatomical frames, when the source records them (a tracked recording).
     pub implant_frames: Option<ImplantFrames>,
+    /// Which knee, when the source records it (a tracked recording).
+    pub side: Option<Side>,
     /// Start poses for the first frame, only from pose files (never from ground truth).
     pub initial_poses: Option<FrameTruth>,
     /// Nominal frame rate (frames/s), when the source has one.

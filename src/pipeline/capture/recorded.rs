@@ -232,7 +232,8 @@ fn recording_context(session: &RecordedSession, count: u64) -> Result<SourceCont
     };
     context.femoral_mesh = session.implant(Component::Femoral)?;
     context.tibial_mesh = session.implant(Component::Tibial)?;
-    // A recording of `track` keeps the frames its kinematics used; a replay uses them too.
+    // A recording of `track` keeps the knee its kinematics describe; a replay describes the same.
+    context.side = crate::recording::track::recorded_side(reader)?;
     context.implant_frames = crate::recording::track::recorded_implant_frames(reader)?;
     if let Some(text) = reader.attachment(names::SETTINGS_ATTACHMENT)? {
         let where_ = path.join(names::SETTINGS_ATTACHMENT);

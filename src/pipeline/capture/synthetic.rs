@@ -13,7 +13,7 @@
 //! the 2-core target machine, and would compete with the stages it is meant to feed.
 
 use crate::imaging::GrayFrame;
-use crate::kinematics::ImplantFrames;
+use crate::kinematics::{ImplantFrames, Side};
 use crate::pipeline::capture::{
     CaptureError, CaptureItem, CapturedFrame, DetectorResponse, FrameSource, FrameTruth, GridShot,
     OpenOptions, SourceContext, sleep_until,
@@ -105,6 +105,7 @@ impl SyntheticSource {
             tibial_mesh: Some(world.tibial_mesh().clone()),
             // The built-in components are modelled in their anatomical frames.
             implant_frames: Some(ImplantFrames::default()),
+            side: Some(Side::Right),
             initial_poses: None,
             nominal_fps: Some(fps),
             frame_count: Some(total),

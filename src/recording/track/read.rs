@@ -122,24 +122,7 @@ impl TrackedRecording {
 
     /// The side recorded in the session metadata (`fluorotrack.track`), if any.
     pub fn side(&self) -> Result<Option<Side>, RecordingError> {
-        let metadata = self.reader.metadata()?;
-        let Some(side) = metadata
-            .get(names::TRACK_METADATA)
-            .and_then(|m| m.get("side"))
-        else {
-            return Ok(None);
-        };
-        match side.as_str() {
-            s if s == side_name(Side::Right) => Ok(Some(Side::Right)),
-            s if s == side_name(Side::Left) => Ok(Some(Side::Left)),
-            other => Err(RecordingError::InvalidInput {
-                path: self.reader.path().to_path_buf(),
-                detail: format!(
-                    "metadata {} says side = {other:?}; expected right or left",
-                    names::TRACK_METADATA
-                ),
-            }),
-        }
+        recorded_side(&self.reader)
     }
 
     /// The implant frames recorded in the session metadata (`fluorotrack.track`), if any
@@ -321,6 +304,28 @@ fn kinematics_from_message(m: &KinematicsMessage) -> KneeKinematics {
         lateral_shift_mm: m.lateral_shift_mm,
         anterior_drawer_mm: m.anterior_drawer_mm,
         distraction_mm: m.distraction_mm,
+    }
+}
+
+/// The side in a recording's `fluorotrack.track` metadata, if it has one.
+pub fn recorded_side(reader: &SessionReader) -> Result<Option<Side>, RecordingError> {
+    let metadata = reader.metadata()?;
+    let Some(side) = metadata
+        .get(names::TRACK_METADATA)
+        .and_then(|m| m.get("side"))
+    else {
+        return Ok(None);
+    };
+    match side.as_str() {
+        s if s == side_name(Side::Right) => Ok(Some(Side::Right)),
+        s if s == side_name(Side::Left) => Ok(Some(Side::Left)),
+        other => Err(RecordingError::InvalidInput {
+            path: reader.path().to_path_buf(),
+            detail: format!(
+                "metadata {} says side = {other:?}; expected right or left",
+                names::TRACK_METADATA
+            ),
+        }),
     }
 }
 
