@@ -273,8 +273,19 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
     let summary: serde_json::Value =
         serde_json::from_slice(&out.stdout).expect("--json prints JSON");
     let vs = &summary["kinematics_vs_reference"];
-    assert!(vs["frames_compared"].as_u64().unwrap_or(0) + 1 >= FRAMES as u64, "{vs}");
-    let (flexion_rmse, distraction_mean) = (vs["rmse"][0].as_f64(), vs["mean"][5].as_f64());
+    assert!(
+        vs["frames_compared"].as_u64().unwrap_or(0) + 1 >= FRAMES as u64,
+        "{vs}"
+    );
+    let (flexion, distraction) = (&vs["quantities"][0], &vs["quantities"][5]);
+    assert_eq!(
+        (
+            flexion["quantity"].as_str(),
+            distraction["quantity"].as_str()
+        ),
+        (Some("flexion_deg"), Some("distraction_mm"))
+    );
+    let (flexion_rmse, distraction_mean) = (flexion["rmse"].as_f64(), distraction["mean"].as_f64());
     assert!(flexion_rmse.is_some_and(|r| r < 1.0), "{vs}");
     assert!(distraction_mean.is_some_and(|m| m.abs() < 2.0), "{vs}");
     for file in ["femoral.jts", "tibial.jts"] {
@@ -285,6 +296,7 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
         );
     }
     let framed = std::fs::read_to_string(f.path("framed/kinematics.csv")).unwrap();
+    assert_eq!(framed.lines().count(), lines.len(), "{framed}");
     for (row, plain) in framed.lines().skip(1).zip(lines[1..].iter()) {
         let cells: Vec<&str> = row.split(',').collect();
         let plain: Vec<&str> = plain.split(',').collect();
