@@ -185,6 +185,9 @@ pub struct EvaluationReport {
     pub file: PathBuf,
     /// Side the kinematics refer to (from the recording's metadata; right if it has none).
     pub side: Side,
+    /// Whether the kinematics are read in given implant frames (`false`: the models' own
+    /// axes), from the recording's metadata.
+    pub implant_frames_given: bool,
     /// Frames with tracking results.
     pub frames_with_results: usize,
     /// Frames with ground truth for both components.
@@ -233,6 +236,9 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
     // The truth's kinematics in the same implant frames as the tracker's.
     let knee = rec.knee_joint()?;
     let side = knee.side();
+    let implant_frames_given = [Component::Femoral, Component::Tibial]
+        .iter()
+        .any(|&c| knee.model_from_anatomical(c).is_some());
 
     let mut components = Vec::new();
     for (i, name) in ["femoral", "tibial"].into_iter().enumerate() {
@@ -313,6 +319,7 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
     Ok(EvaluationReport {
         file,
         side,
+        implant_frames_given,
         frames_with_results: frames.len(),
         frames_with_ground_truth: with_truth.len(),
         frames_without_result: with_truth
@@ -390,12 +397,17 @@ impl EvaluationReport {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "{}: {} frames with results, {} with ground truth ({} without a result), {} knee",
+            "{}: {} frames with results, {} with ground truth ({} without a result), {} knee, kinematics in {}",
             self.file.display(),
             self.frames_with_results,
             self.frames_with_ground_truth,
             self.frames_without_result,
-            crate::recording::track::side_name(self.side)
+            crate::recording::track::side_name(self.side),
+            if self.implant_frames_given {
+                "the recorded implant frames"
+            } else {
+                "the models' own axes"
+            }
         );
         for note in &self.notes {
             let _ = writeln!(s, "note: {note}");

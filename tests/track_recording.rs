@@ -816,6 +816,12 @@ fn the_implant_frames_are_recorded_and_the_truth_is_evaluated_in_them() {
         "{tf}"
     );
     let report = ok(evaluate_recording(&path));
+    assert!(report.implant_frames_given && report.side == Side::Left);
+    assert!(
+        report
+            .to_table()
+            .contains("left knee, kinematics in the recorded implant frames")
+    );
     let Some(kin) = report.kinematics else {
         panic!("no kinematics evaluation")
     };
@@ -849,4 +855,5 @@ fn the_implant_frames_are_recorded_and_the_truth_is_evaluated_in_them() {
         ok(ok(TrackedRecording::open(&plain)).knee_joint()),
         KneeJoint::in_model_frames(Side::Right)
     );
+    assert!(!ok(evaluate_recording(&plain)).implant_frames_given);
 }
