@@ -299,15 +299,8 @@ fn a_tracked_session_evaluates_to_the_offsets_it_was_given_and_passes_the_python
         panic!("no kinematics evaluation")
     };
     assert_eq!(kin.frames, FRAMES - 1);
-    let o = KINEMATICS_OFFSET;
-    let expected = [
-        o[0].to_degrees(),
-        o[1].to_degrees(),
-        o[2].to_degrees(),
-        o[3],
-        o[4],
-        o[5],
-    ];
+    // The offsets in the report's units (degrees, mm).
+    let expected = KneeKinematics::from_rad_mm(KINEMATICS_OFFSET).as_deg_mm();
     for (k, x) in expected.iter().enumerate() {
         close(kin.mean.to_array()[k], *x, "kinematics mean");
         close(kin.max_abs.to_array()[k], x.abs(), "kinematics max");
@@ -825,15 +818,8 @@ fn the_implant_frames_are_recorded_and_the_truth_is_evaluated_in_them() {
     let Some(kin) = report.kinematics else {
         panic!("no kinematics evaluation")
     };
-    let o = KINEMATICS_OFFSET;
-    let expected = [
-        o[0].to_degrees(),
-        o[1].to_degrees(),
-        o[2].to_degrees(),
-        o[3],
-        o[4],
-        o[5],
-    ];
+    // The offsets in the report's units (degrees, mm).
+    let expected = KneeKinematics::from_rad_mm(KINEMATICS_OFFSET).as_deg_mm();
     for (k, x) in expected.iter().enumerate() {
         close(kin.mean.to_array()[k], *x, "kinematics mean");
     }

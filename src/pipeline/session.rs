@@ -415,12 +415,12 @@ pub struct SessionPlan {
     pub distortion: Option<PathBuf>,
     /// Femoral model (binary STL in `dir`).
     pub femoral_stl: PathBuf,
+    /// Tibial model.
+    pub tibial_stl: PathBuf,
     /// The models' anatomical frames the kinematics use (the config's, else the source's).
     pub implant_frames: ImplantFrames,
     /// Which knee (the config's, else the source's, else right).
     pub side: Side,
-    /// Tibial model.
-    pub tibial_stl: PathBuf,
     /// Start poses (femoral, tibial) as translation (mm) + quaternion `[i, j, k, w]`.
     pub initial: [[f64; 7]; 2],
     /// Detector settings with the source's response applied.
@@ -536,13 +536,14 @@ pub fn prepare(
     for (what, differs) in [
         (
             "implant_frames",
-            config.implant_frames.is_some()
-                && ctx.implant_frames.is_some()
-                && config.implant_frames != ctx.implant_frames,
+            config
+                .implant_frames
+                .zip(ctx.implant_frames)
+                .is_some_and(|(a, b)| a != b),
         ),
         (
             "side",
-            config.side.is_some() && ctx.side.is_some() && config.side != ctx.side,
+            config.side.zip(ctx.side).is_some_and(|(a, b)| a != b),
         ),
     ] {
         if differs {
@@ -726,7 +727,7 @@ impl SessionPlan {
         )
     }
 
-    /// The knee the kinematics refer to: the config's side and the session's implant frames.
+    /// The knee the kinematics refer to: the session's side and implant frames.
     pub fn knee_joint(&self) -> KneeJoint {
         KneeJoint::new(self.side, &self.implant_frames)
     }

@@ -307,46 +307,40 @@ fn kinematics_from_message(m: &KinematicsMessage) -> KneeKinematics {
     }
 }
 
-/// The side in a recording's `fluorotrack.track` metadata, if it has one.
-pub fn recorded_side(reader: &SessionReader) -> Result<Option<Side>, RecordingError> {
+/// One key of a recording's `fluorotrack.track` metadata, parsed by `parse` (whose error
+/// becomes the file's refusal); `None` where the key is absent (an older recording).
+fn track_metadata<T>(
+    reader: &SessionReader,
+    key: &str,
+    parse: impl FnOnce(&str) -> Result<T, String>,
+) -> Result<Option<T>, RecordingError> {
     let metadata = reader.metadata()?;
-    let Some(side) = metadata
-        .get(names::TRACK_METADATA)
-        .and_then(|m| m.get("side"))
-    else {
+    let Some(value) = metadata.get(names::TRACK_METADATA).and_then(|m| m.get(key)) else {
         return Ok(None);
     };
-    match side.as_str() {
-        s if s == side_name(Side::Right) => Ok(Some(Side::Right)),
-        s if s == side_name(Side::Left) => Ok(Some(Side::Left)),
-        other => Err(RecordingError::InvalidInput {
+    parse(value)
+        .map(Some)
+        .map_err(|e| RecordingError::InvalidInput {
             path: reader.path().to_path_buf(),
             detail: format!(
-                "metadata {} says side = {other:?}; expected right or left",
+                "metadata {} has {key} = {value:?}: {e}",
                 names::TRACK_METADATA
             ),
-        }),
-    }
+        })
+}
+
+/// The side in a recording's `fluorotrack.track` metadata, if it has one.
+pub fn recorded_side(reader: &SessionReader) -> Result<Option<Side>, RecordingError> {
+    track_metadata(reader, "side", |side| match side {
+        s if s == side_name(Side::Right) => Ok(Side::Right),
+        s if s == side_name(Side::Left) => Ok(Side::Left),
+        _ => Err("expected right or left".to_owned()),
+    })
 }
 
 /// The implant frames in a recording's `fluorotrack.track` metadata, if it has them.
 pub fn recorded_implant_frames(
     reader: &SessionReader,
 ) -> Result<Option<ImplantFrames>, RecordingError> {
-    let metadata = reader.metadata()?;
-    let Some(text) = metadata
-        .get(names::TRACK_METADATA)
-        .and_then(|m| m.get("implant_frames"))
-    else {
-        return Ok(None);
-    };
-    ImplantFrames::from_json(text)
-        .map(Some)
-        .map_err(|e| RecordingError::InvalidInput {
-            path: reader.path().to_path_buf(),
-            detail: format!(
-                "metadata {} has implant_frames {text:?}: {e}",
-                names::TRACK_METADATA
-            ),
-        })
+    track_metadata(reader, "implant_frames", ImplantFrames::from_json)
 }
