@@ -427,7 +427,19 @@ fn a_killed_recorder_salvages_its_file_and_records_the_rest() {
             "frame {b}: {:?}",
             f.diagnostics.note
         );
-        assert_eq!(f.diagnostics.lost_frames_total, b - a - 1);
+        // The running total counts the gap, and also the first frame after it when that
+        // frame is lost itself (results published before the new recorder subscribed).
+        let lost_written_up_to_b = o
+            .frames
+            .iter()
+            .filter(|g| g.frame_index <= b && is_lost(g))
+            .count() as u64;
+        assert_eq!(
+            f.diagnostics.lost_frames_total,
+            b - a - 1 + lost_written_up_to_b,
+            "frame {b}: {:?}",
+            f.diagnostics.note
+        );
         let log = o.python["topics"]["/log"]["first"]["message"]
             .as_str()
             .unwrap_or("");

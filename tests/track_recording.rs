@@ -160,7 +160,8 @@ fn result_of_knee(world: &SyntheticWorld, k: usize, knee: &KneeJoint) -> FrameRe
             ],
             capture_to_record_ns: 30_000_000 + 1_000_000 * k as u64,
             dropped_frames_total: k as u64 / 3,
-            lost_frames_total: 0,
+            // A running total, as the recorder keeps it.
+            lost_frames_total: k as u64 / 2,
             note: (k == 2).then(|| "warm start re-initialised".to_owned()),
         },
     }
@@ -527,6 +528,10 @@ fn crash_after_flush_then_resume(dead_writer_is_another_process: bool) {
         "{report:?}"
     );
     assert_eq!(report.salvaged_files.len(), 1, "{report:?}");
+    // What a resumed recorder's running totals go on from: the latest frame's lost total,
+    // and the tracked frames.
+    assert_eq!(report.lost_frames_total, 1, "{report:?}");
+    assert_eq!(report.frames_tracked, 3, "{report:?}");
     assert_eq!(report.last_log_time_ns, Some(world.capture_time_ns(2)));
     write_frames(&mut w, &mut world, 3..FRAMES, false);
     ok(w.finish());

@@ -878,10 +878,8 @@ impl SessionPlan {
                     report.salvaged_files
                 );
             }
-            Ok(
-                RecorderStage::resuming(w, self.knee_joint(), &report.frame_indices)
-                    .with_kinematics_filter(&self.config.kinematics_filter),
-            )
+            Ok(RecorderStage::resuming(w, self.knee_joint(), &report)
+                .with_kinematics_filter(&self.config.kinematics_filter))
         } else {
             let writer = TrackWriter::create(&self.out, &info).map_err(setup)?;
             Ok(RecorderStage::new(writer, self.knee_joint(), None)

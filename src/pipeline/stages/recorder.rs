@@ -9,7 +9,7 @@
 //! arrival it took a core from correction and contour detection, the start of the frame's
 //! own latency; done after the results, it falls in the idle rest of the frame period.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use nalgebra::Point2;
@@ -24,7 +24,7 @@ use crate::pipeline::stages::predictor::RECOVER_FROM_PARTNER;
 use crate::pose::Pose;
 use crate::recording::RecordingError;
 use crate::recording::track::{
-    ComponentResult, FrameDiagnostics, FrameResult, LogLevel, TrackWriter,
+    ComponentResult, FrameDiagnostics, FrameResult, LogLevel, ResumeReport, TrackWriter,
 };
 
 #[derive(Debug, Default)]
@@ -121,13 +121,16 @@ impl RecorderStage {
         self
     }
 
-    /// A restarted recorder whose earlier file held the frames `salvaged`: they
-    /// count as recorded (the capture stage's credits continue), and the frames between the
-    /// last of them and the first this recorder writes are recorded as lost.
-    pub fn resuming(writer: TrackWriter, knee: KneeJoint, salvaged: &BTreeSet<u64>) -> Self {
-        let last = salvaged.last().copied();
+    /// A restarted recorder whose earlier file held the frames of `salvaged`: they
+    /// count as recorded (the capture stage's credits continue), the running totals go on
+    /// from theirs, and the frames between the last of them and the first this recorder
+    /// writes are recorded as lost.
+    pub fn resuming(writer: TrackWriter, knee: KneeJoint, salvaged: &ResumeReport) -> Self {
+        let last = salvaged.frame_indices.last().copied();
         let mut r = Self::new(writer, knee, last);
-        r.totals.frames_recorded = salvaged.len() as u64;
+        r.totals.frames_recorded = salvaged.frame_indices.len() as u64;
+        r.totals.frames_tracked = salvaged.frames_tracked;
+        r.totals.frames_lost = salvaged.lost_frames_total;
         r.resumed_after = last;
         r
     }
@@ -434,7 +437,10 @@ impl RecorderStage {
             notes.push(format!(
                 "frames {a}–{b} lost: the recorder restarted before writing them"
             ));
-        } else if lost {
+        }
+        // The first frame after a recorder restart may itself be lost: results published
+        // before the new recorder subscribed never reach it.
+        if lost {
             notes.push("frame lost in the pipeline (a stage stopped or restarted)".to_owned());
         }
         // Said even of a lost frame: the kinematics filter restarts here, visibly.
@@ -522,5 +528,98 @@ impl RecorderStage {
             finished: 0,
             _pad: 0,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use super::*;
+    use crate::kinematics::{ImplantFrames, Side};
+    use crate::pipeline::messages::PoseWire;
+    use crate::recording::track::TrackSessionInfo;
+    use crate::synthetic::world::{SynthSettings, SyntheticWorld};
+
+    fn refined(world: &SyntheticWorld, k: u64, component: usize) -> PoseHeader {
+        let truth = world.truth()[k as usize];
+        let pose = [truth.camera_from_femoral, truth.camera_from_tibial][component];
+        PoseHeader {
+            frame_index: k,
+            capture_time_ns: world.capture_time_ns(k as usize),
+            component: component as u32,
+            status: Status::Ok as u32,
+            pose: PoseWire::from(&pose),
+            conventional: PoseWire::from(&pose),
+            rmsd_mm: 0.2,
+            ..Default::default()
+        }
+    }
+
+    /// A restarted recorder's running totals go on from the salvaged file's, count the
+    /// frames that died with the old recorder, and count the first frame after them when
+    /// it is lost itself (its note says both).
+    #[test]
+    fn a_resumed_recorder_continues_the_salvaged_totals() -> Result<(), Box<dyn std::error::Error>>
+    {
+        let world = SyntheticWorld::new(SynthSettings {
+            frames: 8,
+            anatomy: false,
+            ..SynthSettings::default()
+        })?;
+        let dir = tempfile::tempdir()?;
+        let path = dir.path().join("resumed.mcap");
+        let info = TrackSessionInfo {
+            scope: world.renderer().scope(),
+            distortion: None,
+            femoral_mesh: world.femoral_mesh(),
+            tibial_mesh: world.tibial_mesh(),
+            side: Side::Right,
+            implant_frames: ImplantFrames::default(),
+            config_toml: "",
+            source: "synthetic",
+            metadata: BTreeMap::new(),
+            start_time_ns: 0,
+            annotate_outlines: false,
+        };
+        let salvaged = ResumeReport {
+            frame_indices: [0, 1, 2].into(),
+            lost_frames_total: 1,
+            frames_tracked: 2,
+            ..ResumeReport::default()
+        };
+        let knee = KneeJoint::in_model_frames(Side::Right);
+        let mut r = RecorderStage::resuming(TrackWriter::create(&path, &info)?, knee, &salvaged);
+        // Frame 3 died with the old recorder; frame 4's tibial result was published before
+        // the new recorder subscribed; frame 5 is complete.
+        r.refined(&refined(&world, 4, 0));
+        r.refined(&refined(&world, 5, 0));
+        r.refined(&refined(&world, 5, 1));
+        let progress = r.write_completed()?;
+        let got: Vec<(u64, u64, u64, u64)> = progress
+            .iter()
+            .map(|p| {
+                (
+                    p.frame_index,
+                    p.frames_recorded,
+                    p.frames_tracked,
+                    p.frames_lost,
+                )
+            })
+            .collect();
+        assert_eq!(got, vec![(4, 5, 2, 3), (5, 6, 3, 3)]);
+        r.finish_pending()?;
+        let frames = crate::recording::track::TrackedRecording::open(&path)?.frames()?;
+        let four = frames
+            .iter()
+            .find(|f| f.frame_index == 4)
+            .ok_or("no frame 4")?;
+        let note = four.diagnostics.note.as_deref().unwrap_or("");
+        assert!(
+            note.contains("frames 3–3 lost") && note.contains("frame lost in the pipeline"),
+            "{note}"
+        );
+        assert_eq!(four.diagnostics.lost_frames_total, 3);
+        Ok(())
     }
 }

@@ -25,6 +25,11 @@ pub struct ResumeReport {
     /// Frame indices whose results (`/diagnostics`) the salvaged files held: resume after
     /// the largest.
     pub frame_indices: BTreeSet<u64>,
+    /// The running lost-frame total of the latest of those frames (its `/diagnostics`): a
+    /// resumed recorder continues counting from it.
+    pub lost_frames_total: u64,
+    /// Of those frames, the ones with both refined poses.
+    pub frames_tracked: u64,
     /// Raw frames (`/fluoro/raw`) recovered.
     pub raw_frames: u64,
     /// Messages copied, all topics.
@@ -217,7 +222,21 @@ pub(super) fn copy_into(
                     report.last_log_time_ns = report.last_log_time_ns.max(Some(header.log_time));
                     if channel.topic == topics::DIAGNOSTICS {
                         if let Ok(d) = DiagnosticsMessage::decode(data.as_ref()) {
-                            report.frame_indices.insert(d.frame_index);
+                            // Duplicates were skipped above, so each frame counts once.
+                            if report
+                                .frame_indices
+                                .last()
+                                .is_none_or(|&l| d.frame_index > l)
+                            {
+                                report.lost_frames_total = d.lost_frames_total;
+                            }
+                            if report.frame_indices.insert(d.frame_index)
+                                && [&d.femoral, &d.tibial]
+                                    .iter()
+                                    .all(|c| c.as_ref().is_some_and(|c| c.has_refined_pose))
+                            {
+                                report.frames_tracked += 1;
+                            }
                         }
                     } else if channel.topic == topics::RAW_FRAMES {
                         report.raw_frames += 1;
