@@ -15,9 +15,12 @@ use super::messages::{
 use crate::model::Component;
 
 /// Frames the capture stage lets into the pipeline before the recorder has finished the
-/// oldest: enough to keep correction busy while contours wait for the previous frame's
-/// poses, few enough that a frame's latency is its own processing.
-pub const MAX_IN_FLIGHT: u64 = 5;
+/// oldest. Steady tracking keeps one or two in flight, so this bounds the start-up: the first
+/// frame's cold fit (0.3–0.65 s on the 2-core VM) must finish within `MAX_IN_FLIGHT` frame
+/// periods, or the frame behind the window is dropped. At 5 (667 ms at 7.5 fps) a 653-ms first
+/// frame on a slow VM dropped frame 5 of a 90-s soak; 7 gives 933 ms for a few MiB more of
+/// preallocated frame samples.
+pub const MAX_IN_FLIGHT: u64 = 7;
 
 /// Samples a subscriber may queue (one more than the frames in flight).
 pub const SUBSCRIBER_BUFFER: usize = MAX_IN_FLIGHT as usize + 1;
