@@ -81,21 +81,42 @@ fn threads_and_processes_track_a_short_stream_into_a_valid_recording() {
     let threads = dir.path().join("threads.mcap");
     let processes = dir.path().join("processes.mcap");
     let c = config.to_str().unwrap();
-    run(
-        dir.path(),
-        &[
-            "run",
-            "--config",
-            c,
-            "--out",
-            threads.to_str().unwrap(),
-            "--in-process",
-        ],
-    );
-    run(
-        dir.path(),
-        &["run", "--config", c, "--out", processes.to_str().unwrap()],
-    );
+    let summaries = [
+        run(
+            dir.path(),
+            &[
+                "run",
+                "--config",
+                c,
+                "--out",
+                threads.to_str().unwrap(),
+                "--in-process",
+                "--json",
+            ],
+        ),
+        run(
+            dir.path(),
+            &[
+                "run",
+                "--config",
+                c,
+                "--out",
+                processes.to_str().unwrap(),
+                "--json",
+            ],
+        ),
+    ];
+    // The recorder's progress reached the command (the bar, and the time to the first
+    // frame recorded) in both transports.
+    for out in &summaries {
+        let summary: serde_json::Value =
+            serde_json::from_slice(&out.stdout).expect("one JSON object on stdout");
+        let t = &summary["throughput"];
+        assert_eq!(t["frames"], 4, "{t}");
+        let first = t["first_frame_s"].as_f64().unwrap_or(-1.0);
+        let seconds = t["seconds"].as_f64().unwrap_or(0.0);
+        assert!(first > 0.0 && first < seconds, "{t}");
+    }
     for f in [&threads, &processes] {
         support::official_reader(f, &[("/fluoro/raw", 4), ("/diagnostics", 4)]);
         let rec = TrackedRecording::open(f).unwrap();

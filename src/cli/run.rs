@@ -3,16 +3,17 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use indicatif::ProgressBar;
 
 use fluorotrack::evaluate::evaluate_recording;
 use fluorotrack::pipeline::capture::{CaptureConfig, Pacing};
-use fluorotrack::pipeline::messages::StageId;
+use fluorotrack::pipeline::messages::{ProgressHeader, StageId};
 use fluorotrack::pipeline::session::{
-    PipelineConfig, SessionPlan, prepare, run_in_process, run_stage_process,
+    PipelineConfig, SessionPlan, prepare, run_in_process_with, run_stage_process,
 };
 use fluorotrack::pipeline::supervisor::{
     SupervisorObserver, clean_stale_sessions, runtime_root, supervise_with,
@@ -191,34 +192,27 @@ fn run_session(
         out.display(),
         if in_process { "threads" } else { "processes" }
     );
-    let mut clock = ReadyClock(None);
+    let mut progress = RunProgress::new(plan.frame_count, "tracking");
     let result = if in_process {
-        clock.0 = Some(Instant::now());
-        run_in_process(&plan, stop).map(|s| serde_json::json!({ "session": s }))
+        run_in_process_with(&plan, stop, &mut progress).map(|s| serde_json::json!({ "session": s }))
     } else {
         let exe = std::env::current_exe().context("locating the fluorotrack binary")?;
-        supervise_with(&plan, &exe, stop, &mut clock)
+        supervise_with(&plan, &exe, stop, &mut progress)
             .map(|r| serde_json::json!({ "supervisor": r }))
     };
-    let streamed_s = clock.0.map(|t| t.elapsed().as_secs_f64());
+    let ended = Instant::now();
+    progress.finish();
     let _ = std::fs::remove_dir_all(&dir);
     let mut summary = result.context("running the pipeline")?;
     if !out.is_file() {
         bail!("the recorder did not finish {}", out.display());
     }
-    // Frames through the whole pipeline per second: from every stage ready (threads: from
-    // the start) to the finished recording, without preparing the session before or the
-    // evaluation after.
     let recorded = TrackedRecording::open(out).map_or(0, |r| r.message_count(topics::DIAGNOSTICS));
-    if let Some(seconds) = streamed_s.filter(|&s| s > 0.0) {
-        let fps = recorded as f64 / seconds;
+    if let Some(t) = progress.throughput(recorded, ended) {
         if json {
-            summary["throughput"] =
-                serde_json::json!({ "frames": recorded, "seconds": seconds, "fps": fps });
+            summary["throughput"] = serde_json::to_value(t)?;
         } else {
-            println!(
-                "pipeline: {recorded} frames in {seconds:.2} s from the stages' readiness to the finished recording ({fps:.1} frames/s)"
-            );
+            println!("{}", t.line());
         }
     }
     match evaluate_recording(out) {
@@ -241,12 +235,117 @@ fn run_session(
     Ok(())
 }
 
-/// When every stage process was ready: the start of the stream.
-struct ReadyClock(Option<Instant>);
+/// Frames through the whole pipeline per second, as `run` and `replay` report them.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct Throughput {
+    /// Frames in the finished recording.
+    pub frames: u64,
+    /// From every stage ready (threads: from the start) to the finished recording, without
+    /// preparing the session before or the evaluation after.
+    pub seconds: f64,
+    /// `frames / seconds`.
+    pub fps: f64,
+    /// From every stage ready to the first frame recorded: the first frame's cold fit, which
+    /// the frames behind it wait for.
+    pub first_frame_s: Option<f64>,
+    /// From the first frame recorded to the last: the rate the pipeline keeps once it runs.
+    pub streaming_fps: Option<f64>,
+}
 
-impl SupervisorObserver for ReadyClock {
+impl Throughput {
+    /// The one-line summary.
+    pub fn line(&self) -> String {
+        let mut s = format!(
+            "pipeline: {} frames in {:.2} s from the stages' readiness to the finished recording ({:.1} frames/s)",
+            self.frames, self.seconds, self.fps
+        );
+        if let (Some(first), Some(fps)) = (self.first_frame_s, self.streaming_fps) {
+            s += &format!(
+                "; the first frame recorded after {first:.2} s, then {fps:.1} frames/s to the last"
+            );
+        }
+        s
+    }
+}
+
+/// What `run`, `replay` and `track` show while the pipeline runs: a bar of the frames
+/// recorded (of the source's length, when it knows it), with the tracked and lost counts,
+/// driven by the recorder's progress messages; and the times [`Throughput`] needs.
+pub struct RunProgress {
+    bar: ProgressBar,
+    ready: Option<Instant>,
+    /// Arrival of the first and of the latest frame's progress, with the frames recorded.
+    first: Option<(Instant, u64)>,
+    last: Option<(Instant, u64)>,
+}
+
+impl RunProgress {
+    /// A bar of `frame_count` frames (a counter without a length when `None`).
+    pub fn new(frame_count: Option<u64>, what: &str) -> Self {
+        let bar = match frame_count {
+            Some(n) => super::synth::progress_bar(n, what),
+            None => {
+                let bar = ProgressBar::new_spinner();
+                bar.set_message(what.to_owned());
+                bar
+            }
+        };
+        bar.enable_steady_tick(Duration::from_millis(200));
+        Self {
+            bar,
+            ready: None,
+            first: None,
+            last: None,
+        }
+    }
+
+    /// Clears the bar (the summary follows on stdout).
+    pub fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
+
+    /// The figures of a run that ended at `ended` with `recorded` frames in its file.
+    pub fn throughput(&self, recorded: u64, ended: Instant) -> Option<Throughput> {
+        let ready = self.ready?;
+        let seconds = ended.duration_since(ready).as_secs_f64();
+        if seconds <= 0.0 {
+            return None;
+        }
+        let streaming_fps = match (self.first, self.last) {
+            (Some((t0, n0)), Some((t1, n1))) if n1 > n0 && t1 > t0 => {
+                Some((n1 - n0) as f64 / t1.duration_since(t0).as_secs_f64())
+            }
+            _ => None,
+        };
+        Some(Throughput {
+            frames: recorded,
+            seconds,
+            fps: recorded as f64 / seconds,
+            first_frame_s: self
+                .first
+                .map(|(t, _)| t.duration_since(ready).as_secs_f64()),
+            streaming_fps,
+        })
+    }
+}
+
+impl SupervisorObserver for RunProgress {
     fn ready(&mut self) {
-        self.0.get_or_insert_with(Instant::now);
+        self.ready.get_or_insert_with(Instant::now);
+    }
+
+    fn progress(&mut self, p: &ProgressHeader) {
+        if p.finished != 0 {
+            return;
+        }
+        let now = Instant::now();
+        self.first.get_or_insert((now, p.frames_recorded));
+        self.last = Some((now, p.frames_recorded));
+        self.bar.set_position(p.frames_recorded);
+        self.bar.set_message(format!(
+            "tracking ({} tracked, {} lost)",
+            p.frames_tracked, p.frames_lost
+        ));
     }
 }
 

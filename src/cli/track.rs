@@ -13,11 +13,10 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use indicatif::ProgressBar;
 use serde::Serialize;
 
 use fluorotrack::evaluate::evaluate_recording;
@@ -26,12 +25,12 @@ use fluorotrack::imaging::jointtrack::{read_euler312_rows, write_euler312_rows};
 use fluorotrack::kinematics::{ImplantFrames, KinematicsRow, KneeKinematics, Side, kinematics_csv};
 use fluorotrack::model::{self, Component, LengthUnit, Winding, stl};
 use fluorotrack::pipeline::capture::{CaptureConfig, CaptureItem, OpenOptions, open_source};
-use fluorotrack::pipeline::session::{DistortionSource, prepare, run_in_process};
-use fluorotrack::pipeline::supervisor::{clean_stale_sessions, runtime_root, supervise};
+use fluorotrack::pipeline::session::{DistortionSource, prepare, run_in_process_with};
+use fluorotrack::pipeline::supervisor::{clean_stale_sessions, runtime_root, supervise_with};
 use fluorotrack::pose::{Pose, euler312_from_pose};
 use fluorotrack::recording::track::{RecordedComponent, TrackedRecording};
 
-use super::run::{IMAGE_SEQUENCE_CONFIG, load_config, out_stem, refuse_existing};
+use super::run::{IMAGE_SEQUENCE_CONFIG, RunProgress, load_config, out_stem, refuse_existing};
 
 /// Options of `track`.
 #[derive(Args)]
@@ -473,16 +472,15 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
             "processes"
         }
     );
-    let spinner = ProgressBar::new_spinner();
-    spinner.set_message(format!("tracking {} frames", frames.len()));
-    spinner.enable_steady_tick(Duration::from_millis(200));
+    let mut progress = RunProgress::new(Some(frames.len() as u64), "tracking");
     let result = if args.in_process {
-        run_in_process(&plan, stop).map(|s| serde_json::json!({ "session": s }))
+        run_in_process_with(&plan, stop, &mut progress).map(|s| serde_json::json!({ "session": s }))
     } else {
         let exe = std::env::current_exe().context("locating the fluorotrack binary")?;
-        supervise(&plan, &exe, stop, |_, _| {}).map(|r| serde_json::json!({ "supervisor": r }))
+        supervise_with(&plan, &exe, stop, &mut progress)
+            .map(|r| serde_json::json!({ "supervisor": r }))
     };
-    spinner.finish_and_clear();
+    progress.finish();
     let pipeline = result.context("running the pipeline")?;
     if !args.out.is_file() {
         bail!("the recorder did not finish {}", args.out.display());

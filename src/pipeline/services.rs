@@ -60,13 +60,17 @@ pub struct TopicSpec {
     pub header_bytes: usize,
     /// Size of one element (bytes).
     pub element_bytes: usize,
+    /// Whether a monitor outside the stages (the supervisor's progress display) may
+    /// subscribe too ([`crate::pipeline::transport::Bus::monitor`]).
+    pub monitored: bool,
 }
 
 impl TopicSpec {
     /// Samples one publisher preallocates (iceoryx2's worst case for these settings). The
-    /// subscriber count includes one spare port for a restarted stage.
+    /// subscriber count includes one spare port for a restarted stage, and the monitor's.
     pub fn samples(&self) -> usize {
-        (self.subscribers.len() + 1) * (SUBSCRIBER_BUFFER + BORROWED_SAMPLES)
+        (self.subscribers.len() + 1 + usize::from(self.monitored))
+            * (SUBSCRIBER_BUFFER + BORROWED_SAMPLES)
             + self.history
             + LOANED_SAMPLES
     }
@@ -112,6 +116,7 @@ impl Topics {
             max_len: frame_len,
             header_bytes: size_of::<FrameHeader>(),
             element_bytes: size_of::<u16>(),
+            monitored: false,
         };
         let mut corrected_subs = vec![StageId::Contours];
         if record_corrected {
@@ -125,6 +130,7 @@ impl Topics {
             max_len: MAX_RAYS,
             header_bytes: size_of::<PoseHeader>(),
             element_bytes: size_of::<RayWire>(),
+            monitored: false,
         });
         let refined = COMPONENTS.map(|c| {
             // Woken in this order. A woken stage may take the sender's core before the sender
@@ -145,6 +151,7 @@ impl Topics {
                 max_len: 0,
                 header_bytes: size_of::<PoseHeader>(),
                 element_bytes: size_of::<RayWire>(),
+                monitored: false,
             }
         });
         Self {
@@ -166,6 +173,7 @@ impl Topics {
                 max_len: MAX_CONTOUR_POINTS,
                 header_bytes: size_of::<ContourHeader>(),
                 element_bytes: size_of::<ContourPointWire>(),
+                monitored: false,
             },
             conventional,
             refined,
@@ -178,6 +186,8 @@ impl Topics {
                 max_len: 0,
                 header_bytes: size_of::<ProgressHeader>(),
                 element_bytes: 1,
+                // The supervisor shows the recorder's progress.
+                monitored: true,
             },
         }
     }

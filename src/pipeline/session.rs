@@ -12,7 +12,7 @@ use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::capture::{CaptureConfig, FrameSource, OpenOptions, StopSignal, open_source};
-use super::messages::{COMPONENTS, PoseWire, StageId};
+use super::messages::{COMPONENTS, PoseWire, ProgressHeader, StageId};
 use super::runner::{
     LoopContext, StageError, run_capture, run_contours, run_correction, run_depth, run_recorder,
     run_registration,
@@ -24,6 +24,7 @@ use super::stages::depth::{DepthStage, LateralShiftPrior, MIRROR_PRIOR_GAIN_MM};
 use super::stages::predictor::Predictor;
 use super::stages::recorder::{RecorderStage, RecorderTotals};
 use super::stages::registration::{DivergenceLimits, RegistrationStage, Schedules};
+use super::supervisor::SupervisorObserver;
 use super::transport::Bus;
 use super::transport::local::LocalBus;
 use crate::contours::detect::DetectorParams;
@@ -431,6 +432,10 @@ pub struct SessionPlan {
     pub cache_dir: Option<PathBuf>,
     /// One line describing the source.
     pub source: String,
+    /// Frames the source will deliver, when it knows in advance (the progress display's
+    /// length).
+    #[serde(default)]
+    pub frame_count: Option<u64>,
 }
 
 fn wire(p: &Pose) -> [f64; 7] {
@@ -591,6 +596,7 @@ pub fn prepare(
         out: out.to_path_buf(),
         cache_dir,
         source: describe,
+        frame_count: ctx.frame_count,
     };
     let json = serde_json::to_string_pretty(&plan).map_err(setup)?;
     jointtrack::write_atomically(&dir.join("session.json"), &json).map_err(setup)?;
@@ -930,6 +936,24 @@ pub fn run_in_process(
     plan: &SessionPlan,
     stop: Arc<AtomicBool>,
 ) -> Result<SessionSummary, SessionError> {
+    run_in_process_with(plan, stop, &mut NoObserver)
+}
+
+/// How often the in-process progress watcher looks (the supervisor's watch interval).
+const MONITOR_INTERVAL: Duration = Duration::from_millis(20);
+
+/// An observer that wants nothing.
+struct NoObserver;
+
+impl SupervisorObserver for NoObserver {}
+
+/// [`run_in_process`], telling `observer` when the threads start and about the recorder's
+/// progress, as [`super::supervisor::supervise_with`] does for processes.
+pub fn run_in_process_with(
+    plan: &SessionPlan,
+    stop: Arc<AtomicBool>,
+    observer: &mut (dyn SupervisorObserver + Send),
+) -> Result<SessionSummary, SessionError> {
     let bus = Bus::Local(LocalBus::new());
     let ctx = LoopContext {
         topics: plan.topics(),
@@ -988,10 +1012,30 @@ pub fn run_in_process(
             fatal(run_recorder(bus, ctx, &mut recorder, record_corrected))?;
             Ok::<_, StageError>((recorder.totals(), recorder.latencies_ns().to_vec()))
         });
+        let watcher = s.spawn(move || {
+            // Publisher and monitor share one channel, made by whichever asks first: nothing
+            // the recorder sends is missed.
+            let Ok(mut progress) = bus.monitor::<ProgressHeader, u8>(&ctx.topics.progress) else {
+                return;
+            };
+            observer.ready();
+            // Until the recorder has joined (then `stop` is set and its last message waits).
+            loop {
+                let stopped = ctx.stop.load(Ordering::Relaxed);
+                while let Ok(Some(p)) = progress.try_recv(|h, _| *h) {
+                    observer.progress(&p);
+                }
+                if stopped {
+                    break;
+                }
+                std::thread::sleep(MONITOR_INTERVAL);
+            }
+        });
         let frames_in = run_capture(bus, ctx, source.as_mut(), w, h, bits, stall);
         let recorded = rec.join();
         // The recorder has finished (or failed): nothing downstream is needed any more.
         stop.store(true, Ordering::Relaxed);
+        let _ = watcher.join();
         let mut first_err: Option<StageError> = None;
         for hdl in handles {
             match hdl.join() {

@@ -16,9 +16,10 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use super::messages::StageId;
+use super::messages::{ProgressHeader, StageId};
 use super::session::{SessionError, SessionPlan, ended_file, ready_file};
-use super::transport::ipc::{cleanup_dead_nodes, session_config};
+use super::transport::ipc::{IpcBus, cleanup_dead_nodes, session_config};
+use super::transport::{Bus, Subscriber};
 
 /// How often the supervisor looks at its children (a `waitpid(WNOHANG)` per child).
 const WATCH_INTERVAL: Duration = Duration::from_millis(20);
@@ -187,6 +188,53 @@ pub trait SupervisorObserver {
     /// Called once, just before the supervisor ends the stream at the capture stage because
     /// `stop` was set, or when the capture stage has ended the stream by itself.
     fn stopping(&mut self) {}
+    /// The recorder has written a frame (or, with `finished` set, the file). Messages may be
+    /// skipped when the observer falls behind; the counts in each are running totals.
+    fn progress(&mut self, _progress: &ProgressHeader) {}
+}
+
+/// The supervisor's subscriber on the recorder's progress ([`Bus::monitor`]): a node of its
+/// own in the session's domain, dropped before the session's resources are cleaned.
+struct ProgressMonitor {
+    // Field order: the port goes before its node.
+    progress: Subscriber<ProgressHeader, u8>,
+    _bus: Bus,
+}
+
+impl ProgressMonitor {
+    /// `None` (with a debug line) when it cannot be opened: the display is not worth
+    /// failing a session for.
+    fn open(plan: &SessionPlan) -> Option<Self> {
+        let opened = IpcBus::new(&plan.prefix, &plan.id, "supervisor").and_then(|b| {
+            let bus = Bus::Ipc(b);
+            let progress = bus.monitor(&plan.topics().progress)?;
+            Ok(Self {
+                progress,
+                _bus: bus,
+            })
+        });
+        match opened {
+            Ok(m) => Some(m),
+            Err(e) => {
+                tracing::debug!("supervisor: no progress display: {e}");
+                None
+            }
+        }
+    }
+
+    /// Hands every waiting progress message to `observer`.
+    fn drain(&mut self, observer: &mut dyn SupervisorObserver) {
+        loop {
+            match self.progress.try_recv(|h, _| *h) {
+                Ok(Some(p)) => observer.progress(&p),
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::debug!("supervisor: reading progress: {e}");
+                    break;
+                }
+            }
+        }
+    }
 }
 
 /// Adapts an `on_start` callback to a [`SupervisorObserver`].
@@ -290,10 +338,15 @@ pub fn supervise_with(
     let grace = shutdown_grace(plan);
     let mut deaths = CrashLoop::default();
     let mut gave_up: Option<String> = None;
+    let mut monitor: Option<ProgressMonitor> = None;
     'watch: loop {
         if !ready_told && ready_file(&plan.dir, StageId::Capture).exists() {
             ready_told = true;
+            monitor = ProgressMonitor::open(plan);
             observer.ready();
+        }
+        if let Some(m) = monitor.as_mut() {
+            m.drain(observer);
         }
         if stop.load(Ordering::Relaxed) && !stop_sent {
             if !stopping_told {
@@ -390,6 +443,10 @@ pub fn supervise_with(
             break;
         }
         std::thread::sleep(WATCH_INTERVAL);
+    }
+    if let Some(mut m) = monitor.take() {
+        // The recorder's last message (the finished file) arrived after the last look.
+        m.drain(observer);
     }
     for c in &children {
         report.pids.insert(c.stage.name(), c.child.id());

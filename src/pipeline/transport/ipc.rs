@@ -196,18 +196,22 @@ impl IpcBus {
         topic: &TopicSpec,
         stage: StageId,
     ) -> Result<IpcSubscriber<H, E>, TransportError> {
+        self.subscriber_named(topic, stage.name())
+    }
+
+    /// A subscriber on `topic` for `who` (a stage's name, or the monitor's).
+    pub fn subscriber_named<H: Header, E: Element>(
+        &self,
+        topic: &TopicSpec,
+        who: &str,
+    ) -> Result<IpcSubscriber<H, E>, TransportError> {
         let service = self.open_pubsub::<H, E>(topic)?;
         let subscriber = service
             .subscriber_builder()
             .buffer_size(SUBSCRIBER_BUFFER)
             .history_request(topic.history)
             .create()
-            .map_err(|e| {
-                ipc_err(
-                    format!("subscriber of {} on {}", stage.name(), topic.name),
-                    e,
-                )
-            })?;
+            .map_err(|e| ipc_err(format!("subscriber of {who} on {}", topic.name), e))?;
         Ok(IpcSubscriber {
             topic: topic.name.clone(),
             subscriber,

@@ -19,7 +19,8 @@ use crate::pipeline::services::{SUBSCRIBER_BUFFER, TopicSpec};
 
 type Message<H, E> = Arc<(H, Vec<E>)>;
 type Pair<H, E> = (Sender<Message<H, E>>, Receiver<Message<H, E>>);
-type ChannelMap = HashMap<(String, StageId), Box<dyn Any + Send>>;
+/// One channel per (topic, subscriber); `None` is the topic's monitor.
+type ChannelMap = HashMap<(String, Option<StageId>), Box<dyn Any + Send>>;
 type WakeMap = HashMap<StageId, (Sender<()>, Receiver<()>)>;
 
 /// The wiring of one in-process session (cheap to clone; share one per session).
@@ -38,7 +39,7 @@ impl LocalBus {
     fn channel<H: Header, E: Element>(
         &self,
         topic: &str,
-        stage: StageId,
+        stage: Option<StageId>,
     ) -> Result<Pair<H, E>, TransportError> {
         let mut map = self.channels.lock().map_err(|_| TransportError::Closed {
             topic: topic.to_owned(),
@@ -51,7 +52,7 @@ impl LocalBus {
             .cloned()
             .ok_or_else(|| TransportError::NotWired {
                 topic: format!("{topic} (message type differs)"),
-                stage: stage.name(),
+                stage: stage.map_or(super::MONITOR, StageId::name),
             })
     }
 
@@ -68,10 +69,13 @@ impl LocalBus {
         &self,
         topic: &TopicSpec,
     ) -> Result<LocalPublisher<H, E>, TransportError> {
+        let monitor = topic.monitored.then_some(None);
         let outputs = topic
             .subscribers
             .iter()
-            .map(|&s| self.channel::<H, E>(&topic.name, s))
+            .map(|&s| Some(s))
+            .chain(monitor)
+            .map(|s| self.channel::<H, E>(&topic.name, s))
             .collect::<Result<Vec<_>, _>>()?;
         Ok(LocalPublisher {
             topic: topic.name.clone(),
@@ -94,7 +98,17 @@ impl LocalBus {
             });
         }
         Ok(LocalSubscriber {
-            rx: self.channel::<H, E>(&topic.name, stage)?.1,
+            rx: self.channel::<H, E>(&topic.name, Some(stage))?.1,
+        })
+    }
+
+    /// The monitor's subscriber on a monitored `topic` (see [`super::Bus::monitor`]).
+    pub fn monitor<H: Header, E: Element>(
+        &self,
+        topic: &TopicSpec,
+    ) -> Result<LocalSubscriber<H, E>, TransportError> {
+        Ok(LocalSubscriber {
+            rx: self.channel::<H, E>(&topic.name, None)?.1,
         })
     }
 

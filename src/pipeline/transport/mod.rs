@@ -68,6 +68,9 @@ pub enum TransportError {
     },
 }
 
+/// The name a [`Bus::monitor`] subscriber goes by in errors.
+pub const MONITOR: &str = "monitor";
+
 /// Sends `(header, payload)` messages on one topic.
 pub enum Publisher<H: Header, E: Element> {
     /// Threads in one process.
@@ -186,11 +189,76 @@ impl Bus {
         }
     }
 
+    /// A subscriber on a [`TopicSpec::monitored`] topic for an observer that is not a stage
+    /// (the supervisor's progress display). Its queue overflows like any other, oldest
+    /// first, so a monitor that falls behind never holds the publisher up.
+    pub fn monitor<H: Header, E: Element>(
+        &self,
+        topic: &TopicSpec,
+    ) -> Result<Subscriber<H, E>, TransportError> {
+        if !topic.monitored {
+            return Err(TransportError::NotWired {
+                topic: topic.name.clone(),
+                stage: MONITOR,
+            });
+        }
+        match self {
+            Bus::Local(b) => b.monitor(topic).map(Subscriber::Local),
+            Bus::Ipc(b) => b.subscriber_named(topic, MONITOR).map(Subscriber::Ipc),
+        }
+    }
+
     /// `stage`'s inbox.
     pub fn inbox(&self, stage: StageId) -> Result<Inbox, TransportError> {
         match self {
             Bus::Local(b) => b.inbox(stage).map(Inbox::Local),
             Bus::Ipc(b) => b.inbox(stage).map(|i| Inbox::Ipc(Box::new(i))),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::messages::{FrameHeader, ProgressHeader};
+    use crate::pipeline::services::{SUBSCRIBER_BUFFER, Topics};
+
+    fn progress(frame_index: u64) -> ProgressHeader {
+        ProgressHeader {
+            frame_index,
+            frames_recorded: frame_index + 1,
+            ..Default::default()
+        }
+    }
+
+    /// The monitor gets what the stages get, never holds the publisher up when it falls
+    /// behind (the oldest messages go), and exists only on monitored topics.
+    #[test]
+    fn a_monitor_sees_a_monitored_topic_and_only_that() -> Result<(), TransportError> {
+        let topics = Topics::new(64, 64, false);
+        let bus = Bus::Local(local::LocalBus::new());
+        let mut publisher = bus.publisher::<ProgressHeader, u8>(&topics.progress)?;
+        let mut monitor = bus.monitor::<ProgressHeader, u8>(&topics.progress)?;
+        let mut capture =
+            bus.subscriber::<ProgressHeader, u8>(&topics.progress, StageId::Capture)?;
+        let sent = SUBSCRIBER_BUFFER as u64 + 3;
+        for k in 0..sent {
+            publisher.send(&progress(k), &[])?;
+        }
+        let drain = |s: &mut Subscriber<ProgressHeader, u8>| -> Result<Vec<u64>, TransportError> {
+            let mut v = Vec::new();
+            while let Some(i) = s.try_recv(|h, _| h.frame_index)? {
+                v.push(i);
+            }
+            Ok(v)
+        };
+        let newest: Vec<u64> = (sent - SUBSCRIBER_BUFFER as u64..sent).collect();
+        assert_eq!(drain(&mut monitor)?, newest);
+        assert_eq!(drain(&mut capture)?, newest);
+        assert!(matches!(
+            bus.monitor::<FrameHeader, u16>(&topics.raw),
+            Err(TransportError::NotWired { stage: MONITOR, .. })
+        ));
+        Ok(())
     }
 }
