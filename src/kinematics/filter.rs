@@ -53,13 +53,19 @@ pub const LATERAL_SHIFT_ACCELERATION_MM_S2: f64 = 10.0;
 /// `[kinematics_filter]` of a run config: which quantities `/kinematics/filtered` smooths.
 /// The lateral shift is filtered with the defaults above unless its table says otherwise;
 /// any other quantity only with a table of its own, and passes through unchanged without
-/// one. `enabled = false` writes no filtered channel (without the lateral shift's filter it
-/// would repeat `/kinematics`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// one. `filtered = [...]` names the quantities to filter instead (each with settings: the
+/// lateral shift's defaults, or a table), so that one can be filtered without the lateral
+/// shift, whose defaults a table cannot remove. `enabled = false` writes no filtered channel
+/// (without the lateral shift's filter it would repeat `/kinematics`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct KinematicsFilterParams {
     /// Write `/kinematics/filtered` at all.
     pub enabled: bool,
+    /// The quantities to filter, by their column names ([`KneeKinematics::COLUMNS`]); the
+    /// others pass through whatever their tables say. `None`: every quantity with settings.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub filtered: Option<Vec<String>>,
     /// A gap between two frames with kinematics longer than this (s) restarts the filter
     /// from the next measurement rather than bridging it.
     pub max_gap_s: f64,
@@ -81,6 +87,7 @@ impl Default for KinematicsFilterParams {
     fn default() -> Self {
         Self {
             enabled: true,
+            filtered: None,
             max_gap_s: 1.0,
             flexion_deg: None,
             varus_deg: None,
@@ -96,8 +103,8 @@ impl Default for KinematicsFilterParams {
 }
 
 impl KinematicsFilterParams {
-    /// The six quantities' settings in [`KneeKinematics::COLUMNS`] order.
-    fn per_dof(&self) -> [Option<DofFilterParams>; 6] {
+    /// The six quantities' settings in [`KneeKinematics::COLUMNS`] order, as given.
+    fn tables(&self) -> [Option<DofFilterParams>; 6] {
         [
             self.flexion_deg,
             self.varus_deg,
@@ -106,6 +113,20 @@ impl KinematicsFilterParams {
             self.anterior_drawer_mm,
             self.distraction_mm,
         ]
+    }
+
+    /// The settings of the quantities filtered ([`Self::filtered`]), `None` for the ones that
+    /// pass through, in [`KneeKinematics::COLUMNS`] order.
+    fn per_dof(&self) -> [Option<DofFilterParams>; 6] {
+        let mut per_dof = self.tables();
+        if let Some(names) = &self.filtered {
+            for (name, p) in KneeKinematics::COLUMNS.iter().zip(per_dof.iter_mut()) {
+                if !names.iter().any(|n| n == name) {
+                    *p = None;
+                }
+            }
+        }
+        per_dof
     }
 
     /// Settings a filter cannot run with, named as the config spells them. The bounds keep
@@ -118,7 +139,31 @@ impl KinematicsFilterParams {
                 self.max_gap_s
             ));
         }
-        for (name, p) in KneeKinematics::COLUMNS.iter().zip(self.per_dof()) {
+        if let Some(names) = &self.filtered {
+            let columns = KneeKinematics::COLUMNS.join(", ");
+            if names.is_empty() {
+                return Err(
+                    "kinematics_filter.filtered = [] filters nothing: set enabled = false for no filtered channel"
+                        .to_owned(),
+                );
+            }
+            for (i, n) in names.iter().enumerate() {
+                let Some(k) = KneeKinematics::COLUMNS.iter().position(|c| c == n) else {
+                    return Err(format!(
+                        "kinematics_filter.filtered names {n:?}, which is not one of {columns}"
+                    ));
+                };
+                if names[..i].contains(n) {
+                    return Err(format!("kinematics_filter.filtered names {n:?} twice"));
+                }
+                if self.tables()[k].is_none() {
+                    return Err(format!(
+                        "kinematics_filter.filtered names {n}, which has no settings: add a [kinematics_filter.{n}] table (measurement_sd, acceleration_sd)"
+                    ));
+                }
+            }
+        }
+        for (name, p) in KneeKinematics::COLUMNS.iter().zip(self.tables()) {
             let Some(p) = p else { continue };
             for (what, v, max) in [
                 ("measurement_sd", p.measurement_sd, MAX_MEASUREMENT_SD),
@@ -439,5 +484,45 @@ mod tests {
             ..Default::default()
         };
         assert!(p.check().unwrap_err().contains("max_gap_s"));
+    }
+
+    /// `filtered` names what is smoothed: here flexion alone, the lateral shift (which has
+    /// settings by default) passing through as measured; names it cannot use are refused.
+    #[test]
+    fn the_filtered_list_picks_the_quantities_and_names_its_errors() {
+        let table: KinematicsFilterParams = match toml::from_str(
+            "filtered = [\"flexion_deg\"]\n[flexion_deg]\nmeasurement_sd = 0.5\nacceleration_sd = 10.0\n",
+        ) {
+            Ok(p) => p,
+            Err(e) => panic!("{e}"),
+        };
+        assert_eq!(table.check(), Ok(()));
+        let mut f = KinematicsFilter::new(&table);
+        let e = noise(200);
+        let mut smoothed = false;
+        for (k, e) in e.iter().enumerate() {
+            let measured = KneeKinematics {
+                flexion_rad: (20.0 + 0.5 * e).to_radians(),
+                lateral_shift_mm: 1.0 + 0.5 * e,
+                ..Default::default()
+            };
+            let out = f.update(k as u64 * FRAME_NS, &measured);
+            assert_eq!(out.lateral_shift_mm, measured.lateral_shift_mm, "frame {k}");
+            smoothed |= (out.flexion_rad - measured.flexion_rad).abs() > 1e-6;
+        }
+        assert!(smoothed, "flexion passed through unfiltered");
+
+        let refused = |names: &[&str]| -> String {
+            let p = KinematicsFilterParams {
+                filtered: Some(names.iter().map(|n| n.to_string()).collect()),
+                ..Default::default()
+            };
+            p.check().err().unwrap_or_default()
+        };
+        assert!(refused(&["flexion"]).contains("\"flexion\", which is not one of flexion_deg"));
+        assert!(refused(&["lateral_shift_mm", "lateral_shift_mm"]).contains("twice"));
+        assert!(refused(&["varus_deg"]).contains("add a [kinematics_filter.varus_deg] table"));
+        assert!(refused(&[]).contains("enabled = false"));
+        assert_eq!(refused(&["lateral_shift_mm"]), "");
     }
 }
