@@ -239,6 +239,46 @@ pub fn refine_depth_with_fits(
     refine_depth_around(cost, pose, lambdas, params, lm, Around::Start(fits))
 }
 
+/// [`refine_depth_with_fits`] made before the near mirror fits are known, for where they
+/// will not replace the start ([`MirrorFits::replace_start`] false): the curve around the
+/// start. [`DepthOutcome::attach_fits`] with the fits then makes it, to the bit, what
+/// [`refine_depth_with_fits`] gives with them. (Where they replace it, refine again with them.)
+pub fn refine_depth_around_start(
+    cost: &mut RayCost<'_>,
+    pose: &Pose,
+    lambdas: &[[f64; 2]],
+    params: &DepthParams,
+    lm: &LmParams,
+) -> DepthOutcome {
+    let none = MirrorFits {
+        start_rmsd: f64::NAN,
+        fits: Vec::new(),
+        evaluations: 0,
+    };
+    refine_depth_around(cost, pose, lambdas, params, lm, Around::Start(Some(none)))
+}
+
+impl MirrorFits {
+    /// Whether a fit replaces the start on the image alone (without a prior): one beats its
+    /// RMSD by `params.mirror_margin` ([`choose_mirror`]'s first rule).
+    pub fn replace_start(&self, params: &DepthParams) -> bool {
+        self.fits
+            .iter()
+            .any(|f| f.0 < self.start_rmsd * (1.0 - params.mirror_margin))
+    }
+}
+
+impl DepthOutcome {
+    /// Completes an outcome of [`refine_depth_around_start`] with the near mirror fits that
+    /// did not replace the start; returns the evaluations they add.
+    pub fn attach_fits(&mut self, fits: MirrorFits) -> usize {
+        let added = fits.evaluations;
+        self.evaluations += added;
+        self.mirror_fits = Some(fits);
+        added
+    }
+}
+
 /// [`refine_depth`] around `chosen`, a fit [`prior_choice`] took instead of `pose` (no mirror
 /// restart then; the outcome's offset is from `pose`).
 pub fn refine_depth_from(

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::depth::{
     DepthOutcome, DepthParams, MirrorPrior, Replacement, near_mirror_fits_of, prior_choice,
-    refine_depth, refine_depth_from, refine_depth_with_fits,
+    refine_depth, refine_depth_around_start, refine_depth_from, refine_depth_with_fits,
 };
 use crate::parallel::joined;
 use crate::pose::Pose;
@@ -475,8 +475,11 @@ pub fn refine_registration(
 ///
 /// The refinement runs without the prior first, and its result stands unless the prior finds
 /// it implausible (by more than its gain; nothing could replace a plausible one): then the
-/// prior's second look ([`prior_choice`]) may replace it. That look starts from `pose` and
-/// its near mirror fits, not from the first result, so it runs beside the first refinement,
+/// prior's second look ([`prior_choice`]) may replace it. The first refinement's curve is
+/// sampled around `pose` before the near mirror fits are made, beside them, and made again
+/// only where they replace `pose` on the image ([`refine_depth_around_start`]). The look
+/// starts from `pose` and its near mirror fits, not from the first result, so it runs beside
+/// the first refinement,
 /// on the core the other component's chain has usually left idle by then, instead of after
 /// it: its LM runs only where the prior finds `pose` itself implausible, which on the
 /// synthetic chair rise is exactly where it finds the first result so (14 of 560 tibial
@@ -495,21 +498,18 @@ fn refined_after(
     let Some(prior) = prior else {
         return curve_then_lm(cost, pose, lambdas, iterations, evaluations, params, None);
     };
-    let fits = near_mirror_fits_of(cost, pose, lambdas, &params.depth, &params.lm);
     let mut own = cost.clone();
-    let (first, found) = std::thread::scope(|s| {
-        let first_fits = fits.clone();
-        let first = s.spawn(move || {
-            let depth = refine_depth_with_fits(
-                &mut own,
-                pose,
-                lambdas,
-                &params.depth,
-                &params.lm,
-                first_fits,
-            );
+    let (speculative, fits, found) = std::thread::scope(|s| {
+        // The curve around the start and the LM after it, before the near mirror fits are
+        // known, beside them: they replace the start on the image only rarely (then the
+        // refinement is made again below), and until now they came first, 5–9 ms on most
+        // tibial frames of the synthetic chair rise.
+        let speculative = s.spawn(move || {
+            let depth =
+                refine_depth_around_start(&mut own, pose, lambdas, &params.depth, &params.lm);
             lm_after_depth(&mut own, pose, depth, iterations, evaluations, params)
         });
+        let fits = near_mirror_fits_of(cost, pose, lambdas, &params.depth, &params.lm);
         let found = prior_choice(
             cost,
             pose,
@@ -519,8 +519,23 @@ fn refined_after(
             prior,
             fits.as_ref(),
         );
-        (joined(first), found)
+        (joined(speculative), fits, found)
     });
+    let first = match fits {
+        Some(f) if f.replace_start(&params.depth) => {
+            let depth =
+                refine_depth_with_fits(cost, pose, lambdas, &params.depth, &params.lm, Some(f));
+            lm_after_depth(cost, pose, depth, iterations, evaluations, params)
+        }
+        Some(f) => {
+            let mut r = speculative;
+            if let Some(d) = r.depth.as_mut() {
+                r.evaluations += d.attach_fits(f);
+            }
+            r
+        }
+        None => speculative,
+    };
     let deviation_mm = (prior.deviation_mm)(&first.pose);
     if deviation_mm.is_none_or(|d| d.abs() <= prior.min_gain_mm) {
         return first;
