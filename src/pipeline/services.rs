@@ -18,8 +18,9 @@ use crate::model::Component;
 /// oldest. Steady tracking keeps one or two in flight, so this bounds the start-up: the first
 /// frame's cold fit (0.3–0.65 s on the 2-core VM) must finish within `MAX_IN_FLIGHT` frame
 /// periods, or the frame behind the window is dropped. At 5 (667 ms at 7.5 fps) a 653-ms first
-/// frame on a slow VM dropped frame 5 of a 90-s soak; 7 gives 933 ms for a few MiB more of
-/// preallocated frame samples.
+/// frame on a slow VM dropped frame 5 of a 90-s soak; 7 gives 933 ms. Each subscriber port
+/// then queues 8 samples instead of 6, which takes a 1024² session's shared memory from 165 to
+/// 210 MiB (the raw frames' publisher: 22 to 28 samples of 2 MiB; logged at start).
 pub const MAX_IN_FLIGHT: u64 = 7;
 
 /// Samples a subscriber may queue (one more than the frames in flight).
@@ -66,11 +67,10 @@ pub struct TopicSpec {
 }
 
 impl TopicSpec {
-    /// Samples one publisher preallocates (iceoryx2's worst case for these settings). The
-    /// subscriber count includes one spare port for a restarted stage, and the monitor's.
+    /// Samples one publisher preallocates: iceoryx2's worst case for these settings,
+    /// `max_subscribers × (buffer + borrowed) + history + loaned`.
     pub fn samples(&self) -> usize {
-        (self.subscribers.len() + 1 + usize::from(self.monitored))
-            * (SUBSCRIBER_BUFFER + BORROWED_SAMPLES)
+        self.max_subscribers() * (SUBSCRIBER_BUFFER + BORROWED_SAMPLES)
             + self.history
             + LOANED_SAMPLES
     }
@@ -80,9 +80,11 @@ impl TopicSpec {
         self.samples() * (self.header_bytes + self.max_len * self.element_bytes)
     }
 
-    /// Subscriber ports the service admits (listed subscribers, a restarted one, a monitor).
+    /// Subscriber ports the service admits: the listed subscribers, one spare for a
+    /// restarted stage whose dead predecessor is not reaped yet, and the monitor's port on
+    /// a monitored topic.
     pub fn max_subscribers(&self) -> usize {
-        self.subscribers.len() + 2
+        self.subscribers.len() + 1 + usize::from(self.monitored)
     }
 }
 

@@ -267,6 +267,10 @@ pub fn supervise_with(
 ) -> Result<SupervisorReport, SessionError> {
     let started = Instant::now();
     let mut report = SupervisorReport::default();
+    tracing::info!(
+        "shared memory: {:.0} MiB preallocated by the session's publishers",
+        plan.topics().shared_memory_bytes() as f64 / (1u64 << 20) as f64
+    );
     // Downstream first, so every subscriber exists before the first frame is sent.
     let order = [
         StageId::Recorder,
@@ -342,8 +346,8 @@ pub fn supervise_with(
     'watch: loop {
         if !ready_told && ready_file(&plan.dir, StageId::Capture).exists() {
             ready_told = true;
-            monitor = ProgressMonitor::open(plan);
             observer.ready();
+            monitor = ProgressMonitor::open(plan);
         }
         if let Some(m) = monitor.as_mut() {
             m.drain(observer);
