@@ -491,10 +491,11 @@ fn crash_after_flush_then_resume(dead_writer_is_another_process: bool) {
     let mut world = new_world();
     let world_info = new_world();
     let mut w = ok(TrackWriter::create(&path, &info(&world_info, false)));
-    write_frames(&mut w, &mut world, 0..3, false);
+    // Frames 0–4, the failed tibial fit among them, flushed.
+    write_frames(&mut w, &mut world, 0..5, false);
     ok(w.flush());
-    // Frame 3 is written but not flushed: the crash loses it.
-    write_frames(&mut w, &mut world, 3..4, false);
+    // Frame 5 is written but not flushed: the crash loses it.
+    write_frames(&mut w, &mut world, 5..6, false);
     let temp = w.temp_path().to_path_buf();
     // A crash: no finish, no Drop (which would delete the temporary file).
     std::mem::forget(w);
@@ -524,16 +525,17 @@ fn crash_after_flush_then_resume(dead_writer_is_another_process: bool) {
     ));
     assert_eq!(
         report.frame_indices.iter().copied().collect::<Vec<_>>(),
-        vec![0, 1, 2],
+        vec![0, 1, 2, 3, 4],
         "{report:?}"
     );
     assert_eq!(report.salvaged_files.len(), 1, "{report:?}");
     // What a resumed recorder's running totals go on from: the latest frame's lost total,
-    // and the tracked frames.
-    assert_eq!(report.lost_frames_total, 1, "{report:?}");
-    assert_eq!(report.frames_tracked, 3, "{report:?}");
-    assert_eq!(report.last_log_time_ns, Some(world.capture_time_ns(2)));
-    write_frames(&mut w, &mut world, 3..FRAMES, false);
+    // and the tracked frames (frame 4's tibial fit failed).
+    assert_eq!(report.lost_frames_total, 2, "{report:?}");
+    assert_eq!(report.frames_tracked, 4, "{report:?}");
+    assert_eq!(report.lost_frames_in_file, 0, "{report:?}");
+    assert_eq!(report.last_log_time_ns, Some(world.capture_time_ns(4)));
+    write_frames(&mut w, &mut world, 5..FRAMES, false);
     ok(w.finish());
     assert_eq!(
         temporaries(dir.path(), "crashed.mcap"),

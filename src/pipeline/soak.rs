@@ -343,11 +343,7 @@ pub fn frame_figures(frames: &[RecordedFrame]) -> FrameFigures {
     }
 }
 
-/// Whether a component's recorded failure says the frame was lost in the pipeline (the
-/// recorder's wording for a result that never arrived).
-pub fn is_lost_failure(failure: &str) -> bool {
-    failure.starts_with("lost in the pipeline")
-}
+pub use crate::recording::track::is_lost_failure;
 
 #[cfg(test)]
 mod tests {

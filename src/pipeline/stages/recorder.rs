@@ -24,7 +24,8 @@ use crate::pipeline::stages::predictor::RECOVER_FROM_PARTNER;
 use crate::pose::Pose;
 use crate::recording::RecordingError;
 use crate::recording::track::{
-    ComponentResult, FrameDiagnostics, FrameResult, LogLevel, ResumeReport, TrackWriter,
+    ComponentResult, FrameDiagnostics, FrameResult, LOST_FAILURE, LogLevel, ResumeReport,
+    TrackWriter,
 };
 
 #[derive(Debug, Default)]
@@ -128,7 +129,12 @@ impl RecorderStage {
     pub fn resuming(writer: TrackWriter, knee: KneeJoint, salvaged: &ResumeReport) -> Self {
         let last = salvaged.frame_indices.last().copied();
         let mut r = Self::new(writer, knee, last);
-        r.totals.frames_recorded = salvaged.frame_indices.len() as u64;
+        // Frames an earlier restart lost unwritten were counted as recorded (the capture's
+        // credits): left out, the capture would see them still in flight, and drop frames.
+        let lost_unwritten = salvaged
+            .lost_frames_total
+            .saturating_sub(salvaged.lost_frames_in_file);
+        r.totals.frames_recorded = salvaged.frame_indices.len() as u64 + lost_unwritten;
         r.totals.frames_tracked = salvaged.frames_tracked;
         r.totals.frames_lost = salvaged.lost_frames_total;
         r.resumed_after = last;
@@ -355,10 +361,7 @@ impl RecorderStage {
             };
             let failure = match (&refd, &p.skipped) {
                 (_, Some(why)) => Some(format!("skipped: {why}")),
-                (None, None) => Some(format!(
-                    "lost in the pipeline (no {} result arrived)",
-                    c.name()
-                )),
+                (None, None) => Some(format!("{LOST_FAILURE} (no {} result arrived)", c.name())),
                 (Some(r), None) if r.status() != Status::Ok => Some(r.reason.as_str().to_owned()),
                 _ => None,
             };
@@ -486,7 +489,12 @@ impl RecorderStage {
                 note: note.clone(),
             },
         };
-        let side_note = note.filter(|_| lost || skipped);
+        // For /log: the gap has its own line already.
+        let side_note = if gap.is_some() {
+            (lost && notes.len() > 1).then(|| notes[1..].join("; "))
+        } else {
+            note.clone().filter(|_| lost || skipped)
+        };
         let w = self.writer()?;
         w.write_frame_result(&result)?;
         // The frame after its results: the poses are recorded first (the latency's end).
@@ -527,6 +535,7 @@ impl RecorderStage {
             frames_lost: self.totals.frames_lost,
             finished: 0,
             _pad: 0,
+            recorded_mono_ns: monotonic_ns(),
         })
     }
 }
@@ -582,9 +591,11 @@ mod tests {
             start_time_ns: 0,
             annotate_outlines: false,
         };
+        // Frame 1 is in the file, written as lost.
         let salvaged = ResumeReport {
             frame_indices: [0, 1, 2].into(),
             lost_frames_total: 1,
+            lost_frames_in_file: 1,
             frames_tracked: 2,
             ..ResumeReport::default()
         };
@@ -620,6 +631,36 @@ mod tests {
             "{note}"
         );
         assert_eq!(four.diagnostics.lost_frames_total, 3);
+
+        // A second restart: the file holds frames 0–2 and 4–5 (frame 3 died unwritten with
+        // the first recorder, frames 1 and 4 are written as lost). All six count as recorded,
+        // as the capture counted them, or it would see one more frame in flight than there is.
+        let again = ResumeReport {
+            frame_indices: [0, 1, 2, 4, 5].into(),
+            lost_frames_total: 3,
+            lost_frames_in_file: 2,
+            frames_tracked: 3,
+            ..ResumeReport::default()
+        };
+        let path = dir.path().join("resumed-again.mcap");
+        let knee = KneeJoint::in_model_frames(Side::Right);
+        let mut r = RecorderStage::resuming(TrackWriter::create(&path, &info)?, knee, &again);
+        r.refined(&refined(&world, 6, 0));
+        r.refined(&refined(&world, 6, 1));
+        let p = r.write_completed()?;
+        let got: Vec<(u64, u64, u64, u64)> = p
+            .iter()
+            .map(|p| {
+                (
+                    p.frame_index,
+                    p.frames_recorded,
+                    p.frames_tracked,
+                    p.frames_lost,
+                )
+            })
+            .collect();
+        assert_eq!(got, vec![(6, 7, 4, 3)]);
+        r.finish_pending()?;
         Ok(())
     }
 }

@@ -137,6 +137,16 @@ pub struct TrackSessionInfo<'a> {
     pub annotate_outlines: bool,
 }
 
+/// How a component's failure begins when its frame was lost in the pipeline: a stage died or
+/// restarted and the result never arrived.
+pub const LOST_FAILURE: &str = "lost in the pipeline";
+
+/// Whether a component's recorded failure says the frame was lost in the pipeline
+/// ([`LOST_FAILURE`]), not skipped or failed.
+pub fn is_lost_failure(failure: &str) -> bool {
+    failure.starts_with(LOST_FAILURE)
+}
+
 /// One component's result on one frame.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct ComponentResult {

@@ -30,6 +30,10 @@ pub struct ResumeReport {
     pub lost_frames_total: u64,
     /// Of those frames, the ones with both refined poses.
     pub frames_tracked: u64,
+    /// Of those frames, the ones written as lost in the pipeline ([`super::is_lost_failure`]).
+    /// The rest of `lost_frames_total` are frames an earlier restart lost without writing
+    /// them, which count as recorded all the same (the capture's credits).
+    pub lost_frames_in_file: u64,
     /// Raw frames (`/fluoro/raw`) recovered.
     pub raw_frames: u64,
     /// Messages copied, all topics.
@@ -230,12 +234,20 @@ pub(super) fn copy_into(
                             {
                                 report.lost_frames_total = d.lost_frames_total;
                             }
-                            if report.frame_indices.insert(d.frame_index)
-                                && [&d.femoral, &d.tibial]
+                            if report.frame_indices.insert(d.frame_index) {
+                                let components = [&d.femoral, &d.tibial];
+                                if components
                                     .iter()
                                     .all(|c| c.as_ref().is_some_and(|c| c.has_refined_pose))
-                            {
-                                report.frames_tracked += 1;
+                                {
+                                    report.frames_tracked += 1;
+                                }
+                                if components.iter().any(|c| {
+                                    c.as_ref()
+                                        .is_some_and(|c| super::is_lost_failure(&c.failure))
+                                }) {
+                                    report.lost_frames_in_file += 1;
+                                }
                             }
                         }
                     } else if channel.topic == topics::RAW_FRAMES {
