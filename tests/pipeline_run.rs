@@ -113,9 +113,12 @@ fn threads_and_processes_track_a_short_stream_into_a_valid_recording() {
             serde_json::from_slice(&out.stdout).expect("one JSON object on stdout");
         let t = &summary["throughput"];
         assert_eq!(t["frames"], 4, "{t}");
+        // Times from the recorder's stamps: the first frame's, and a rate over the others.
         let first = t["first_frame_s"].as_f64().unwrap_or(-1.0);
         let seconds = t["seconds"].as_f64().unwrap_or(0.0);
         assert!(first > 0.0 && first < seconds, "{t}");
+        let streaming = t["streaming_fps"].as_f64().unwrap_or(0.0);
+        assert!(streaming > 0.0 && streaming.is_finite(), "{t}");
     }
     for f in [&threads, &processes] {
         support::official_reader(f, &[("/fluoro/raw", 4), ("/diagnostics", 4)]);

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -11,7 +11,7 @@ use indicatif::ProgressBar;
 
 use fluorotrack::evaluate::evaluate_recording;
 use fluorotrack::pipeline::capture::{CaptureConfig, Pacing};
-use fluorotrack::pipeline::messages::{ProgressHeader, StageId};
+use fluorotrack::pipeline::messages::{ProgressHeader, StageId, monotonic_ns};
 use fluorotrack::pipeline::session::{
     PipelineConfig, SessionPlan, prepare, run_in_process_with, run_stage_process,
 };
@@ -200,15 +200,14 @@ fn run_session(
         supervise_with(&plan, &exe, stop, &mut progress)
             .map(|r| serde_json::json!({ "supervisor": r }))
     };
-    let ended = Instant::now();
-    progress.finish();
+    let ended_ns = progress.finish();
     let _ = std::fs::remove_dir_all(&dir);
     let mut summary = result.context("running the pipeline")?;
     if !out.is_file() {
         bail!("the recorder did not finish {}", out.display());
     }
     let recorded = TrackedRecording::open(out).map_or(0, |r| r.message_count(topics::DIAGNOSTICS));
-    if let Some(t) = progress.throughput(recorded, ended) {
+    if let Some(t) = progress.throughput(recorded, ended_ns) {
         if json {
             summary["throughput"] = serde_json::to_value(t)?;
         } else {
@@ -240,8 +239,8 @@ fn run_session(
 pub struct Throughput {
     /// Frames in the finished recording.
     pub frames: u64,
-    /// From every stage ready (threads: from the start) to the finished recording, without
-    /// preparing the session before or the evaluation after.
+    /// From every stage ready (threads: every stage built, its models and maps loaded) to
+    /// the finished recording, without preparing the session before or the evaluation after.
     pub seconds: f64,
     /// `frames / seconds`.
     pub fps: f64,
@@ -270,17 +269,20 @@ impl Throughput {
 
 /// What `run`, `replay` and `track` show while the pipeline runs: a bar of the frames
 /// recorded (of the source's length, when it knows it), with the tracked and lost counts,
-/// driven by the recorder's progress messages; and the times [`Throughput`] needs.
+/// driven by the recorder's progress messages; and the times [`Throughput`] needs, on the
+/// clock the recorder stamps its messages with ([`monotonic_ns`]).
 pub struct RunProgress {
     bar: ProgressBar,
-    ready: Option<Instant>,
-    /// Arrival of the first and of the latest frame's progress, with the frames recorded.
-    first: Option<(Instant, u64)>,
-    last: Option<(Instant, u64)>,
+    what: String,
+    ready_ns: Option<u64>,
+    /// When the first and the latest frame were recorded, with the frames recorded then.
+    first: Option<(u64, u64)>,
+    last: Option<(u64, u64)>,
 }
 
 impl RunProgress {
-    /// A bar of `frame_count` frames (a counter without a length when `None`).
+    /// A bar of `frame_count` frames (a counter without a length when `None`), labelled
+    /// `what`. It draws only where stderr is a terminal.
     pub fn new(frame_count: Option<u64>, what: &str) -> Self {
         let bar = match frame_count {
             Some(n) => super::synth::progress_bar(n, what),
@@ -293,27 +295,30 @@ impl RunProgress {
         bar.enable_steady_tick(Duration::from_millis(200));
         Self {
             bar,
-            ready: None,
+            what: what.to_owned(),
+            ready_ns: None,
             first: None,
             last: None,
         }
     }
 
-    /// Clears the bar (the summary follows on stdout).
-    pub fn finish(&self) {
+    /// Clears the bar (the summary follows on stdout) and notes the end of the run.
+    pub fn finish(&mut self) -> u64 {
         self.bar.finish_and_clear();
+        monotonic_ns()
     }
 
-    /// The figures of a run that ended at `ended` with `recorded` frames in its file.
-    pub fn throughput(&self, recorded: u64, ended: Instant) -> Option<Throughput> {
-        let ready = self.ready?;
-        let seconds = ended.duration_since(ready).as_secs_f64();
+    /// The figures of a run that ended at `ended_ns` with `recorded` frames in its file.
+    pub fn throughput(&self, recorded: u64, ended_ns: u64) -> Option<Throughput> {
+        let ready = self.ready_ns?;
+        let s = |from: u64, to: u64| to.saturating_sub(from) as f64 * 1e-9;
+        let seconds = s(ready, ended_ns);
         if seconds <= 0.0 {
             return None;
         }
         let streaming_fps = match (self.first, self.last) {
             (Some((t0, n0)), Some((t1, n1))) if n1 > n0 && t1 > t0 => {
-                Some((n1 - n0) as f64 / t1.duration_since(t0).as_secs_f64())
+                Some((n1 - n0) as f64 / s(t0, t1))
             }
             _ => None,
         };
@@ -321,9 +326,7 @@ impl RunProgress {
             frames: recorded,
             seconds,
             fps: recorded as f64 / seconds,
-            first_frame_s: self
-                .first
-                .map(|(t, _)| t.duration_since(ready).as_secs_f64()),
+            first_frame_s: self.first.map(|(t, _)| s(ready, t)),
             streaming_fps,
         })
     }
@@ -331,20 +334,20 @@ impl RunProgress {
 
 impl SupervisorObserver for RunProgress {
     fn ready(&mut self) {
-        self.ready.get_or_insert_with(Instant::now);
+        self.ready_ns.get_or_insert_with(monotonic_ns);
     }
 
     fn progress(&mut self, p: &ProgressHeader) {
         if p.finished != 0 {
             return;
         }
-        let now = Instant::now();
-        self.first.get_or_insert((now, p.frames_recorded));
-        self.last = Some((now, p.frames_recorded));
+        let at = (p.recorded_mono_ns, p.frames_recorded);
+        self.first.get_or_insert(at);
+        self.last = Some(at);
         self.bar.set_position(p.frames_recorded);
         self.bar.set_message(format!(
-            "tracking ({} tracked, {} lost)",
-            p.frames_tracked, p.frames_lost
+            "{} ({} tracked, {} lost)",
+            self.what, p.frames_tracked, p.frames_lost
         ));
     }
 }

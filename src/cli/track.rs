@@ -480,7 +480,7 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
         supervise_with(&plan, &exe, stop, &mut progress)
             .map(|r| serde_json::json!({ "supervisor": r }))
     };
-    progress.finish();
+    let _ = progress.finish();
     let pipeline = result.context("running the pipeline")?;
     if !args.out.is_file() {
         bail!("the recorder did not finish {}", args.out.display());

@@ -559,4 +559,7 @@ pub struct ProgressHeader {
     pub finished: u32,
     /// Alignment padding.
     pub _pad: u32,
+    /// When the recorder wrote the frame ([`monotonic_ns`]): the progress display's times,
+    /// to the frame rather than to when it looked.
+    pub recorded_mono_ns: u64,
 }

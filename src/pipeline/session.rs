@@ -988,6 +988,7 @@ pub fn run_in_process_with(
         r.map(|_| 0)
     };
     let fatal = &fatal;
+    let recorder_done = AtomicBool::new(false);
     std::thread::scope(|s| -> Result<SessionSummary, SessionError> {
         let (bus, ctx) = (&bus, &ctx);
         let mut handles = Vec::new();
@@ -1012,6 +1013,9 @@ pub fn run_in_process_with(
             fatal(run_recorder(bus, ctx, &mut recorder, record_corrected))?;
             Ok::<_, StageError>((recorder.totals(), recorder.latencies_ns().to_vec()))
         });
+        // Set once the recorder has joined: `stop` is no end for the watcher, since Ctrl-C
+        // sets it while the recorder still writes what is pending.
+        let recorder_done = &recorder_done;
         let watcher = s.spawn(move || {
             // Publisher and monitor share one channel, made by whichever asks first: nothing
             // the recorder sends is missed.
@@ -1019,13 +1023,13 @@ pub fn run_in_process_with(
                 return;
             };
             observer.ready();
-            // Until the recorder has joined (then `stop` is set and its last message waits).
+            // Until the recorder has joined; its last messages are in the channel by then.
             loop {
-                let stopped = ctx.stop.load(Ordering::Relaxed);
+                let done = recorder_done.load(Ordering::Acquire);
                 while let Ok(Some(p)) = progress.try_recv(|h, _| *h) {
                     observer.progress(&p);
                 }
-                if stopped {
+                if done {
                     break;
                 }
                 std::thread::sleep(MONITOR_INTERVAL);
@@ -1033,6 +1037,7 @@ pub fn run_in_process_with(
         });
         let frames_in = run_capture(bus, ctx, source.as_mut(), w, h, bits, stall);
         let recorded = rec.join();
+        recorder_done.store(true, Ordering::Release);
         // The recorder has finished (or failed): nothing downstream is needed any more.
         stop.store(true, Ordering::Relaxed);
         let _ = watcher.join();

@@ -107,6 +107,13 @@ impl LocalBus {
         &self,
         topic: &TopicSpec,
     ) -> Result<LocalSubscriber<H, E>, TransportError> {
+        // A channel on another topic would be fed by nothing.
+        if !topic.monitored {
+            return Err(TransportError::NotWired {
+                topic: topic.name.clone(),
+                stage: super::MONITOR,
+            });
+        }
         Ok(LocalSubscriber {
             rx: self.channel::<H, E>(&topic.name, None)?.1,
         })
