@@ -565,6 +565,21 @@ mod tests {
         }
     }
 
+    /// Frame index, frames recorded, tracked and lost of each progress message.
+    fn totals_of(progress: &[ProgressHeader]) -> Vec<(u64, u64, u64, u64)> {
+        progress
+            .iter()
+            .map(|p| {
+                (
+                    p.frame_index,
+                    p.frames_recorded,
+                    p.frames_tracked,
+                    p.frames_lost,
+                )
+            })
+            .collect()
+    }
+
     /// A restarted recorder's running totals go on from the salvaged file's, count the
     /// frames that died with the old recorder, and count the first frame after them when
     /// it is lost itself (its note says both).
@@ -606,19 +621,10 @@ mod tests {
         r.refined(&refined(&world, 4, 0));
         r.refined(&refined(&world, 5, 0));
         r.refined(&refined(&world, 5, 1));
-        let progress = r.write_completed()?;
-        let got: Vec<(u64, u64, u64, u64)> = progress
-            .iter()
-            .map(|p| {
-                (
-                    p.frame_index,
-                    p.frames_recorded,
-                    p.frames_tracked,
-                    p.frames_lost,
-                )
-            })
-            .collect();
-        assert_eq!(got, vec![(4, 5, 2, 3), (5, 6, 3, 3)]);
+        assert_eq!(
+            totals_of(&r.write_completed()?),
+            vec![(4, 5, 2, 3), (5, 6, 3, 3)]
+        );
         r.finish_pending()?;
         let frames = crate::recording::track::TrackedRecording::open(&path)?.frames()?;
         let four = frames
@@ -647,19 +653,7 @@ mod tests {
         let mut r = RecorderStage::resuming(TrackWriter::create(&path, &info)?, knee, &again);
         r.refined(&refined(&world, 6, 0));
         r.refined(&refined(&world, 6, 1));
-        let p = r.write_completed()?;
-        let got: Vec<(u64, u64, u64, u64)> = p
-            .iter()
-            .map(|p| {
-                (
-                    p.frame_index,
-                    p.frames_recorded,
-                    p.frames_tracked,
-                    p.frames_lost,
-                )
-            })
-            .collect();
-        assert_eq!(got, vec![(6, 7, 4, 3)]);
+        assert_eq!(totals_of(&r.write_completed()?), vec![(6, 7, 4, 3)]);
         r.finish_pending()?;
         Ok(())
     }

@@ -102,18 +102,12 @@ impl LocalBus {
         })
     }
 
-    /// The monitor's subscriber on a monitored `topic` (see [`super::Bus::monitor`]).
-    pub fn monitor<H: Header, E: Element>(
+    /// The monitor's subscriber on `topic`, which [`super::Bus::monitor`] has checked is
+    /// monitored (on another topic nothing would feed its channel).
+    pub(super) fn monitor<H: Header, E: Element>(
         &self,
         topic: &TopicSpec,
     ) -> Result<LocalSubscriber<H, E>, TransportError> {
-        // A channel on another topic would be fed by nothing.
-        if !topic.monitored {
-            return Err(TransportError::NotWired {
-                topic: topic.name.clone(),
-                stage: super::MONITOR,
-            });
-        }
         Ok(LocalSubscriber {
             rx: self.channel::<H, E>(&topic.name, None)?.1,
         })
