@@ -757,7 +757,7 @@ fn mirror_restart(
     let start_rmsd = first.start_rmsd;
     let margin = params.mirror_margin;
     let mut fits = first.fits.clone();
-    let decided = fits.iter().any(|f| f.0 < start_rmsd * (1.0 - margin));
+    let decided = first.replace_start(params);
     let deviation = |p: &Pose| prior.and_then(|pr| (pr.deviation_mm)(p));
     let start_deviation = if decided { None } else { deviation(pose) };
     if let (Some(pr), Some(d0)) = (prior, start_deviation)
