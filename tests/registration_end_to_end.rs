@@ -946,3 +946,60 @@ fn a_standing_tray_with_stale_ray_minimisers_keeps_its_own_minimum() {
         e.as_mm_deg()
     );
 }
+
+/// Contours noisier than the settings expect leave every fit "suspect" (its RMSD above the
+/// floor `contour_noise_mm` implies), so the registration restarts from mirrors and rotations.
+/// Where all of a round's restarts come back to the fit, that is the contours' minimum and a
+/// wider round cannot do better: it is not run. So the registration costs exactly what it costs
+/// with the first round alone, and ends in the same pose. (Before the rule it ran both rounds:
+/// on the synthetic chair rise's first tibial frame, four finishes, each within 1e-10 mm of
+/// the first fit, 0.1 s of the frame's cold start.)
+#[test]
+fn restarts_that_all_return_to_the_fit_end_after_one_round() {
+    let fx = fixture(Component::Tibial);
+    let truth = view_pose(Component::Tibial, 3, VIEWS, DISTANCE_MM);
+    let s = scope();
+    // ±0.45 px of deterministic jitter along each normal: an RMSD of about 0.08 mm against
+    // the 0.015 mm floor of exact contours.
+    let points: Vec<ContourPoint> = exact_contours(&fx.mesh, &truth)
+        .iter()
+        .enumerate()
+        .map(|(k, p)| {
+            let jitter_px = 0.45 * (((k * 7919) % 13) as f64 / 6.0 - 1.0);
+            ContourPoint::from_pixel(&s, p.pixel + p.normal_px * jitter_px, p.normal_px, 1.0)
+        })
+        .collect();
+    let start = displaced(
+        &truth,
+        &fx.map.centroid_model(),
+        Vector3::new(1.0, -1.0, 1.0),
+        1.0,
+        Vector3::new(1.0, 1.0, -1.0),
+        1.0,
+    );
+    let two_rounds = exact_params();
+    assert_eq!(two_rounds.restarts.max_rounds, 2);
+    // One round whose rotations are those of the first of two.
+    let mut one_round = exact_params();
+    one_round.restarts.max_rounds = 1;
+    one_round.restarts.rotation_deg = two_rounds.restarts.rotation_deg / 2.0;
+    let run = |params: &RegistrationParams| {
+        let mut cost = RayCost::new(&fx.map, &s, &points).with_silhouette_aid(&fx.mesh);
+        let r = register(&mut cost, &start, Method::Conventional, params)
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert!(
+            params.fit_is_suspect(&r.evaluation),
+            "the jitter should leave the fit suspect (RMSD {:.4} mm)",
+            r.rmsd_mm
+        );
+        r
+    };
+    let (two, one) = (run(&two_rounds), run(&one_round));
+    assert_accurate("two rounds", &two, &truth);
+    assert_eq!(
+        (two.iterations, two.evaluations),
+        (one.iterations, one.evaluations),
+        "the second round ran although the first came back to the fit"
+    );
+    assert_eq!(two.pose, one.pose);
+}
