@@ -234,7 +234,7 @@ fn main() {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,iceoryx2_bb_loggers=error"));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        .with_writer(|| cli::console::Stderr)
         .init();
     if let Err(e) = run(Cli::parse()) {
         eprintln!("error: {}", error_chain(&e));

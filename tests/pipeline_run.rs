@@ -27,6 +27,10 @@ outlines = true
 fn run(dir: &Path, args: &[&str]) -> std::process::Output {
     let out = Command::new(bin())
         .args(args)
+        .env(
+            "RUST_LOG",
+            "warn,fluorotrack::pipeline::stages::recorder=info",
+        )
         .env("FLUOROTRACK_RUNTIME_DIR", dir.join("runtime"))
         .env("FLUOROTRACK_CACHE_DIR", dir.join("cache"))
         .output()
@@ -107,8 +111,11 @@ fn threads_and_processes_track_a_short_stream_into_a_valid_recording() {
         ),
     ];
     // The recorder's progress reached the command (the bar, and the time to the first
-    // frame recorded) in both transports.
+    // frame recorded) in both transports, and so did its log: in processes through the
+    // supervisor, which passes each stage's lines on above its bar, to the last line.
     for out in &summaries {
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains("recording finished"), "{stderr}");
         let summary: serde_json::Value =
             serde_json::from_slice(&out.stdout).expect("one JSON object on stdout");
         let t = &summary["throughput"];

@@ -1,6 +1,7 @@
 //! Subcommands of the `fluorotrack` binary that live outside `main.rs`.
 
 pub mod calibrate;
+pub mod console;
 pub mod contours;
 pub mod evaluate;
 pub mod register;

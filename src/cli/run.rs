@@ -16,7 +16,7 @@ use fluorotrack::pipeline::session::{
     PipelineConfig, SessionPlan, prepare, run_in_process_with, run_stage_process,
 };
 use fluorotrack::pipeline::supervisor::{
-    SupervisorObserver, clean_stale_sessions, runtime_root, supervise_with,
+    StageLogSink, SupervisorObserver, clean_stale_sessions, runtime_root, supervise_with,
 };
 use fluorotrack::recording::topics;
 use fluorotrack::recording::track::TrackedRecording;
@@ -287,7 +287,7 @@ impl RunProgress {
         let bar = match frame_count {
             Some(n) => super::synth::progress_bar(n, what),
             None => {
-                let bar = ProgressBar::new_spinner();
+                let bar = super::console::show(ProgressBar::new_spinner());
                 bar.set_message(what.to_owned());
                 bar
             }
@@ -349,6 +349,10 @@ impl SupervisorObserver for RunProgress {
             "{} ({} tracked, {} lost)",
             self.what, p.frames_tracked, p.frames_lost
         ));
+    }
+
+    fn stage_log(&self) -> Option<StageLogSink> {
+        Some(super::console::stage_log())
     }
 }
 

@@ -20,7 +20,7 @@ use fluorotrack::pipeline::soak::{
     FrameFigures, RssBook, RssReport, frame_figures, live_capture, vm_rss_kib,
 };
 use fluorotrack::pipeline::supervisor::{
-    Restart, SupervisorObserver, clean_stale_sessions, runtime_root, supervise_with,
+    Restart, StageLogSink, SupervisorObserver, clean_stale_sessions, runtime_root, supervise_with,
 };
 use fluorotrack::recording::TrackedRecording;
 
@@ -122,6 +122,10 @@ impl SupervisorObserver for Observer {
         let at = s.ready_at.map_or(0.0, |t| (now - t).as_secs_f64());
         s.stopping_at = Some(now);
         s.book.sample_end(at);
+    }
+
+    fn stage_log(&self) -> Option<StageLogSink> {
+        Some(super::console::stage_log())
     }
 }
 
@@ -259,7 +263,7 @@ fn spawn_ticker(
     done: Arc<AtomicBool>,
 ) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
-        let bar = ProgressBar::new((duration_s * 1e3).ceil() as u64);
+        let bar = super::console::show(ProgressBar::new((duration_s * 1e3).ceil() as u64));
         bar.set_style(
             ProgressStyle::with_template("{spinner} soak {msg} [{bar:40}] {percent}%")
                 .unwrap_or_else(|_| ProgressStyle::default_bar()),

@@ -11,9 +11,10 @@ use fluorotrack::experiment::render_check;
 use fluorotrack::synthetic::export::{self, ImageFormat};
 use fluorotrack::synthetic::world::{SynthSettings, SyntheticWorld};
 
-/// A progress bar on stderr in the style the other long commands use.
+/// A progress bar on stderr in the style the other long commands use, below the log lines
+/// ([`super::console`]).
 pub fn progress_bar(len: u64, what: &str) -> ProgressBar {
-    let bar = ProgressBar::new(len);
+    let bar = super::console::show(ProgressBar::new(len));
     if let Ok(style) =
         ProgressStyle::with_template("{msg} {bar:40} {pos}/{len} [{elapsed_precise} / ~{eta}]")
     {

@@ -89,10 +89,29 @@ pub struct SupervisorReport {
     pub recorder_finished: bool,
 }
 
+/// Where the stages' log lines go when the supervisor's own stderr is not theirs: it gets
+/// each line, newline included, from the stage processes' threads that read their stderr.
+pub type StageLogSink = Arc<dyn Fn(&[u8]) + Send + Sync>;
+
 /// A running stage process.
 struct StageProcess {
     stage: StageId,
     child: Child,
+    /// The thread passing the stage's stderr to a [`StageLogSink`]; it ends when the stage
+    /// has exited and its last line is passed on.
+    log: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for StageProcess {
+    fn drop(&mut self) {
+        // Only once the child has exited is its stderr sure to close; a child still running
+        // here (a failed wait) leaves its thread to end with it.
+        if matches!(self.child.try_wait(), Ok(Some(_)))
+            && let Some(log) = self.log.take()
+        {
+            let _ = log.join();
+        }
+    }
 }
 
 fn spawn(
@@ -100,6 +119,7 @@ fn spawn(
     stage: StageId,
     dir: &Path,
     resume: bool,
+    log: Option<&StageLogSink>,
 ) -> Result<StageProcess, SessionError> {
     let mut cmd = Command::new(exe);
     cmd.arg("stage").arg(stage.name()).arg("--session").arg(dir);
@@ -107,14 +127,41 @@ fn spawn(
         cmd.arg("--resume");
     }
     cmd.stdin(Stdio::null()).process_group(0);
-    let child = cmd.spawn().map_err(|e| {
+    if log.is_some() {
+        cmd.stderr(Stdio::piped());
+    }
+    let mut child = cmd.spawn().map_err(|e| {
         SessionError::Setup(format!(
             "cannot start stage {} ({}): {e}",
             stage.name(),
             exe.display()
         ))
     })?;
-    Ok(StageProcess { stage, child })
+    let log = match (log, child.stderr.take()) {
+        (Some(sink), Some(stderr)) => {
+            let sink = Arc::clone(sink);
+            std::thread::Builder::new()
+                .name(format!("{}-log", stage.name()))
+                .spawn(move || forward_lines(stderr, &*sink))
+                .ok()
+        }
+        _ => None,
+    };
+    Ok(StageProcess { stage, child, log })
+}
+
+/// Passes `from`'s lines to `sink` until it closes (a partial last line too).
+fn forward_lines(from: impl std::io::Read, sink: &dyn Fn(&[u8])) {
+    use std::io::BufRead;
+    let mut from = std::io::BufReader::new(from);
+    let mut line = Vec::new();
+    loop {
+        line.clear();
+        match from.read_until(b'\n', &mut line) {
+            Ok(0) | Err(_) => break,
+            Ok(_) => sink(&line),
+        }
+    }
 }
 
 fn signal(pid: u32, sig: i32) {
@@ -191,6 +238,12 @@ pub trait SupervisorObserver {
     /// The recorder has written a frame (or, with `finished` set, the file). Messages may be
     /// skipped when the observer falls behind; the counts in each are running totals.
     fn progress(&mut self, _progress: &ProgressHeader) {}
+    /// Where the stages' log lines go: `None` (the default) lets them write to the
+    /// supervisor's stderr themselves; a sink gets every line instead, so that a display on
+    /// the same terminal (a progress bar) can keep its drawing and the lines apart.
+    fn stage_log(&self) -> Option<StageLogSink> {
+        None
+    }
 }
 
 /// The supervisor's subscriber on the recorder's progress ([`Bus::monitor`]): a node of its
@@ -282,6 +335,7 @@ pub fn supervise_with(
         StageId::Correction,
         StageId::Capture,
     ];
+    let log = observer.stage_log();
     let mut children: Vec<StageProcess> = Vec::new();
     let kill_all = |children: &mut Vec<StageProcess>| {
         for c in children.iter_mut() {
@@ -290,7 +344,7 @@ pub fn supervise_with(
         }
     };
     for &s in &order {
-        match spawn(exe, s, &plan.dir, false) {
+        match spawn(exe, s, &plan.dir, false, log.as_ref()) {
             Ok(p) => {
                 observer.started(s, p.child.id());
                 children.push(p);
@@ -418,7 +472,7 @@ pub fn supervise_with(
             tracing::warn!("stage {} died ({exit}); restarting it", stage.name());
             // A restart: the recorder salvages its file, the contour stage waits for the
             // last poses.
-            match spawn(exe, stage, &plan.dir, true) {
+            match spawn(exe, stage, &plan.dir, true, log.as_ref()) {
                 Ok(p) => {
                     observer.started(stage, p.child.id());
                     children[i] = p;
@@ -483,6 +537,24 @@ pub fn supervise_with(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every line reaches the sink whole and in order, the last one without its newline too.
+    #[test]
+    fn forwarded_stage_output_arrives_line_by_line() {
+        let text = b"first line\nsecond, longer line\n\nno newline at the end";
+        let lines = std::sync::Mutex::new(Vec::new());
+        forward_lines(&text[..], &|l: &[u8]| {
+            lines.lock().unwrap().push(l.to_vec())
+        });
+        let got = lines.into_inner().unwrap();
+        let want: [&[u8]; 4] = [
+            b"first line\n",
+            b"second, longer line\n",
+            b"\n",
+            b"no newline at the end",
+        ];
+        assert_eq!(got, want);
+    }
 
     /// A stage killed now and then is restarted every time; one that dies again and again
     /// within the window is given up on, and each stage is counted on its own.
