@@ -33,14 +33,17 @@ struct Row {
 }
 
 fn plan(dir: &std::path::Path) -> SessionPlan {
-    let text = support::unpaced_synthetic_config(FRAMES as u64, "");
+    plan_of(dir, &support::unpaced_synthetic_config(FRAMES as u64, ""))
+}
+
+fn plan_of(dir: &std::path::Path, text: &str) -> SessionPlan {
     let config: PipelineConfig = toml::from_str(&text).expect("config parses");
     // Distance maps of the built-in models: built once per test binary run.
     let cache = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("tracking_gap_cache");
     // SAFETY: set before any thread of this test reads the environment; every test of this
     // file sets the same value.
     unsafe { std::env::set_var("FLUOROTRACK_CACHE_DIR", &cache) };
-    prepare(&config, &text, &dir.join("unused.mcap"), dir).expect("session prepared")
+    prepare(&config, text, &dir.join("unused.mcap"), dir).expect("session prepared")
 }
 
 /// A session's per-frame stages, from the contour stage on, fresh.
@@ -137,8 +140,12 @@ struct Rig {
 
 impl Rig {
     fn new() -> Self {
+        Self::with_config(&support::unpaced_synthetic_config(FRAMES as u64, ""))
+    }
+
+    fn with_config(text: &str) -> Self {
         let dir = tempfile::tempdir().expect("temp dir");
-        let plan = plan(dir.path());
+        let plan = plan_of(dir.path(), text);
         let correction = plan.correction_stage().expect("correction stage");
         let stages = stages(&plan);
         let corrected = vec![0u16; correction.output_len()];
@@ -362,4 +369,56 @@ fn a_tracked_fit_uses_at_most_the_configured_points_and_the_first_frame_all() {
         femoral_capped, 3,
         "the tracked femoral fits were not capped"
     );
+}
+
+/// The configured first-frame poses are a person's alignment, off most in depth (seen only as
+/// scale) and by several degrees: here 14 mm in-plane, 28 mm in depth and 8° about each axis
+/// for both components, 14–16° in all. Frame 0 is registered from there, not refused as a fit
+/// that "diverged" from its start by more than a tracked frame may move (15 mm / 15°: before,
+/// both right fits were refused, 26 mm / 15.0° and 15.6° away, and the recovery from that
+/// start accepted wrong ones for frames after it).
+#[test]
+fn a_rough_first_frame_alignment_is_registered_on_the_first_frame() {
+    let rough = support::unpaced_synthetic_config(FRAMES as u64, "")
+        .replace(
+            "translation_mm = [-15.0, 49.0, -842.0]\neuler312_deg = [-3.0, 1.5, -93.0]",
+            "translation_mm = [-5.0, 39.0, -870.0]\neuler312_deg = [5.0, -6.5, -85.0]",
+        )
+        .replace(
+            "translation_mm = [-15.0, 7.0, -842.0]\neuler312_deg = [-93.0, 2.0, -87.0]",
+            "translation_mm = [-25.0, 17.0, -815.0]\neuler312_deg = [-85.0, 10.0, -95.0]",
+        );
+    assert_eq!(
+        rough.matches("870.0").count() + rough.matches("815.0").count(),
+        2
+    );
+    let mut rig = Rig::with_config(&rough);
+    let (_, _, refined) = rig.track(0);
+    let truth = rig.world.truth()[0];
+    for (&c, pose) in COMPONENTS.iter().zip(&refined) {
+        let truth = match c {
+            Component::Femoral => truth.camera_from_femoral,
+            Component::Tibial => truth.camera_from_tibial,
+        };
+        let start = pose.start.start.to_pose().expect("a start");
+        let moved_mm = (start.translation.vector - truth.translation.vector).norm();
+        assert!(
+            moved_mm > 20.0,
+            "{}: the start is only {moved_mm:.1} mm off",
+            c.name()
+        );
+        assert_eq!(
+            pose.status(),
+            Status::Ok,
+            "{}: {}",
+            c.name(),
+            pose.reason.as_str()
+        );
+        let e = PoseError::between(&pose.pose.to_pose().expect("a pose"), &truth).as_mm_deg();
+        assert!(
+            e[0].hypot(e[1]) < 0.3 && e[2].abs() < 2.0 && e[3..].iter().all(|a| a.abs() < 1.0),
+            "{}: error {e:?} (mm, deg)",
+            c.name()
+        );
+    }
 }

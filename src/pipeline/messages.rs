@@ -348,7 +348,13 @@ impl PredictionWire {
     /// motion too.
     pub fn needs_search(&self, frame_index: u64) -> bool {
         self.recovering != 0
-            || (self.from_frame != u64::MAX && frame_index > self.from_frame.saturating_add(2))
+            || (!self.from_configured_pose() && frame_index > self.from_frame.saturating_add(2))
+    }
+
+    /// Whether `start` is the configured first-frame pose (the component has no good pose
+    /// yet), not one predicted from a tracked frame.
+    pub fn from_configured_pose(&self) -> bool {
+        self.from_frame == u64::MAX
     }
 
     /// Where the start came from, in words, for `/diagnostics`: the motion model (or the
@@ -359,7 +365,7 @@ impl PredictionWire {
             "recovering: with the partner component"
         } else if self.recovering != 0 {
             "recovering: last good pose"
-        } else if self.from_frame == u64::MAX {
+        } else if self.from_configured_pose() {
             "configured pose"
         } else {
             match (self.constant_velocity, self.chosen) {

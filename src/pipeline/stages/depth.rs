@@ -289,7 +289,10 @@ impl DepthStage {
                 if conventional.start.needs_search(conventional.frame_index) {
                     judged.translation.vector.z = start.translation.vector.z;
                 }
-                if let Some(why) = self.limits.check(&start, &judged) {
+                if let Some(why) =
+                    self.limits
+                        .check(&start, &judged, conventional.start.from_configured_pose())
+                {
                     h.status = Status::Failed as u32;
                     h.reason = Reason::new(&format!("depth refinement {why}"));
                     return h;

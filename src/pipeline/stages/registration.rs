@@ -24,33 +24,57 @@ const MIN_SEARCH_COVERAGE: f64 = 0.5;
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DivergenceLimits {
-    /// Largest translation from the start (mm).
+    /// Largest translation from a tracked start (mm).
     pub max_translation_mm: f64,
-    /// Largest rotation from the start (degrees in the config).
+    /// Largest rotation from a tracked start (degrees in the config).
     pub max_rotation_deg: f64,
+    /// Largest translation from the configured first-frame pose (mm), while the component
+    /// has not been tracked yet.
+    pub initial_max_translation_mm: f64,
+    /// Largest rotation from the configured first-frame pose (degrees in the config).
+    pub initial_max_rotation_deg: f64,
 }
 
 impl Default for DivergenceLimits {
     fn default() -> Self {
         // A knee at 7.5 fps moves its components by < 10 mm and < 10° between frames; a fit
         // that lands farther from a constant-velocity start has slipped to another minimum.
+        // The configured pose is a person's alignment of the first frame instead, which is
+        // off by what the eye misses: the depth, seen only as a few per cent of scale, by
+        // tens of millimetres, the rotations by several degrees about each axis. Held to the
+        // tracking limits, a start 10 mm / 8° per axis / 28 mm in depth off lost both
+        // components' right fits on frame 0 (26 mm / 15.0° and 15.6° from the start) and the
+        // recovery from that start then accepted wrong ones for frames after it.
         Self {
             max_translation_mm: 15.0,
             max_rotation_deg: 15.0,
+            initial_max_translation_mm: 60.0,
+            initial_max_rotation_deg: 30.0,
         }
     }
 }
 
 impl DivergenceLimits {
-    /// Why `pose` is too far from `start`, if it is.
-    pub fn check(&self, start: &Pose, pose: &Pose) -> Option<String> {
+    /// Why `pose` is too far from `start`, if it is: `start` is the configured first-frame
+    /// pose when `configured`, else a tracked start.
+    pub fn check(&self, start: &Pose, pose: &Pose, configured: bool) -> Option<String> {
+        let (max_mm, max_deg) = if configured {
+            (
+                self.initial_max_translation_mm,
+                self.initial_max_rotation_deg,
+            )
+        } else {
+            (self.max_translation_mm, self.max_rotation_deg)
+        };
         let dt = (pose.translation.vector - start.translation.vector).norm();
         let da = pose.rotation.angle_to(&start.rotation).to_degrees();
-        (dt > self.max_translation_mm || da > self.max_rotation_deg).then(|| {
-            format!(
-                "diverged: {dt:.1} mm / {da:.1}° from its start (limits {} mm / {}°)",
-                self.max_translation_mm, self.max_rotation_deg
-            )
+        (dt > max_mm || da > max_deg).then(|| {
+            let from = if configured {
+                "the configured first-frame pose"
+            } else {
+                "its start"
+            };
+            format!("diverged: {dt:.1} mm / {da:.1}° from {from} (limits {max_mm} mm / {max_deg}°)")
         })
     }
 }
@@ -191,7 +215,7 @@ impl RegistrationStage {
         };
         let contour_points = mine.len();
         let recovering = prediction.recovering != 0;
-        let cold = !recovering && prediction.from_frame == u64::MAX;
+        let cold = !recovering && prediction.from_configured_pose();
         let mine = match self.schedules.tracking_max_points {
             Some(cap) if !recovering && !cold && mine.len() > cap => {
                 // Evenly along the contours, which come chain by chain.
@@ -225,7 +249,10 @@ impl RegistrationStage {
                 // several mm (the refinement's job); a jump in-plane or in rotation is a slip.
                 let mut in_plane = r.pose;
                 in_plane.translation.vector.z = start.translation.vector.z;
-                if let Some(why) = self.limits.check(&start, &in_plane) {
+                if let Some(why) =
+                    self.limits
+                        .check(&start, &in_plane, prediction.from_configured_pose())
+                {
                     self.previous = None;
                     return fail(header, Status::Failed, why);
                 }
