@@ -107,6 +107,9 @@ enum ExperimentCommand {
     /// Calibrate the synthetic world's fluoroscope from its phantom frames and score the
     /// distortion correction, principal distance and point against the truth.
     CalibrationCheck(cli::calibrate::CalibrationCheckArgs),
+    /// The streaming tracker from rough first-frame starts (a person's alignment): which
+    /// starts it registers on frame 0 and tracks, scored against the synthetic truth.
+    Acquisition(cli::acquisition::AcquisitionArgs),
 }
 
 #[derive(Subcommand)]
@@ -280,6 +283,9 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Experiment(ExperimentCommand::CalibrationCheck(args)) => {
             cli::calibrate::calibration_check_cmd(args)
+        }
+        Command::Experiment(ExperimentCommand::Acquisition(args)) => {
+            cli::acquisition::acquisition_cmd(args)
         }
         Command::Calibrate(cmd) => cli::calibrate::calibrate_cmd(cmd),
         Command::Synth(args) => cli::synth::synth_cmd(args),

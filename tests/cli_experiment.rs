@@ -1,5 +1,6 @@
 //! The `fluorotrack` binary's working paths: the paper-sim experiment's JSON and text output,
-//! its determinism, and `implants export` feeding `check-model`.
+//! its determinism, `implants export` feeding `check-model`, and `experiment acquisition`'s
+//! report.
 //!
 //! Runs are kept small (2 views × 1 start, 0.5 mm distance maps, pixel contours only, two
 //! methods): this tests the plumbing and the output contract, not the paper's accuracy. Every
@@ -314,4 +315,52 @@ fn exported_implants_pass_check_model() {
         assert!(report.contains("valid implant model"), "{report}");
         assert!(report.contains(&format!("triangles {n} ")), "{report}");
     }
+}
+
+/// `experiment acquisition` on two starts, 2 frames each: the JSON report's rows and counts,
+/// the start 30 mm off in depth acquired on frame 0 (a person's alignment, not a frame's
+/// motion: the first frame's limits), and no scratch left behind.
+#[test]
+fn acquisition_reports_each_start_and_leaves_no_scratch() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let runtime = dir.path().join("runtime");
+    let out = Command::new(env!("CARGO_BIN_EXE_fluorotrack"))
+        .args([
+            "experiment",
+            "acquisition",
+            "--frames",
+            "2",
+            "--in-plane-mm",
+            "0",
+            "--rotation-deg",
+            "0",
+            "--depth-mm=-30,0",
+            "--json",
+        ])
+        .env_remove("RUST_LOG")
+        .env("FLUOROTRACK_CACHE_DIR", dir.path().join("cache"))
+        .env("FLUOROTRACK_RUNTIME_DIR", &runtime)
+        .output()
+        .expect("the binary runs");
+    let v = one_json_object(&stdout_of("acquisition", &out));
+    let rows = get(&v, "rows", "report").as_array().expect("rows");
+    assert_eq!(rows.len(), 2, "{v}");
+    let depths: Vec<f64> = rows
+        .iter()
+        .map(|r| finite(&r["offset"]["depth_mm"], "depth_mm"))
+        .collect();
+    assert_eq!(depths, [-30.0, 0.0]);
+    for r in rows {
+        for c in r["components"].as_array().expect("components") {
+            assert_eq!(c["outcome"], "acquired", "{r}");
+            assert_eq!(c["frames_tracked"], 2, "{r}");
+            assert!(finite(&c["depth_rmse_mm"], "depth_rmse_mm") < 1.5, "{r}");
+        }
+    }
+    assert_eq!(v["both_acquired"], 2, "{v}");
+    assert_eq!(v["femoral"]["acquired"], 2, "{v}");
+    let left: Vec<_> = std::fs::read_dir(&runtime)
+        .map(|r| r.flatten().map(|e| e.path()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "left behind: {left:?}");
 }

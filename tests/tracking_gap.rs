@@ -37,7 +37,7 @@ fn plan(dir: &std::path::Path) -> SessionPlan {
 }
 
 fn plan_of(dir: &std::path::Path, text: &str) -> SessionPlan {
-    let config: PipelineConfig = toml::from_str(&text).expect("config parses");
+    let config: PipelineConfig = toml::from_str(text).expect("config parses");
     // Distance maps of the built-in models: built once per test binary run.
     let cache = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("tracking_gap_cache");
     // SAFETY: set before any thread of this test reads the environment; every test of this

@@ -1,5 +1,6 @@
 //! Subcommands of the `fluorotrack` binary that live outside `main.rs`.
 
+pub mod acquisition;
 pub mod calibrate;
 pub mod console;
 pub mod contours;

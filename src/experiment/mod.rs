@@ -1,6 +1,7 @@
 //! Experiments: the paper's simulation test, evaluation curves, checks on real data, and
 //! checks of the synthetic renderer.
 
+pub mod acquisition;
 pub mod calibration_check;
 pub mod contour_check;
 pub mod curves;
