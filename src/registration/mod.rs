@@ -916,8 +916,7 @@ fn coarse_step(cost: &RayCost<'_>) -> usize {
 ///    point fully, and clutter can lead it where the robust fine stage would not have gone.
 /// 3. If the fine fit is suspect ([`RegistrationParams::fit_is_suspect`]), coarse stages run
 ///    from its mirror poses and from rotations about the image-plane axes, and the best coarse
-///    candidates are finished; the lowest RMSD wins. A round whose finished candidates all
-///    return to the fit they started from ends the restarts: the misfit is the contours'.
+///    candidates are finished; the lowest RMSD wins.
 ///
 /// Candidates are ranked by their cheap coarse stage and only the best are finished, since
 /// finishing a false candidate costs as much as the whole registration.
@@ -1068,35 +1067,25 @@ fn lm_with_restarts(
             .collect();
         ranked.sort_by(|x, y| x.rmsd_mm.total_cmp(&y.rmsd_mm));
         let mut improved = false;
-        let mut all_returned = true;
         for c in ranked.iter().take(r.finish_per_round.max(1)) {
             let out = finish_stages(cost, &mut sub, c, lmp);
             extra.0 += out.iterations;
             extra.1 += out.evaluations;
-            let returned = same_minimum(cost, &out.pose, &best.pose);
-            all_returned &= returned;
             tracing::debug!(
                 round,
                 rmsd_mm = out.rmsd_mm,
                 best_mm = best.rmsd_mm,
-                returned,
                 "restart"
             );
             if score(&out) < score(&best) {
                 best = out;
-                improved |= !returned;
+                improved = true;
                 if !suspect(&best) {
                     break;
                 }
             }
         }
-        // Every restart of the round, from mirrors and rotations on both sides, came back to
-        // the fit it started from: that is the minimum the contours have, and what is left
-        // is their own misfit (noise above `contour_noise_mm`, a visible edge inside a thin
-        // rim), which wider rotations cannot remove. Measured on the first tibial frame of
-        // the synthetic chair rise at the default dose: RMSD 0.0994 mm against a floor of
-        // 0.072, and all four restarts of the two rounds ended within 1e-10 mm of it.
-        if all_returned || (!improved && round > 0) {
+        if !improved && round > 0 {
             break;
         }
     }
@@ -1104,20 +1093,6 @@ fn lm_with_restarts(
     best.iterations = extra.0;
     best.evaluations = extra.1;
     best
-}
-
-/// Two fits within this of each other, at the model's centroid, are one minimum (mm). Wider
-/// than LM's tolerance along the poorly observed depth, far narrower than a false minimum
-/// (a mirror pose or a misfit of the condyles lies 2–30° and millimetres away).
-const SAME_MINIMUM_MM: f64 = 0.5;
-/// …and within this rotation of each other (deg).
-const SAME_MINIMUM_DEG: f64 = 0.25;
-
-/// Whether two fits are the same minimum ([`SAME_MINIMUM_MM`], [`SAME_MINIMUM_DEG`]).
-fn same_minimum(cost: &RayCost<'_>, a: &Pose, b: &Pose) -> bool {
-    let shift_mm = (cost.centroid_camera(a) - cost.centroid_camera(b)).norm();
-    let turn_rad = (a.rotation * b.rotation.inverse()).angle();
-    shift_mm <= SAME_MINIMUM_MM && turn_rad <= SAME_MINIMUM_DEG.to_radians()
 }
 
 /// Whether a pose is a finite rigid motion: finite numbers and a unit rotation quaternion.
