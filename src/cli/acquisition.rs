@@ -41,7 +41,7 @@ fn cell(c: &ComponentOutcome) -> String {
     let figure = |v: Option<f64>| v.map_or_else(|| "–".to_owned(), |v| format!("{v:.2}"));
     format!(
         "{:<13} {}/{} {:>6} {:>5} {:>5}",
-        format!("{:?}", c.outcome).to_lowercase(),
+        c.outcome.label(),
         c.frames_tracked,
         c.frames_tracked + c.frames_failed,
         figure(c.depth_rmse_mm),
@@ -77,12 +77,7 @@ pub fn acquisition_cmd(args: AcquisitionArgs) -> Result<()> {
     let dir = runtime_root().join(format!("acquisition-{}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let bar = super::synth::progress_bar(runs as u64, "starts");
-    let result = acquisition(&config, &options, &dir, |r| {
-        bar.inc(1);
-        if !args.json {
-            bar.println(row_line(r));
-        }
-    });
+    let result = acquisition(&config, &options, &dir, |_| bar.inc(1));
     bar.finish_and_clear();
     // Scratch only: what is left is the runs' session directories.
     let _ = std::fs::remove_dir_all(&dir);

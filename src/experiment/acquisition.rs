@@ -105,6 +105,17 @@ pub enum Outcome {
     Wrong,
 }
 
+impl Outcome {
+    /// In words, for tables.
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::Acquired => "acquired",
+            Self::AcquiredLate => "acquired late",
+            Self::Wrong => "wrong",
+        }
+    }
+}
+
 /// One component of one run.
 #[derive(Debug, Clone, Serialize)]
 pub struct ComponentOutcome {
@@ -112,7 +123,7 @@ pub struct ComponentOutcome {
     pub component: &'static str,
     /// The verdict.
     pub outcome: Outcome,
-    /// Frames with a refined pose, and without.
+    /// Frames with a refined pose.
     pub frames_tracked: usize,
     /// Frames without a refined pose.
     pub frames_failed: usize,
@@ -259,10 +270,11 @@ pub fn acquisition(
         for &r in &options.rotation_deg {
             for &dz in &options.depth_mm {
                 let s = if k.is_multiple_of(2) { 1.0 } else { -1.0 };
+                // `+ 0.0`: a zero offset reads 0, not −0.
                 let offset = StartOffset {
-                    in_plane_mm: [s * d, -s * d],
-                    rotation_deg: [s * r, -s * r, s * r],
-                    depth_mm: dz,
+                    in_plane_mm: [s * d + 0.0, -s * d + 0.0],
+                    rotation_deg: [s * r + 0.0, -s * r + 0.0, s * r + 0.0],
+                    depth_mm: dz + 0.0,
                 };
                 let mut config = base.clone();
                 config.capture = CaptureConfig::Synthetic {
@@ -286,6 +298,7 @@ pub fn acquisition(
                 };
                 config.recording.outlines = false;
                 config.recording.corrected = false;
+                // The text only goes into the recording as its config attachment.
                 let text = toml::to_string(&config).unwrap_or_default();
                 let out = dir.join(format!("start-{k}.mcap"));
                 let plan = prepare(&config, &text, &out, &dir.join(format!("session-{k}")))?;
