@@ -74,7 +74,9 @@ pub fn acquisition_cmd(args: AcquisitionArgs) -> Result<()> {
         depth_mm: args.depth_mm,
     };
     let runs = options.in_plane_mm.len() * options.rotation_deg.len() * options.depth_mm.len();
-    let dir = runtime_root().join(format!("acquisition-{}", std::process::id()));
+    // Named as a session's directory, so that the next session cleans it up if this
+    // process dies before it does.
+    let dir = runtime_root().join(format!("session-{}-acquisition", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let bar = super::synth::progress_bar(runs as u64, "starts");
     let result = acquisition(&config, &options, &dir, |_| bar.inc(1));
@@ -87,7 +89,7 @@ pub fn acquisition_cmd(args: AcquisitionArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{} starts off frame 0's truth (settings: {}), {} frames each; outcome, frames tracked, RMSE depth / in-plane (mm) / largest rotation (deg); wrong beyond {WRONG_DEPTH_MM} mm depth, {WRONG_IN_PLANE_MM} mm in-plane or {WRONG_ROTATION_DEG}°:",
+        "{} starts off frame 0's truth (settings: {}), {} frames each (the turn about z is the one about x); outcome, frames tracked, RMSE depth / in-plane (mm) / largest rotation (deg); wrong beyond {WRONG_DEPTH_MM} mm depth, {WRONG_IN_PLANE_MM} mm in-plane or {WRONG_ROTATION_DEG}°:",
         report.rows.len(),
         path.display(),
         report.frames

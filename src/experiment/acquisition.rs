@@ -4,8 +4,8 @@
 //! Each run is the whole pipeline in process (`session::run_in_process`) over the first
 //! frames of the synthetic chair rise, unpaced, with both components started off frame 0's
 //! true pose by the same offset: a shift in the image plane, a turn about each camera axis
-//! (about the component's centroid) and a shift in depth, each with alternating signs from
-//! one start to the next. The recording is then scored against the truth
+//! (about the component's centroid), both with signs alternating from one start to the next,
+//! and a shift in depth as given. The recording is then scored against the truth
 //! ([`crate::evaluate::evaluate_recording`]). The configured settings are the session's
 //! (the built-in live default unless given), only the capture and the start poses replaced.
 
@@ -98,7 +98,7 @@ pub struct StartOffset {
 pub enum Outcome {
     /// Registered on frame 0 and tracked within the limits on every frame.
     Acquired,
-    /// Within the limits where tracked, but frame 0 (or a later one) failed.
+    /// Within the limits where tracked, but frame 0 (or a later one) failed or was lost.
     AcquiredLate,
     /// Tracked on a wrong pose ([`WRONG_DEPTH_MM`], [`WRONG_IN_PLANE_MM`],
     /// [`WRONG_ROTATION_DEG`]), or never tracked.
@@ -198,6 +198,7 @@ fn pose_spec(pose: &Pose) -> PoseSpec {
 
 fn outcome_of(
     component: Component,
+    frames: u64,
     evaluation: Option<&ComponentEvaluation>,
     first: Option<&RecordedComponent>,
 ) -> ComponentOutcome {
@@ -219,7 +220,7 @@ fn outcome_of(
     };
     let outcome = if wrong || tracked == 0 {
         Outcome::Wrong
-    } else if failed > 0 || first_frame_failure.is_some() {
+    } else if failed > 0 || tracked as u64 != frames || first_frame_failure.is_some() {
         Outcome::AcquiredLate
     } else {
         Outcome::Acquired
@@ -303,7 +304,13 @@ pub fn acquisition(
                 let out = dir.join(format!("start-{k}.mcap"));
                 let plan = prepare(&config, &text, &out, &dir.join(format!("session-{k}")))?;
                 run_in_process(&plan, Arc::new(AtomicBool::new(false)))?;
-                let report = evaluate_recording(&out)?;
+                // A start from which neither component got any pose is an outcome (wrong for
+                // both), not a failure of the experiment.
+                let report = match evaluate_recording(&out) {
+                    Ok(r) => Some(r),
+                    Err(EvaluateError::NoPoses { .. }) => None,
+                    Err(e) => return Err(e.into()),
+                };
                 let frames = TrackedRecording::open(&out)?.frames()?;
                 let first = frames.iter().find(|f| f.frame_index == 0);
                 let components = [Component::Femoral, Component::Tibial]
@@ -311,7 +318,10 @@ pub fn acquisition(
                     .map(|&c| {
                         outcome_of(
                             c,
-                            report.components.iter().find(|e| e.component == c.name()),
+                            options.frames,
+                            report.as_ref().and_then(|r| {
+                                r.components.iter().find(|e| e.component == c.name())
+                            }),
                             first.map(|f| match c {
                                 Component::Femoral => &f.femoral,
                                 Component::Tibial => &f.tibial,

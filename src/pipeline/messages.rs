@@ -351,8 +351,10 @@ impl PredictionWire {
             || (!self.from_configured_pose() && frame_index > self.from_frame.saturating_add(2))
     }
 
-    /// Whether `start` is the configured first-frame pose (the component has no good pose
-    /// yet), not one predicted from a tracked frame.
+    /// Whether `start` began as the configured first-frame pose (re-centred on the frame's
+    /// edges, perhaps), not as one predicted from a tracked frame: the component has no good
+    /// pose in the contour stage's history, at the session's start or after a restart of
+    /// that stage without the last poses (`Predictor::assume_lost`).
     pub fn from_configured_pose(&self) -> bool {
         self.from_frame == u64::MAX
     }

@@ -102,15 +102,30 @@ struct StageProcess {
     log: Option<std::thread::JoinHandle<()>>,
 }
 
+impl StageProcess {
+    /// Waits for the stage's last log lines to be passed on; only once the child has exited
+    /// is its stderr sure to close, so a child still running (a failed wait) leaves its
+    /// thread to end with it.
+    fn finish_log(&mut self) {
+        if self.log.is_none() {
+            return;
+        }
+        if matches!(self.child.try_wait(), Ok(Some(_))) {
+            if let Some(log) = self.log.take() {
+                let _ = log.join();
+            }
+        } else {
+            tracing::debug!(
+                "stage {}: still running when reaped; its last log lines may be lost",
+                self.stage.name()
+            );
+        }
+    }
+}
+
 impl Drop for StageProcess {
     fn drop(&mut self) {
-        // Only once the child has exited is its stderr sure to close; a child still running
-        // here (a failed wait) leaves its thread to end with it.
-        if matches!(self.child.try_wait(), Ok(Some(_)))
-            && let Some(log) = self.log.take()
-        {
-            let _ = log.join();
-        }
+        self.finish_log();
     }
 }
 
@@ -436,6 +451,8 @@ pub fn supervise_with(
                 i += 1;
                 continue;
             };
+            // Its last lines (a panic's message) go out before what is said about its end.
+            children[i].finish_log();
             let stage = children[i].stage;
             if status.success() {
                 // A stage that ends by itself has passed the end of the stream on.

@@ -283,16 +283,15 @@ impl DepthStage {
         ) {
             Ok(r) => {
                 // A component searched for after a lost track or a gap may have moved in
-                // depth by more than a frame's motion since its start's depth was measured:
-                // then only the in-plane motion and the turn are held to the limits.
+                // depth by more than a frame's motion since its start's depth was measured,
+                // and a configured start's depth is a person's guess: then only the in-plane
+                // motion and the turn are held to the limits.
                 let mut judged = r.pose;
-                if conventional.start.needs_search(conventional.frame_index) {
+                let configured = conventional.start.from_configured_pose();
+                if configured || conventional.start.needs_search(conventional.frame_index) {
                     judged.translation.vector.z = start.translation.vector.z;
                 }
-                if let Some(why) =
-                    self.limits
-                        .check(&start, &judged, conventional.start.from_configured_pose())
-                {
+                if let Some(why) = self.limits.check(&start, &judged, configured) {
                     h.status = Status::Failed as u32;
                     h.reason = Reason::new(&format!("depth refinement {why}"));
                     return h;

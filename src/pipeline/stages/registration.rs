@@ -29,7 +29,11 @@ pub struct DivergenceLimits {
     /// Largest rotation from a tracked start (degrees in the config).
     pub max_rotation_deg: f64,
     /// Largest translation from the configured first-frame pose (mm), while the component
-    /// has not been tracked yet.
+    /// has no good pose in the contour stage's history
+    /// ([`crate::pipeline::messages::PredictionWire::from_configured_pose`]: the session's
+    /// start, or a restarted contour stage without the last poses, when that pose is stale
+    /// too). In-plane only: the depth is the alignment's weakest part, and after a search it
+    /// may have moved by more than a frame's motion.
     pub initial_max_translation_mm: f64,
     /// Largest rotation from the configured first-frame pose (degrees in the config).
     pub initial_max_rotation_deg: f64,
@@ -70,7 +74,7 @@ impl DivergenceLimits {
         let da = pose.rotation.angle_to(&start.rotation).to_degrees();
         (dt > max_mm || da > max_deg).then(|| {
             let from = if configured {
-                "the configured first-frame pose"
+                "a start from the configured first-frame pose"
             } else {
                 "its start"
             };
