@@ -353,6 +353,7 @@ fn acquisition_reports_each_start_and_leaves_no_scratch() {
     for r in rows {
         for c in r["components"].as_array().expect("components") {
             assert_eq!(c["outcome"], "acquired", "{r}");
+            assert_eq!(c["acquired_on_frame"], 0, "{r}");
             assert_eq!(c["frames_tracked"], 2, "{r}");
             assert!(finite(&c["depth_rmse_mm"], "depth_rmse_mm") < 1.5, "{r}");
         }

@@ -2,11 +2,11 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::Args;
 
 use fluorotrack::experiment::acquisition::{
-    AcquisitionOptions, AcquisitionRow, ComponentOutcome, OutcomeCounts, WRONG_DEPTH_MM,
+    AcquisitionOptions, AcquisitionRow, ComponentOutcome, Outcome, OutcomeCounts, WRONG_DEPTH_MM,
     WRONG_IN_PLANE_MM, WRONG_ROTATION_DEG, acquisition,
 };
 use fluorotrack::pipeline::supervisor::runtime_root;
@@ -32,6 +32,10 @@ pub struct AcquisitionArgs {
     /// Start shifts in depth (mm).
     #[arg(long, value_delimiter = ',', allow_negative_numbers = true, default_values_t = [-40.0, -20.0, 0.0, 20.0, 40.0])]
     pub depth_mm: Vec<f64>,
+    /// Keep each start's recording in this directory (`start-K.mcap`, K the row's number
+    /// from 0); it must not hold such files already.
+    #[arg(long)]
+    pub keep: Option<PathBuf>,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -39,9 +43,13 @@ pub struct AcquisitionArgs {
 
 fn cell(c: &ComponentOutcome) -> String {
     let figure = |v: Option<f64>| v.map_or_else(|| "–".to_owned(), |v| format!("{v:.2}"));
+    let label = match (c.outcome, c.acquired_on_frame) {
+        (Outcome::AcquiredLate, Some(k)) => format!("on frame {k}"),
+        (o, _) => o.label().to_owned(),
+    };
     format!(
         "{:<13} {}/{} {:>6} {:>5} {:>5}",
-        c.outcome.label(),
+        label,
         c.frames_tracked,
         c.frames_tracked + c.frames_failed,
         figure(c.depth_rmse_mm),
@@ -72,7 +80,18 @@ pub fn acquisition_cmd(args: AcquisitionArgs) -> Result<()> {
         in_plane_mm: args.in_plane_mm,
         rotation_deg: args.rotation_deg,
         depth_mm: args.depth_mm,
+        keep: args.keep.clone(),
     };
+    if let Some(keep) = &options.keep {
+        std::fs::create_dir_all(keep).with_context(|| format!("creating {}", keep.display()))?;
+        let runs = options.in_plane_mm.len() * options.rotation_deg.len() * options.depth_mm.len();
+        if let Some(k) = (0..runs).find(|k| keep.join(format!("start-{k}.mcap")).exists()) {
+            bail!(
+                "{} already holds start-{k}.mcap: keep the recordings in an empty directory",
+                keep.display()
+            );
+        }
+    }
     let runs = options.in_plane_mm.len() * options.rotation_deg.len() * options.depth_mm.len();
     // Named as a session's directory, so that the next session cleans it up if this
     // process dies before it does.
@@ -89,7 +108,7 @@ pub fn acquisition_cmd(args: AcquisitionArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{} starts off frame 0's truth (settings: {}), {} frames each (the turn about z is the one about x); outcome, frames tracked, RMSE depth / in-plane (mm) / largest rotation (deg); wrong beyond {WRONG_DEPTH_MM} mm depth, {WRONG_IN_PLANE_MM} mm in-plane or {WRONG_ROTATION_DEG}°:",
+        "{} starts off frame 0's truth (settings: {}), {} frames each (the turn about z is the one about x); outcome (a frame is wrong beyond {WRONG_DEPTH_MM} mm depth, {WRONG_IN_PLANE_MM} mm in-plane or {WRONG_ROTATION_DEG}° about an axis; acquired on frame k: every frame right from k on), frames tracked, RMSE depth / in-plane (mm) / largest rotation (deg):",
         report.rows.len(),
         path.display(),
         report.frames
@@ -103,14 +122,14 @@ pub fn acquisition_cmd(args: AcquisitionArgs) -> Result<()> {
     }
     let counts = |name: &str, c: &OutcomeCounts| {
         println!(
-            "{name}: {} acquired on frame 0, {} later, {} wrong",
+            "{name}: {} acquired on frame 0, {} on a later frame, {} wrong at the end",
             c.acquired, c.acquired_late, c.wrong
         );
     };
     counts("femoral", &report.femoral);
     counts("tibial", &report.tibial);
     println!(
-        "both components acquired on frame 0 and tracked on every frame: {} of {}",
+        "both components right on every frame: {} of {}",
         report.both_acquired,
         report.rows.len()
     );

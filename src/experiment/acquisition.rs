@@ -9,7 +9,8 @@
 //! ([`crate::evaluate::evaluate_recording`]). The configured settings are the session's
 //! (the built-in live default unless given), only the capture and the start poses replaced.
 
-use std::path::Path;
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
@@ -22,19 +23,19 @@ use crate::pipeline::capture::CaptureConfig;
 use crate::pipeline::session::{
     InitialPoses, PipelineConfig, PoseSpec, SessionError, prepare, run_in_process,
 };
-use crate::pose::{Pose, apply_camera_increment, euler312_from_pose};
-use crate::recording::RecordingError;
+use crate::pose::{Pose, PoseError, apply_camera_increment, euler312_from_pose};
 use crate::recording::track::{RecordedComponent, TrackedRecording};
+use crate::recording::{RecordingError, poses_by_time};
 use crate::synthetic::world::{SynthSettings, SyntheticWorld, WorldError};
 
-/// A component tracked farther than this from the truth over the run is on a wrong pose:
-/// depth RMSE (mm)…
-pub const WRONG_DEPTH_MM: f64 = 1.5;
-/// …in-plane RMSE (mm)…
+/// A tracked frame is on a wrong pose beyond this depth error (mm)…
+pub const WRONG_DEPTH_MM: f64 = 2.0;
+/// …in-plane error (mm)…
 pub const WRONG_IN_PLANE_MM: f64 = 0.5;
-/// …or the largest rotation RMSE of the three axes (deg). Twice or more the targets of a
-/// tracked frame (1 mm depth with noise, 0.15 mm in-plane): the false minima this finds are
-/// a tray's near-mirror 3 mm / 2° away or a femur tens of millimetres off.
+/// …or error about any one camera axis (deg). About twice what the right fits show on single
+/// frames at the default dose (tibial depth within 1.3 mm, rotations within 0.4°); the false
+/// minima this finds are a tray's second minimum 3–3.5 mm / 2–2.7° away or a femur tens of
+/// millimetres off.
 pub const WRONG_ROTATION_DEG: f64 = 1.0;
 
 /// Why the experiment could not run.
@@ -55,6 +56,14 @@ pub enum AcquisitionError {
     /// Nothing to run.
     #[error("{0}")]
     Options(String),
+    /// A recording to keep could not be written.
+    #[error("keeping the recording {path}: {source}")]
+    Keep {
+        /// Where it was to go.
+        path: PathBuf,
+        /// Why it failed.
+        source: std::io::Error,
+    },
 }
 
 /// The starts to try: every combination of the three offsets.
@@ -68,6 +77,9 @@ pub struct AcquisitionOptions {
     pub rotation_deg: Vec<f64>,
     /// Shifts in depth (mm, + towards the focus).
     pub depth_mm: Vec<f64>,
+    /// Keep each start's recording here as `start-K.mcap` (K in the order of the rows), for
+    /// a look at a wrong one in a viewer or with `evaluate --frames`; `None` removes them.
+    pub keep: Option<PathBuf>,
 }
 
 impl Default for AcquisitionOptions {
@@ -77,6 +89,7 @@ impl Default for AcquisitionOptions {
             in_plane_mm: vec![0.0, 5.0, 10.0],
             rotation_deg: vec![0.0, 5.0, 10.0],
             depth_mm: vec![-40.0, -20.0, 0.0, 20.0, 40.0],
+            keep: None,
         }
     }
 }
@@ -92,16 +105,18 @@ pub struct StartOffset {
     pub depth_mm: f64,
 }
 
-/// What became of one component from one start.
+/// What became of one component from one start, judged frame by frame: a frame is right
+/// when it has a refined pose within [`WRONG_DEPTH_MM`], [`WRONG_IN_PLANE_MM`] and
+/// [`WRONG_ROTATION_DEG`] of the truth.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Outcome {
-    /// Registered on frame 0 and tracked within the limits on every frame.
+    /// Every frame right, from frame 0 on.
     Acquired,
-    /// Within the limits where tracked, but frame 0 (or a later one) failed or was lost.
+    /// Every frame right from a later frame on (frame 0 failed, or was wrong and the track
+    /// left the wrong pose).
     AcquiredLate,
-    /// Tracked on a wrong pose ([`WRONG_DEPTH_MM`], [`WRONG_IN_PLANE_MM`],
-    /// [`WRONG_ROTATION_DEG`]), or never tracked.
+    /// The last frame is not right: the track ended on a wrong pose, or without one.
     Wrong,
 }
 
@@ -127,6 +142,9 @@ pub struct ComponentOutcome {
     pub frames_tracked: usize,
     /// Frames without a refined pose.
     pub frames_failed: usize,
+    /// The first frame from which every frame is right (see [`Outcome`]); `None` when the
+    /// last one is not.
+    pub acquired_on_frame: Option<u64>,
     /// RMSE over the tracked frames: depth (mm), in-plane (mm), the largest of the three
     /// rotations (deg). `None` when nothing was tracked.
     pub depth_rmse_mm: Option<f64>,
@@ -196,11 +214,29 @@ fn pose_spec(pose: &Pose) -> PoseSpec {
     }
 }
 
+/// Whether a refined pose lies within the limits of [`Outcome`] of the truth.
+fn right(estimate: &Pose, truth: &Pose) -> bool {
+    let e = PoseError::between(estimate, truth);
+    e.translation_mm.z.abs() <= WRONG_DEPTH_MM
+        && e.in_plane_mm() <= WRONG_IN_PLANE_MM
+        && e.rotation_rad.amax().to_degrees() <= WRONG_ROTATION_DEG
+}
+
+/// The first of `frames` frames (0, 1, …) from which every frame is right: `right_frames`
+/// says which are.
+fn acquired_on(frames: u64, right_frames: &HashSet<u64>) -> Option<u64> {
+    (0..frames)
+        .rev()
+        .take_while(|k| right_frames.contains(k))
+        .last()
+}
+
 fn outcome_of(
     component: Component,
     frames: u64,
     evaluation: Option<&ComponentEvaluation>,
     first: Option<&RecordedComponent>,
+    right_frames: &HashSet<u64>,
 ) -> ComponentOutcome {
     let refined = evaluation.and_then(|e| e.refined.as_ref());
     let depth = refined.map(|r| r.rmse.tz_mm);
@@ -212,24 +248,18 @@ fn outcome_of(
         Some(c) => Some(c.failure.clone().unwrap_or_else(|| "no pose".into())),
         None => Some("frame 0 not recorded".into()),
     };
-    let wrong = match (depth, in_plane, rotation) {
-        (Some(d), Some(p), Some(r)) => {
-            d > WRONG_DEPTH_MM || p > WRONG_IN_PLANE_MM || r > WRONG_ROTATION_DEG
-        }
-        _ => true,
-    };
-    let outcome = if wrong || tracked == 0 {
-        Outcome::Wrong
-    } else if failed > 0 || tracked as u64 != frames || first_frame_failure.is_some() {
-        Outcome::AcquiredLate
-    } else {
-        Outcome::Acquired
+    let acquired_on_frame = acquired_on(frames, right_frames);
+    let outcome = match acquired_on_frame {
+        Some(0) => Outcome::Acquired,
+        Some(_) => Outcome::AcquiredLate,
+        None => Outcome::Wrong,
     };
     ComponentOutcome {
         component: component.name(),
         outcome,
         frames_tracked: tracked,
         frames_failed: failed,
+        acquired_on_frame,
         depth_rmse_mm: depth,
         in_plane_rmse_mm: in_plane,
         rotation_rmse_deg: rotation,
@@ -311,26 +341,58 @@ pub fn acquisition(
                     Err(EvaluateError::NoPoses { .. }) => None,
                     Err(e) => return Err(e.into()),
                 };
-                let frames = TrackedRecording::open(&out)?.frames()?;
+                let recording = TrackedRecording::open(&out)?;
+                let frames = recording.frames()?;
                 let first = frames.iter().find(|f| f.frame_index == 0);
-                let components = [Component::Femoral, Component::Tibial]
-                    .iter()
-                    .map(|&c| {
-                        outcome_of(
-                            c,
-                            options.frames,
-                            report.as_ref().and_then(|r| {
-                                r.components.iter().find(|e| e.component == c.name())
-                            }),
-                            first.map(|f| match c {
+                let mut components = Vec::new();
+                for c in [Component::Femoral, Component::Tibial] {
+                    let truth = poses_by_time(recording.ground_truth(c)?);
+                    let right_frames: HashSet<u64> = frames
+                        .iter()
+                        .filter(|f| {
+                            let own = match c {
                                 Component::Femoral => &f.femoral,
                                 Component::Tibial => &f.tibial,
-                            }),
-                        )
-                    })
-                    .collect();
-                // Scratch: a failed removal only leaves a file in the scratch directory.
-                let _ = std::fs::remove_file(&out);
+                            };
+                            match (&own.refined, truth.get(&f.capture_time_ns)) {
+                                (Some(p), Some(t)) => right(p, t),
+                                _ => false,
+                            }
+                        })
+                        .map(|f| f.frame_index)
+                        .collect();
+                    components.push(outcome_of(
+                        c,
+                        options.frames,
+                        report
+                            .as_ref()
+                            .and_then(|r| r.components.iter().find(|e| e.component == c.name())),
+                        first.map(|f| match c {
+                            Component::Femoral => &f.femoral,
+                            Component::Tibial => &f.tibial,
+                        }),
+                        &right_frames,
+                    ));
+                }
+                match &options.keep {
+                    Some(keep) => {
+                        let kept = keep.join(format!("start-{k}.mcap"));
+                        // A rename fails across file systems: copy then.
+                        if std::fs::rename(&out, &kept).is_err() {
+                            std::fs::copy(&out, &kept).map_err(|source| {
+                                AcquisitionError::Keep {
+                                    path: kept.clone(),
+                                    source,
+                                }
+                            })?;
+                            let _ = std::fs::remove_file(&out);
+                        }
+                    }
+                    // Scratch: a failed removal only leaves a file in the scratch directory.
+                    None => {
+                        let _ = std::fs::remove_file(&out);
+                    }
+                }
                 let row = AcquisitionRow { offset, components };
                 on_run(&row);
                 rows.push(row);
@@ -360,4 +422,51 @@ pub fn acquisition(
         both_acquired,
         rows,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_start_is_acquired_from_the_first_frame_after_which_every_frame_is_right() {
+        let set = |v: &[u64]| v.iter().copied().collect::<HashSet<u64>>();
+        assert_eq!(acquired_on(4, &set(&[0, 1, 2, 3])), Some(0));
+        assert_eq!(acquired_on(4, &set(&[1, 2, 3])), Some(1));
+        // A wrong frame in between: acquired after it.
+        assert_eq!(acquired_on(4, &set(&[0, 1, 3])), Some(3));
+        // The last frame wrong (or missing): not acquired, whatever came before.
+        assert_eq!(acquired_on(4, &set(&[0, 1, 2])), None);
+        assert_eq!(acquired_on(0, &set(&[])), None);
+    }
+
+    #[test]
+    fn a_frame_is_right_within_the_limits_about_each_axis() {
+        let truth = Pose::from_parts(
+            nalgebra::Translation3::new(0.0, 0.0, -900.0),
+            nalgebra::UnitQuaternion::identity(),
+        );
+        let moved = |t: Vector3<f64>, r_deg: Vector3<f64>| {
+            Pose::from_parts(
+                (truth.translation.vector + t).into(),
+                nalgebra::UnitQuaternion::from_scaled_axis(r_deg.map(f64::to_radians)),
+            )
+        };
+        assert!(right(
+            &moved(Vector3::new(0.3, 0.3, 1.9), Vector3::new(0.9, -0.9, 0.9)),
+            &truth
+        ));
+        assert!(!right(
+            &moved(Vector3::new(0.0, 0.0, 2.1), Vector3::zeros()),
+            &truth
+        ));
+        assert!(!right(
+            &moved(Vector3::new(0.4, 0.4, 0.0), Vector3::zeros()),
+            &truth
+        ));
+        assert!(!right(
+            &moved(Vector3::zeros(), Vector3::new(0.0, 1.1, 0.0)),
+            &truth
+        ));
+    }
 }
