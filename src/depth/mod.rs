@@ -481,15 +481,27 @@ fn refine_depth_around(
             .unwrap_or((0.0, base, base_hints.clone()));
         (moved(&p, &u, chosen - o), l)
     } else {
-        // Each minimiser moves about `offset·(u·d_i)` along its ray with the model (a mirror
-        // fit's turn aside: its hints only seed the final LM's ray searches).
+        // Each minimiser moves about `offset·(u·d_i)` along its ray with the model.
         let offset = base_offset + chosen;
-        let shifted = lambdas
+        let shifted: Vec<[f64; 2]> = lambdas
             .iter()
             .zip(cost.directions())
             .map(|(l, d)| l.map(|x| x + offset * u.dot(d)))
             .collect();
-        (moved(&base, &u, chosen), shifted)
+        let out = moved(&base, &u, chosen);
+        if mirrored.is_some() {
+            // A mirror fit is turned aside from the start, and a ray grazing a thin plate has
+            // two minima a few mm apart along it: the start's minimisers, shifted, lie in the
+            // start's, and the final LM seeded with them led back into its basin (on the
+            // synthetic rise, a mirror fit of 0.168 mm beside a start of 0.198 mm ended at
+            // 0.199). Searched afresh at the mirror's pose (sparse global search), the final
+            // LM stays with the mirror (0.169).
+            evaluations += 1;
+            let fresh = cost.evaluate(&out, Hints::Sparse(Some(&shifted)), false);
+            (out, fresh.lambdas)
+        } else {
+            (out, shifted)
+        }
     };
     DepthOutcome {
         pose: pose_out,
