@@ -133,15 +133,18 @@ fn threads_and_processes_track_a_short_stream_into_a_valid_recording() {
         let frames = rec.frames().unwrap();
         assert_eq!(frames.len(), 4, "{}", f.display());
         // Where each start came from is recorded: the configured pose searched for on the
-        // first frame, the first frame's pose on the second, then the motion model with the
-        // most edge support (frame 2, where the rise starts, also needs re-centring).
+        // first frame, the first frame's pose confirmed on the second, the confirmed pose on
+        // the third (no velocity across the confirmation), then the motion model.
         let starts: Vec<Option<&str>> = frames.iter().map(|r| r.femoral.start.as_deref()).collect();
         assert_eq!(starts[0], Some("configured pose, re-centred"), "{starts:?}");
-        assert_eq!(starts[1], Some("last pose"), "{starts:?}");
+        assert_eq!(starts[1], Some("first pose, confirmed"), "{starts:?}");
         assert!(
-            starts[2..]
-                .iter()
-                .all(|s| s.is_some_and(|s| s.contains("by edge support"))),
+            starts[2].is_some_and(|s| s.starts_with("last pose")),
+            "{starts:?}"
+        );
+        assert!(
+            starts[3]
+                .is_some_and(|s| s.contains("constant velocity") || s.contains("by edge support")),
             "{starts:?}"
         );
         // The femoral component is tracked on every frame of the short stream.

@@ -340,8 +340,8 @@ fn preparing_the_next_frame_changes_no_result_and_is_used() {
 }
 
 /// A tracked fit uses at most `[tracking] max_fit_points` of a component's contour points,
-/// every k-th; the first frame's cold fit uses them all, and a component with fewer keeps
-/// them all.
+/// every k-th; the first frame's cold fit and the next frame's confirmation of it use them
+/// all, and a component with fewer keeps them all.
 #[test]
 fn a_tracked_fit_uses_at_most_the_configured_points_and_the_first_frame_all() {
     use fluorotrack::pipeline::session::MAX_FIT_POINTS;
@@ -353,7 +353,7 @@ fn a_tracked_fit_uses_at_most_the_configured_points_and_the_first_frame_all() {
             let n = points.iter().filter(|p| p.component as usize == ci).count();
             let (conventional, _) = rig.stages.registrations[ci].process(&contours, &points);
             let used = conventional.points as usize;
-            let expected = if k == 0 || n <= MAX_FIT_POINTS {
+            let expected = if k <= 1 || n <= MAX_FIT_POINTS {
                 n
             } else {
                 n.div_ceil(n.div_ceil(MAX_FIT_POINTS))
@@ -366,7 +366,7 @@ fn a_tracked_fit_uses_at_most_the_configured_points_and_the_first_frame_all() {
     }
     // The built-in femoral component's outline has more points than the cap.
     assert_eq!(
-        femoral_capped, 3,
+        femoral_capped, 2,
         "the tracked femoral fits were not capped"
     );
 }

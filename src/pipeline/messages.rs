@@ -338,6 +338,11 @@ pub struct PredictionWire {
     /// constant-acceleration step); `start` is then the chosen pose (before any
     /// re-centring).
     pub chosen: u32,
+    /// 1 when `start` is the component's first good pose, which this frame confirms: it is
+    /// registered as the first frame was (restarts, rays searched afresh), on contours now
+    /// detected around that pose rather than around the configured one
+    /// (`predictor::Predictor::predict`).
+    pub confirm: u32,
 }
 
 impl PredictionWire {
@@ -369,6 +374,8 @@ impl PredictionWire {
             "recovering: last good pose"
         } else if self.from_configured_pose() {
             "configured pose"
+        } else if self.confirm != 0 {
+            "first pose, confirmed"
         } else {
             match (self.constant_velocity, self.chosen) {
                 (0, _) => "last pose",

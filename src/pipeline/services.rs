@@ -15,13 +15,14 @@ use super::messages::{
 use crate::model::Component;
 
 /// Frames the capture stage lets into the pipeline before the recorder has finished the
-/// oldest. Steady tracking keeps one or two in flight, so this bounds the start-up: the first
-/// frame's cold fit (0.3–0.65 s on the 2-core VM) must finish within `MAX_IN_FLIGHT` frame
-/// periods, or the frame behind the window is dropped. At 5 (667 ms at 7.5 fps) a 653-ms first
-/// frame on a slow VM dropped frame 5 of a 90-s soak; 7 gives 933 ms. Each subscriber port
-/// then queues 8 samples instead of 6, which takes a 1024² session's shared memory from 165 to
-/// 210 MiB (the raw frames' publisher: 22 to 28 samples of 2 MiB; logged at start).
-pub const MAX_IN_FLIGHT: u64 = 7;
+/// oldest. Steady tracking keeps one or two in flight, so this bounds the start-up: the cold
+/// fits of the first frame (0.3–0.65 s on the 2-core VM) and of the next, which confirms it
+/// (0.25–0.5 s), must finish within `MAX_IN_FLIGHT` frame periods, or the frame behind the
+/// window is dropped. At 5 (667 ms at 7.5 fps) a 653-ms first frame on a slow VM dropped frame
+/// 5 of a 90-s soak; 10 gives 1.33 s. Each subscriber port then queues 11 samples, which takes
+/// a 1024² session's shared memory to about 275 MiB (210 at 7; the raw frames' publisher: 37
+/// samples of 2 MiB; logged at start).
+pub const MAX_IN_FLIGHT: u64 = 10;
 
 /// Samples a subscriber may queue (one more than the frames in flight).
 pub const SUBSCRIBER_BUFFER: usize = MAX_IN_FLIGHT as usize + 1;

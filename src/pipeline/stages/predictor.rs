@@ -14,6 +14,15 @@
 //! offers alternatives, [`Predictor::alternatives`]: the last pose (a stop), half the step (a
 //! slowing), and a constant-acceleration step from the last three poses (mid-rise: within
 //! ~3 px). The contour stage keeps whichever lies best on the frame's edges.
+//!
+//! A component's first good pose is confirmed on the next frame ([`PredictionWire::confirm`]):
+//! that frame starts from it and is registered as the first one was, with restarts. The first
+//! frame's contours were detected around the configured pose, a person's rough alignment, and
+//! where it is several degrees off the edge corrections computed at it favour a wrong fit; on
+//! the synthetic rise a tray's second minimum (3–3.5 mm, 2–2.7° off) fitted them best from 13
+//! of 45 rough starts, and the track stayed in it. Around the first fit the next frame's
+//! contours tell the two apart (0.095 mm against 0.129 mm). The confirmed pose then starts the
+//! motion model afresh: a velocity across the confirmation would carry its correction on.
 
 use nalgebra::{Point3, Translation3, UnitQuaternion};
 
@@ -37,6 +46,8 @@ struct Track {
     good: Vec<Good>,
     /// Newest frame a result (good or not) was seen for, and whether it was good.
     last_result: Option<(u64, bool)>,
+    /// Frame of the first good pose, until a later good pose confirms it.
+    unconfirmed: Option<u64>,
 }
 
 impl Track {
@@ -72,6 +83,7 @@ impl Predictor {
             initial: p,
             good: Vec::new(),
             last_result: None,
+            unconfirmed: None,
         };
         Self {
             tracks: [track(initial[0]), track(initial[1])],
@@ -103,6 +115,13 @@ impl Predictor {
         let pose = (status == Status::Ok).then(|| msg.pose.to_pose()).flatten();
         t.last_result = Some((msg.frame_index, pose.is_some()));
         if let Some(pose) = pose {
+            if t.good.is_empty() {
+                t.unconfirmed = Some(msg.frame_index);
+            } else if t.unconfirmed.take().is_some() {
+                // The confirmation may have left the first pose's minimum: no velocity
+                // across it.
+                t.good.clear();
+            }
             t.good.push(Good {
                 frame_index: msg.frame_index,
                 pose,
@@ -173,6 +192,7 @@ impl Predictor {
                 points: 0,
                 recentred: 0,
                 chosen: 0,
+                confirm: 0,
             };
         };
         if lost && let Some(start) = self.carried_by_partner(ci, &last.pose, last.frame_index) {
@@ -184,6 +204,7 @@ impl Predictor {
                 points: 0,
                 recentred: 0,
                 chosen: 0,
+                confirm: 0,
             };
         }
         let (start, cv) = match self.velocity_step(t, frame_index) {
@@ -198,6 +219,7 @@ impl Predictor {
             points: 0,
             recentred: 0,
             chosen: 0,
+            confirm: u32::from(!lost && t.unconfirmed == Some(last.frame_index)),
         }
     }
 
@@ -281,10 +303,16 @@ mod tests {
         )
     }
 
+    /// Frame 0's pose, then frame 1 confirming it: the track is then as after frame 1.
+    fn confirmed(p: &mut Predictor, component: Component, at: impl Fn(u64) -> Pose) {
+        p.observe(&pose_message(component, 0, Some(at(0))));
+        p.observe(&pose_message(component, 1, Some(at(1))));
+    }
+
     #[test]
     fn constant_velocity_continues_a_uniform_in_plane_motion_exactly() {
         let mut p = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
-        for k in 0..2 {
+        for k in 0..3 {
             p.observe(&pose_message(
                 Component::Femoral,
                 k,
@@ -292,11 +320,11 @@ mod tests {
             ));
             p.observe(&pose_message(Component::Tibial, k, Some(pose_at(k as f64))));
         }
-        assert!(p.has_results_for(1) && !p.has_results_for(2));
-        let pred = p.predict(Component::Femoral, 2);
-        assert_eq!(pred.constant_velocity, 1);
+        assert!(p.has_results_for(2) && !p.has_results_for(3));
+        let pred = p.predict(Component::Femoral, 3);
+        assert_eq!((pred.constant_velocity, pred.confirm), (1, 0));
         let got = pred.start.to_pose().unwrap();
-        let want = pose_at(2.0);
+        let want = pose_at(3.0);
         assert!((got.translation.vector - want.translation.vector).norm() < 1e-9);
         assert!(got.rotation.angle_to(&want.rotation) < 1e-9);
     }
@@ -312,31 +340,64 @@ mod tests {
             pose.translation.vector.z = -900.0;
             pose
         };
-        p.observe(&pose_message(Component::Femoral, 0, Some(at(0))));
-        p.observe(&pose_message(Component::Femoral, 1, Some(at(1))));
-        let two = p.alternatives(Component::Femoral, 2);
-        assert_eq!(two.len(), 2, "last pose and half step only");
-        assert_eq!(two[0], at(1));
+        confirmed(&mut p, Component::Femoral, at);
         p.observe(&pose_message(Component::Femoral, 2, Some(at(2))));
-        let three = p.alternatives(Component::Femoral, 3);
+        let two = p.alternatives(Component::Femoral, 3);
+        assert_eq!(two.len(), 2, "last pose and half step only");
+        assert_eq!(two[0], at(2));
+        p.observe(&pose_message(Component::Femoral, 3, Some(at(3))));
+        let three = p.alternatives(Component::Femoral, 4);
         assert_eq!(three.len(), 3);
-        let (got, want) = (three[2], at(3));
+        let (got, want) = (three[2], at(4));
         assert!((got.translation.vector - want.translation.vector).norm() < 1e-9);
         assert!(got.rotation.angle_to(&want.rotation) < 1e-9);
         // The constant-velocity start itself misses by the acceleration.
-        let cv = p.predict(Component::Femoral, 3).start.to_pose().unwrap();
+        let cv = p.predict(Component::Femoral, 4).start.to_pose().unwrap();
         assert!((cv.translation.vector - want.translation.vector).norm() > 1.0);
         assert_eq!(
-            p.alternatives(Component::Femoral, 4).len(),
+            p.alternatives(Component::Femoral, 5).len(),
             2,
             "across a gap"
         );
         assert!(
-            p.alternatives(Component::Tibial, 3).is_empty(),
+            p.alternatives(Component::Tibial, 4).is_empty(),
             "no track yet"
         );
-        p.observe(&pose_message(Component::Femoral, 3, None));
-        assert!(p.alternatives(Component::Femoral, 4).is_empty(), "lost");
+        p.observe(&pose_message(Component::Femoral, 4, None));
+        assert!(p.alternatives(Component::Femoral, 5).is_empty(), "lost");
+    }
+
+    /// The frame after a component's first good pose starts from it, marked for
+    /// confirmation, and no velocity is carried across the confirmation: it may have moved the
+    /// fit out of the first pose's minimum. A first pose after a lost start is confirmed too.
+    #[test]
+    fn the_first_good_pose_is_confirmed_on_the_next_frame_before_any_velocity() {
+        let mut p = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
+        assert_eq!(p.predict(Component::Femoral, 0).confirm, 0, "configured");
+        p.observe(&pose_message(Component::Femoral, 0, Some(pose_at(0.0))));
+        let first = p.predict(Component::Femoral, 1);
+        assert_eq!(
+            (first.confirm, first.constant_velocity, first.from_frame),
+            (1, 0, 0)
+        );
+        assert_eq!(first.start, PoseWire::from(&pose_at(0.0)));
+        // The confirmation jumped (a second minimum left): frame 2 starts from it alone.
+        p.observe(&pose_message(Component::Femoral, 1, Some(pose_at(4.0))));
+        let next = p.predict(Component::Femoral, 2);
+        assert_eq!((next.confirm, next.constant_velocity), (0, 0));
+        assert_eq!(next.start, PoseWire::from(&pose_at(4.0)));
+        assert!(p.alternatives(Component::Femoral, 2).is_empty());
+        p.observe(&pose_message(Component::Femoral, 2, Some(pose_at(5.0))));
+        let tracked = p.predict(Component::Femoral, 3);
+        assert_eq!((tracked.confirm, tracked.constant_velocity), (0, 1));
+        // The tibia fails on frame 0; its first good pose (frame 1) is confirmed on frame 2.
+        p.observe(&pose_message(Component::Tibial, 0, None));
+        p.observe(&pose_message(Component::Tibial, 1, Some(pose_at(1.0))));
+        assert_eq!(p.predict(Component::Tibial, 2).confirm, 1);
+        // A confirmation that fails leaves a lost track, searched for from the first pose.
+        p.observe(&pose_message(Component::Tibial, 2, None));
+        let lost = p.predict(Component::Tibial, 3);
+        assert_eq!((lost.confirm, lost.recovering), (0, RECOVER_FROM_LAST));
     }
 
     #[test]

@@ -93,7 +93,12 @@ pub struct Schedules {
     /// stream is not stalled by it; a failure is retried on the next frame.
     pub recovery: RegistrationParams,
     /// The very first frame, from the configured pose, which may be several millimetres
-    /// and degrees off: the cold schedule with coarse stages and restarts (once per session).
+    /// and degrees off, and the next one, which confirms its pose (`PredictionWire::confirm`):
+    /// the cold schedule with coarse stages and restarts (twice per session). From a tray's
+    /// second minimum left by the first frame, on contours detected around it, the cold fit
+    /// reached the true one (0.101 mm against 0.129) where the tracking LM stayed; without
+    /// its restarts 8 of 45 rough starts (`experiment acquisition`) ended wrong, with them
+    /// none.
     pub cold: RegistrationParams,
     /// Most contour points a tracked fit uses (`[tracking] max_fit_points`); `None` for all.
     pub tracking_max_points: Option<usize>,
@@ -219,7 +224,8 @@ impl RegistrationStage {
         };
         let contour_points = mine.len();
         let recovering = prediction.recovering != 0;
-        let cold = !recovering && prediction.from_configured_pose();
+        // The first frame, and the one that confirms its pose (`PredictionWire::confirm`).
+        let cold = !recovering && (prediction.from_configured_pose() || prediction.confirm != 0);
         let mine = match self.schedules.tracking_max_points {
             Some(cap) if !recovering && !cold && mine.len() > cap => {
                 // Evenly along the contours, which come chain by chain.
