@@ -339,7 +339,7 @@ pub struct PredictionWire {
     /// re-centring).
     pub chosen: u32,
     /// 1 when `start` is the component's first good pose, which this frame confirms: it is
-    /// registered as the first frame was (restarts, rays searched afresh), on contours now
+    /// registered with the cold schedule (restarts, rays searched afresh), on contours now
     /// detected around that pose rather than around the configured one
     /// (`predictor::Predictor::predict`).
     pub confirm: u32,

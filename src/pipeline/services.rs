@@ -149,7 +149,7 @@ impl Topics {
                 wakes: subscribers.clone(),
                 subscribers,
                 // A restarted contour stage resumes from the last two refined poses
-                // (constant-velocity prediction).
+                // (constant-velocity prediction; tracked results are not confirmed again).
                 history: 2,
                 max_len: 0,
                 header_bytes: size_of::<PoseHeader>(),

@@ -15,14 +15,16 @@
 //! slowing), and a constant-acceleration step from the last three poses (mid-rise: within
 //! ~3 px). The contour stage keeps whichever lies best on the frame's edges.
 //!
-//! A component's first good pose is confirmed on the next frame ([`PredictionWire::confirm`]):
-//! that frame starts from it and is registered as the first one was, with restarts. The first
-//! frame's contours were detected around the configured pose, a person's rough alignment, and
-//! where it is several degrees off the edge corrections computed at it favour a wrong fit; on
-//! the synthetic rise a tray's second minimum (3–3.5 mm, 2–2.7° off) fitted them best from 13
-//! of 45 rough starts, and the track stayed in it. Around the first fit the next frame's
-//! contours tell the two apart (0.095 mm against 0.129 mm). The confirmed pose then starts the
-//! motion model afresh: a velocity across the confirmation would carry its correction on.
+//! A component's first good pose (fitted from the configured start, or recovered after its
+//! confirmation failed) is confirmed on the next frame ([`PredictionWire::confirm`]): that
+//! frame starts from it and is registered with the cold schedule (restarts). The first frame's
+//! contours were detected around the configured pose, a person's rough alignment, and where it
+//! is several degrees off the edge corrections computed at it favour a wrong fit; on the
+//! synthetic rise a tray's second minimum (3–3.5 mm farther, 1.3–2.7° out of plane) fitted them
+//! best from 12 of 45 rough starts (`experiment acquisition`), and the track stayed in it.
+//! Around the first fit the next frame's contours tell the two apart (0.095 mm against
+//! 0.129 mm). The confirmed pose then starts the motion model afresh: a velocity across the
+//! confirmation would carry its correction on.
 
 use nalgebra::{Point3, Translation3, UnitQuaternion};
 
@@ -46,7 +48,8 @@ struct Track {
     good: Vec<Good>,
     /// Newest frame a result (good or not) was seen for, and whether it was good.
     last_result: Option<(u64, bool)>,
-    /// Frame of the first good pose, until a later good pose confirms it.
+    /// Frame of a first good pose (fitted from the configured start, or recovered after its
+    /// confirmation failed), until a confirming frame's result replaces it.
     unconfirmed: Option<u64>,
 }
 
@@ -115,12 +118,21 @@ impl Predictor {
         let pose = (status == Status::Ok).then(|| msg.pose.to_pose()).flatten();
         t.last_result = Some((msg.frame_index, pose.is_some()));
         if let Some(pose) = pose {
-            if t.good.is_empty() {
-                t.unconfirmed = Some(msg.frame_index);
-            } else if t.unconfirmed.take().is_some() {
+            // What the fit started from says what the pose is (a restarted contour stage
+            // replays tracked results through here too).
+            let start = &msg.start;
+            if start.confirm != 0 {
                 // The confirmation may have left the first pose's minimum: no velocity
                 // across it.
                 t.good.clear();
+                t.unconfirmed = None;
+            } else if start.from_configured_pose()
+                || (start.recovering != 0 && t.unconfirmed.is_some())
+            {
+                // A first pose: from the configured start, or found again after its
+                // confirmation failed.
+                t.good.clear();
+                t.unconfirmed = Some(msg.frame_index);
             }
             t.good.push(Good {
                 frame_index: msg.frame_index,
@@ -303,10 +315,39 @@ mod tests {
         )
     }
 
-    /// Frame 0's pose, then frame 1 confirming it: the track is then as after frame 1.
+    /// A result whose fit started from `start`.
+    fn started(mut msg: PoseHeader, start: PredictionWire) -> PoseHeader {
+        msg.start = start;
+        msg
+    }
+
+    /// A configured first-frame start.
+    fn configured() -> PredictionWire {
+        PredictionWire {
+            from_frame: u64::MAX,
+            ..Default::default()
+        }
+    }
+
+    /// A start confirming the pose of `frame`.
+    fn confirming(frame: u64) -> PredictionWire {
+        PredictionWire {
+            from_frame: frame,
+            confirm: 1,
+            ..Default::default()
+        }
+    }
+
+    /// Frame 0's pose from the configured start, then frame 1 confirming it.
     fn confirmed(p: &mut Predictor, component: Component, at: impl Fn(u64) -> Pose) {
-        p.observe(&pose_message(component, 0, Some(at(0))));
-        p.observe(&pose_message(component, 1, Some(at(1))));
+        p.observe(&started(
+            pose_message(component, 0, Some(at(0))),
+            configured(),
+        ));
+        p.observe(&started(
+            pose_message(component, 1, Some(at(1))),
+            confirming(0),
+        ));
     }
 
     #[test]
@@ -369,12 +410,16 @@ mod tests {
 
     /// The frame after a component's first good pose starts from it, marked for
     /// confirmation, and no velocity is carried across the confirmation: it may have moved the
-    /// fit out of the first pose's minimum. A first pose after a lost start is confirmed too.
+    /// fit out of the first pose's minimum. A pose recovered after a failed confirmation is
+    /// confirmed again; tracked results (as a restarted contour stage replays them) are not.
     #[test]
     fn the_first_good_pose_is_confirmed_on_the_next_frame_before_any_velocity() {
+        let femoral = |k, pose: Option<Pose>, start| {
+            started(pose_message(Component::Femoral, k, pose), start)
+        };
         let mut p = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
         assert_eq!(p.predict(Component::Femoral, 0).confirm, 0, "configured");
-        p.observe(&pose_message(Component::Femoral, 0, Some(pose_at(0.0))));
+        p.observe(&femoral(0, Some(pose_at(0.0)), configured()));
         let first = p.predict(Component::Femoral, 1);
         assert_eq!(
             (first.confirm, first.constant_velocity, first.from_frame),
@@ -382,22 +427,37 @@ mod tests {
         );
         assert_eq!(first.start, PoseWire::from(&pose_at(0.0)));
         // The confirmation jumped (a second minimum left): frame 2 starts from it alone.
-        p.observe(&pose_message(Component::Femoral, 1, Some(pose_at(4.0))));
+        p.observe(&femoral(1, Some(pose_at(4.0)), first));
         let next = p.predict(Component::Femoral, 2);
         assert_eq!((next.confirm, next.constant_velocity), (0, 0));
         assert_eq!(next.start, PoseWire::from(&pose_at(4.0)));
         assert!(p.alternatives(Component::Femoral, 2).is_empty());
-        p.observe(&pose_message(Component::Femoral, 2, Some(pose_at(5.0))));
+        p.observe(&femoral(2, Some(pose_at(5.0)), next));
         let tracked = p.predict(Component::Femoral, 3);
         assert_eq!((tracked.confirm, tracked.constant_velocity), (0, 1));
-        // The tibia fails on frame 0; its first good pose (frame 1) is confirmed on frame 2.
-        p.observe(&pose_message(Component::Tibial, 0, None));
-        p.observe(&pose_message(Component::Tibial, 1, Some(pose_at(1.0))));
-        assert_eq!(p.predict(Component::Tibial, 2).confirm, 1);
-        // A confirmation that fails leaves a lost track, searched for from the first pose.
-        p.observe(&pose_message(Component::Tibial, 2, None));
-        let lost = p.predict(Component::Tibial, 3);
+        // The tibia: its first pose's confirmation fails; the pose recovered after it is
+        // confirmed in turn.
+        let tibial =
+            |k, pose: Option<Pose>, start| started(pose_message(Component::Tibial, k, pose), start);
+        p.observe(&tibial(0, Some(pose_at(0.0)), configured()));
+        let confirm = p.predict(Component::Tibial, 1);
+        assert_eq!(confirm.confirm, 1);
+        p.observe(&tibial(1, None, confirm));
+        let lost = p.predict(Component::Tibial, 2);
         assert_eq!((lost.confirm, lost.recovering), (0, RECOVER_FROM_LAST));
+        p.observe(&tibial(2, Some(pose_at(2.0)), lost));
+        assert_eq!(p.predict(Component::Tibial, 3).confirm, 1);
+        // Tracked results replayed into a fresh predictor keep their velocity, unconfirmed.
+        let mut q = Predictor::new([pose_at(0.0), pose_at(0.0)], true);
+        for k in 7..9u64 {
+            q.observe(&pose_message(
+                Component::Femoral,
+                k,
+                Some(pose_at(k as f64)),
+            ));
+        }
+        let resumed = q.predict(Component::Femoral, 9);
+        assert_eq!((resumed.confirm, resumed.constant_velocity), (0, 1));
     }
 
     #[test]

@@ -94,11 +94,11 @@ pub struct Schedules {
     pub recovery: RegistrationParams,
     /// The very first frame, from the configured pose, which may be several millimetres
     /// and degrees off, and the next one, which confirms its pose (`PredictionWire::confirm`):
-    /// the cold schedule with coarse stages and restarts (twice per session). From a tray's
-    /// second minimum left by the first frame, on contours detected around it, the cold fit
-    /// reached the true one (0.101 mm against 0.129) where the tracking LM stayed; without
-    /// its restarts 8 of 45 rough starts (`experiment acquisition`) ended wrong, with them
-    /// none.
+    /// the cold schedule with coarse stages and restarts (per component, a session's first
+    /// two frames, and again after a confirmation that failed). From a tray's second minimum
+    /// left by the first frame, on contours detected around it, the cold fit reached the true
+    /// one (0.095 mm against 0.129) where the tracking LM stayed; without its restarts 8 of
+    /// 45 rough starts (`experiment acquisition`) ended wrong, with them none.
     pub cold: RegistrationParams,
     /// Most contour points a tracked fit uses (`[tracking] max_fit_points`); `None` for all.
     pub tracking_max_points: Option<usize>,
