@@ -82,17 +82,15 @@ pub fn acquisition_cmd(args: AcquisitionArgs) -> Result<()> {
         depth_mm: args.depth_mm,
         keep: args.keep.clone(),
     };
-    if let Some(keep) = &options.keep {
-        std::fs::create_dir_all(keep).with_context(|| format!("creating {}", keep.display()))?;
-        let runs = options.in_plane_mm.len() * options.rotation_deg.len() * options.depth_mm.len();
-        if let Some(k) = (0..runs).find(|k| keep.join(format!("start-{k}.mcap")).exists()) {
-            bail!(
-                "{} already holds start-{k}.mcap: keep the recordings in an empty directory",
-                keep.display()
-            );
-        }
-    }
     let runs = options.in_plane_mm.len() * options.rotation_deg.len() * options.depth_mm.len();
+    if let Some(keep) = &options.keep
+        && let Some(k) = (0..runs).find(|k| keep.join(format!("start-{k}.mcap")).exists())
+    {
+        bail!(
+            "{} already holds start-{k}.mcap: keep the recordings in an empty directory",
+            keep.display()
+        );
+    }
     // Named as a session's directory, so that the next session cleans it up if this
     // process dies before it does.
     let dir = runtime_root().join(format!("session-{}-acquisition", std::process::id()));

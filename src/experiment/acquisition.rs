@@ -5,8 +5,9 @@
 //! frames of the synthetic chair rise, unpaced, with both components started off frame 0's
 //! true pose by the same offset: a shift in the image plane, a turn about each camera axis
 //! (about the component's centroid), both with signs alternating from one start to the next,
-//! and a shift in depth as given. The recording is then scored against the truth
-//! ([`crate::evaluate::evaluate_recording`]). The configured settings are the session's
+//! and a shift in depth as given. Each frame of the recording is then judged against the
+//! truth ([`Outcome`]), and the run's RMSE is taken from
+//! [`crate::evaluate::evaluate_recording`]. The configured settings are the session's
 //! (the built-in live default unless given), only the capture and the start poses replaced.
 
 use std::collections::HashSet;
@@ -32,9 +33,9 @@ use crate::synthetic::world::{SynthSettings, SyntheticWorld, WorldError};
 pub const WRONG_DEPTH_MM: f64 = 2.0;
 /// …in-plane error (mm)…
 pub const WRONG_IN_PLANE_MM: f64 = 0.5;
-/// …or error about any one camera axis (deg). About twice what the right fits show on single
+/// …or error about any one camera axis (deg). 1.5–2.5 times what the right fits show on single
 /// frames at the default dose (tibial depth within 1.3 mm, rotations within 0.4°); the false
-/// minima this finds are a tray's second minimum 3–3.5 mm / 2–2.7° away or a femur tens of
+/// minima this finds are a tray's second minimum 3–3.5 mm / 1.3–2.7° away or a femur tens of
 /// millimetres off.
 pub const WRONG_ROTATION_DEG: f64 = 1.0;
 
@@ -78,7 +79,8 @@ pub struct AcquisitionOptions {
     /// Shifts in depth (mm, + towards the focus).
     pub depth_mm: Vec<f64>,
     /// Keep each start's recording here as `start-K.mcap` (K in the order of the rows), for
-    /// a look at a wrong one in a viewer or with `evaluate --frames`; `None` removes them.
+    /// a look at a wrong one in a viewer or with `evaluate --frames`; `None` removes them. The
+    /// directory is created; files of those names in it are replaced.
     pub keep: Option<PathBuf>,
 }
 
@@ -113,8 +115,7 @@ pub struct StartOffset {
 pub enum Outcome {
     /// Every frame right, from frame 0 on.
     Acquired,
-    /// Every frame right from a later frame on (frame 0 failed, or was wrong and the track
-    /// left the wrong pose).
+    /// Every frame right from a frame k > 0 on (a frame before it failed, or was wrong).
     AcquiredLate,
     /// The last frame is not right: the track ended on a wrong pose, or without one.
     Wrong,
@@ -268,7 +269,8 @@ fn outcome_of(
 }
 
 /// Runs the pipeline from every start of `options` with the settings of `base`, in the
-/// scratch directory `dir` (each run's recording is removed once scored); `on_run` is
+/// scratch directory `dir` (each run's recording is removed once scored, or moved to
+/// [`AcquisitionOptions::keep`]); `on_run` is
 /// called after each.
 pub fn acquisition(
     base: &PipelineConfig,
@@ -284,6 +286,12 @@ pub fn acquisition(
         return Err(AcquisitionError::Options(
             "acquisition needs at least one frame and one value of each offset".into(),
         ));
+    }
+    if let Some(keep) = &options.keep {
+        std::fs::create_dir_all(keep).map_err(|source| AcquisitionError::Keep {
+            path: keep.clone(),
+            source,
+        })?;
     }
     let world = match &base.capture {
         CaptureConfig::Synthetic { world, .. } => world.clone(),
