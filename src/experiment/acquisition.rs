@@ -357,16 +357,12 @@ pub fn acquisition(
                     let truth = poses_by_time(recording.ground_truth(c)?);
                     let right_frames: HashSet<u64> = frames
                         .iter()
-                        .filter(|f| {
-                            let own = match c {
-                                Component::Femoral => &f.femoral,
-                                Component::Tibial => &f.tibial,
-                            };
-                            match (&own.refined, truth.get(&f.capture_time_ns)) {
+                        .filter(
+                            |f| match (&f.of(c).refined, truth.get(&f.capture_time_ns)) {
                                 (Some(p), Some(t)) => right(p, t),
                                 _ => false,
-                            }
-                        })
+                            },
+                        )
                         .map(|f| f.frame_index)
                         .collect();
                     components.push(outcome_of(
@@ -375,10 +371,7 @@ pub fn acquisition(
                         report
                             .as_ref()
                             .and_then(|r| r.components.iter().find(|e| e.component == c.name())),
-                        first.map(|f| match c {
-                            Component::Femoral => &f.femoral,
-                            Component::Tibial => &f.tibial,
-                        }),
+                        first.map(|f| f.of(c)),
                         &right_frames,
                     ));
                 }

@@ -62,6 +62,16 @@ pub struct RecordedFrame {
     pub diagnostics: FrameDiagnostics,
 }
 
+impl RecordedFrame {
+    /// The result of `component`.
+    pub fn of(&self, component: Component) -> &RecordedComponent {
+        match component {
+            Component::Femoral => &self.femoral,
+            Component::Tibial => &self.tibial,
+        }
+    }
+}
+
 /// A finished tracking session opened for reading (checked like any [`SessionReader`]).
 pub struct TrackedRecording {
     reader: SessionReader,
