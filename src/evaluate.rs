@@ -241,11 +241,14 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
         .any(|&c| knee.model_from_anatomical(c).is_some());
 
     let mut components = Vec::new();
-    for (i, name) in ["femoral", "tibial"].into_iter().enumerate() {
+    for (i, component) in [Component::Femoral, Component::Tibial]
+        .into_iter()
+        .enumerate()
+    {
         let (mut refined, mut conventional) = (ErrorStats::default(), ErrorStats::default());
         let (mut tracked, mut failed, mut without_truth) = (0, 0, 0);
         for f in &frames {
-            let c = if i == 0 { &f.femoral } else { &f.tibial };
+            let c = f.of(component);
             let t = truth[i].get(&f.capture_time_ns);
             match (&c.refined, t) {
                 (Some(p), Some(t)) => {
@@ -263,7 +266,7 @@ pub fn evaluate_recording(path: &Path) -> Result<EvaluationReport, EvaluateError
             }
         }
         components.push(ComponentEvaluation {
-            component: name,
+            component: component.name(),
             frames_tracked: tracked,
             frames_failed: failed,
             frames_without_truth: without_truth,
