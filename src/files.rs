@@ -1,6 +1,6 @@
 //! Bounded reads of input files (a device such as `/dev/zero`, or a file far larger than any
 //! model, calibration or pose file, would otherwise be read until memory runs out) and atomic
-//! writes of output files.
+//! writes of output files (and the quoting of their CSV cells).
 
 use std::fs::File;
 use std::io::{self, Read};
@@ -57,9 +57,32 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> io::Result<()> {
     written
 }
 
+/// `field` as one CSV cell (RFC 4180): quoted, inner quotes doubled, where it holds a comma,
+/// a quote or a line break; as it is otherwise.
+pub fn csv_field(field: &str) -> std::borrow::Cow<'_, str> {
+    if field.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", field.replace('"', "\"\"")).into()
+    } else {
+        field.into()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn csv_cells_are_quoted_only_where_they_must_be() {
+        assert_eq!(
+            csv_field("last pose (by edge support)"),
+            "last pose (by edge support)"
+        );
+        assert_eq!(
+            csv_field("first pose, confirmed"),
+            "\"first pose, confirmed\""
+        );
+        assert_eq!(csv_field("a \"b\"\nc"), "\"a \"\"b\"\"\nc\"");
+    }
 
     #[test]
     fn devices_and_oversized_files_are_refused_and_others_read() {

@@ -49,6 +49,9 @@ enum Command {
     Register(cli::register::RegisterArgs),
     /// Accuracy of a tracked recording against its ground truth (Tables I/II style).
     Evaluate(cli::evaluate::EvaluateArgs),
+    /// Write a tracked recording's lab files: JT_EULER_312 poses, kinematics.csv and a
+    /// per-frame fits.csv (a live run, replay or soak gets what `track` writes).
+    Export(cli::export::ExportArgs),
     /// Track a session: every stage as a process over iceoryx2 (or threads), MCAP out.
     Run(cli::run::RunArgs),
     /// Re-track a recorded session.
@@ -293,6 +296,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Contours(args) => cli::contours::contours_cmd(args),
         Command::Register(args) => cli::register::register_cmd(args),
         Command::Evaluate(args) => cli::evaluate::evaluate_cmd(args),
+        Command::Export(args) => cli::export::export_cmd(args),
         Command::Run(args) => cli::run::run_cmd(args),
         Command::Replay(args) => cli::run::replay_cmd(args),
         Command::Track(args) => cli::track::track_cmd(args),

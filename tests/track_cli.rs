@@ -246,6 +246,38 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
     );
     let rec = TrackedRecording::open(&f.path("threads.mcap")).expect("recording opens");
     assert_eq!(rec.frames().unwrap().len(), FRAMES);
+    // `export` reads the same lab files back out of the recording (it knows no file names).
+    let threads_mcap = f.path("threads.mcap");
+    ok(
+        fluorotrack(
+            f.dir.path(),
+            &[
+                "export",
+                threads_mcap.to_str().unwrap(),
+                "--out-dir",
+                f.path("exported").to_str().unwrap(),
+            ],
+        ),
+        "export",
+    );
+    for file in ["femoral.jts", "tibial.jts"] {
+        assert_eq!(
+            std::fs::read_to_string(f.path("exported").join(file)).unwrap(),
+            std::fs::read_to_string(f.path("threads").join(file)).unwrap(),
+            "{file}: exported and tracked differ"
+        );
+    }
+    let exported = std::fs::read_to_string(f.path("exported/kinematics.csv")).unwrap();
+    let without_file = |line: &str| {
+        let mut cells: Vec<&str> = line.split(',').collect();
+        cells.remove(1);
+        cells.join(",")
+    };
+    assert_eq!(
+        exported.lines().map(without_file).collect::<Vec<_>>(),
+        lines.iter().map(|l| without_file(l)).collect::<Vec<_>>(),
+        "kinematics.csv: exported and tracked differ"
+    );
 
     // --implant-frames: the tibial origin 5 mm up its proximal axis leaves the poses alone and
     // reads 5 mm less distraction, every other column as before.

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use fluorotrack::evaluate::{EvaluateError, evaluate_recording};
+use fluorotrack::imaging::jointtrack::read_euler312_rows;
 use fluorotrack::kinematics::{ImplantFrames, KneeJoint, KneeKinematics, Side, knee_kinematics};
 use fluorotrack::pipeline::capture::{CaptureConfig, OpenOptions, Pacing, open_source};
 use fluorotrack::pose::Pose;
@@ -849,4 +850,162 @@ fn the_implant_frames_are_recorded_and_the_truth_is_evaluated_in_them() {
         KneeJoint::in_model_frames(Side::Right)
     );
     assert!(!ok(evaluate_recording(&plain)).implant_frames_given);
+}
+
+/// Frame left out of [`export_writes_one_row_per_frame_with_gaps_and_failures_kept`]'s
+/// session, as a live capture drops one.
+const DROPPED_FRAME: usize = 3;
+
+#[test]
+fn export_writes_one_row_per_frame_with_gaps_and_failures_kept() {
+    let dir = tmp();
+    let path = dir.path().join("gap.mcap");
+    let mut world = new_world();
+    let world_info = new_world();
+    let mut w = ok(TrackWriter::create(&path, &info(&world_info, false)));
+    write_frames(&mut w, &mut world, 0..DROPPED_FRAME, false);
+    write_frames(&mut w, &mut world, DROPPED_FRAME + 1..FRAMES, false);
+    let path = ok(w.finish());
+    let out_dir = dir.path().join("lab");
+    let export = |force: bool| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_fluorotrack"));
+        cmd.arg("export").arg(&path).arg("--out-dir").arg(&out_dir);
+        if force {
+            cmd.arg("--force");
+        }
+        ok(cmd.output())
+    };
+    let out = export(false);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    // The pose files: row k is frame k, NOT_OPTIMIZED for the dropped frame and the failed fit.
+    let world = new_world();
+    for (i, file) in ["femoral.jts", "tibial.jts"].into_iter().enumerate() {
+        let rows = ok(read_euler312_rows(&out_dir.join(file)));
+        assert_eq!(rows.len(), FRAMES, "{file}");
+        for (k, row) in rows.iter().enumerate() {
+            let missing = k == DROPPED_FRAME || (i == 1 && k == FAILED_TIBIAL_FRAME);
+            let Some(pose) = row else {
+                assert!(missing, "{file} row {k} is NOT_OPTIMIZED");
+                continue;
+            };
+            assert!(!missing, "{file} row {k} has a pose");
+            let truth = world.truth()[k];
+            let truth = [truth.camera_from_femoral, truth.camera_from_tibial][i];
+            let want = offset(&truth, REFINED_T_MM[i], REFINED_R_RAD[i]);
+            let dt_mm = (pose.translation.vector - want.translation.vector).norm();
+            let dr_rad = pose.rotation.angle_to(&want.rotation);
+            assert!(
+                dt_mm < 1e-5 && dr_rad < 1e-7,
+                "{file} row {k}: {dt_mm} mm, {dr_rad} rad"
+            );
+        }
+    }
+
+    // kinematics.csv: a row per frame, empty cells where a frame has no kinematics.
+    let csv = ok(std::fs::read_to_string(out_dir.join("kinematics.csv")));
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), FRAMES + 1, "{csv}");
+    let knee = KneeJoint::in_model_frames(Side::Right);
+    for (k, line) in lines[1..].iter().enumerate() {
+        let cells: Vec<&str> = line.split(',').collect();
+        assert_eq!(cells.len(), 14, "{line}");
+        assert_eq!(cells[0], k.to_string(), "{line}");
+        if k == DROPPED_FRAME || k == FAILED_TIBIAL_FRAME {
+            assert!(cells[2..].iter().all(|c| c.is_empty()), "{line}");
+            continue;
+        }
+        let truth = world.truth()[k];
+        let want =
+            with_offset(&knee.kinematics(&truth.camera_from_femoral, &truth.camera_from_tibial))
+                .as_deg_mm();
+        for (q, want) in want.iter().enumerate() {
+            let got: f64 = ok(cells[2 + q].parse::<f64>());
+            assert!(
+                (got - want).abs() < 1e-5,
+                "column {q}: {line} against {want}"
+            );
+        }
+        let filtered_shift: f64 = ok(cells[11].parse::<f64>());
+        assert!(
+            (filtered_shift - (want[3] - KINEMATICS_OFFSET[3] + FILTERED_LATERAL_OFFSET_MM)).abs()
+                < 1e-5,
+            "{line}"
+        );
+    }
+
+    // fits.csv: how each fit went, the failure's reason, the note, the missing frame named.
+    let fits = ok(std::fs::read_to_string(out_dir.join("fits.csv")));
+    let lines: Vec<Vec<&str>> = fits.lines().map(|l| l.split(',').collect()).collect();
+    assert_eq!(lines.len(), FRAMES + 1, "{fits}");
+    let header = &lines[0];
+    assert!(lines.iter().all(|l| l.len() == header.len()), "{fits}");
+    let col = |name: &str| match header.iter().position(|h| *h == name) {
+        Some(c) => c,
+        None => panic!("no column {name}: {header:?}"),
+    };
+    for (k, row) in lines[1..].iter().enumerate() {
+        if k == DROPPED_FRAME {
+            assert_eq!(row[col("femoral_failure")], "not in the recording");
+            assert_eq!(row[col("tibial_failure")], "not in the recording");
+            assert_eq!(row[col("time_s")], "");
+            continue;
+        }
+        let rmsd: f64 = ok(row[col("femoral_rmsd_mm")].parse::<f64>());
+        assert!((rmsd - (0.1 + 0.01 * k as f64)).abs() < 1e-6, "{row:?}");
+        let time_s: f64 = ok(row[col("time_s")].parse::<f64>());
+        let want_s = (world.capture_time_ns(k) - world.capture_time_ns(0)) as f64 * 1e-9;
+        assert!((time_s - want_s).abs() < 1e-6, "{row:?}");
+        assert_eq!(
+            row[col("femoral_start")],
+            "constant acceleration (by edge support)"
+        );
+        assert_eq!(row[col("femoral_failure")], "");
+        let tibial_failure = row[col("tibial_failure")];
+        if k == FAILED_TIBIAL_FRAME {
+            assert_eq!(tibial_failure, "too few contour points (12 < 100)");
+        } else {
+            assert_eq!(tibial_failure, "");
+        }
+        assert_eq!(
+            row[col("note")],
+            if k == 2 {
+                "warm start re-initialised"
+            } else {
+                ""
+            }
+        );
+    }
+
+    // The files are there: refused without --force, naming one, replaced with it.
+    let again = export(false);
+    assert!(!again.status.success());
+    assert!(
+        String::from_utf8_lossy(&again.stderr).contains("femoral.jts exists"),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    assert!(export(true).status.success());
+}
+
+#[test]
+fn export_refuses_a_recording_without_tracking_results() {
+    let dir = tmp();
+    let path = dir.path().join("raw.mcap");
+    let w = ok(SessionWriter::create(&path));
+    ok(w.finish());
+    let out = ok(Command::new(env!("CARGO_BIN_EXE_fluorotrack"))
+        .arg("export")
+        .arg(&path)
+        .arg("--out-dir")
+        .arg(dir.path().join("lab"))
+        .output());
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("raw.mcap"), "{stderr}");
+    assert!(!dir.path().join("lab").exists(), "{stderr}");
 }

@@ -5,6 +5,7 @@ pub mod calibrate;
 pub mod console;
 pub mod contours;
 pub mod evaluate;
+pub mod export;
 pub mod register;
 pub mod run;
 pub mod soak;

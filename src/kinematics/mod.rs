@@ -195,11 +195,7 @@ pub fn kinematics_csv(rows: &[KinematicsRow]) -> String {
         }
     };
     for r in rows {
-        let file = if r.file.contains([',', '"', '\n', '\r']) {
-            format!("\"{}\"", r.file.replace('"', "\"\""))
-        } else {
-            r.file.clone()
-        };
+        let file = crate::files::csv_field(&r.file);
         s.push_str(&format!(
             "{},{},{},{}\n",
             r.frame,

@@ -50,11 +50,13 @@
 //! holds metres (the PoseInFrame and FrameTransform schemas' unit) and, in `/kinematics`,
 //! degrees (an output edge that Foxglove plots directly).
 
+mod export;
 mod outline;
 mod read;
 mod salvage;
 pub mod schema;
 
+pub use export::{LabFiles, NOT_RECORDED};
 pub use outline::{OUTLINE_POINT_BUDGET, projected_outline};
 pub use read::{
     RecordedComponent, RecordedFrame, TrackedRecording, recorded_implant_frames, recorded_side,
