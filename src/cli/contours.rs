@@ -41,6 +41,10 @@ pub struct ContourCheckArgs {
     /// z; 0.57°, −0.46°, 0.29° about them, at its centroid) rather than at the truth.
     #[arg(long)]
     pub prediction_error: bool,
+    /// Guide the detection by the predictions within this distance (pixels;
+    /// `DetectorParams::guided_px`, off by default).
+    #[arg(long, default_value_t = 0.0)]
+    pub guided_px: f64,
     /// Also write every accepted point of the predicted bands (with its signed distance to
     /// the true boundary) and every true boundary point not found, one per row.
     #[arg(long)]
@@ -57,6 +61,7 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
         every: args.every,
         profile_fit: args.profile_fit,
         prediction_error: args.prediction_error,
+        guided_px: args.guided_px,
     };
     let report = contour_check::contour_check(&options, points.as_mut(), || bar.inc(1))?;
     bar.finish_and_clear();
@@ -190,6 +195,13 @@ pub struct FrameSourceArgs {
     /// frames with a display curve need more than the default, e.g. 0.6).
     #[arg(long)]
     pub metal_ratio: Option<f64>,
+    /// Take a faint edge within this distance (pixels) of a predicted boundary, facing its
+    /// way, as that boundary (`DetectorParams::guided_px`; 2 for lab frames, 0 = off).
+    #[arg(long)]
+    pub guided_px: Option<f64>,
+    /// The metal test's ratio for such guided edges (`DetectorParams::guided_metal_ratio`).
+    #[arg(long)]
+    pub guided_metal_ratio: Option<f64>,
     /// Turn off the model-based rim correction (e.g. for frames whose grey levels are not
     /// linear in transmission after `--response-gamma`).
     #[arg(long)]
@@ -226,6 +238,8 @@ impl FrameSourceArgs {
             (&mut p.sigma_px, self.sigma_px),
             (&mut p.band_px, self.band_px),
             (&mut p.metal_ratio, self.metal_ratio),
+            (&mut p.guided_px, self.guided_px),
+            (&mut p.guided_metal_ratio, self.guided_metal_ratio),
             (&mut p.femoral_mu_per_mm, self.femoral_mu_per_mm),
             (&mut p.tibial_mu_per_mm, self.tibial_mu_per_mm),
             (&mut p.system_blur_px, self.system_blur_px),
@@ -398,7 +412,8 @@ pub fn contours_cmd(args: ContoursArgs) -> Result<()> {
     println!(
         "{}: femoral {} points, tibial {}, unassigned {} ({ms:.1} ms; {} crossings above {:.4}, \
          {} not metal, {} near the border, {} in short chains, {} internal, {} outside the band, \
-         {} where both predictions meet, {} facing across the predicted silhouette)",
+         {} where both predictions meet, {} facing across the predicted silhouette; {} kept \
+         by the predictions' word)",
         args.source.frame.display(),
         set.femoral.len(),
         set.tibial.len(),
@@ -411,7 +426,8 @@ pub fn contours_cmd(args: ContoursArgs) -> Result<()> {
         s.internal,
         s.outside_band,
         s.overlap,
-        s.facing
+        s.facing,
+        s.guided
     );
     if let Some(reason) = &set.empty_reason {
         println!("no contour points: {reason}");

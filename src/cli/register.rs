@@ -290,6 +290,10 @@ pub struct JtmlFramesArgs {
     /// more than the default).
     #[arg(long, default_value_t = 0.8)]
     pub metal_ratio: f64,
+    /// Guide the detection by the predictions within this distance (pixels; as
+    /// `configs/image_sequence.toml`, which these frames' lab case uses; 0 = off).
+    #[arg(long, default_value_t = 2.0)]
+    pub guided_px: f64,
     /// σ of the LoG (pixels; the detector's default when omitted).
     #[arg(long)]
     pub sigma_px: Option<f64>,
@@ -322,6 +326,7 @@ pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
     let d = fluorotrack::contours::detect::DetectorParams::default();
     let params = fluorotrack::contours::detect::DetectorParams {
         metal_ratio: args.metal_ratio,
+        guided_px: args.guided_px,
         sigma_px: args.sigma_px.unwrap_or(d.sigma_px),
         rim_correction: !args.no_rim_correction,
         profile_fit: args.profile_fit,
@@ -345,10 +350,11 @@ pub fn jtml_frames_cmd(args: JtmlFramesArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{}: contours at the reference poses (LoG σ {} px, metal ratio {}, rim correction {}{}), registration ({:?} weights) from reference + 2 mm / 2° / 10 mm depth:",
+        "{}: contours at the reference poses (LoG σ {} px, metal ratio {}, guided within {} px, rim correction {}{}), registration ({:?} weights) from reference + 2 mm / 2° / 10 mm depth:",
         report.data_dir.display(),
         params.sigma_px,
         params.metal_ratio,
+        params.guided_px,
         if params.rim_correction { "on" } else { "off" },
         if params.profile_fit {
             ", profile fit"

@@ -123,6 +123,24 @@ pub struct DetectorParams {
     /// Gaussian σ of the imaging system's blur (focal-spot penumbra ⊕ intensifier/camera),
     /// pixels, for the rim correction.
     pub system_blur_px: f64,
+    /// With predictions, a crossing within this distance (pixels) of a predicted boundary
+    /// point whose normal agrees with its own within [`GUIDED_NORMAL_DEG`] is taken as that
+    /// boundary by the model's word: it passes the metal test at
+    /// [`guided_metal_ratio`](Self::guided_metal_ratio) instead of `metal_ratio`, and another
+    /// edge further out does not make it internal (the model puts no metal there). Where an
+    /// outline borders tissue with little contrast, or a bone or tissue edge a few pixels
+    /// beyond shadows it (on the real JTML tray: where the outline meets the plate's top, the
+    /// keel's lower step), the image's tests alone drop true boundary. A guided
+    /// point still shadows the points inside it (the edge where a thick part meets the thin
+    /// one is internal). 0 (the default) turns the guidance off; the lab frames' config
+    /// (`configs/image_sequence.toml`) and `experiment jtml-frames` use 2 px. Off, because
+    /// on the synthetic rise it brings back the tray's top-edge points that the phantom's
+    /// bone above the plate pulls outwards (the shadow test drops them), and the tracked
+    /// tibial depth is worse with it (README, contour detection).
+    pub guided_px: f64,
+    /// The metal test's ratio for guided crossings (see [`guided_px`](Self::guided_px));
+    /// below `metal_ratio` it is `metal_ratio`.
+    pub guided_metal_ratio: f64,
 }
 
 impl Default for DetectorParams {
@@ -149,6 +167,8 @@ impl Default for DetectorParams {
             femoral_mu_per_mm: crate::synthetic::xray::mu_per_mm::COBALT_CHROMIUM,
             tibial_mu_per_mm: crate::synthetic::xray::mu_per_mm::TITANIUM,
             system_blur_px: 0.75,
+            guided_px: 0.0,
+            guided_metal_ratio: 0.95,
         }
     }
 }
@@ -233,6 +253,10 @@ pub struct DetectionStats {
     /// Dropped because the edge model predicts no visible edge near the silhouette there
     /// (rim correction).
     pub faint_rim: usize,
+    /// Kept only by the model's word ([`DetectorParams::guided_px`]): past the metal test
+    /// at the guided ratio, or not made internal by an edge beyond (counted after the chain
+    /// and internal-edge steps; the band and assignment may still drop them).
+    pub guided: usize,
     /// Kept.
     pub accepted: usize,
 }
@@ -248,6 +272,7 @@ impl std::ops::AddAssign for DetectionStats {
         self.overlap += other.overlap;
         self.facing += other.facing;
         self.faint_rim += other.faint_rim;
+        self.guided += other.guided;
         self.accepted += other.accepted;
     }
 }
@@ -395,6 +420,18 @@ impl DetectorParams {
             self.overlap_margin_px,
             (0.0..=50.0).contains(&self.overlap_margin_px),
             "must be 0 to 50 px",
+        )?;
+        check(
+            "guided_px",
+            self.guided_px,
+            (0.0..=self.band_px).contains(&self.guided_px),
+            "must be 0 (off) to band_px",
+        )?;
+        check(
+            "guided_metal_ratio",
+            self.guided_metal_ratio,
+            self.guided_metal_ratio > 0.0 && self.guided_metal_ratio < 1.0,
+            "must lie in (0, 1)",
         )
     }
 }
@@ -689,7 +726,18 @@ fn detect_banded(
 
     // 5. Border-connected dark regions (field stop, shutters) on a coarse grid.
     let outside = OutsideField::find(&smooth, w, h);
-    let screen = MetalScreen::new(&smooth, params.side_px, params.metal_ratio);
+    // With predictions the guided crossings pass the metal test at their own ratio.
+    let guide: &[&PreparedPrediction] = if params.guided_px > 0.0 {
+        prepared
+    } else {
+        &[]
+    };
+    let screen_ratio = if guide.is_empty() {
+        params.metal_ratio
+    } else {
+        params.guided_metal_ratio.max(params.metal_ratio)
+    };
+    let screen = MetalScreen::new(&smooth, params.side_px, screen_ratio);
     // 7 (first part). With predictions, only crossings near a predicted boundary can be kept:
     // a mask of the band spares the metal and border tests (a dozen interpolated samples per
     // crossing) the rest of the region, where most crossings are background noise.
@@ -726,36 +774,47 @@ fn detect_banded(
         }),
         scope,
         weakest2: (params.hysteresis_low * threshold * (1.0 - 1e-5)).powi(2) as f32,
+        guide,
     };
     let mut stats = DetectionStats::default();
     let mut points: Vec<ContourPoint> = Vec::new();
-    for (found, counts) in on_own_threads(
+    // Per point: passed the metal test only as a guided crossing.
+    let mut relaxed: Vec<bool> = Vec::new();
+    for (found, found_relaxed, counts) in on_own_threads(
         &row_bands(1..roi_h.saturating_sub(2), roi_w, parallel_min_px),
         |rows| scan.rows(rows.clone()),
     ) {
         points.extend(found);
+        relaxed.extend(found_relaxed);
         stats += counts;
     }
 
     // 6. Chains.
     let kept = chains(&points, params.min_chain_points, threshold);
     stats.short_chains = points.len() - kept.iter().filter(|&&k| k).count();
-    let points: Vec<ContourPoint> = points
+    let (points, relaxed): (Vec<ContourPoint>, Vec<bool>) = points
         .into_iter()
+        .zip(relaxed)
         .zip(kept)
         .filter_map(|(p, k)| k.then_some(p))
-        .collect();
+        .unzip();
 
     // Internal edges (one metal thickness against another, e.g. a tray's rim inside its
     // plate) have another edge of the same polarity a few pixels further out along their
-    // normal; a silhouette edge has none.
+    // normal; a silhouette edge has none. A guided point is the predicted boundary: what
+    // lies beyond it is not metal, by the model.
     let shadowed = shadowed(&points, params.shadow_px);
-    stats.internal += shadowed.iter().filter(|&&x| x).count();
-    let points: Vec<ContourPoint> = points
-        .into_iter()
-        .zip(shadowed)
-        .filter_map(|(p, x)| (!x).then_some(p))
-        .collect();
+    let mut kept_points = Vec::with_capacity(points.len());
+    for ((p, shadowed), relaxed) in points.into_iter().zip(shadowed).zip(relaxed) {
+        let exempt = shadowed && is_guided(guide, &p, params);
+        if shadowed && !exempt {
+            stats.internal += 1;
+            continue;
+        }
+        stats.guided += usize::from(relaxed || exempt);
+        kept_points.push(p);
+    }
+    let points = kept_points;
 
     // 7. Band and assignment.
     let mut set = ContourSet {
@@ -859,13 +918,16 @@ struct Crossings<'a> {
     /// threshold: its crossing's gradient is interpolated between theirs (the margin covers
     /// f32 rounding).
     weakest2: f32,
+    /// The predictions that guide crossings ([`DetectorParams::guided_px`]; empty: none).
+    guide: &'a [&'a PreparedPrediction],
 }
 
 impl Crossings<'_> {
     /// The points of ROI rows `rows`, in order (pixel by pixel, the horizontal pair first).
-    fn rows(&self, rows: std::ops::Range<usize>) -> (Vec<ContourPoint>, DetectionStats) {
+    /// Also returns, per point, whether it passed the metal test only as a guided crossing.
+    fn rows(&self, rows: std::ops::Range<usize>) -> (Vec<ContourPoint>, Vec<bool>, DetectionStats) {
         let w = self.roi_w;
-        let mut points = Vec::new();
+        let mut found = Found::default();
         let mut stats = DetectionStats::default();
         let end = w.saturating_sub(2);
         let mark = |j: usize, out: &mut [u8]| {
@@ -897,15 +959,15 @@ impl Crossings<'_> {
                         continue;
                     }
                     if b & 1 != 0 {
-                        self.crossing(i, j, 1, 0, &mut points, &mut stats);
+                        self.crossing(i, j, 1, 0, &mut found, &mut stats);
                     }
                     if b & 2 != 0 {
-                        self.crossing(i, j, 0, 1, &mut points, &mut stats);
+                        self.crossing(i, j, 0, 1, &mut found, &mut stats);
                     }
                 }
             }
         }
-        (points, stats)
+        (found.points, found.relaxed, stats)
     }
 
     /// The zero crossing between ROI pixel (`i`, `j`) and (`i + di`, `j + dj`), if any, through
@@ -916,7 +978,7 @@ impl Crossings<'_> {
         j: usize,
         di: usize,
         dj: usize,
-        points: &mut Vec<ContourPoint>,
+        found: &mut Found,
         stats: &mut DetectionStats,
     ) {
         let roi_w = self.roi_w;
@@ -964,7 +1026,12 @@ impl Crossings<'_> {
         }
         let n = n / norm;
         let (dark, bright) = self.smooth.sides(&pixel, &n, self.params.side_px);
-        if !(dark < self.params.metal_ratio * bright && bright > self.bright_min) {
+        let metal = dark < self.params.metal_ratio * bright;
+        let guided = !metal
+            && !self.guide.is_empty()
+            && dark < self.params.guided_metal_ratio.max(self.params.metal_ratio) * bright
+            && is_guided_at(self.guide, &pixel, &n, self.params);
+        if !((metal || guided) && bright > self.bright_min) {
             stats.not_metal += 1;
             return;
         }
@@ -1001,8 +1068,43 @@ impl Crossings<'_> {
             }
             None => pixel,
         };
-        points.push(ContourPoint::from_pixel(self.scope, pixel, n, g as f64));
+        found
+            .points
+            .push(ContourPoint::from_pixel(self.scope, pixel, n, g as f64));
+        found.relaxed.push(guided);
     }
+}
+
+/// The crossings a scan keeps, in order, and for each whether it passed the metal test only
+/// as a guided crossing.
+#[derive(Default)]
+struct Found {
+    points: Vec<ContourPoint>,
+    relaxed: Vec<bool>,
+}
+
+/// Largest angle (degrees) between a guided crossing's normal and the predicted boundary's
+/// there ([`DetectorParams::guided_px`]): tighter than the assignment's
+/// `normal_tolerance_deg`, since the model's word replaces a test of the image.
+pub const GUIDED_NORMAL_DEG: f64 = 30.0;
+
+/// Whether a crossing at `pixel` with unit normal `n` lies on a predicted boundary of
+/// `guide` ([`DetectorParams::guided_px`]).
+fn is_guided_at(
+    guide: &[&PreparedPrediction],
+    pixel: &Point2<f64>,
+    n: &Vector2<f64>,
+    params: &DetectorParams,
+) -> bool {
+    let min_cos = GUIDED_NORMAL_DEG.to_radians().cos();
+    guide
+        .iter()
+        .any(|p| p.faces(pixel, n, params.guided_px, min_cos))
+}
+
+/// [`is_guided_at`] for a point.
+fn is_guided(guide: &[&PreparedPrediction], p: &ContourPoint, params: &DetectorParams) -> bool {
+    !guide.is_empty() && is_guided_at(guide, &p.pixel, &p.normal_px, params)
 }
 
 /// Row bands of a region of `width` pixels: two halves (one per core) when it holds at
@@ -1242,12 +1344,16 @@ impl PreparedPrediction {
     /// Whether a predicted boundary point within `reach_px` of `p` has a normal within the
     /// angle whose cosine is `min_cos` of `p`'s.
     fn faces_like(&self, p: &ContourPoint, reach_px: f64, min_cos: f64) -> bool {
-        let n = p.normal_px;
+        self.faces(&p.pixel, &p.normal_px, reach_px, min_cos)
+    }
+
+    /// [`faces_like`](Self::faces_like) for a position and normal.
+    fn faces(&self, pixel: &Point2<f64>, n: &Vector2<f64>, reach_px: f64, min_cos: f64) -> bool {
         let mut found = false;
-        self.boundary.for_each_near(&p.pixel, |k| {
+        self.boundary.for_each_near(pixel, |k| {
             if !found
-                && (self.boundary.points[k] - p.pixel).norm_squared() <= reach_px * reach_px
-                && self.boundary_normals[k].dot(&n) >= min_cos * n.norm()
+                && (self.boundary.points[k] - pixel).norm_squared() <= reach_px * reach_px
+                && self.boundary_normals[k].dot(n) >= min_cos * n.norm()
             {
                 found = true;
             }
@@ -2452,6 +2558,92 @@ mod tests {
         // test finds it internal.
         assert!(near(&off, 160.0) > 100, "{}", near(&off, 160.0));
         assert_eq!(near(&on, 160.0), 0);
+    }
+
+    /// A faint edge on the predicted boundary is kept by the model's word, and only there.
+    #[test]
+    fn a_faint_thin_part_on_the_predicted_boundary_is_kept_by_the_guidance() {
+        // Linear frame over the predicted silhouette of a plate seen face on: a thick part
+        // (0.15), then an 8 px fin of thin metal (0.88: too faint for the metal test at
+        // 0.8) on its right, tissue (1.0) beyond it and, 6 px further out, a brighter band
+        // (1.35) whose edge shadows the fin's. A little noise scales the threshold.
+        let scope = Fluoroscope {
+            width_px: 320,
+            height_px: 320,
+            ..scope()
+        };
+        let mesh = cuboid(Vector3::new(21.4, 38.9, 0.5));
+        let pose = Pose::from_parts(
+            Translation3::new(-17.5, 0.0, -850.0),
+            UnitQuaternion::identity(),
+        );
+        let sil = Silhouette::render(&mesh, &pose, &scope).unwrap();
+        let (w, h) = (320usize, 320usize);
+        let right_edge: Vec<Option<usize>> = (0..h)
+            .map(|j| (0..w).rev().find(|&i| sil.is_inside(i, j)))
+            .collect();
+        let Some(fin_col) = right_edge[h / 2] else {
+            panic!("the plate is not in view")
+        };
+        let mut rng = Rng::seed_from_u64(11);
+        let mut pixels = vec![0u16; w * h];
+        for j in 0..h {
+            for i in 0..w {
+                let v = match right_edge[j] {
+                    Some(e) if sil.is_inside(i, j) && i + 8 <= e => 0.15,
+                    Some(_) if sil.is_inside(i, j) => 0.88,
+                    Some(e) if i >= e + 7 => 1.35,
+                    _ => 1.0,
+                };
+                pixels[j * w + i] = ((v + 0.002 * rng.normal()) * 3000.0f64).round() as u16;
+            }
+        }
+        let frame = GrayFrame {
+            width: w as u32,
+            height: h as u32,
+            bits: 12,
+            pixels,
+        };
+        let x_fin = fin_col as f64 + 1.0;
+        let near = |points: &[ContourPoint], x: f64| {
+            points
+                .iter()
+                .filter(|p| (p.pixel.x - x).abs() < 1.5 && (110.0..210.0).contains(&p.pixel.y))
+                .count()
+        };
+        let detect = |guided_px: f64, shift_px: f64| {
+            let p = DetectorParams {
+                metal_ratio: 0.8,
+                guided_px,
+                ..DetectorParams::default()
+            };
+            // The prediction moved sideways by `shift_px` (0.6 mm pixels, 1050/850 magnified).
+            let dx_mm = shift_px * 0.6 * 850.0 / 1050.0;
+            let predicted = Pose::from_parts(
+                Translation3::new(-17.5 + dx_mm, 0.0, -850.0),
+                UnitQuaternion::identity(),
+            );
+            let prediction = Prediction {
+                component: Component::Tibial,
+                mesh: &mesh,
+                camera_from_model: predicted,
+            };
+            detect_contours(&frame, &scope, &p, &[prediction]).unwrap()
+        };
+        let off = detect(0.0, 0.0);
+        let on = detect(2.0, 0.0);
+        // Without the guidance the fin's edge is lost (not metal at 0.8), and the edge where
+        // the thick part meets the fin passes the metal test: the outline ends 8 px inside.
+        assert_eq!(near(&off.tibial, x_fin), 0, "{:?}", off.stats);
+        assert!(near(&off.tibial, x_fin - 8.0) > 60, "{:?}", off.stats);
+        // With it the fin's edge is kept along its length, and the thick part's edge inside
+        // it is internal (the fin's edge shadows it).
+        assert!(near(&on.tibial, x_fin) > 60, "{:?}", on.stats);
+        assert_eq!(near(&on.tibial, x_fin - 8.0), 0, "{:?}", on.stats);
+        assert!(on.stats.guided > 60, "{:?}", on.stats);
+        // A prediction 4 px off does not vouch for the edge.
+        let shifted = detect(2.0, 4.0);
+        assert_eq!(near(&shifted.tibial, x_fin), 0, "{:?}", shifted.stats);
     }
 
     /// A 2 mm plate turned 45° about the image's vertical axis.

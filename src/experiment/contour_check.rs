@@ -214,6 +214,8 @@ pub struct CheckOptions {
     pub profile_fit: bool,
     /// Predictions off the true poses by [`prediction_error`], not at them.
     pub prediction_error: bool,
+    /// [`DetectorParams::guided_px`].
+    pub guided_px: f64,
 }
 
 /// A fixed prediction error, to see the detector work from a pose that is not the truth, as a
@@ -242,6 +244,7 @@ pub fn contour_check(
         response_gamma: base.xray.gamma,
         offset_dn: base.xray.offset_dn,
         profile_fit: options.profile_fit,
+        guided_px: options.guided_px,
         ..DetectorParams::default()
     };
     let mut conditions = Vec::new();
