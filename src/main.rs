@@ -52,6 +52,9 @@ enum Command {
     /// Write a tracked recording's lab files: JT_EULER_312 poses, kinematics.csv and a
     /// per-frame fits.csv (a live run, replay or soak gets what `track` writes).
     Export(cli::export::ExportArgs),
+    /// Finish a session whose writer died with it (supervisor killed, power lost) from its
+    /// temporary file, so that it can be evaluated, replayed and exported.
+    Recover(cli::recover::RecoverArgs),
     /// Track a session: every stage as a process over iceoryx2 (or threads), MCAP out.
     Run(cli::run::RunArgs),
     /// Re-track a recorded session.
@@ -297,6 +300,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Register(args) => cli::register::register_cmd(args),
         Command::Evaluate(args) => cli::evaluate::evaluate_cmd(args),
         Command::Export(args) => cli::export::export_cmd(args),
+        Command::Recover(args) => cli::recover::recover_cmd(args),
         Command::Run(args) => cli::run::run_cmd(args),
         Command::Replay(args) => cli::run::replay_cmd(args),
         Command::Track(args) => cli::track::track_cmd(args),

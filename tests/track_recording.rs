@@ -1009,3 +1009,80 @@ fn export_refuses_a_recording_without_tracking_results() {
     assert!(stderr.contains("raw.mcap"), "{stderr}");
     assert!(!dir.path().join("lab").exists(), "{stderr}");
 }
+
+#[test]
+fn recover_finishes_a_session_whose_writer_died_and_refuses_what_it_cannot() {
+    let dir = tmp();
+    let path = dir.path().join("trial.mcap");
+    let recover = |p: &Path| {
+        ok(Command::new(env!("CARGO_BIN_EXE_fluorotrack"))
+            .arg("recover")
+            .arg(p)
+            .output())
+    };
+    // Nothing to recover yet.
+    let none = recover(&path);
+    assert!(!none.status.success());
+    let stderr = String::from_utf8_lossy(&none.stderr);
+    assert!(
+        stderr.contains("trial.mcap") && stderr.contains("no temporary file"),
+        "{stderr}"
+    );
+
+    // A live session whose process died after flushing frames 0–4 (frame 5 unflushed).
+    let mut world = new_world();
+    let world_info = new_world();
+    let mut w = ok(TrackWriter::create(&path, &info(&world_info, false)));
+    write_frames(&mut w, &mut world, 0..5, false);
+    ok(w.flush());
+    write_frames(&mut w, &mut world, 5..6, false);
+    let temp = w.temp_path().to_path_buf();
+    std::mem::forget(w);
+    let dead = dir
+        .path()
+        .join(format!(".trial.mcap.partial-{}", dead_pid()));
+    ok(std::fs::rename(&temp, &dead));
+
+    let out = recover(&path);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("5 frames with results (frames 0–4)"),
+        "{stdout}"
+    );
+    assert_eq!(
+        temporaries(dir.path(), "trial.mcap"),
+        Vec::<PathBuf>::new(),
+        "the temporary file is deleted once its data is in the recording"
+    );
+    // A finished recording: every frame that was flushed, its metadata and attachments, the
+    // official reader's checks, and the lab files.
+    let rec = ok(TrackedRecording::open(&path));
+    let indices: Vec<u64> = ok(rec.frames()).iter().map(|f| f.frame_index).collect();
+    assert_eq!(indices, vec![0, 1, 2, 3, 4]);
+    assert_eq!(ok(rec.side()), Some(Side::Right));
+    let lab = ok(rec.lab_files());
+    assert_eq!((lab.rows, lab.tracked), (5, [5, 4]));
+    python_check(
+        &path,
+        &[
+            (topics::DIAGNOSTICS, 5),
+            (topics::FEMORAL_POSE, 5),
+            (topics::TIBIAL_POSE, 4),
+            (topics::IMPLANTS, 1),
+        ],
+    );
+
+    // Finished now: a second recover refuses it.
+    let again = recover(&path);
+    assert!(!again.status.success());
+    assert!(
+        String::from_utf8_lossy(&again.stderr).contains("nothing to recover"),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+}

@@ -6,6 +6,7 @@ pub mod console;
 pub mod contours;
 pub mod evaluate;
 pub mod export;
+pub mod recover;
 pub mod register;
 pub mod run;
 pub mod soak;

@@ -274,7 +274,7 @@ impl TrackWriter {
     ) -> Result<(Self, ResumeReport), RecordingError> {
         let leftovers = salvage::claim_leftovers(path)?;
         let mut this = Self::create(path, info)?;
-        let report = salvage::copy_into(&mut this.inner, path, &leftovers)?;
+        let report = salvage::copy_into(&mut this.inner, path, &leftovers, false)?;
         // The salvaged data is in the new file before the old copies go.
         this.inner.flush()?;
         salvage::remove(&leftovers, &report);
@@ -741,6 +741,36 @@ impl TrackWriter {
             detail,
         }
     }
+}
+
+/// Finishes the session a crashed writer left at `path` (a supervisor or machine that died
+/// mid-trial: no later session will reuse the path): everything its temporary files
+/// `.NAME.partial-PID` (of writers that no longer run) hold up to their last flush is copied,
+/// as [`TrackWriter::create_resuming`] does, into a finished and indexed `path`, and the
+/// temporary files are deleted. Refuses a `path` that exists (finished already) and one with
+/// no such file beside it.
+pub fn recover_session(path: &Path) -> Result<ResumeReport, RecordingError> {
+    let invalid = |detail: &str| RecordingError::InvalidInput {
+        path: path.to_path_buf(),
+        detail: detail.to_owned(),
+    };
+    if path.exists() {
+        return Err(invalid(
+            "exists: the session was finished, there is nothing to recover",
+        ));
+    }
+    let leftovers = salvage::claim_leftovers(path)?;
+    if leftovers.is_empty() {
+        return Err(invalid(
+            "no temporary file of a stopped writer beside it (.NAME.partial-PID; a session \
+             still running keeps its own)",
+        ));
+    }
+    let mut w = SessionWriter::create(path)?;
+    let report = salvage::copy_into(&mut w, path, &leftovers, true)?;
+    w.finish()?;
+    salvage::remove(&leftovers, &report);
+    Ok(report)
 }
 
 /// `right` / `left`, as the metadata and `/kinematics` spell the side.

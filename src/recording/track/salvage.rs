@@ -126,16 +126,17 @@ fn process_is_running(pid: u32) -> bool {
 }
 
 /// Copies every record that decodes from the leftovers into `w` (see
-/// [`super::TrackWriter::create_resuming`]).
+/// [`super::TrackWriter::create_resuming`]), the `/implants` scene only with `copy_scene`
+/// (a resuming session writes its own; the old one's would be a second copy).
 pub(super) fn copy_into(
     w: &mut SessionWriter,
     target: &Path,
     leftovers: &[Leftover],
+    copy_scene: bool,
 ) -> Result<ResumeReport, RecordingError> {
     let mut report = ResumeReport::default();
     let mut seen: HashSet<u128> = HashSet::new();
-    // The new session wrote its own scene; the old one's would be a second copy.
-    let skip_topics = [topics::IMPLANTS];
+    let skip_topics: &[&str] = if copy_scene { &[] } else { &[topics::IMPLANTS] };
     for leftover in leftovers {
         let io = |action: &str, source| RecordingError::Io {
             path: target.to_path_buf(),
