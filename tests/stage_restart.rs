@@ -464,3 +464,65 @@ fn a_killed_recorder_salvages_its_file_and_records_the_rest() {
         .unwrap_or(0);
     assert!(raw >= 3, "{raw} raw frames");
 }
+
+/// `kill -9` of the supervisor itself: no one is left to stop the stages, which run in process
+/// groups of their own. The capture ends the stream as Ctrl-C would, the recorder finishes the
+/// file with every frame the pipeline held, and every stage leaves.
+#[test]
+fn a_killed_supervisor_leaves_a_finished_recording_and_no_stage_behind() {
+    let _one_at_a_time = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().expect("temp dir");
+    let out = dir.path().join("orphaned.mcap");
+    let mut session = Session::start(dir.path(), &out);
+    let deadline = Instant::now() + START_TIMEOUT;
+    while !session.streaming() {
+        assert!(
+            session.child.try_wait().ok().flatten().is_none(),
+            "the run ended before its stream started:\n{}",
+            session.stderr()
+        );
+        assert!(
+            Instant::now() < deadline,
+            "no capture stage after {START_TIMEOUT:?}:\n{}",
+            session.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(
+        session.child.try_wait().ok().flatten().is_none(),
+        "the stream ended before the supervisor was killed: give it more frames"
+    );
+    signal(session.child.id(), libc::SIGKILL);
+    let _ = session.child.wait();
+    let runtime = dir.path().join("runtime");
+    let gone_by = Instant::now() + Duration::from_secs(30);
+    while !session_processes(&runtime).is_empty() {
+        assert!(
+            Instant::now() < gone_by,
+            "stages still running 30 s after their supervisor died: {:?}",
+            session_processes(&runtime)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let recording = TrackedRecording::open(&out).expect("the recorder finished the file");
+    let frames = recording.frames().expect("its frames decode");
+    let indices: Vec<u64> = frames.iter().map(|f| f.frame_index).collect();
+    // The stream stopped early, and every frame up to where it stopped was recorded, tracked.
+    assert!(
+        !indices.is_empty() && (indices.len() as u64) < FRAMES,
+        "{indices:?}"
+    );
+    assert_eq!(
+        indices,
+        (0..indices.len() as u64).collect::<Vec<_>>(),
+        "frames missing"
+    );
+    let tracked_frames = frames.iter().filter(|f| tracked(f)).count();
+    assert!(
+        tracked_frames * 10 >= frames.len() * 9,
+        "{tracked_frames} of {} frames tracked",
+        frames.len()
+    );
+    support::official_reader(&out, &[]);
+}

@@ -182,7 +182,13 @@ fn run_session(
     let dir = root.join(format!("session-{}-{}", std::process::id(), out_stem(out)));
     let plan = prepare(config, config_toml, out, &dir).context("preparing the session")?;
     let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+    // SIGHUP too: a closed terminal (a dropped ssh session mid-trial) ends the session as
+    // Ctrl-C does, with the recording finished.
+    for sig in [
+        signal_hook::consts::SIGTERM,
+        signal_hook::consts::SIGINT,
+        signal_hook::consts::SIGHUP,
+    ] {
         signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
     }
     tracing::info!(
@@ -397,6 +403,13 @@ pub fn replay_cmd(args: ReplayArgs) -> Result<()> {
 
 /// `fluorotrack stage`.
 pub fn stage_cmd(args: StageArgs) -> Result<()> {
+    // A stage's stderr is a pipe to its supervisor's log. Should the supervisor die, the
+    // stage's next log line must not kill it with SIGPIPE (the binary's default, set in
+    // `main`): it has a stream to end and, for the recorder, a file to finish.
+    // SAFETY: setting a signal's disposition; nothing in this process handles SIGPIPE.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_IGN);
+    }
     let stage = StageId::from_name(&args.name).with_context(|| {
         format!(
             "unknown stage {:?} (one of: {})",

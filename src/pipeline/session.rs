@@ -1092,6 +1092,7 @@ pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(),
     for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
         signal_hook::flag::register(sig, stop.clone()).map_err(setup)?;
     }
+    let orphaned = watch_for_orphaning(stage, &stop);
     let bus = Bus::Ipc(IpcBus::new(&plan.prefix, &plan.id, stage.name()).map_err(setup)?);
     let ctx = LoopContext {
         topics: plan.topics(),
@@ -1148,6 +1149,10 @@ pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(),
         StageId::Recorder => {
             let mut rec = plan.recorder_stage(resume)?;
             run_recorder(&bus, &ctx, &mut rec, plan.config.recording.corrected)?;
+            // The file is finished: what a stage whose supervisor is gone waits for.
+            if let Err(e) = std::fs::write(ended_file(dir, stage), b"ended") {
+                tracing::warn!("recorder: cannot mark the finished recording: {e}");
+            }
             return Ok(());
         }
     }
@@ -1159,10 +1164,55 @@ pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(),
         tracing::warn!("{}: cannot mark the end of its stream: {e}", stage.name());
     }
     let since = Instant::now();
+    let recorded = ended_file(dir, StageId::Recorder);
     while !stop.load(Ordering::Relaxed) && since.elapsed() < LINGER_MAX {
+        // Without a supervisor to end it, a stage goes once the recording is finished.
+        if orphaned.load(Ordering::Relaxed) && recorded.exists() {
+            break;
+        }
         std::thread::sleep(Duration::from_millis(20));
     }
     Ok(())
+}
+
+/// How often a stage process looks whether its supervisor still runs.
+const ORPHAN_CHECK: Duration = Duration::from_millis(200);
+
+/// Watches, on a thread of its own, whether the supervisor that started this stage process
+/// (its parent) still runs, and returns the flag set once it does not. A supervisor killed
+/// outright (`kill -9`, a crash) cannot stop its stages, which run in process groups of their
+/// own: a live capture would stream, and every stage run, unseen and forever. So the capture,
+/// orphaned, stops the stream as Ctrl-C does; the recorder finishes the file at its end (and
+/// nothing the pipeline held is lost); and every stage that has passed the end on leaves
+/// once the recording is finished (`run_stage_process`).
+fn watch_for_orphaning(stage: StageId, stop: &Arc<AtomicBool>) -> Arc<AtomicBool> {
+    let orphaned = Arc::new(AtomicBool::new(false));
+    let supervisor = std::os::unix::process::parent_id();
+    let (flag, stop) = (Arc::clone(&orphaned), Arc::clone(stop));
+    let watch = std::thread::Builder::new()
+        .name("orphan-watch".into())
+        .spawn(move || {
+            while std::os::unix::process::parent_id() == supervisor {
+                std::thread::sleep(ORPHAN_CHECK);
+            }
+            tracing::warn!(
+                "{}: the supervisor (process {supervisor}) is gone; {}",
+                stage.name(),
+                if stage == StageId::Capture {
+                    "ending the stream"
+                } else {
+                    "leaving after the end of the stream"
+                }
+            );
+            flag.store(true, Ordering::Relaxed);
+            if stage == StageId::Capture {
+                stop.store(true, Ordering::Relaxed);
+            }
+        });
+    if let Err(e) = watch {
+        tracing::warn!("{}: cannot watch for the supervisor: {e}", stage.name());
+    }
+    orphaned
 }
 
 /// Longest a stage process stays after the end of its stream, waiting to be told to exit.
