@@ -88,6 +88,11 @@ impl Fixture {
             .replace("guided_px = 2.0", "")
             .replace("distortion = \"none\"", "distortion = \"grid\"");
         assert_ne!(synthetic, shipped);
+        // The synthetic frames are tracked as the synthetic configs track them: unguided.
+        assert!(
+            !synthetic.contains("guided_px") && !synthetic.contains("metal_ratio = 0.8"),
+            "{synthetic}"
+        );
         std::fs::write(dir.path().join("synthetic.toml"), synthetic).unwrap();
         Self { dir, images }
     }

@@ -968,6 +968,8 @@ fn export_writes_one_row_per_frame_with_gaps_and_failures_kept() {
         let tibial_failure = row[col("tibial_failure")];
         if k == FAILED_TIBIAL_FRAME {
             assert_eq!(tibial_failure, "too few contour points (12 < 100)");
+            // Its RMSD (NaN as recorded) is an empty cell, not "NaN".
+            assert_eq!(row[col("tibial_rmsd_mm")], "");
         } else {
             assert_eq!(tibial_failure, "");
         }

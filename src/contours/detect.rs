@@ -127,7 +127,8 @@ pub struct DetectorParams {
     /// point whose normal agrees with its own within [`GUIDED_NORMAL_DEG`] is taken as that
     /// boundary by the model's word: it passes the metal test at
     /// [`guided_metal_ratio`](Self::guided_metal_ratio) instead of `metal_ratio`, and another
-    /// edge further out does not make it internal (the model puts no metal there). Where an
+    /// edge further out does not make it internal by the shadow test (the model puts no metal
+    /// there; the `internal_rise` test still applies). Where an
     /// outline borders tissue with little contrast, or a bone or tissue edge a few pixels
     /// beyond shadows it (on the real JTML tray: where the outline meets the plate's top, the
     /// keel's lower step), the image's tests alone drop true boundary. A guided

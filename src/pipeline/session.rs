@@ -1147,6 +1147,8 @@ pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(),
             )?
         }
         StageId::Recorder => {
+            // A restarted recorder's file is not finished, whatever an earlier one marked.
+            let _ = std::fs::remove_file(ended_file(dir, stage));
             let mut rec = plan.recorder_stage(resume)?;
             run_recorder(&bus, &ctx, &mut rec, plan.config.recording.corrected)?;
             // The file is finished: what a stage whose supervisor is gone waits for.
@@ -1178,16 +1180,30 @@ pub fn run_stage_process(stage: StageId, dir: &Path, resume: bool) -> Result<(),
 /// How often a stage process looks whether its supervisor still runs.
 const ORPHAN_CHECK: Duration = Duration::from_millis(200);
 
+/// The supervisor's pid, as it hands it to the stage processes it starts: a stage that read
+/// its parent's pid itself could read that of init, had the supervisor died before it looked.
+pub const SUPERVISOR_PID_ENV: &str = "FLUOROTRACK_SUPERVISOR_PID";
+
+/// How long an orphaned stage other than the capture waits for the end of the stream before
+/// it stops all the same (the capture or a stage upstream died too, and no one restarts it):
+/// the recorder then finishes the file with what it has.
+const ORPHAN_GRACE: Duration = Duration::from_secs(60);
+
 /// Watches, on a thread of its own, whether the supervisor that started this stage process
-/// (its parent) still runs, and returns the flag set once it does not. A supervisor killed
+/// (its parent, whose pid it was handed in [`SUPERVISOR_PID_ENV`]) still runs, and returns
+/// the flag set once it does not. A supervisor killed
 /// outright (`kill -9`, a crash) cannot stop its stages, which run in process groups of their
 /// own: a live capture would stream, and every stage run, unseen and forever. So the capture,
 /// orphaned, stops the stream as Ctrl-C does; the recorder finishes the file at its end (and
 /// nothing the pipeline held is lost); and every stage that has passed the end on leaves
-/// once the recording is finished (`run_stage_process`).
+/// once the recording is finished (`run_stage_process`), or stops after [`ORPHAN_GRACE`]
+/// without an end.
 fn watch_for_orphaning(stage: StageId, stop: &Arc<AtomicBool>) -> Arc<AtomicBool> {
     let orphaned = Arc::new(AtomicBool::new(false));
-    let supervisor = std::os::unix::process::parent_id();
+    let supervisor = std::env::var(SUPERVISOR_PID_ENV)
+        .ok()
+        .and_then(|v| v.parse::<u32>().ok())
+        .unwrap_or_else(std::os::unix::process::parent_id);
     let (flag, stop) = (Arc::clone(&orphaned), Arc::clone(stop));
     let watch = std::thread::Builder::new()
         .name("orphan-watch".into())
@@ -1205,9 +1221,15 @@ fn watch_for_orphaning(stage: StageId, stop: &Arc<AtomicBool>) -> Arc<AtomicBool
                 }
             );
             flag.store(true, Ordering::Relaxed);
-            if stage == StageId::Capture {
-                stop.store(true, Ordering::Relaxed);
+            if stage != StageId::Capture {
+                std::thread::sleep(ORPHAN_GRACE);
+                tracing::warn!(
+                    "{}: no end of the stream {} s after the supervisor died; stopping",
+                    stage.name(),
+                    ORPHAN_GRACE.as_secs()
+                );
             }
+            stop.store(true, Ordering::Relaxed);
         });
     if let Err(e) = watch {
         tracing::warn!("{}: cannot watch for the supervisor: {e}", stage.name());

@@ -141,7 +141,10 @@ fn spawn(
     if resume {
         cmd.arg("--resume");
     }
-    cmd.stdin(Stdio::null()).process_group(0);
+    cmd.stdin(Stdio::null()).process_group(0).env(
+        super::session::SUPERVISOR_PID_ENV,
+        std::process::id().to_string(),
+    );
     if log.is_some() {
         cmd.stderr(Stdio::piped());
     }

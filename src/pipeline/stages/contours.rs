@@ -496,10 +496,12 @@ impl ContourStage {
         }
         let lost = |p: &PredictionWire| p.needs_search(frame_index);
         let any_lost = which.iter().any(|&i| lost(&predictions[i]));
-        // The wide detection only places the starts (to a pixel): no rim correction.
+        // The wide detection only places the starts (to a pixel): no rim correction, and no
+        // guidance (an uncertain start would vouch for faint edges beside it).
         let search = DetectorParams {
             band_px: self.params.band_px.max(ALIGN_BAND_PX),
             rim_correction: false,
+            guided_px: 0.0,
             ..self.params
         };
         // A lost component may be anywhere: the whole frame's edges (no predictions).

@@ -129,11 +129,19 @@ fn fits_csv(rows: &[Option<&RecordedFrame>]) -> String {
         }
     }
     s.push_str(",note\n");
+    // A failed fit's RMSD is recorded as NaN: an empty cell, as for a missing frame.
+    let mm = |v: f64| {
+        if v.is_finite() {
+            format!("{v:.6}")
+        } else {
+            String::new()
+        }
+    };
     let component = |c: &RecordedComponent| {
         format!(
-            "{:.6},{:.6},{},{},{},{},{}",
-            c.rmsd_mm,
-            c.conventional_rmsd_mm,
+            "{},{},{},{},{},{},{}",
+            mm(c.rmsd_mm),
+            mm(c.conventional_rmsd_mm),
             c.iterations,
             c.points,
             c.contour_points,
