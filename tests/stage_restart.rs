@@ -526,3 +526,54 @@ fn a_killed_supervisor_leaves_a_finished_recording_and_no_stage_behind() {
     );
     support::official_reader(&out, &[]);
 }
+
+/// SIGHUP (the terminal closed, an ssh session dropped mid-trial) ends the session as Ctrl-C
+/// does: the stream stops, the recording is finished, the run succeeds although its summary
+/// has nowhere to go, and no stage is left.
+#[test]
+fn a_hangup_ends_the_session_and_finishes_the_recording() {
+    let _one_at_a_time = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().expect("temp dir");
+    let out = dir.path().join("hung_up.mcap");
+    let mut session = Session::start(dir.path(), &out);
+    let deadline = Instant::now() + START_TIMEOUT;
+    while !session.streaming() {
+        assert!(
+            session.child.try_wait().ok().flatten().is_none(),
+            "the run ended before its stream started:\n{}",
+            session.stderr()
+        );
+        assert!(
+            Instant::now() < deadline,
+            "no capture stage after {START_TIMEOUT:?}:\n{}",
+            session.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(1500));
+    signal(session.child.id(), libc::SIGHUP);
+    let deadline = Instant::now() + RUN_TIMEOUT;
+    let status = loop {
+        if let Some(st) = session.child.try_wait().expect("waiting for the run") {
+            break st;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the run did not end after SIGHUP"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "{status}:\n{}", session.stderr());
+    let left = session_processes(&dir.path().join("runtime"));
+    assert!(left.is_empty(), "processes left behind: {left:?}");
+    let frames = TrackedRecording::open(&out)
+        .expect("the recording is finished")
+        .frames()
+        .expect("its frames decode");
+    let indices: Vec<u64> = frames.iter().map(|f| f.frame_index).collect();
+    assert!(
+        !indices.is_empty() && (indices.len() as u64) < FRAMES,
+        "{indices:?}"
+    );
+    assert_eq!(indices, (0..indices.len() as u64).collect::<Vec<_>>());
+}

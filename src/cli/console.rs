@@ -8,7 +8,10 @@
 //! straight through.
 
 use std::io::{self, Write};
+use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, OnceLock};
+
+use anyhow::Context;
 
 use indicatif::{MultiProgress, ProgressBar};
 
@@ -17,6 +20,32 @@ use fluorotrack::pipeline::supervisor::StageLogSink;
 fn bars() -> &'static MultiProgress {
     static BARS: OnceLock<MultiProgress> = OnceLock::new();
     BARS.get_or_init(MultiProgress::new)
+}
+
+/// Sets `stop` on SIGTERM, SIGINT and SIGHUP: a session ends its stream, finishes its
+/// recording and says how it went. SIGHUP is a closed terminal (a dropped ssh session
+/// mid-trial): stdout and stderr are pointed at `/dev/null` at once, so that the summary and
+/// log lines that terminal can no longer take do not fail the run (a write to a hung-up
+/// terminal fails, and `println!` panics on it).
+pub fn stop_on_signals(stop: &Arc<AtomicBool>) -> anyhow::Result<()> {
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    for sig in [SIGTERM, SIGINT, SIGHUP] {
+        signal_hook::flag::register(sig, Arc::clone(stop)).context("installing signal handlers")?;
+    }
+    // SAFETY: the handler calls only open, dup2 and close, which are async-signal-safe, and
+    // touches no memory of the program.
+    unsafe {
+        signal_hook::low_level::register(SIGHUP, || {
+            let fd = libc::open(c"/dev/null".as_ptr(), libc::O_WRONLY);
+            if fd >= 0 {
+                libc::dup2(fd, 1);
+                libc::dup2(fd, 2);
+                libc::close(fd);
+            }
+        })
+    }
+    .context("installing the hang-up handler")?;
+    Ok(())
 }
 
 /// Shows `bar` on the console, below the log lines.

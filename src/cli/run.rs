@@ -182,15 +182,7 @@ fn run_session(
     let dir = root.join(format!("session-{}-{}", std::process::id(), out_stem(out)));
     let plan = prepare(config, config_toml, out, &dir).context("preparing the session")?;
     let stop = Arc::new(AtomicBool::new(false));
-    // SIGHUP too: a closed terminal (a dropped ssh session mid-trial) ends the session as
-    // Ctrl-C does, with the recording finished.
-    for sig in [
-        signal_hook::consts::SIGTERM,
-        signal_hook::consts::SIGINT,
-        signal_hook::consts::SIGHUP,
-    ] {
-        signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
-    }
+    super::console::stop_on_signals(&stop)?;
     tracing::info!(
         "session {}: {} → {} ({})",
         plan.id,

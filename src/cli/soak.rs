@@ -156,16 +156,7 @@ pub fn soak_cmd(args: SoakArgs) -> Result<()> {
     let config_toml = toml::to_string(&config).context("writing the soak's config as TOML")?;
 
     let interrupted = Arc::new(AtomicBool::new(false));
-    // SIGHUP too: a closed terminal (a dropped ssh session mid-trial) ends the session as
-    // Ctrl-C does, with the recording finished.
-    for sig in [
-        signal_hook::consts::SIGTERM,
-        signal_hook::consts::SIGINT,
-        signal_hook::consts::SIGHUP,
-    ] {
-        signal_hook::flag::register(sig, interrupted.clone())
-            .context("installing signal handlers")?;
-    }
+    super::console::stop_on_signals(&interrupted)?;
     let root = runtime_root();
     let cleaned = clean_stale_sessions(&root);
     if cleaned > 0 {

@@ -458,15 +458,7 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
     let plan =
         prepare(&config, &config_toml, &args.out, &session_dir).context("preparing the session")?;
     let stop = Arc::new(AtomicBool::new(false));
-    // SIGHUP too: a closed terminal (a dropped ssh session mid-trial) ends the session as
-    // Ctrl-C does, with the recording finished.
-    for sig in [
-        signal_hook::consts::SIGTERM,
-        signal_hook::consts::SIGINT,
-        signal_hook::consts::SIGHUP,
-    ] {
-        signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
-    }
+    super::console::stop_on_signals(&stop)?;
     tracing::info!(
         "session {}: {} → {} ({})",
         plan.id,
