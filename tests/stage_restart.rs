@@ -122,6 +122,25 @@ impl Session {
             .any(|dir| Path::new(&dir).join("ready-capture").exists())
     }
 
+    /// Waits until the stream flows: the capture stage starts last, once every other stage
+    /// has its ports.
+    fn wait_streaming(&mut self) {
+        let deadline = Instant::now() + START_TIMEOUT;
+        while !self.streaming() {
+            assert!(
+                self.child.try_wait().ok().flatten().is_none(),
+                "the run ended before its stream started:\n{}",
+                self.stderr()
+            );
+            assert!(
+                Instant::now() < deadline,
+                "no capture stage after {START_TIMEOUT:?}:\n{}",
+                self.stderr()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
     /// Waits for the supervisor to exit; its JSON summary.
     fn wait(&mut self) -> serde_json::Value {
         let deadline = Instant::now() + RUN_TIMEOUT;
@@ -269,21 +288,7 @@ fn kill_mid_run(name: &str, after: Duration) -> Outcome {
     let dir = tempfile::tempdir().expect("temp dir");
     let out = dir.path().join("killed.mcap");
     let mut session = Session::start(dir.path(), &out);
-    let deadline = Instant::now() + START_TIMEOUT;
-    // The capture stage starts last, once every other stage has its ports.
-    while !session.streaming() {
-        assert!(
-            session.child.try_wait().ok().flatten().is_none(),
-            "the run ended before its stream started:\n{}",
-            session.stderr()
-        );
-        assert!(
-            Instant::now() < deadline,
-            "no capture stage after {START_TIMEOUT:?}:\n{}",
-            session.stderr()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    session.wait_streaming();
     std::thread::sleep(after);
     let victim = session
         .stage_pid(name)
@@ -474,20 +479,7 @@ fn a_killed_supervisor_leaves_a_finished_recording_and_no_stage_behind() {
     let dir = tempfile::tempdir().expect("temp dir");
     let out = dir.path().join("orphaned.mcap");
     let mut session = Session::start(dir.path(), &out);
-    let deadline = Instant::now() + START_TIMEOUT;
-    while !session.streaming() {
-        assert!(
-            session.child.try_wait().ok().flatten().is_none(),
-            "the run ended before its stream started:\n{}",
-            session.stderr()
-        );
-        assert!(
-            Instant::now() < deadline,
-            "no capture stage after {START_TIMEOUT:?}:\n{}",
-            session.stderr()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    session.wait_streaming();
     std::thread::sleep(Duration::from_millis(1500));
     assert!(
         session.child.try_wait().ok().flatten().is_none(),
@@ -536,20 +528,7 @@ fn a_hangup_ends_the_session_and_finishes_the_recording() {
     let dir = tempfile::tempdir().expect("temp dir");
     let out = dir.path().join("hung_up.mcap");
     let mut session = Session::start(dir.path(), &out);
-    let deadline = Instant::now() + START_TIMEOUT;
-    while !session.streaming() {
-        assert!(
-            session.child.try_wait().ok().flatten().is_none(),
-            "the run ended before its stream started:\n{}",
-            session.stderr()
-        );
-        assert!(
-            Instant::now() < deadline,
-            "no capture stage after {START_TIMEOUT:?}:\n{}",
-            session.stderr()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    session.wait_streaming();
     std::thread::sleep(Duration::from_millis(1500));
     signal(session.child.id(), libc::SIGHUP);
     let deadline = Instant::now() + RUN_TIMEOUT;

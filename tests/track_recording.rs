@@ -486,13 +486,13 @@ fn dead_pid() -> u32 {
     pid
 }
 
-fn crash_after_flush_then_resume(dead_writer_is_another_process: bool) {
-    let dir = tmp();
-    let path = dir.path().join("crashed.mcap");
+/// A writer of `path` that crashes after flushing frames 0–4 (the failed tibial fit among
+/// them) and writing frame 5 unflushed; with `in_another_process`, its temporary file is
+/// renamed as a dead process's. Returns `world` after frame 5.
+fn crash_after_flush(path: &Path, in_another_process: bool) -> SyntheticWorld {
     let mut world = new_world();
     let world_info = new_world();
-    let mut w = ok(TrackWriter::create(&path, &info(&world_info, false)));
-    // Frames 0–4, the failed tibial fit among them, flushed.
+    let mut w = ok(TrackWriter::create(path, &info(&world_info, false)));
     write_frames(&mut w, &mut world, 0..5, false);
     ok(w.flush());
     // Frame 5 is written but not flushed: the crash loses it.
@@ -504,13 +504,22 @@ fn crash_after_flush_then_resume(dead_writer_is_another_process: bool) {
         !path.exists(),
         "an unfinished session must not look finished"
     );
-    if dead_writer_is_another_process {
+    if in_another_process {
         let name = ok(path.file_name().ok_or("no name"))
             .to_string_lossy()
             .into_owned();
-        let dead = dir.path().join(format!(".{name}.partial-{}", dead_pid()));
+        let dir = ok(path.parent().ok_or("no directory"));
+        let dead = dir.join(format!(".{name}.partial-{}", dead_pid()));
         ok(std::fs::rename(&temp, &dead));
     }
+    world
+}
+
+fn crash_after_flush_then_resume(dead_writer_is_another_process: bool) {
+    let dir = tmp();
+    let path = dir.path().join("crashed.mcap");
+    let mut world = crash_after_flush(&path, dead_writer_is_another_process);
+    let world_info = new_world();
     // The torn file is refused by the reader with a clear error.
     let torn = temporaries(dir.path(), "crashed.mcap");
     assert_eq!(torn.len(), 1, "{torn:?}");
@@ -1032,18 +1041,7 @@ fn recover_finishes_a_session_whose_writer_died_and_refuses_what_it_cannot() {
     );
 
     // A live session whose process died after flushing frames 0–4 (frame 5 unflushed).
-    let mut world = new_world();
-    let world_info = new_world();
-    let mut w = ok(TrackWriter::create(&path, &info(&world_info, false)));
-    write_frames(&mut w, &mut world, 0..5, false);
-    ok(w.flush());
-    write_frames(&mut w, &mut world, 5..6, false);
-    let temp = w.temp_path().to_path_buf();
-    std::mem::forget(w);
-    let dead = dir
-        .path()
-        .join(format!(".trial.mcap.partial-{}", dead_pid()));
-    ok(std::fs::rename(&temp, &dead));
+    crash_after_flush(&path, true);
 
     let out = recover(&path);
     assert!(
