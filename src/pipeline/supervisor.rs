@@ -190,7 +190,8 @@ fn signal(pid: u32, sig: i32) {
 }
 
 /// Removes what crashed earlier sessions left: session directories under `runtime_root`
-/// whose supervisor is gone, with their iceoryx2 domain's dead nodes and shared memory.
+/// whose supervisor is gone and none of whose stages still runs, with their iceoryx2
+/// domain's dead nodes and shared memory.
 pub fn clean_stale_sessions(runtime_root: &Path) -> usize {
     let Ok(entries) = std::fs::read_dir(runtime_root) else {
         return 0;
@@ -207,7 +208,9 @@ pub fn clean_stale_sessions(runtime_root: &Path) -> usize {
         };
         // SAFETY: kill with signal 0 only checks that the process exists.
         let alive = unsafe { libc::kill(pid, 0) } == 0;
-        if alive {
+        // Stages whose supervisor died end the stream and finish the recording on their own
+        // (`session::watch_for_orphaning`): their directory and shared memory are still theirs.
+        if alive || has_live_stages(&entry.path()) {
             continue;
         }
         if let Ok(plan) = SessionPlan::load(&entry.path()) {
@@ -220,6 +223,32 @@ pub fn clean_stale_sessions(runtime_root: &Path) -> usize {
         cleaned += 1;
     }
     cleaned
+}
+
+/// Whether a process runs with `--session DIR` on its command line (a stage of the session in
+/// `dir`, as [`spawn`] starts it).
+fn has_live_stages(dir: &Path) -> bool {
+    use std::os::unix::ffi::OsStrExt;
+    let Ok(entries) = std::fs::read_dir("/proc") else {
+        return false;
+    };
+    entries.flatten().any(|e| {
+        if !e.file_name().as_bytes().iter().all(u8::is_ascii_digit) {
+            return false;
+        }
+        let Ok(raw) = std::fs::read(e.path().join("cmdline")) else {
+            return false;
+        };
+        let mut args = raw.split(|&b| b == 0);
+        while let Some(a) = args.next() {
+            if a == b"--session" {
+                return args
+                    .next()
+                    .is_some_and(|d| Path::new(std::ffi::OsStr::from_bytes(d)) == dir);
+            }
+        }
+        false
+    })
 }
 
 /// Deletes the shared-memory files of a domain prefix (the FAQ's last resort, for a domain
@@ -557,6 +586,35 @@ pub fn supervise_with(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A session whose supervisor is dead is cleaned only once none of its stages runs.
+    #[test]
+    fn a_dead_supervisors_session_is_kept_while_a_stage_of_it_runs() {
+        let root = tempfile::tempdir().unwrap();
+        let mut gone = Command::new("true").spawn().unwrap();
+        let dead = gone.id();
+        gone.wait().unwrap();
+        let dir = root.path().join(format!("session-{dead}-test"));
+        std::fs::create_dir(&dir).unwrap();
+        // Stands in for an orphaned stage: `… --session DIR` on its command line (the `; true`
+        // keeps the shell from exec-ing sleep in its place).
+        let mut stage = Command::new("sh")
+            .args(["-c", "sleep 30; true", "sh", "--session"])
+            .arg(&dir)
+            .spawn()
+            .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while !has_live_stages(&dir) {
+            assert!(Instant::now() < deadline, "the stand-in stage is not seen");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert_eq!(clean_stale_sessions(root.path()), 0);
+        assert!(dir.exists());
+        stage.kill().unwrap();
+        stage.wait().unwrap();
+        assert_eq!(clean_stale_sessions(root.path()), 1);
+        assert!(!dir.exists());
+    }
 
     /// Every line reaches the sink whole and in order, the last one without its newline too.
     #[test]
