@@ -497,19 +497,7 @@ fn a_killed_supervisor_leaves_a_finished_recording_and_no_stage_behind() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
-    let recording = TrackedRecording::open(&out).expect("the recorder finished the file");
-    let frames = recording.frames().expect("its frames decode");
-    let indices: Vec<u64> = frames.iter().map(|f| f.frame_index).collect();
-    // The stream stopped early, and every frame up to where it stopped was recorded, tracked.
-    assert!(
-        !indices.is_empty() && (indices.len() as u64) < FRAMES,
-        "{indices:?}"
-    );
-    assert_eq!(
-        indices,
-        (0..indices.len() as u64).collect::<Vec<_>>(),
-        "frames missing"
-    );
+    let frames = stopped_early(&out);
     let tracked_frames = frames.iter().filter(|f| tracked(f)).count();
     assert!(
         tracked_frames * 10 >= frames.len() * 9,
@@ -545,7 +533,13 @@ fn a_hangup_ends_the_session_and_finishes_the_recording() {
     assert!(status.success(), "{status}:\n{}", session.stderr());
     let left = session_processes(&dir.path().join("runtime"));
     assert!(left.is_empty(), "processes left behind: {left:?}");
-    let frames = TrackedRecording::open(&out)
+    stopped_early(&out);
+}
+
+/// The frames of a finished recording whose stream was stopped early: every frame up to where
+/// it stopped was recorded, from 0 without a gap.
+fn stopped_early(out: &Path) -> Vec<RecordedFrame> {
+    let frames = TrackedRecording::open(out)
         .expect("the recording is finished")
         .frames()
         .expect("its frames decode");
@@ -554,5 +548,10 @@ fn a_hangup_ends_the_session_and_finishes_the_recording() {
         !indices.is_empty() && (indices.len() as u64) < FRAMES,
         "{indices:?}"
     );
-    assert_eq!(indices, (0..indices.len() as u64).collect::<Vec<_>>());
+    assert_eq!(
+        indices,
+        (0..indices.len() as u64).collect::<Vec<_>>(),
+        "frames missing"
+    );
+    frames
 }

@@ -2077,6 +2077,29 @@ mod tests {
         (frame, mesh, pose)
     }
 
+    /// A 12-bit frame linear in transmission: `value(col, row)` plus noise of 0.002, times
+    /// `full` counts.
+    fn linear_frame(
+        w: usize,
+        h: usize,
+        full: f64,
+        rng: &mut Rng,
+        value: impl Fn(usize, usize) -> f64,
+    ) -> GrayFrame {
+        let mut pixels = vec![0u16; w * h];
+        for j in 0..h {
+            for i in 0..w {
+                pixels[j * w + i] = ((value(i, j) + 0.002 * rng.normal()) * full).round() as u16;
+            }
+        }
+        GrayFrame {
+            width: w as u32,
+            height: h as u32,
+            bits: 12,
+            pixels,
+        }
+    }
+
     fn params() -> DetectorParams {
         DetectorParams {
             response_gamma: 0.5,
@@ -2515,24 +2538,14 @@ mod tests {
         // little noise gives the gradient threshold a noise level to scale from.
         let (w, h) = (320usize, 320usize);
         let mut rng = Rng::seed_from_u64(7);
-        let mut pixels = vec![0u16; w * h];
-        for j in 0..h {
-            for i in 0..w {
-                let inside = (80..240).contains(&j);
-                let v = match i {
-                    80..160 if inside => 0.15,
-                    160..168 if inside => 0.47,
-                    _ => 1.0,
-                };
-                pixels[j * w + i] = ((v + 0.002 * rng.normal()) * 4000.0f64).round() as u16;
+        let frame = linear_frame(w, h, 4000.0, &mut rng, |i, j| {
+            let inside = (80..240).contains(&j);
+            match i {
+                80..160 if inside => 0.15,
+                160..168 if inside => 0.47,
+                _ => 1.0,
             }
-        }
-        let frame = GrayFrame {
-            width: w as u32,
-            height: h as u32,
-            bits: 12,
-            pixels,
-        };
+        });
         let scope = Fluoroscope {
             width_px: w as u32,
             height_px: h as u32,
@@ -2587,24 +2600,12 @@ mod tests {
             panic!("the plate is not in view")
         };
         let mut rng = Rng::seed_from_u64(11);
-        let mut pixels = vec![0u16; w * h];
-        for j in 0..h {
-            for i in 0..w {
-                let v = match right_edge[j] {
-                    Some(e) if sil.is_inside(i, j) && i + 8 <= e => 0.15,
-                    Some(_) if sil.is_inside(i, j) => 0.88,
-                    Some(e) if i >= e + 7 => 1.35,
-                    _ => 1.0,
-                };
-                pixels[j * w + i] = ((v + 0.002 * rng.normal()) * 3000.0f64).round() as u16;
-            }
-        }
-        let frame = GrayFrame {
-            width: w as u32,
-            height: h as u32,
-            bits: 12,
-            pixels,
-        };
+        let frame = linear_frame(w, h, 3000.0, &mut rng, |i, j| match right_edge[j] {
+            Some(e) if sil.is_inside(i, j) && i + 8 <= e => 0.15,
+            Some(_) if sil.is_inside(i, j) => 0.88,
+            Some(e) if i >= e + 7 => 1.35,
+            _ => 1.0,
+        });
         let x_fin = fin_col as f64 + 1.0;
         let near = |points: &[ContourPoint], x: f64| {
             points
