@@ -170,52 +170,151 @@ impl PathLengths {
         0.0
     }
 
-    fn trace(&self, pixel: &Point2<f64>) -> Option<f64> {
+    /// [`length_mm`](Self::length_mm) at the points `pixel + s·n` of the ascending offsets
+    /// `s_px`, the same values to the bit, tile by tile along the line: the points in one tile
+    /// are a run, and each triangle of the tile is clipped to the offsets it can cover before
+    /// the points in it are tested, where a point at a time tested every triangle of its tile
+    /// (half of a prediction's preparation; ~20 of a profile's ~30 points lie within 5 px of
+    /// the silhouette, 0.25 px apart). Each point sums its tile's triangles in the order
+    /// [`length_mm`](Self::length_mm) does.
+    pub fn lengths_along(&self, pixel: &Point2<f64>, n: &Vector2<f64>, s_px: &[f64]) -> Vec<f64> {
+        let points: Vec<Point2<f64>> = s_px.iter().map(|&s| pixel + s * n).collect();
+        let tiles: Vec<Option<usize>> = points.iter().map(|p| self.tile_of(p)).collect();
+        let directions: Vec<Vector3<f64>> = points.iter().map(|p| self.ray_of(p)).collect();
+        let mut lengths = vec![0.0; points.len()];
+        let mut first = 0;
+        while first < points.len() {
+            let end = first + tiles[first..].partition_point(|t| *t == tiles[first]);
+            if let Some(c) = tiles[first] {
+                let run = first..end;
+                let mut sums = vec![(0.0f64, 0i32); run.len()];
+                for &t in &self.index[self.start[c] as usize..self.start[c + 1] as usize] {
+                    let tri = &self.triangles[t as usize];
+                    let within = if run.len() > 2 {
+                        let Some((lo, hi)) = covered_offsets(tri, pixel, n) else {
+                            continue;
+                        };
+                        let s = &s_px[run.clone()];
+                        s.partition_point(|&s| s < lo)..s.partition_point(|&s| s <= hi)
+                    } else {
+                        0..run.len()
+                    };
+                    for i in within {
+                        let k = first + i;
+                        if let Some(signed) = crossing(tri, &points[k], &directions[k]) {
+                            let (length, balance) = &mut sums[i];
+                            *length += signed;
+                            *balance += if signed > 0.0 { 1 } else { -1 };
+                        }
+                    }
+                }
+                for (i, (length, balance)) in sums.into_iter().enumerate() {
+                    lengths[first + i] = if balance == 0 && length >= -1e-6 {
+                        length.max(0.0)
+                    } else {
+                        self.length_mm(&points[first + i])
+                    };
+                }
+            }
+            first = end;
+        }
+        lengths
+    }
+
+    /// The tile `pixel` lies in, `None` outside the tiles (no triangle there).
+    fn tile_of(&self, pixel: &Point2<f64>) -> Option<usize> {
         let tx = ((pixel.x - self.origin.x) / TILE_PX).floor();
         let ty = ((pixel.y - self.origin.y) / TILE_PX).floor();
         if tx < 0.0 || ty < 0.0 || tx >= self.tiles_x as f64 || ty >= self.tiles_y as f64 {
-            return Some(0.0);
+            return None;
         }
-        let c = ty as usize * self.tiles_x + tx as usize;
-        let d: Vector3<f64> = self
-            .scope
+        Some(ty as usize * self.tiles_x + tx as usize)
+    }
+
+    /// The unit direction of the ray through `pixel`.
+    fn ray_of(&self, pixel: &Point2<f64>) -> Vector3<f64> {
+        self.scope
             .ray_direction(&self.scope.pixel_to_image_mm(pixel))
-            .into_inner();
-        let (mut length, mut balance) = (0.0, 0i32);
-        let edge = |p: &Point2<f64>, q: &Point2<f64>| {
-            (q.x - p.x) * (pixel.y - p.y) - (q.y - p.y) * (pixel.x - p.x)
+            .into_inner()
+    }
+
+    fn trace(&self, pixel: &Point2<f64>) -> Option<f64> {
+        let Some(c) = self.tile_of(pixel) else {
+            return Some(0.0);
         };
+        let d = self.ray_of(pixel);
+        let (mut length, mut balance) = (0.0, 0i32);
         for &t in &self.index[self.start[c] as usize..self.start[c + 1] as usize] {
-            let tri = &self.triangles[t as usize];
-            let (e0, e1, e2) = (
-                edge(&tri.a, &tri.b),
-                edge(&tri.b, &tri.c),
-                edge(&tri.c, &tri.a),
-            );
-            let inside =
-                (e0 >= 0.0 && e1 >= 0.0 && e2 >= 0.0) || (e0 <= 0.0 && e1 <= 0.0 && e2 <= 0.0);
-            if !inside {
-                continue;
-            }
-            let nd = tri.n.dot(&d);
-            if nd.abs() < 1e-12 {
-                continue;
-            }
-            let dist = tri.k / nd;
-            if dist <= 0.0 {
-                continue;
-            }
-            // Outward normal along the ray: the ray leaves the mesh there.
-            if nd > 0.0 {
-                length += dist;
-                balance += 1;
-            } else {
-                length -= dist;
-                balance -= 1;
+            if let Some(signed) = crossing(&self.triangles[t as usize], pixel, &d) {
+                length += signed;
+                balance += if signed > 0.0 { 1 } else { -1 };
             }
         }
         (balance == 0 && length >= -1e-6).then_some(length.max(0.0))
     }
+}
+
+/// Where the ray through `pixel` (unit direction `d`) crosses `tri`: its distance from the
+/// focus, + where the ray leaves the mesh (outward normal along the ray), − where it enters;
+/// `None` if it misses (the test is inclusive: an edge belongs to both its triangles) or runs
+/// along the plane.
+fn crossing(tri: &ProjectedTriangle, pixel: &Point2<f64>, d: &Vector3<f64>) -> Option<f64> {
+    let edge = |p: &Point2<f64>, q: &Point2<f64>| {
+        (q.x - p.x) * (pixel.y - p.y) - (q.y - p.y) * (pixel.x - p.x)
+    };
+    let (e0, e1, e2) = (
+        edge(&tri.a, &tri.b),
+        edge(&tri.b, &tri.c),
+        edge(&tri.c, &tri.a),
+    );
+    let inside = (e0 >= 0.0 && e1 >= 0.0 && e2 >= 0.0) || (e0 <= 0.0 && e1 <= 0.0 && e2 <= 0.0);
+    if !inside {
+        return None;
+    }
+    let nd = tri.n.dot(d);
+    if nd.abs() < 1e-12 {
+        return None;
+    }
+    let dist = tri.k / nd;
+    if dist <= 0.0 {
+        return None;
+    }
+    Some(if nd > 0.0 { dist } else { -dist })
+}
+
+/// The offsets `s` (pixels) at which `pixel + s·n` may lie in `tri`'s projection: a slightly
+/// widened hull of where all three edge functions, linear in `s`, share a sign, so that the
+/// exact test ([`crossing`]) decides at its ends; `None` if nowhere.
+fn covered_offsets(
+    tri: &ProjectedTriangle,
+    pixel: &Point2<f64>,
+    n: &Vector2<f64>,
+) -> Option<(f64, f64)> {
+    // Rounding of the linear form against the direct one is ~1e-13 px²; this is far above it.
+    const WIDEN_PX: f64 = 1e-6;
+    const FLAT_PX2: f64 = 1e-9;
+    let edges = [(tri.a, tri.b), (tri.b, tri.c), (tri.c, tri.a)];
+    let mut hull: Option<(f64, f64)> = None;
+    for sign in [1.0, -1.0] {
+        let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+        for (p, q) in &edges {
+            let (ax, ay) = (q.x - p.x, q.y - p.y);
+            let at0 = sign * (ax * (pixel.y - p.y) - ay * (pixel.x - p.x));
+            let slope = sign * (ax * n.y - ay * n.x);
+            if slope > 0.0 {
+                lo = lo.max(-at0 / slope);
+            } else if slope < 0.0 {
+                hi = hi.min(-at0 / slope);
+            } else if at0 < -FLAT_PX2 {
+                hi = f64::NEG_INFINITY;
+            }
+        }
+        if lo <= hi + 2.0 * WIDEN_PX {
+            let (lo, hi) = (lo - WIDEN_PX, hi + WIDEN_PX);
+            hull = Some(hull.map_or((lo, hi), |(a, b)| (a.min(lo), b.max(hi))));
+        }
+    }
+    hull
 }
 
 /// The imaging chain's part of the edge model.
@@ -255,9 +354,13 @@ fn transmission_along(
     // changes slowly; linear in between. A quarter of the rays of a uniform trace; every
     // fourth sample beyond gave the same offsets to 0.001 px on the synthetic rise.
     let fine = |k: usize| (-4.0..=1.0).contains(&s_of(k));
-    let traced: Vec<(usize, f64)> = (0..count)
+    let at: Vec<usize> = (0..count)
         .filter(|&k| fine(k) || k % 8 == 0 || k + 1 == count)
-        .map(|k| (k, lengths.length_mm(&(pixel + s_of(k) * n))))
+        .collect();
+    let s_px: Vec<f64> = at.iter().map(|&k| s_of(k)).collect();
+    let traced: Vec<(usize, f64)> = at
+        .into_iter()
+        .zip(lengths.lengths_along(pixel, n, &s_px))
         .collect();
     let mut path = vec![0.0; count];
     for pair in traced.windows(2) {
@@ -715,6 +818,39 @@ mod tests {
             .copied()
             .expect("a side point");
         (l, side)
+    }
+
+    #[test]
+    fn lengths_along_a_line_are_the_point_lengths_to_the_bit() {
+        let (l, side) = tilted_plate_side(1.0);
+        let s_px: Vec<f64> = (0..96)
+            .map(|k| -12.0 + (k as f64 + 0.5) * 0.25)
+            .filter(|s| (-4.0..=1.0).contains(s) || (s * 4.0).round() as i64 % 8 == 0)
+            .collect();
+        let centre = side.pixel;
+        let mut lines = 0;
+        for (dx, dy) in [(0.0, 0.0), (0.37, -2.1), (-30.0, 5.0), (300.0, 0.0)] {
+            for angle_deg in [0.0, 17.0, 45.0, 90.0, 133.0, 180.0, 271.0] {
+                let a = f64::to_radians(angle_deg);
+                let n = Vector2::new(a.cos(), a.sin());
+                let pixel = centre + Vector2::new(dx, dy);
+                let along = l.lengths_along(&pixel, &n, &s_px);
+                for (s, got) in s_px.iter().zip(&along) {
+                    let want = l.length_mm(&(pixel + *s * n));
+                    assert_eq!(got.to_bits(), want.to_bits(), "{pixel:?} {n:?} s {s}");
+                }
+                lines += usize::from(along.iter().any(|&v| v > 0.0));
+            }
+        }
+        // Most lines cross the plate (those 300 px off lie outside the tiles altogether).
+        assert!(lines >= 12, "{lines}");
+        // Through a vertex of the projected mesh, where the nudged retrace decides.
+        let corner = l.triangles[0].a;
+        let n = Vector2::new(1.0, 0.0);
+        let at = l.lengths_along(&corner, &n, &[-0.5, 0.0, 0.5]);
+        for (s, got) in [-0.5, 0.0, 0.5].iter().zip(at) {
+            assert_eq!(got.to_bits(), l.length_mm(&(corner + *s * n)).to_bits());
+        }
     }
 
     #[test]
