@@ -1894,7 +1894,7 @@ fn shadowed(points: &[ContourPoint], reach_px: f64) -> Vec<bool> {
             while s <= reach_px && !hit {
                 let q = p.pixel + s * n;
                 let mut crossed_back = false;
-                bins.for_each_near(&q, |k| {
+                bins.for_each_within_px(&q, 1.0, |k| {
                     let o = &points[k];
                     if (o.pixel - q).norm_squared() <= 1.0 {
                         let d = o.normal_px.dot(&n);
@@ -1986,6 +1986,31 @@ impl PointBins {
     /// Calls `f` with the index of every point in the 3 × 3 cells around `p`.
     fn for_each_near(&self, p: &Point2<f64>, mut f: impl FnMut(usize)) {
         self.for_each_within_cells(p, 1, &mut f);
+    }
+
+    /// Calls `f` with the index of every point in the cells that the square of half-side
+    /// `radius` around `p` touches: each point within `radius` of `p`, and some farther. With
+    /// a radius of half a cell, 4 cells rather than [`for_each_near`](Self::for_each_near)'s
+    /// 9 (the internal-edge test's ~9 queries a point were a sixth of a band detection).
+    fn for_each_within_px(&self, p: &Point2<f64>, radius: f64, mut f: impl FnMut(usize)) {
+        let cell_range = |lo: f64, hi: f64, origin: f64, n: usize| {
+            let first = ((lo - origin) / self.cell).floor();
+            let last = ((hi - origin) / self.cell).floor();
+            if !(last >= 0.0 && first < n as f64) {
+                return 0..0;
+            }
+            (first.max(0.0) as usize)..((last as usize).min(n - 1) + 1)
+        };
+        let ys = cell_range(p.y - radius, p.y + radius, self.origin.y, self.rows);
+        let xs = cell_range(p.x - radius, p.x + radius, self.origin.x, self.cols);
+        for y in ys {
+            for x in xs.clone() {
+                let c = y * self.cols + x;
+                for &k in &self.order[self.start[c]..self.start[c + 1]] {
+                    f(k);
+                }
+            }
+        }
     }
 
     fn for_each_within_cells(&self, p: &Point2<f64>, reach: i64, f: &mut impl FnMut(usize)) {
@@ -2211,6 +2236,34 @@ mod tests {
     /// The band of two predictions, each prepared on its own and marked into one mask, is
     /// the band of both boundaries together: every cell within `band_px + 2` of a boundary
     /// cell (Euclidean, with the chamfer metric's 8 % excess) is in it, none beyond.
+    #[test]
+    fn a_radius_query_visits_every_point_within_the_radius() {
+        let mut rng = Rng::seed_from_u64(7);
+        let points: Vec<Point2<f64>> = (0..2000)
+            .map(|_| Point2::new(rng.uniform_range(10.0, 90.0), rng.uniform_range(-5.0, 40.0)))
+            .collect();
+        let bins = PointBins::new(points.clone(), 2.0);
+        for _ in 0..500 {
+            // Queries inside, at and beyond the bins' edges.
+            let q = Point2::new(
+                rng.uniform_range(0.0, 100.0),
+                rng.uniform_range(-15.0, 50.0),
+            );
+            let radius = rng.uniform_range(0.0, 1.0);
+            let mut seen = vec![false; points.len()];
+            bins.for_each_within_px(&q, radius, |k| seen[k] = true);
+            for (k, p) in points.iter().enumerate() {
+                if (p - q).norm() <= radius {
+                    assert!(seen[k], "{p:?} within {radius} of {q:?} not visited");
+                }
+            }
+        }
+        let mut none = true;
+        bins.for_each_within_px(&Point2::new(f64::NAN, 3.0), 1.0, |_| none = false);
+        bins.for_each_within_px(&Point2::new(500.0, 3.0), 1.0, |_| none = false);
+        assert!(none);
+    }
+
     #[test]
     fn prepared_bands_mark_the_cells_near_either_boundary() {
         let (_, mesh, pose) = box_frame(false);
