@@ -45,6 +45,9 @@ pub struct ContourCheckArgs {
     /// `DetectorParams::guided_px`, off by default).
     #[arg(long, default_value_t = 0.0)]
     pub guided_px: f64,
+    /// Time each detection this many times on its frame (all the times enter the medians).
+    #[arg(long, default_value_t = 1)]
+    pub repeats: usize,
     /// Also write every accepted point of the predicted bands (with its signed distance to
     /// the true boundary) and every true boundary point not found, one per row.
     #[arg(long)]
@@ -62,6 +65,7 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
         profile_fit: args.profile_fit,
         prediction_error: args.prediction_error,
         guided_px: args.guided_px,
+        repeats: args.repeats,
     };
     let report = contour_check::contour_check(&options, points.as_mut(), || bar.inc(1))?;
     bar.finish_and_clear();

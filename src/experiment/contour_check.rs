@@ -216,6 +216,9 @@ pub struct CheckOptions {
     pub prediction_error: bool,
     /// [`DetectorParams::guided_px`].
     pub guided_px: f64,
+    /// Each timed detection runs this many times on its frame (at least once); every run's
+    /// time enters the summaries, so that a busy or slow moment weighs less.
+    pub repeats: usize,
 }
 
 /// A fixed prediction error, to see the detector work from a pose that is not the truth, as a
@@ -225,6 +228,25 @@ pub fn prediction_error(camera_from_model: &Pose, centroid_in_camera: &Point3<f6
     let c = Translation3::from(centroid_in_camera.coords);
     let about = c * UnitQuaternion::from_euler_angles(0.01, -0.008, 0.005) * c.inverse();
     Translation3::new(0.6, -0.4, 3.0) * about * camera_from_model
+}
+
+/// Runs `work` `repeats` times, its times (ms) appended to `ms`, and returns the last result.
+fn timed<T, E>(
+    repeats: usize,
+    ms: &mut Vec<f64>,
+    mut work: impl FnMut() -> Result<T, E>,
+) -> Result<T, E> {
+    let mut run = || {
+        let t0 = Instant::now();
+        let result = work()?;
+        ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        Ok(result)
+    };
+    let mut result = run()?;
+    for _ in 1..repeats {
+        result = run()?;
+    }
+    Ok(result)
 }
 
 /// Runs the check on every `every`-th frame of the chair rise, noise-free and at the default
@@ -294,18 +316,19 @@ pub fn contour_check(
                 let sil = Silhouette::render(p.mesh, &pose, &scope)?;
                 truth_points.push(sil.contour_points(&scope, ContourPrecision::Subpixel));
             }
-            let t0 = Instant::now();
-            let banded = detect_contours(&frame, &scope, &params, &predictions)?;
-            band_ms.push(t0.elapsed().as_secs_f64() * 1e3);
-            let t0 = Instant::now();
-            let prepared = prepare_predictions(&predictions, &scope, &params)
-                .into_iter()
-                .collect::<Result<Vec<PreparedPrediction>, _>>()?;
-            prepare_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            let repeats = options.repeats.max(1);
+            let banded = timed(repeats, &mut band_ms, || {
+                detect_contours(&frame, &scope, &params, &predictions)
+            })?;
+            let prepared = timed(repeats, &mut prepare_ms, || {
+                prepare_predictions(&predictions, &scope, &params)
+                    .into_iter()
+                    .collect::<Result<Vec<PreparedPrediction>, _>>()
+            })?;
             let refs: Vec<&PreparedPrediction> = prepared.iter().collect();
-            let t0 = Instant::now();
-            let again = detect_contours_prepared(&frame, &scope, &params, &refs)?;
-            prepared_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            let again = timed(repeats, &mut prepared_ms, || {
+                detect_contours_prepared(&frame, &scope, &params, &refs)
+            })?;
             std::hint::black_box(again);
             for (c, tally) in [Component::Femoral, Component::Tibial]
                 .iter()
@@ -330,9 +353,9 @@ pub fn contour_check(
                     .map(|out| (out, &record as Recorder<'_>));
                 tally.add(banded.of(*c), truth, records);
             }
-            let t0 = Instant::now();
-            let whole = detect_contours(&frame, &scope, &params, &[])?;
-            full_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            let whole = timed(repeats, &mut full_ms, || {
+                detect_contours(&frame, &scope, &params, &[])
+            })?;
             let both: Vec<ContourPoint> = truth_points.concat();
             full.add(&whole.unassigned, &both, None);
             on_frame();
