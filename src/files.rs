@@ -67,9 +67,28 @@ pub fn csv_field(field: &str) -> std::borrow::Cow<'_, str> {
     }
 }
 
+/// The file name a lab file's `file` column gives a frame from `source` (a path, or a
+/// capture adapter's name for a frame without one): the path's last component, else
+/// `source` as it is.
+pub fn frame_file_name(source: &str) -> String {
+    std::path::Path::new(source)
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| source.to_owned())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_frames_file_name_is_its_paths_last_part_or_its_source() {
+        assert_eq!(frame_file_name("/lab/trial 3/AT_0160.tif"), "AT_0160.tif");
+        assert_eq!(frame_file_name("AT_0160.tif"), "AT_0160.tif");
+        assert_eq!(frame_file_name("synthetic frame 12"), "synthetic frame 12");
+        assert_eq!(frame_file_name("/"), "/");
+        assert_eq!(frame_file_name(""), "");
+    }
 
     #[test]
     fn csv_cells_are_quoted_only_where_they_must_be() {

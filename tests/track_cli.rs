@@ -273,15 +273,10 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
             "{file}: exported and tracked differ"
         );
     }
-    let exported = std::fs::read_to_string(f.path("exported/kinematics.csv")).unwrap();
-    let without_file = |line: &str| {
-        let mut cells: Vec<&str> = line.split(',').collect();
-        cells.remove(1);
-        cells.join(",")
-    };
+    // The recording keeps each frame's file: the same kinematics.csv, file names included.
     assert_eq!(
-        exported.lines().map(without_file).collect::<Vec<_>>(),
-        lines.iter().map(|l| without_file(l)).collect::<Vec<_>>(),
+        std::fs::read_to_string(f.path("exported/kinematics.csv")).unwrap(),
+        csv,
         "kinematics.csv: exported and tracked differ"
     );
 

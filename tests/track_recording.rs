@@ -164,6 +164,8 @@ fn result_of_knee(world: &SyntheticWorld, k: usize, knee: &KneeJoint) -> FrameRe
             // A running total, as the recorder keeps it.
             lost_frames_total: k as u64 / 2,
             note: (k == 2).then(|| "warm start re-initialised".to_owned()),
+            // A frame from a file; frame 1 as from a recorder that kept no sources.
+            source: (k != 1).then(|| format!("/lab/trial, 3/frame_{k:04}.tif")),
         },
     }
 }
@@ -920,10 +922,17 @@ fn export_writes_one_row_per_frame_with_gaps_and_failures_kept() {
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines.len(), FRAMES + 1, "{csv}");
     let knee = KneeJoint::in_model_frames(Side::Right);
+    // The file column: the frame's file name, quoted if it must be; empty where the recording
+    // has no source (frame 1) or no frame.
+    let file_cell = |k: usize| match k {
+        1 | DROPPED_FRAME => String::new(),
+        _ => format!("frame_{k:04}.tif"),
+    };
     for (k, line) in lines[1..].iter().enumerate() {
         let cells: Vec<&str> = line.split(',').collect();
         assert_eq!(cells.len(), 14, "{line}");
         assert_eq!(cells[0], k.to_string(), "{line}");
+        assert_eq!(cells[1], file_cell(k), "{line}");
         if k == DROPPED_FRAME || k == FAILED_TIBIAL_FRAME {
             assert!(cells[2..].iter().all(|c| c.is_empty()), "{line}");
             continue;
@@ -957,7 +966,13 @@ fn export_writes_one_row_per_frame_with_gaps_and_failures_kept() {
         Some(c) => c,
         None => panic!("no column {name}: {header:?}"),
     };
+    assert_eq!(
+        &header[..3],
+        &["frame", "file", "capture_time_ns"],
+        "{fits}"
+    );
     for (k, row) in lines[1..].iter().enumerate() {
+        assert_eq!(row[col("file")], file_cell(k), "{row:?}");
         if k == DROPPED_FRAME {
             assert_eq!(row[col("femoral_failure")], "not in the recording");
             assert_eq!(row[col("tibial_failure")], "not in the recording");

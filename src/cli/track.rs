@@ -536,10 +536,7 @@ pub fn track_cmd(args: TrackArgs) -> Result<()> {
     let mut poses: [Vec<Option<Pose>>; 2] = [Vec::new(), Vec::new()];
     for (k, f) in frames.iter().enumerate() {
         let rec = recorded.get(&f.index);
-        let file = Path::new(&f.path)
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| f.path.clone());
+        let file = fluorotrack::files::frame_file_name(&f.path);
         let mut femoral = component_row(k, rec.map(|r| &r.femoral), 0);
         let mut tibial = component_row(k, rec.map(|r| &r.tibial), 1);
         if let Some(why) = &f.problem {

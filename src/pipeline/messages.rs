@@ -87,6 +87,20 @@ impl Reason {
         r
     }
 
+    /// `text`, or where it does not fit "…" and its end: for a frame's source, whose file
+    /// name is at the end of its path.
+    pub fn keeping_end(text: &str) -> Self {
+        const CUT: &str = "…";
+        if text.len() <= REASON_BYTES {
+            return Self::new(text);
+        }
+        let mut start = text.len() - (REASON_BYTES - CUT.len());
+        while !text.is_char_boundary(start) {
+            start += 1;
+        }
+        Self::new(&format!("{CUT}{}", &text[start..]))
+    }
+
     /// The text (empty when none was given).
     pub fn as_str(&self) -> &str {
         let n = (self.len as usize).min(REASON_BYTES);
@@ -577,4 +591,29 @@ pub struct ProgressHeader {
     /// When the recorder wrote the frame ([`monotonic_ns`]): the progress display's times,
     /// to the frame rather than to when it looked.
     pub recorded_mono_ns: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_long_source_keeps_its_file_name_and_a_short_one_is_kept_whole() {
+        assert_eq!(Reason::keeping_end("AT_0160.tif").as_str(), "AT_0160.tif");
+        let long = format!("/{}/ÄT_0160.tif", "dir/".repeat(80));
+        let kept = Reason::keeping_end(&long);
+        assert!(kept.as_str().len() <= REASON_BYTES, "{}", kept.as_str());
+        assert!(kept.as_str().starts_with('…'), "{}", kept.as_str());
+        assert!(kept.as_str().ends_with("/ÄT_0160.tif"), "{}", kept.as_str());
+        // Cut inside a multi-byte character: moved to the next boundary.
+        let wide = "é".repeat(150);
+        let kept = Reason::keeping_end(&wide);
+        assert!(kept.as_str().len() <= REASON_BYTES);
+        assert!(
+            kept.as_str()
+                .trim_start_matches('…')
+                .chars()
+                .all(|c| c == 'é')
+        );
+    }
 }

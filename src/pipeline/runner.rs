@@ -297,7 +297,7 @@ pub fn run_capture(
                     bits: f.frame.bits as u32,
                     status: Status::Ok as u32,
                     dropped_total,
-                    reason: Reason::new(&f.source),
+                    reason: Reason::keeping_end(&f.source),
                     ..Default::default()
                 };
                 if let Some(truth) = &f.truth {

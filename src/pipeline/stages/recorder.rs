@@ -34,6 +34,8 @@ struct Pending {
     captured_mono_ns: u64,
     dropped_total: u64,
     skipped: Option<String>,
+    /// Where an intact frame came from (its file, for image sequences).
+    source: Option<String>,
     contour_pixels: [Vec<Point2<f64>>; 2],
     conventional: [Option<PoseHeader>; 2],
     refined: [Option<PoseHeader>; 2],
@@ -190,7 +192,9 @@ impl RecorderStage {
         p.capture_time_ns = h.capture_time_ns;
         p.captured_mono_ns = h.captured_mono_ns;
         p.dropped_total = h.dropped_total;
-        if h.status() != Status::Ok {
+        if h.status() == Status::Ok {
+            p.source = h.reason.to_option();
+        } else {
             p.skipped = Some(h.reason.as_str().to_owned());
         }
         self.totals.frames_dropped = self.totals.frames_dropped.max(h.dropped_total);
@@ -484,6 +488,7 @@ impl RecorderStage {
             diagnostics: FrameDiagnostics {
                 stage_latency_ns,
                 capture_to_record_ns: latency,
+                source: p.source.clone(),
                 dropped_frames_total: p.dropped_total,
                 lost_frames_total: self.totals.frames_lost,
                 note: note.clone(),

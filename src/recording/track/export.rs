@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 use super::read::{RecordedComponent, RecordedFrame, TrackedRecording};
-use crate::files::csv_field;
+use crate::files::{csv_field, frame_file_name};
 use crate::imaging::jointtrack::format_euler312_rows;
 use crate::kinematics::{KinematicsRow, kinematics_csv};
 use crate::model::Component;
@@ -32,10 +32,13 @@ pub struct LabFiles {
     pub femoral_jts: String,
     /// `tibial.jts`.
     pub tibial_jts: String,
-    /// `kinematics.csv` ([`kinematics_csv`]); the `file` column is empty (a recording does
-    /// not keep its frames' file names).
+    /// `kinematics.csv` ([`kinematics_csv`]); the `file` column is the frame's file name
+    /// ([`frame_file_name`] of [`FrameDiagnostics::source`]), empty where the recording does
+    /// not say (a skipped frame, a recording made before sources were kept).
+    ///
+    /// [`FrameDiagnostics::source`]: crate::recording::track::FrameDiagnostics::source
     pub kinematics_csv: String,
-    /// `fits.csv`: per frame its capture time (ns as recorded, and seconds since the first
+    /// `fits.csv`: per frame its file (as in `kinematics.csv`), capture time (ns as recorded, and seconds since the first
     /// recorded frame) and latency, and per component the RMSD of the
     /// refined and conventional fits, LM iterations, points used and assigned, where the start
     /// came from and why there is no pose.
@@ -90,7 +93,7 @@ impl LabFiles {
             .enumerate()
             .map(|(k, f)| KinematicsRow {
                 frame: k as u64,
-                file: String::new(),
+                file: file_of(*f),
                 measured: f.and_then(|f| f.kinematics),
                 filtered: f.and_then(|f| f.kinematics_filtered),
             })
@@ -108,6 +111,14 @@ impl LabFiles {
     }
 }
 
+/// The `file` cell of a frame: see [`LabFiles::kinematics_csv`].
+fn file_of(frame: Option<&RecordedFrame>) -> String {
+    frame
+        .and_then(|f| f.diagnostics.source.as_deref())
+        .map(frame_file_name)
+        .unwrap_or_default()
+}
+
 /// Columns of `fits.csv` for one component, after its name and `_`.
 const FIT_COLUMNS: [&str; 7] = [
     "rmsd_mm",
@@ -122,7 +133,7 @@ const FIT_COLUMNS: [&str; 7] = [
 /// See [`LabFiles::fits_csv`]. A frame that is not recorded keeps its row: empty cells and
 /// [`NOT_RECORDED`] as each component's failure.
 fn fits_csv(rows: &[Option<&RecordedFrame>]) -> String {
-    let mut s = String::from("frame,capture_time_ns,time_s,latency_ms");
+    let mut s = String::from("frame,file,capture_time_ns,time_s,latency_ms");
     for c in [Component::Femoral, Component::Tibial] {
         for col in FIT_COLUMNS {
             let _ = write!(s, ",{}_{col}", c.name());
@@ -158,7 +169,8 @@ fn fits_csv(rows: &[Option<&RecordedFrame>]) -> String {
         let _ = match f {
             Some(f) => writeln!(
                 s,
-                "{k},{},{:.6},{:.3},{},{},{}",
+                "{k},{},{},{:.6},{:.3},{},{},{}",
+                csv_field(&file_of(Some(f))),
                 f.capture_time_ns,
                 (i128::from(f.capture_time_ns) - i128::from(t0_ns)) as f64 * 1e-9,
                 f.diagnostics.capture_to_record_ns as f64 * 1e-6,
@@ -168,7 +180,7 @@ fn fits_csv(rows: &[Option<&RecordedFrame>]) -> String {
             ),
             None => {
                 let empty = ",".repeat(FIT_COLUMNS.len() - 1);
-                writeln!(s, "{k},,,,{empty}{NOT_RECORDED},{empty}{NOT_RECORDED},")
+                writeln!(s, "{k},,,,,{empty}{NOT_RECORDED},{empty}{NOT_RECORDED},")
             }
         };
     }

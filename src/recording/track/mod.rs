@@ -188,6 +188,10 @@ pub struct FrameDiagnostics {
     /// E.g. "warm start re-initialised from frame 41 (track lost)". Empty reads back as
     /// `None`.
     pub note: Option<String>,
+    /// Where the frame came from, as its capture adapter names it: the file's path for
+    /// image sequences and watched folders, `synthetic frame 12`, `mcap:IN.mcap#12`. `None`
+    /// for a skipped frame (its note names it) and in recordings made before it was kept.
+    pub source: Option<String>,
 }
 
 /// Everything the tracker found on one frame.
@@ -626,6 +630,7 @@ impl TrackWriter {
             dropped_frames_total: d.dropped_frames_total,
             lost_frames_total: d.lost_frames_total,
             note: d.note.clone().unwrap_or_default(),
+            source: d.source.clone().unwrap_or_default(),
         };
         self.inner
             .write_message(topics::DIAGNOSTICS, t, &diagnostics)

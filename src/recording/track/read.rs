@@ -287,6 +287,7 @@ impl TrackedRecording {
                         dropped_frames_total: d.dropped_frames_total,
                         lost_frames_total: d.lost_frames_total,
                         note: non_empty(d.note),
+                        source: non_empty(d.source),
                     },
                 }
             })

@@ -124,6 +124,9 @@ pub struct DiagnosticsMessage {
     /// Free-text note (e.g. a warm-start re-initialisation); empty for none.
     #[prost(string, tag = "9")]
     pub note: String,
+    /// Where the frame came from (its file for image sequences); empty when not known.
+    #[prost(string, tag = "10")]
+    pub source: String,
 }
 
 /// One field of a descriptor: name, number, type, repeated, message type name.
@@ -186,6 +189,7 @@ const DIAGNOSTICS_FIELDS: &[FieldSpec] = &[
     ("dropped_frames_total", 7, Type::Uint64, false, None),
     ("lost_frames_total", 8, Type::Uint64, false, None),
     ("note", 9, Type::String, false, None),
+    ("source", 10, Type::String, false, None),
 ];
 
 fn message_descriptor(name: &str, fields: &[FieldSpec]) -> DescriptorProto {
