@@ -182,9 +182,14 @@ impl PathLengths {
         let tiles: Vec<Option<usize>> = points.iter().map(|p| self.tile_of(p)).collect();
         let directions: Vec<Vector3<f64>> = points.iter().map(|p| self.ray_of(p)).collect();
         let mut lengths = vec![0.0; points.len()];
+        debug_assert!(s_px.is_sorted(), "offsets not ascending");
         let mut first = 0;
         while first < points.len() {
-            let end = first + tiles[first..].partition_point(|t| *t == tiles[first]);
+            // Not a binary search: points outside the tiles come before and after the run.
+            let end = tiles[first..]
+                .iter()
+                .position(|t| *t != tiles[first])
+                .map_or(points.len(), |run| first + run);
             if let Some(c) = tiles[first] {
                 let run = first..end;
                 let mut sums = vec![(0.0f64, 0i32); run.len()];
@@ -282,35 +287,37 @@ fn crossing(tri: &ProjectedTriangle, pixel: &Point2<f64>, d: &Vector3<f64>) -> O
     Some(if nd > 0.0 { dist } else { -dist })
 }
 
-/// The offsets `s` (pixels) at which `pixel + s·n` may lie in `tri`'s projection: a slightly
-/// widened hull of where all three edge functions, linear in `s`, share a sign, so that the
-/// exact test ([`crossing`]) decides at its ends; `None` if nowhere.
+/// The offsets `s` (pixels) at which `pixel + s·n` may lie in `tri`'s projection: where all
+/// three edge functions, linear in `s`, share a sign within a tolerance, so that the exact
+/// test ([`crossing`]) decides at the ends; `None` if nowhere.
 fn covered_offsets(
     tri: &ProjectedTriangle,
     pixel: &Point2<f64>,
     n: &Vector2<f64>,
 ) -> Option<(f64, f64)> {
-    // Rounding of the linear form against the direct one is ~1e-13 px²; this is far above it.
-    const WIDEN_PX: f64 = 1e-6;
-    const FLAT_PX2: f64 = 1e-9;
+    // In the edge functions' units (px²): the linear form and the direct one differ by
+    // rounding, ~1e-12 px² for edges and offsets of hundreds of pixels; far above that, and
+    // far below what moves an interval by a sample (0.25 px times an edge of ≥ 1e-3 px).
+    const TOLERANCE_PX2: f64 = 1e-7;
     let edges = [(tri.a, tri.b), (tri.b, tri.c), (tri.c, tri.a)];
     let mut hull: Option<(f64, f64)> = None;
     for sign in [1.0, -1.0] {
         let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
         for (p, q) in &edges {
             let (ax, ay) = (q.x - p.x, q.y - p.y);
+            // sign · edge(pixel + s·n) = at0 + slope·s ≥ −TOLERANCE_PX2.
             let at0 = sign * (ax * (pixel.y - p.y) - ay * (pixel.x - p.x));
             let slope = sign * (ax * n.y - ay * n.x);
+            let bound = (-TOLERANCE_PX2 - at0) / slope;
             if slope > 0.0 {
-                lo = lo.max(-at0 / slope);
+                lo = lo.max(bound);
             } else if slope < 0.0 {
-                hi = hi.min(-at0 / slope);
-            } else if at0 < -FLAT_PX2 {
+                hi = hi.min(bound);
+            } else if at0 < -TOLERANCE_PX2 {
                 hi = f64::NEG_INFINITY;
             }
         }
-        if lo <= hi + 2.0 * WIDEN_PX {
-            let (lo, hi) = (lo - WIDEN_PX, hi + WIDEN_PX);
+        if lo <= hi {
             hull = Some(hull.map_or((lo, hi), |(a, b)| (a.min(lo), b.max(hi))));
         }
     }
@@ -823,9 +830,11 @@ mod tests {
     #[test]
     fn lengths_along_a_line_are_the_point_lengths_to_the_bit() {
         let (l, side) = tilted_plate_side(1.0);
-        let s_px: Vec<f64> = (0..96)
-            .map(|k| -12.0 + (k as f64 + 0.5) * 0.25)
-            .filter(|s| (-4.0..=1.0).contains(s) || (s * 4.0).round() as i64 % 8 == 0)
+        // The offsets of a profile (`transmission_along`).
+        let count = profile_len();
+        let s_px: Vec<f64> = (0..count)
+            .filter(|&k| (-4.0..=1.0).contains(&s_of(k)) || k % 8 == 0 || k + 1 == count)
+            .map(s_of)
             .collect();
         let centre = side.pixel;
         let mut lines = 0;
@@ -844,6 +853,32 @@ mod tests {
         }
         // Most lines cross the plate (those 300 px off lie outside the tiles altogether).
         assert!(lines >= 12, "{lines}");
+        // A small box that the profile crosses whole: the points outside its tiles lie on both
+        // sides of those inside.
+        let small = PathLengths::new(
+            &cuboid(Vector3::new(1.5, 1.5, 1.5)),
+            &Pose::from_parts(
+                Translation3::new(0.0, 0.0, -800.0),
+                UnitQuaternion::from_euler_angles(0.3, 0.2, 0.1),
+            ),
+            &scope(),
+        )
+        .expect("projects");
+        let middle = scope().image_mm_to_pixel(&Point2::new(0.0, 0.0));
+        for angle_deg in [0.0, 30.0, 90.0, 200.0] {
+            let a = f64::to_radians(angle_deg);
+            let n = Vector2::new(a.cos(), a.sin());
+            let along = small.lengths_along(&middle, &n, &s_px);
+            assert!(along.iter().any(|&v| v > 1.0), "{along:?}");
+            assert!(
+                along[0] == 0.0 && along[along.len() - 1] == 0.0,
+                "{along:?}"
+            );
+            for (s, got) in s_px.iter().zip(&along) {
+                let want = small.length_mm(&(middle + *s * n));
+                assert_eq!(got.to_bits(), want.to_bits(), "{n:?} s {s}");
+            }
+        }
         // Through a vertex of the projected mesh, where the nudged retrace decides.
         let corner = l.triangles[0].a;
         let n = Vector2::new(1.0, 0.0);
