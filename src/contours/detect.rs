@@ -484,13 +484,63 @@ pub fn detect_contours<'f>(
     params: &DetectorParams,
     predictions: &[Prediction],
 ) -> Result<ContourSet, ContourError> {
+    detect_contours_preparing(frame, scope, params, &[], predictions)
+}
+
+/// [`detect_contours_prepared`] with `prepared` and, prepared on the frame, `predictions`:
+/// their outlines first (they fix the region), then the frame's filtering beside the rest of
+/// their preparation (bands and rim offsets, ~60 % of it), three jobs on the cores rather
+/// than preparing first and filtering after. The same contours as preparing them with
+/// [`PreparedPrediction::new`] and detecting with all of them.
+pub fn detect_contours_preparing<'f>(
+    frame: impl Into<FrameRef<'f>>,
+    scope: &Fluoroscope,
+    params: &DetectorParams,
+    prepared: &[&PreparedPrediction],
+    predictions: &[Prediction],
+) -> Result<ContourSet, ContourError> {
     let frame: FrameRef<'f> = frame.into();
     check_frame(&frame, scope, params)?;
-    let prepared = prepare_predictions(predictions, scope, params)
+    if predictions.is_empty() {
+        return detect_banded(frame, scope, params, prepared, PARALLEL_MIN_PX);
+    }
+    check_prepared(prepared, params)?;
+    let outlines = on_own_threads(predictions, |p| Outline::render(p, scope, params))
         .into_iter()
         .collect::<Result<Vec<_>, _>>()?;
-    let prepared: Vec<&PreparedPrediction> = prepared.iter().collect();
-    detect_contours_prepared(frame, scope, params, &prepared)
+    let boxes: Vec<(Component, [f64; 4])> = prepared
+        .iter()
+        .map(|p| (p.component, p.bbox_px))
+        .chain(
+            predictions
+                .iter()
+                .zip(&outlines)
+                .map(|(p, o)| (p.component, o.bbox_px)),
+        )
+        .collect();
+    let roi_box = region_of(&frame, params, &boxes)?;
+    let jobs: Vec<(&Prediction, &Outline)> = predictions.iter().zip(&outlines).collect();
+    let (pass, made) = std::thread::scope(|s| {
+        let pass = s.spawn(|| FramePass::filter(&frame, params, roi_box, true, PARALLEL_MIN_PX));
+        let made = on_own_threads(&jobs, |(p, o)| o.prepare(p, scope, params));
+        (joined(pass), made)
+    });
+    let all: Vec<&PreparedPrediction> = prepared.iter().copied().chain(&made).collect();
+    detect_in(pass, &frame, scope, params, &all, PARALLEL_MIN_PX)
+}
+
+/// Refuses preparations made with other settings than the detection's.
+fn check_prepared(
+    prepared: &[&PreparedPrediction],
+    params: &DetectorParams,
+) -> Result<(), ContourError> {
+    match prepared.iter().find(|p| p.params != *params) {
+        Some(p) => Err(ContourError::Prediction {
+            component: p.component.name(),
+            why: "it was prepared with other detector settings".into(),
+        }),
+        None => Ok(()),
+    }
 }
 
 /// [`PreparedPrediction::new`] of every prediction, in order, each on its own core (~4–6 ms
@@ -586,159 +636,247 @@ fn detect_banded(
     parallel_min_px: usize,
 ) -> Result<ContourSet, ContourError> {
     check_frame(&frame, scope, params)?;
+    check_prepared(prepared, params)?;
+    let boxes: Vec<(Component, [f64; 4])> =
+        prepared.iter().map(|p| (p.component, p.bbox_px)).collect();
+    let roi_box = region_of(&frame, params, &boxes)?;
+    let pass = FramePass::filter(
+        &frame,
+        params,
+        roi_box,
+        !prepared.is_empty(),
+        parallel_min_px,
+    );
+    detect_in(pass, &frame, scope, params, prepared, parallel_min_px)
+}
+
+/// The region a detection filters (`[x0, x1, y0, y1]`): the whole frame without
+/// predictions, else the predicted silhouettes' boxes (`boxes`) padded by the band and the
+/// filter's reach.
+fn region_of(
+    frame: &FrameRef<'_>,
+    params: &DetectorParams,
+    boxes: &[(Component, [f64; 4])],
+) -> Result<[usize; 4], ContourError> {
     let (w, h) = (frame.width as usize, frame.height as usize);
-    if let Some(p) = prepared.iter().find(|p| p.params != *params) {
+    let Some(&(first, _)) = boxes.first() else {
+        return Ok([0, w, 0, h]);
+    };
+    let b = boxes.iter().fold(
+        [
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ],
+        |b, (_, p)| {
+            [
+                b[0].min(p[0]),
+                b[1].max(p[1]),
+                b[2].min(p[2]),
+                b[3].max(p[3]),
+            ]
+        },
+    );
+    let pad = params.band_px + filter_radius_px(params) as f64 + 2.0;
+    let roi_box = [
+        ((b[0] - pad).floor().max(0.0) as usize).min(w),
+        ((b[1] + pad).ceil().max(0.0) as usize).min(w),
+        ((b[2] - pad).floor().max(0.0) as usize).min(h),
+        ((b[3] + pad).ceil().max(0.0) as usize).min(h),
+    ];
+    if roi_box[1] < roi_box[0] + 8 || roi_box[3] < roi_box[2] + 8 {
         return Err(ContourError::Prediction {
-            component: p.component.name(),
-            why: "it was prepared with other detector settings".into(),
+            component: first.name(),
+            why: "the predicted silhouettes fall outside the image".into(),
         });
     }
-    let band = params.band_px;
-    let normal_cos = params.normal_tolerance_deg.to_radians().cos();
-    let radius = (3.0 * params.sigma_px).ceil() as usize + 2;
-    let mut roi_box = [0usize, w, 0, h];
-    if !prepared.is_empty() {
-        let b = prepared.iter().fold(
-            [
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-            ],
-            |b, p| {
-                [
-                    b[0].min(p.bbox_px[0]),
-                    b[1].max(p.bbox_px[1]),
-                    b[2].min(p.bbox_px[2]),
-                    b[3].max(p.bbox_px[3]),
-                ]
-            },
-        );
-        let pad = band + radius as f64 + 2.0;
-        roi_box = [
-            ((b[0] - pad).floor().max(0.0) as usize).min(w),
-            ((b[1] + pad).ceil().max(0.0) as usize).min(w),
-            ((b[2] - pad).floor().max(0.0) as usize).min(h),
-            ((b[3] + pad).ceil().max(0.0) as usize).min(h),
-        ];
-        if roi_box[1] < roi_box[0] + 8 || roi_box[3] < roi_box[2] + 8 {
-            return Err(ContourError::Prediction {
-                component: prepared[0].component.name(),
-                why: "the predicted silhouettes fall outside the image".into(),
-            });
-        }
-    }
+    Ok(roi_box)
+}
 
-    // 1. Linearise and 2. smooth over the region of interest.
-    let full = frame.max_value() as f64;
-    let inv_gamma = 1.0 / params.response_gamma;
-    let lut: Vec<f32> = (0..=frame.max_value() as u32)
-        .map(|v| {
-            let x = ((v as f64 - params.offset_dn).max(0.0) / full).min(1.0);
-            x.powf(inv_gamma) as f32
-        })
-        .collect();
-    let [x0, x1, y0, y1] = roi_box;
-    let roi_w = x1 - x0;
-    let roi_h = y1 - y0;
-    let mut linear = Roi {
-        x0,
-        y0,
-        w: roi_w,
-        h: roi_h,
-        data: Vec::with_capacity(roi_w * roi_h),
-    };
-    for j in y0..y1 {
-        linear.data.extend(
-            frame.pixels[j * w + x0..j * w + x1]
-                .iter()
-                .map(|&v| lut.get(v as usize).copied().unwrap_or(1.0)),
-        );
-    }
-    let smooth = gaussian(&linear, params.sigma_px, parallel_min_px);
+/// The reach of the detector's Gaussian and LoG (pixels): what the region is padded by, and
+/// the border margin at least.
+fn filter_radius_px(params: &DetectorParams) -> usize {
+    (3.0 * params.sigma_px).ceil() as usize + 2
+}
 
-    // LoG of the smoothed image; gradients only where needed.
-    let mut lap = vec![0.0f32; roi_w * roi_h];
-    for j in 1..roi_h.saturating_sub(1) {
-        let (up, row, down) = (
-            &smooth.data[(j - 1) * roi_w..j * roi_w],
-            &smooth.data[j * roi_w..(j + 1) * roi_w],
-            &smooth.data[(j + 1) * roi_w..(j + 2) * roi_w],
-        );
-        let out = &mut lap[j * roi_w..(j + 1) * roi_w];
-        for i in 1..roi_w - 1 {
-            out[i] = row[i - 1] + row[i + 1] + up[i] + down[i] - 4.0 * row[i];
+/// The frame's own filtering over a detection's region (steps 1–2 and the levels the tests
+/// compare with): it needs no prediction but the region, so a detection that prepares its
+/// predictions on the frame does it beside them ([`detect_contours`]).
+struct FramePass {
+    /// `[x0, x1, y0, y1]`.
+    roi_box: [usize; 4],
+    linear: Roi,
+    smooth: Roi,
+    lap: Vec<f32>,
+    gradient2: Vec<f32>,
+    threshold: f64,
+    bright_min: f64,
+    outside: OutsideField,
+    screen: MetalScreen,
+}
+
+impl FramePass {
+    /// Filters `roi_box` of `frame`; `with_predictions` decides the metal screen's ratio (the
+    /// guided crossings' where [`DetectorParams::guided_px`] is on).
+    fn filter(
+        frame: &FrameRef<'_>,
+        params: &DetectorParams,
+        roi_box: [usize; 4],
+        with_predictions: bool,
+        parallel_min_px: usize,
+    ) -> Self {
+        let (w, h) = (frame.width as usize, frame.height as usize);
+        // 1. Linearise and 2. smooth over the region of interest.
+        let full = frame.max_value() as f64;
+        let inv_gamma = 1.0 / params.response_gamma;
+        let lut: Vec<f32> = (0..=frame.max_value() as u32)
+            .map(|v| {
+                let x = ((v as f64 - params.offset_dn).max(0.0) / full).min(1.0);
+                x.powf(inv_gamma) as f32
+            })
+            .collect();
+        let [x0, x1, y0, y1] = roi_box;
+        let roi_w = x1 - x0;
+        let roi_h = y1 - y0;
+        let mut linear = Roi {
+            x0,
+            y0,
+            w: roi_w,
+            h: roi_h,
+            data: Vec::with_capacity(roi_w * roi_h),
+        };
+        for j in y0..y1 {
+            linear.data.extend(
+                frame.pixels[j * w + x0..j * w + x1]
+                    .iter()
+                    .map(|&v| lut.get(v as usize).copied().unwrap_or(1.0)),
+            );
         }
-    }
-    // Squared gradient magnitude of the smoothed image (central differences; 0 on the ROI's
-    // border): read twice per candidate crossing, and a whole pass over the region vectorises.
-    let mut gradient2 = vec![0.0f32; roi_w * roi_h];
-    for j in 1..roi_h.saturating_sub(1) {
-        let (up, row, down) = (
-            &smooth.data[(j - 1) * roi_w + 1..j * roi_w - 1],
-            &smooth.data[j * roi_w..(j + 1) * roi_w],
-            &smooth.data[(j + 1) * roi_w + 1..(j + 2) * roi_w - 1],
-        );
-        let out = &mut gradient2[j * roi_w + 1..(j + 1) * roi_w - 1];
-        for ((((o, &u), &d), &l), &r) in out
-            .iter_mut()
-            .zip(up)
-            .zip(down)
-            .zip(&row[..roi_w - 2])
-            .zip(&row[2..])
-        {
-            let gx = 0.5 * (r - l);
-            let gy = 0.5 * (d - u);
-            *o = gx * gx + gy * gy;
-        }
-    }
-    let grad_at = |i: usize, j: usize| -> f32 { gradient2[j * roi_w + i].sqrt() };
-    // Robust noise level of the gradient: its median over a sparse sample of the region
-    // (mostly background).
-    let mut sample: Vec<f32> = Vec::new();
-    for j in (1..roi_h.saturating_sub(1)).step_by(5) {
-        for i in (1 + j % 3..roi_w - 1).step_by(5) {
-            let g = grad_at(i, j);
-            if g > 0.0 {
-                sample.push(g);
+        let smooth = gaussian(&linear, params.sigma_px, parallel_min_px);
+
+        // LoG of the smoothed image; gradients only where needed.
+        let mut lap = vec![0.0f32; roi_w * roi_h];
+        for j in 1..roi_h.saturating_sub(1) {
+            let (up, row, down) = (
+                &smooth.data[(j - 1) * roi_w..j * roi_w],
+                &smooth.data[j * roi_w..(j + 1) * roi_w],
+                &smooth.data[(j + 1) * roi_w..(j + 2) * roi_w],
+            );
+            let out = &mut lap[j * roi_w..(j + 1) * roi_w];
+            for i in 1..roi_w - 1 {
+                out[i] = row[i - 1] + row[i + 1] + up[i] + down[i] - 4.0 * row[i];
             }
         }
-    }
-    let median = if sample.is_empty() {
-        0.0
-    } else {
-        let mid = sample.len() / 2;
-        *sample.select_nth_unstable_by(mid, f32::total_cmp).1
-    };
-    let threshold = (params.threshold_factor * median as f64).max(params.threshold_floor);
-    // Brightness levels of the region: metal (a low percentile) and typical (the median).
-    // The bright side of a silhouette edge is tissue, so it must clear the metal level by a
-    // good part of the way to the typical level: edges *inside* the metal (one thickness
-    // against another) fail this even though their contrast ratio is high.
-    let mut levels: Vec<f32> = smooth.data.iter().step_by(23).copied().collect();
-    let bright_min = if levels.is_empty() {
-        0.0
-    } else {
-        let n = levels.len();
-        let low = *levels.select_nth_unstable_by(n / 100, f32::total_cmp).1 as f64;
-        let mid = *levels.select_nth_unstable_by(n / 2, f32::total_cmp).1 as f64;
-        low + params.bright_fraction * (mid - low)
-    };
+        // Squared gradient magnitude of the smoothed image (central differences; 0 on the ROI's
+        // border): read twice per candidate crossing, and a whole pass over the region vectorises.
+        let mut gradient2 = vec![0.0f32; roi_w * roi_h];
+        for j in 1..roi_h.saturating_sub(1) {
+            let (up, row, down) = (
+                &smooth.data[(j - 1) * roi_w + 1..j * roi_w - 1],
+                &smooth.data[j * roi_w..(j + 1) * roi_w],
+                &smooth.data[(j + 1) * roi_w + 1..(j + 2) * roi_w - 1],
+            );
+            let out = &mut gradient2[j * roi_w + 1..(j + 1) * roi_w - 1];
+            for ((((o, &u), &d), &l), &r) in out
+                .iter_mut()
+                .zip(up)
+                .zip(down)
+                .zip(&row[..roi_w - 2])
+                .zip(&row[2..])
+            {
+                let gx = 0.5 * (r - l);
+                let gy = 0.5 * (d - u);
+                *o = gx * gx + gy * gy;
+            }
+        }
+        let grad_at = |i: usize, j: usize| -> f32 { gradient2[j * roi_w + i].sqrt() };
+        // Robust noise level of the gradient: its median over a sparse sample of the region
+        // (mostly background).
+        let mut sample: Vec<f32> = Vec::new();
+        for j in (1..roi_h.saturating_sub(1)).step_by(5) {
+            for i in (1 + j % 3..roi_w - 1).step_by(5) {
+                let g = grad_at(i, j);
+                if g > 0.0 {
+                    sample.push(g);
+                }
+            }
+        }
+        let median = if sample.is_empty() {
+            0.0
+        } else {
+            let mid = sample.len() / 2;
+            *sample.select_nth_unstable_by(mid, f32::total_cmp).1
+        };
+        let threshold = (params.threshold_factor * median as f64).max(params.threshold_floor);
+        // Brightness levels of the region: metal (a low percentile) and typical (the median).
+        // The bright side of a silhouette edge is tissue, so it must clear the metal level by a
+        // good part of the way to the typical level: edges *inside* the metal (one thickness
+        // against another) fail this even though their contrast ratio is high.
+        let mut levels: Vec<f32> = smooth.data.iter().step_by(23).copied().collect();
+        let bright_min = if levels.is_empty() {
+            0.0
+        } else {
+            let n = levels.len();
+            let low = *levels.select_nth_unstable_by(n / 100, f32::total_cmp).1 as f64;
+            let mid = *levels.select_nth_unstable_by(n / 2, f32::total_cmp).1 as f64;
+            low + params.bright_fraction * (mid - low)
+        };
 
-    // 5. Border-connected dark regions (field stop, shutters) on a coarse grid.
-    let outside = OutsideField::find(&smooth, w, h);
-    // With predictions the guided crossings pass the metal test at their own ratio.
+        // 5. Border-connected dark regions (field stop, shutters) on a coarse grid.
+        let outside = OutsideField::find(&smooth, w, h);
+        // With predictions the guided crossings pass the metal test at their own ratio.
+        let screen_ratio = if params.guided_px > 0.0 && with_predictions {
+            params.guided_metal_ratio.max(params.metal_ratio)
+        } else {
+            params.metal_ratio
+        };
+        let screen = MetalScreen::new(&smooth, params.side_px, screen_ratio);
+        Self {
+            roi_box,
+            linear,
+            smooth,
+            lap,
+            gradient2,
+            threshold,
+            bright_min,
+            outside,
+            screen,
+        }
+    }
+}
+
+/// Steps 3–7 of a detection on its filtered frame: crossings, tests, chains, the bands of
+/// `prepared` and the assignment.
+fn detect_in(
+    pass: FramePass,
+    frame: &FrameRef<'_>,
+    scope: &Fluoroscope,
+    params: &DetectorParams,
+    prepared: &[&PreparedPrediction],
+    parallel_min_px: usize,
+) -> Result<ContourSet, ContourError> {
+    let (w, h) = (frame.width as usize, frame.height as usize);
+    let FramePass {
+        roi_box: [x0, x1, y0, y1],
+        linear,
+        smooth,
+        lap,
+        gradient2,
+        threshold,
+        bright_min,
+        outside,
+        screen,
+    } = pass;
+    let (roi_w, roi_h) = (x1 - x0, y1 - y0);
+    let band = params.band_px;
+    let normal_cos = params.normal_tolerance_deg.to_radians().cos();
+    let radius = filter_radius_px(params);
     let guide: &[&PreparedPrediction] = if params.guided_px > 0.0 {
         prepared
     } else {
         &[]
     };
-    let screen_ratio = if guide.is_empty() {
-        params.metal_ratio
-    } else {
-        params.guided_metal_ratio.max(params.metal_ratio)
-    };
-    let screen = MetalScreen::new(&smooth, params.side_px, screen_ratio);
     // 7 (first part). With predictions, only crossings near a predicted boundary can be kept:
     // a mask of the band spares the metal and border tests (a dozen interpolated samples per
     // crossing) the rest of the region, where most crossings are background noise.
@@ -1222,10 +1360,16 @@ pub struct PreparedPrediction {
     rim: Option<RimTable>,
 }
 
-impl PreparedPrediction {
-    /// Renders the predicted silhouette and prepares its band and rim offsets for detections
-    /// with `params` on frames of `scope`.
-    pub fn new(
+/// The first part of a [`PreparedPrediction`]: the predicted silhouette's sub-pixel boundary
+/// and its box, which fix the detection's region ([`region_of`]).
+struct Outline {
+    boundary: Vec<ContourPoint>,
+    /// `[x_min, x_max, y_min, y_max]` (pixels).
+    bbox_px: [f64; 4],
+}
+
+impl Outline {
+    fn render(
         prediction: &Prediction,
         scope: &Fluoroscope,
         params: &DetectorParams,
@@ -1253,12 +1397,25 @@ impl PreparedPrediction {
                 ]
             },
         );
-        let (band_region, band) = band_mask(&boundary, bbox_px, scope, params.band_px);
+        Ok(Self { boundary, bbox_px })
+    }
+
+    /// The rest of the preparation of `prediction`, whose outline this is: its band, rim
+    /// offsets and binned boundary.
+    fn prepare(
+        &self,
+        prediction: &Prediction,
+        scope: &Fluoroscope,
+        params: &DetectorParams,
+    ) -> PreparedPrediction {
+        let Self { boundary, bbox_px } = self;
+        let bbox_px = *bbox_px;
+        let (band_region, band) = band_mask(boundary, bbox_px, scope, params.band_px);
         let rim = params
             .rim_correction
-            .then(|| RimTable::new(prediction, &boundary, params, scope))
+            .then(|| RimTable::new(prediction, boundary, params, scope))
             .flatten();
-        Ok(Self {
+        PreparedPrediction {
             component: prediction.component,
             camera_from_model: prediction.camera_from_model,
             params: *params,
@@ -1278,7 +1435,19 @@ impl PreparedPrediction {
             band_region,
             band,
             rim,
-        })
+        }
+    }
+}
+
+impl PreparedPrediction {
+    /// Renders the predicted silhouette and prepares its band and rim offsets for detections
+    /// with `params` on frames of `scope`.
+    pub fn new(
+        prediction: &Prediction,
+        scope: &Fluoroscope,
+        params: &DetectorParams,
+    ) -> Result<Self, ContourError> {
+        Ok(Outline::render(prediction, scope, params)?.prepare(prediction, scope, params))
     }
 
     /// The component.
@@ -1989,10 +2158,10 @@ impl PointBins {
     }
 
     /// Calls `f` with the index of every point in the cells that the square of half-side
-    /// `radius` around `p` touches: each point within `radius` of `p`, and some farther. With
+    /// `radius_px` around `p` touches: each point within `radius_px` of `p`, and some farther. With
     /// a radius of half a cell, 4 cells rather than [`for_each_near`](Self::for_each_near)'s
     /// 9 (the internal-edge test's ~9 queries a point were a sixth of a band detection).
-    fn for_each_within_px(&self, p: &Point2<f64>, radius: f64, mut f: impl FnMut(usize)) {
+    fn for_each_within_px(&self, p: &Point2<f64>, radius_px: f64, mut f: impl FnMut(usize)) {
         let cell_range = |lo: f64, hi: f64, origin: f64, n: usize| {
             let first = ((lo - origin) / self.cell).floor();
             let last = ((hi - origin) / self.cell).floor();
@@ -2001,8 +2170,8 @@ impl PointBins {
             }
             (first.max(0.0) as usize)..((last as usize).min(n - 1) + 1)
         };
-        let ys = cell_range(p.y - radius, p.y + radius, self.origin.y, self.rows);
-        let xs = cell_range(p.x - radius, p.x + radius, self.origin.x, self.cols);
+        let ys = cell_range(p.y - radius_px, p.y + radius_px, self.origin.y, self.rows);
+        let xs = cell_range(p.x - radius_px, p.x + radius_px, self.origin.x, self.cols);
         for y in ys {
             for x in xs.clone() {
                 let c = y * self.cols + x;
@@ -2149,6 +2318,68 @@ mod tests {
             .collect()
     }
 
+    /// Preparing on the frame, beside its filtering, finds what preparing first does, whichever
+    /// of the predictions were prepared before.
+    #[test]
+    fn preparing_beside_the_filtering_finds_the_same_points() {
+        let (frame, mesh, pose) = box_frame(true);
+        let predictions = [
+            Prediction {
+                component: Component::Femoral,
+                mesh: &mesh,
+                camera_from_model: pose,
+            },
+            Prediction {
+                component: Component::Tibial,
+                mesh: &mesh,
+                camera_from_model: Pose::translation(9.0, 30.0, 0.0) * pose,
+            },
+        ];
+        let p = params();
+        let [f, t] =
+            [0, 1].map(|i| PreparedPrediction::new(&predictions[i], &scope(), &p).unwrap());
+        let key = |set: &ContourSet| -> (DetectionStats, Vec<[u64; 4]>) {
+            let points = set
+                .femoral
+                .iter()
+                .chain(&set.tibial)
+                .map(|q| [q.pixel.x, q.pixel.y, q.normal_px.y, q.strength].map(f64::to_bits))
+                .collect();
+            (set.stats, points)
+        };
+        let first = key(&detect_contours_prepared(&frame, &scope(), &p, &[&f, &t]).unwrap());
+        assert!(first.0.accepted > 100, "{:?}", first.0);
+        let beside = [
+            detect_contours(&frame, &scope(), &p, &predictions).unwrap(),
+            detect_contours_preparing(&frame, &scope(), &p, &[&f], &predictions[1..]).unwrap(),
+            detect_contours_preparing(&frame, &scope(), &p, &[&t], &predictions[..1]).unwrap(),
+            detect_contours_preparing(&frame, &scope(), &p, &[&f, &t], &[]).unwrap(),
+        ];
+        for (k, set) in beside.iter().enumerate() {
+            assert_eq!(key(set), first, "case {k}");
+        }
+        // A prediction off the image is named; so is one prepared with other settings.
+        let off = Prediction {
+            camera_from_model: Pose::translation(400.0, 0.0, 0.0) * pose,
+            ..predictions[1]
+        };
+        match detect_contours_preparing(&frame, &scope(), &p, &[&f], &[off]) {
+            Err(ContourError::Prediction { component, .. }) => assert_eq!(component, "tibial"),
+            other => panic!("{other:?}"),
+        }
+        let wider = DetectorParams {
+            band_px: p.band_px + 1.0,
+            ..p
+        };
+        match detect_contours_preparing(&frame, &scope(), &wider, &[&f], &predictions[1..]) {
+            Err(ContourError::Prediction { component, why }) => {
+                assert_eq!(component, "femoral");
+                assert!(why.contains("other detector settings"), "{why}");
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
     /// Splitting the region into two bands of rows on two cores changes nothing.
     #[test]
     fn two_cores_find_the_same_points_as_one() {
@@ -2233,9 +2464,6 @@ mod tests {
         assert!(mean.abs() < 0.05 && rms < 0.15, "bias {mean}, rms {rms}");
     }
 
-    /// The band of two predictions, each prepared on its own and marked into one mask, is
-    /// the band of both boundaries together: every cell within `band_px + 2` of a boundary
-    /// cell (Euclidean, with the chamfer metric's 8 % excess) is in it, none beyond.
     #[test]
     fn a_radius_query_visits_every_point_within_the_radius() {
         let mut rng = Rng::seed_from_u64(7);
@@ -2264,6 +2492,9 @@ mod tests {
         assert!(none);
     }
 
+    /// The band of two predictions, each prepared on its own and marked into one mask, is
+    /// the band of both boundaries together: every cell within `band_px + 2` of a boundary
+    /// cell (Euclidean, with the chamfer metric's 8 % excess) is in it, none beyond.
     #[test]
     fn prepared_bands_mark_the_cells_near_either_boundary() {
         let (_, mesh, pose) = box_frame(false);

@@ -6,7 +6,8 @@ use nalgebra::Vector2;
 use crate::contours::ContourPoint;
 use crate::contours::detect::{
     ContourError, ContourSet, DetectorParams, Prediction, PreparedPrediction, detect_contours,
-    detect_contours_prepared, prepare_predictions, prepare_predictions_in_background,
+    detect_contours_prepared, detect_contours_preparing, prepare_predictions,
+    prepare_predictions_in_background,
 };
 use crate::contours::support::{OutlineEdges, ShiftFit, ShiftPeak};
 use crate::imaging::{Fluoroscope, FrameRef};
@@ -438,6 +439,19 @@ impl ContourStage {
             .zip(&parts)
             .filter_map(|(p, part)| part.is_none().then_some(p))
             .collect();
+        // Starts prepared now are prepared beside the frame's filtering. Where one cannot be
+        // used, the detection is made again below, without it.
+        if !missing.is_empty() {
+            let have: Vec<&PreparedPrediction> = parts
+                .iter()
+                .flatten()
+                .filter_map(|p| p.as_ref().ok())
+                .collect();
+            match detect_contours_preparing(view, &self.scope, params, &have, &missing) {
+                Err(ContourError::Prediction { .. }) => {}
+                done => return done,
+            }
+        }
         let mut made = prepare_predictions(&missing, &self.scope, params).into_iter();
         let parts: Vec<Result<PreparedPrediction, ContourError>> = parts
             .iter_mut()
