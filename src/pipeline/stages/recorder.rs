@@ -36,6 +36,8 @@ struct Pending {
     skipped: Option<String>,
     /// Where an intact frame came from (its file, for image sequences).
     source: Option<String>,
+    /// Whether its raw frame's header arrived (once is enough).
+    raw_seen: bool,
     contour_pixels: [Vec<Point2<f64>>; 2],
     conventional: [Option<PoseHeader>; 2],
     refined: [Option<PoseHeader>; 2],
@@ -162,9 +164,15 @@ impl RecorderStage {
             self.raw_ended = true;
             return Ok(());
         }
-        if !self.is_new(h.frame_index) || self.pending.contains_key(&h.frame_index) {
+        if !self.is_new(h.frame_index) {
             return Ok(());
         }
+        // Results that came first (a restarted recorder's) leave the rest to the raw frame.
+        let p = self.pending.entry(h.frame_index).or_default();
+        if p.raw_seen {
+            return Ok(());
+        }
+        p.raw_seen = true;
         let truth = match (
             h.has_truth,
             h.truth_femoral.to_pose(),
@@ -175,7 +183,6 @@ impl RecorderStage {
             _ => None,
         };
         let keep = (h.status() == Status::Ok && !pixels.is_empty()) || truth.is_some();
-        let p = self.pending.entry(h.frame_index).or_default();
         if keep {
             p.raw = Some(RawFrame {
                 width: h.width,
@@ -551,7 +558,8 @@ mod tests {
 
     use super::*;
     use crate::kinematics::{ImplantFrames, Side};
-    use crate::pipeline::messages::PoseWire;
+    use crate::model::Component;
+    use crate::pipeline::messages::{PoseWire, Reason};
     use crate::recording::track::TrackSessionInfo;
     use crate::synthetic::world::{SynthSettings, SyntheticWorld};
 
@@ -583,6 +591,58 @@ mod tests {
                 )
             })
             .collect()
+    }
+
+    /// A frame's raw header that arrives after its first results still gives the frame its
+    /// source and truth; a second copy of it changes nothing.
+    #[test]
+    fn a_raw_frame_after_its_results_still_counts() -> Result<(), Box<dyn std::error::Error>> {
+        let world = SynthSettings {
+            frames: 2,
+            anatomy: false,
+            ..SynthSettings::default()
+        };
+        let world = SyntheticWorld::new(world)?;
+        let dir = tempfile::tempdir()?;
+        let path = dir.path().join("late-raw.mcap");
+        let info = TrackSessionInfo {
+            scope: world.renderer().scope(),
+            distortion: None,
+            femoral_mesh: world.femoral_mesh(),
+            tibial_mesh: world.tibial_mesh(),
+            side: Side::Right,
+            implant_frames: ImplantFrames::default(),
+            config_toml: "",
+            source: "synthetic",
+            metadata: BTreeMap::new(),
+            start_time_ns: 0,
+            annotate_outlines: false,
+        };
+        let knee = KneeJoint::in_model_frames(Side::Right);
+        let mut r = RecorderStage::new(TrackWriter::create(&path, &info)?, knee, None);
+        let truth = world.truth()[0];
+        let raw = |source: &str| FrameHeader {
+            frame_index: 0,
+            capture_time_ns: world.capture_time_ns(0),
+            status: Status::Ok as u32,
+            has_truth: 1,
+            truth_femoral: PoseWire::from(&truth.camera_from_femoral),
+            truth_tibial: PoseWire::from(&truth.camera_from_tibial),
+            reason: Reason::new(source),
+            ..Default::default()
+        };
+        r.refined(&refined(&world, 0, 0));
+        r.raw_frame(&raw("/lab/f0.tif"), &[])?;
+        r.raw_frame(&raw("/lab/other.tif"), &[])?;
+        r.refined(&refined(&world, 0, 1));
+        r.write_completed()?;
+        r.finish_pending()?;
+        let recording = crate::recording::track::TrackedRecording::open(&path)?;
+        let frames = recording.frames()?;
+        assert_eq!(frames.len(), 1);
+        assert_eq!(frames[0].diagnostics.source.as_deref(), Some("/lab/f0.tif"));
+        assert_eq!(recording.ground_truth(Component::Femoral)?.len(), 1);
+        Ok(())
     }
 
     /// A restarted recorder's running totals go on from the salvaged file's, count the
