@@ -46,8 +46,8 @@ pub struct ContourCheckArgs {
     #[arg(long, default_value_t = 0.0)]
     pub guided_px: f64,
     /// Time each detection this many times on its frame (all the times enter the medians).
-    #[arg(long, default_value_t = 1)]
-    pub repeats: usize,
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    pub repeats: u32,
     /// Also write every accepted point of the predicted bands (with its signed distance to
     /// the true boundary) and every true boundary point not found, one per row.
     #[arg(long)]
@@ -65,7 +65,7 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
         profile_fit: args.profile_fit,
         prediction_error: args.prediction_error,
         guided_px: args.guided_px,
-        repeats: args.repeats,
+        repeats: args.repeats as usize,
     };
     let report = contour_check::contour_check(&options, points.as_mut(), || bar.inc(1))?;
     bar.finish_and_clear();

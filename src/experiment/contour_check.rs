@@ -87,6 +87,8 @@ pub struct Condition {
 pub struct ContourCheckReport {
     /// Frames evaluated per condition.
     pub frames: usize,
+    /// Times each detection was timed on its frame ([`CheckOptions::repeats`]).
+    pub repeats: usize,
     /// Detector settings used.
     pub params: DetectorParams,
     /// Results.
@@ -316,7 +318,7 @@ pub fn contour_check(
                 let sil = Silhouette::render(p.mesh, &pose, &scope)?;
                 truth_points.push(sil.contour_points(&scope, ContourPrecision::Subpixel));
             }
-            let repeats = options.repeats.max(1);
+            let repeats = options.repeats;
             let banded = timed(repeats, &mut band_ms, || {
                 detect_contours(&frame, &scope, &params, &predictions)
             })?;
@@ -372,6 +374,7 @@ pub fn contour_check(
     }
     Ok(ContourCheckReport {
         frames: frames.div_ceil(every.max(1)),
+        repeats: options.repeats.max(1),
         params,
         conditions,
     })
