@@ -252,7 +252,7 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
     );
     let rec = TrackedRecording::open(&f.path("threads.mcap")).expect("recording opens");
     assert_eq!(rec.frames().unwrap().len(), FRAMES);
-    // `export` reads the same lab files back out of the recording (it knows no file names).
+    // `export` reads the same lab files back out of the recording, file names included.
     let threads_mcap = f.path("threads.mcap");
     ok(
         fluorotrack(

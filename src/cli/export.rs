@@ -15,8 +15,8 @@ pub struct ExportArgs {
     /// A tracked recording.
     pub file: PathBuf,
     /// Write `femoral.jts`, `tibial.jts` (`JT_EULER_312`, one row per frame, `NOT_OPTIMIZED`
-    /// where there is no refined pose), `kinematics.csv` and `fits.csv` (per frame: RMSD,
-    /// iterations, points, start, why a fit failed, latency) here.
+    /// where there is no refined pose), `kinematics.csv` and `fits.csv` (per frame: its file,
+    /// RMSD, iterations, points, start, why a fit failed, latency) here.
     #[arg(long)]
     pub out_dir: PathBuf,
     /// Replace files of those names in the directory.

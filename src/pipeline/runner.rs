@@ -309,7 +309,7 @@ pub fn run_capture(
                     && f.frame.pixels.len() == h.sample_count();
                 if !fits {
                     h.status = Status::Skipped as u32;
-                    h.reason = Reason::new(&format!(
+                    h.reason = Reason::keeping_end(&format!(
                         "{}: {}×{} pixels, the session's frames are {width}×{height}",
                         f.source, f.frame.width, f.frame.height
                     ));

@@ -38,10 +38,10 @@ pub struct LabFiles {
     ///
     /// [`FrameDiagnostics::source`]: crate::recording::track::FrameDiagnostics::source
     pub kinematics_csv: String,
-    /// `fits.csv`: per frame its file (as in `kinematics.csv`), capture time (ns as recorded, and seconds since the first
-    /// recorded frame) and latency, and per component the RMSD of the
-    /// refined and conventional fits, LM iterations, points used and assigned, where the start
-    /// came from and why there is no pose.
+    /// `fits.csv`: per frame its file (as in `kinematics.csv`), capture time (ns as recorded,
+    /// and seconds since the first recorded frame) and latency, and per component the RMSD
+    /// of the refined and conventional fits, LM iterations, points used and assigned, where
+    /// the start came from and why there is no pose.
     pub fits_csv: String,
     /// Rows in each file (frames 0 to the last recorded one).
     pub rows: usize,

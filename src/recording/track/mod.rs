@@ -189,8 +189,11 @@ pub struct FrameDiagnostics {
     /// `None`.
     pub note: Option<String>,
     /// Where the frame came from, as its capture adapter names it: the file's path for
-    /// image sequences and watched folders, `synthetic frame 12`, `mcap:IN.mcap#12`. `None`
-    /// for a skipped frame (its note names it) and in recordings made before it was kept.
+    /// image sequences and watched folders, `synthetic frame 12`, `mcap:IN.mcap#12` (a
+    /// replay names the recording, not the files it was made from); a path of more than 200
+    /// bytes keeps its end after a "…". `None` for a skipped frame (the components' failure
+    /// names it), for a frame whose raw frame went to a recorder that died, and in
+    /// recordings made before the source was kept.
     pub source: Option<String>,
 }
 
