@@ -279,6 +279,57 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
         csv,
         "kinematics.csv: exported and tracked differ"
     );
+    // A replay of the recording keeps the frames' files too (tracked without the distortion
+    // correction, which needs the bead-grid frame the recording does not keep: the file
+    // column is what is compared).
+    let replay_config = f.path("replay.toml");
+    let synthetic = std::fs::read_to_string(f.path("synthetic.toml")).unwrap();
+    let starts = format!(
+        "\n[initial]\nfemoral_jts = {:?}\ntibial_jts = {:?}\n",
+        f.path("init_fem.jts"),
+        f.path("init_tib.jts")
+    );
+    std::fs::write(
+        &replay_config,
+        synthetic.replace("distortion = \"grid\"", "distortion = \"none\"") + &starts,
+    )
+    .unwrap();
+    let replayed = f.path("replayed.mcap");
+    ok(
+        fluorotrack(
+            f.dir.path(),
+            &[
+                "replay",
+                threads_mcap.to_str().unwrap(),
+                "--out",
+                replayed.to_str().unwrap(),
+                "--config",
+                replay_config.to_str().unwrap(),
+                "--in-process",
+            ],
+        ),
+        "replay",
+    );
+    ok(
+        fluorotrack(
+            f.dir.path(),
+            &[
+                "export",
+                replayed.to_str().unwrap(),
+                "--out-dir",
+                f.path("replay-exported").to_str().unwrap(),
+            ],
+        ),
+        "export of the replay",
+    );
+    let file_column = |text: &str| -> Vec<String> {
+        text.lines()
+            .map(|l| l.split(',').nth(1).unwrap_or("").to_owned())
+            .collect()
+    };
+    let replay_csv = std::fs::read_to_string(f.path("replay-exported/kinematics.csv")).unwrap();
+    assert_eq!(file_column(&replay_csv), file_column(&csv), "{replay_csv}");
+    assert_eq!(file_column(&csv)[1], "frame_0000.tif", "{csv}");
 
     // --implant-frames: the tibial origin 5 mm up its proximal axis leaves the poses alone and
     // reads 5 mm less distraction, every other column as before.

@@ -28,6 +28,8 @@ pub(super) struct RecordingSource {
     path: PathBuf,
     frames: Receiver<Result<TimedFrame, RecordingError>>,
     truth: HashMap<u64, FrameTruth>,
+    /// The sources a tracked recording gives its frames, by log time (their files).
+    sources: HashMap<u64, String>,
     pacing: Pacing,
     options: OpenOptions,
     shape: ShapeCheck,
@@ -58,6 +60,15 @@ impl RecordingSource {
             });
         }
         let truth = ground_truth(&session)?;
+        // Only names: a recording whose results cannot be read still replays its frames.
+        let sources =
+            crate::recording::track::recorded_sources(session.reader()).unwrap_or_else(|e| {
+                tracing::warn!(
+                    "{}: the frames' recorded sources are not used: {e}",
+                    path.display()
+                );
+                HashMap::new()
+            });
         let context = recording_context(&session, count)?;
         let description = format!(
             "mcap: {}#{topic} ({count} frames, {})",
@@ -96,6 +107,7 @@ impl RecordingSource {
             path: path.to_path_buf(),
             frames: rx,
             truth,
+            sources,
             pacing,
             options,
             shape: ShapeCheck::default()
@@ -180,6 +192,11 @@ impl FrameSource for RecordingSource {
                 return Ok(None);
             }
         }
+        // A frame of a tracked recording keeps the source it was recorded with (its file).
+        let source = match self.sources.get(&timed.log_time_ns) {
+            Some(recorded) => recorded.clone(),
+            None => source,
+        };
         Ok(Some(CaptureItem::Frame(CapturedFrame {
             frame_index: k,
             capture_time_ns: timed.log_time_ns,

@@ -60,6 +60,7 @@ pub use export::{LabFiles, NOT_RECORDED};
 pub use outline::{OUTLINE_POINT_BUDGET, projected_outline};
 pub use read::{
     RecordedComponent, RecordedFrame, TrackedRecording, recorded_implant_frames, recorded_side,
+    recorded_sources,
 };
 pub use salvage::ResumeReport;
 
@@ -189,8 +190,8 @@ pub struct FrameDiagnostics {
     /// `None`.
     pub note: Option<String>,
     /// Where the frame came from, as its capture adapter names it: the file's path for
-    /// image sequences and watched folders, `synthetic frame 12`, `mcap:IN.mcap#12` (a
-    /// replay names the recording, not the files it was made from); a path of more than 200
+    /// image sequences and watched folders, `synthetic frame 12`; a replay keeps the source
+    /// its recording gives the frame, else names it `mcap:IN.mcap#12`; a path of more than 200
     /// bytes keeps its end after a "…". `None` for a skipped frame (the components' failure
     /// names it), for a frame whose raw frame went to a recorder that died, and in
     /// recordings made before the source was kept.

@@ -349,6 +349,31 @@ pub fn recorded_side(reader: &SessionReader) -> Result<Option<Side>, RecordingEr
     })
 }
 
+/// Each tracked frame's source by capture time ([`FrameDiagnostics::source`]), where the
+/// recording keeps one: none for a recording without `/diagnostics` (synthetic frames).
+pub fn recorded_sources(reader: &SessionReader) -> Result<HashMap<u64, String>, RecordingError> {
+    let has_diagnostics = reader
+        .topics()
+        .iter()
+        .any(|t| t.topic == topics::DIAGNOSTICS && t.message_count > 0);
+    if !has_diagnostics {
+        return Ok(HashMap::new());
+    }
+    let batch = reader.read_topics(&[topics::DIAGNOSTICS])?;
+    let diagnostics = reader.decode_batch(
+        &batch,
+        topics::DIAGNOSTICS,
+        DIAGNOSTICS_SCHEMA,
+        |wire, _, data| decode_protobuf::<DiagnosticsMessage>(wire, data),
+    )?;
+    let mut sources = HashMap::new();
+    for d in diagnostics.into_iter().filter(|d| !d.source.is_empty()) {
+        // The first frame at an instant is the one a replay tracks (see `frames`).
+        sources.entry(d.capture_time_ns).or_insert(d.source);
+    }
+    Ok(sources)
+}
+
 /// The implant frames in a recording's `fluorotrack.track` metadata, if it has them.
 pub fn recorded_implant_frames(
     reader: &SessionReader,
