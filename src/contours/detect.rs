@@ -2271,6 +2271,17 @@ mod tests {
         (frame, mesh, pose)
     }
 
+    /// `mesh` predicted as the femoral component at `femoral` and the tibial at `tibial`.
+    fn box_pair(mesh: &TriMesh, femoral: Pose, tibial: Pose) -> [Prediction<'_>; 2] {
+        [(Component::Femoral, femoral), (Component::Tibial, tibial)].map(
+            |(component, camera_from_model)| Prediction {
+                component,
+                mesh,
+                camera_from_model,
+            },
+        )
+    }
+
     /// A 12-bit frame linear in transmission: `value(col, row)` plus noise of 0.002, times
     /// `full` counts.
     fn linear_frame(
@@ -2323,18 +2334,7 @@ mod tests {
     #[test]
     fn preparing_beside_the_filtering_finds_the_same_points() {
         let (frame, mesh, pose) = box_frame(true);
-        let predictions = [
-            Prediction {
-                component: Component::Femoral,
-                mesh: &mesh,
-                camera_from_model: pose,
-            },
-            Prediction {
-                component: Component::Tibial,
-                mesh: &mesh,
-                camera_from_model: Pose::translation(9.0, 30.0, 0.0) * pose,
-            },
-        ];
+        let predictions = box_pair(&mesh, pose, Pose::translation(9.0, 30.0, 0.0) * pose);
         let p = params();
         let [f, t] =
             [0, 1].map(|i| PreparedPrediction::new(&predictions[i], &scope(), &p).unwrap());
@@ -2638,18 +2638,7 @@ mod tests {
         // Two "components": the same box predicted 3 px apart would overlap everywhere; a
         // second box far away gets nothing.
         let far = Pose::translation(-60.0, 40.0, -850.0) * Pose::identity();
-        let predictions = [
-            Prediction {
-                component: Component::Femoral,
-                mesh: &mesh,
-                camera_from_model: pose,
-            },
-            Prediction {
-                component: Component::Tibial,
-                mesh: &mesh,
-                camera_from_model: far,
-            },
-        ];
+        let predictions = box_pair(&mesh, pose, far);
         let set = detect_contours(&frame, &scope(), &params(), &predictions).unwrap();
         assert!(set.femoral.len() > 300, "{:?}", set.stats);
         assert!(set.tibial.is_empty() && set.unassigned.is_empty());

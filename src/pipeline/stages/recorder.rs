@@ -578,6 +578,23 @@ mod tests {
         }
     }
 
+    /// A synthetic right knee's session, as the recorder's tests write it.
+    fn session_info(world: &SyntheticWorld) -> TrackSessionInfo<'_> {
+        TrackSessionInfo {
+            scope: world.renderer().scope(),
+            distortion: None,
+            femoral_mesh: world.femoral_mesh(),
+            tibial_mesh: world.tibial_mesh(),
+            side: Side::Right,
+            implant_frames: ImplantFrames::default(),
+            config_toml: "",
+            source: "synthetic",
+            metadata: BTreeMap::new(),
+            start_time_ns: 0,
+            annotate_outlines: false,
+        }
+    }
+
     /// Frame index, frames recorded, tracked and lost of each progress message.
     fn totals_of(progress: &[ProgressHeader]) -> Vec<(u64, u64, u64, u64)> {
         progress
@@ -605,19 +622,7 @@ mod tests {
         let world = SyntheticWorld::new(world)?;
         let dir = tempfile::tempdir()?;
         let path = dir.path().join("late-raw.mcap");
-        let info = TrackSessionInfo {
-            scope: world.renderer().scope(),
-            distortion: None,
-            femoral_mesh: world.femoral_mesh(),
-            tibial_mesh: world.tibial_mesh(),
-            side: Side::Right,
-            implant_frames: ImplantFrames::default(),
-            config_toml: "",
-            source: "synthetic",
-            metadata: BTreeMap::new(),
-            start_time_ns: 0,
-            annotate_outlines: false,
-        };
+        let info = session_info(&world);
         let knee = KneeJoint::in_model_frames(Side::Right);
         let mut r = RecorderStage::new(TrackWriter::create(&path, &info)?, knee, None);
         let truth = world.truth()[0];
@@ -658,19 +663,7 @@ mod tests {
         })?;
         let dir = tempfile::tempdir()?;
         let path = dir.path().join("resumed.mcap");
-        let info = TrackSessionInfo {
-            scope: world.renderer().scope(),
-            distortion: None,
-            femoral_mesh: world.femoral_mesh(),
-            tibial_mesh: world.tibial_mesh(),
-            side: Side::Right,
-            implant_frames: ImplantFrames::default(),
-            config_toml: "",
-            source: "synthetic",
-            metadata: BTreeMap::new(),
-            start_time_ns: 0,
-            annotate_outlines: false,
-        };
+        let info = session_info(&world);
         // Frame 1 is in the file, written as lost.
         let salvaged = ResumeReport {
             frame_indices: [0, 1, 2].into(),
