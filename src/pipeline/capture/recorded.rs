@@ -17,7 +17,9 @@ use crate::pipeline::capture::{
     CaptureError, CaptureItem, CapturedFrame, FrameSource, FrameTruth, GridShot, OpenOptions,
     Pacing, ShapeCheck, SourceContext, sleep_until,
 };
-use crate::recording::{RecordedSession, RecordingError, TimedFrame, names, poses_by_time, topics};
+use crate::recording::{
+    RecordedSession, RecordingError, TimedFrame, TimedPose, names, poses_by_time, topics,
+};
 
 /// Longest pause a paced replay makes between two frames (5 s): a recording paused that long
 /// or a corrupt timestamp (one frame 1000 s off) would otherwise hold the replay as long.
@@ -59,16 +61,9 @@ impl RecordingSource {
                 detail: format!("topic {topic} has no messages"),
             });
         }
-        let truth = ground_truth(&session)?;
-        // Only names: a recording whose results cannot be read still replays its frames.
-        let sources =
-            crate::recording::track::recorded_sources(session.reader()).unwrap_or_else(|e| {
-                tracing::warn!(
-                    "{}: the frames' recorded sources are not used: {e}",
-                    path.display()
-                );
-                HashMap::new()
-            });
+        let carried = crate::recording::track::carried_over(session.reader())?;
+        let truth = ground_truth(carried.truth);
+        let sources = carried.sources;
         let context = recording_context(&session, count)?;
         let description = format!(
             "mcap: {}#{topic} ({count} frames, {})",
@@ -221,9 +216,9 @@ impl FrameSource for RecordingSource {
 }
 
 /// Both components' truth by log time (only instants where both are recorded).
-fn ground_truth(session: &RecordedSession) -> Result<HashMap<u64, FrameTruth>, CaptureError> {
-    let femoral = poses_by_time(session.ground_truth(Component::Femoral)?);
-    Ok(poses_by_time(session.ground_truth(Component::Tibial)?)
+fn ground_truth([femoral, tibial]: [Vec<TimedPose>; 2]) -> HashMap<u64, FrameTruth> {
+    let femoral = poses_by_time(femoral);
+    poses_by_time(tibial)
         .into_iter()
         .filter_map(|(t, tibial)| {
             femoral.get(&t).map(|f| {
@@ -236,7 +231,7 @@ fn ground_truth(session: &RecordedSession) -> Result<HashMap<u64, FrameTruth>, C
                 )
             })
         })
-        .collect())
+        .collect()
 }
 
 fn recording_context(session: &RecordedSession, count: u64) -> Result<SourceContext, CaptureError> {

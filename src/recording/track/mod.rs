@@ -59,8 +59,8 @@ pub mod schema;
 pub use export::{LabFiles, NOT_RECORDED};
 pub use outline::{OUTLINE_POINT_BUDGET, projected_outline};
 pub use read::{
-    RecordedComponent, RecordedFrame, TrackedRecording, recorded_implant_frames, recorded_side,
-    recorded_sources,
+    CarriedOver, RecordedComponent, RecordedFrame, TrackedRecording, carried_over,
+    recorded_implant_frames, recorded_side,
 };
 pub use salvage::ResumeReport;
 

@@ -349,29 +349,63 @@ pub fn recorded_side(reader: &SessionReader) -> Result<Option<Side>, RecordingEr
     })
 }
 
-/// Each tracked frame's source by capture time ([`FrameDiagnostics::source`]), where the
-/// recording keeps one: none for a recording without `/diagnostics` (synthetic frames).
-pub fn recorded_sources(reader: &SessionReader) -> Result<HashMap<u64, String>, RecordingError> {
-    let has_diagnostics = reader
+/// What a replay carries over from a recording besides its frames, read in one pass over the
+/// file (a pass decompresses every chunk, the frames' included: ~3 s per GB).
+#[derive(Debug, Default)]
+pub struct CarriedOver {
+    /// Each component's ground truth (`/ground_truth/*/pose`), empty where not recorded.
+    pub truth: [Vec<TimedPose>; 2],
+    /// Each tracked frame's source by capture time ([`FrameDiagnostics::source`]), where the
+    /// recording keeps one (none without `/diagnostics`: synthetic frames).
+    pub sources: HashMap<u64, String>,
+}
+
+/// See [`CarriedOver`]. Truth that cannot be decoded is an error; sources that cannot are
+/// left out with a warning (only names: the frames still replay).
+pub fn carried_over(reader: &SessionReader) -> Result<CarriedOver, RecordingError> {
+    const TRUTH: [&str; 2] = [
+        topics::GROUND_TRUTH_FEMORAL_POSE,
+        topics::GROUND_TRUTH_TIBIAL_POSE,
+    ];
+    let present: Vec<String> = reader
         .topics()
-        .iter()
-        .any(|t| t.topic == topics::DIAGNOSTICS && t.message_count > 0);
-    if !has_diagnostics {
-        return Ok(HashMap::new());
+        .into_iter()
+        .filter(|t| t.message_count > 0)
+        .map(|t| t.topic)
+        .collect();
+    let has = |topic: &str| present.iter().any(|t| t == topic);
+    let wanted: Vec<&str> = TRUTH
+        .into_iter()
+        .chain([topics::DIAGNOSTICS])
+        .filter(|t| has(t))
+        .collect();
+    let mut out = CarriedOver::default();
+    if wanted.is_empty() {
+        return Ok(out);
     }
-    let batch = reader.read_topics(&[topics::DIAGNOSTICS])?;
-    let diagnostics = reader.decode_batch(
-        &batch,
-        topics::DIAGNOSTICS,
-        DIAGNOSTICS_SCHEMA,
-        |wire, _, data| decode_protobuf::<DiagnosticsMessage>(wire, data),
-    )?;
-    let mut sources = HashMap::new();
-    for d in diagnostics.into_iter().filter(|d| !d.source.is_empty()) {
-        // The first frame at an instant is the one a replay tracks (see `frames`).
-        sources.entry(d.capture_time_ns).or_insert(d.source);
+    let batch = reader.read_topics(&wanted)?;
+    for (truth, topic) in out.truth.iter_mut().zip(TRUTH) {
+        if has(topic) {
+            *truth = reader.decode_batch(&batch, topic, POSE_SCHEMA, timed_pose)?;
+        }
     }
-    Ok(sources)
+    if has(topics::DIAGNOSTICS) {
+        match reader.decode_batch(
+            &batch,
+            topics::DIAGNOSTICS,
+            DIAGNOSTICS_SCHEMA,
+            |wire, _, data| decode_protobuf::<DiagnosticsMessage>(wire, data),
+        ) {
+            Ok(diagnostics) => {
+                for d in diagnostics.into_iter().filter(|d| !d.source.is_empty()) {
+                    // The first frame at an instant is the one a replay tracks (see `frames`).
+                    out.sources.entry(d.capture_time_ns).or_insert(d.source);
+                }
+            }
+            Err(e) => tracing::warn!("the frames' recorded sources are not used: {e}"),
+        }
+    }
+    Ok(out)
 }
 
 /// The implant frames in a recording's `fluorotrack.track` metadata, if it has them.
