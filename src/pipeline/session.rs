@@ -37,7 +37,9 @@ use crate::imaging::jointtrack;
 use crate::kinematics::{ImplantFrames, KinematicsFilterParams, KneeJoint, Side};
 use crate::model::{Component, TriMesh, stl};
 use crate::pose::{Pose, pose_from_euler312};
-use crate::recording::track::{TrackSessionInfo, TrackWriter};
+use crate::recording::track::{
+    RESPONSE_METADATA_KEY, RecordedCorrection, TrackSessionInfo, TrackWriter, response_metadata,
+};
 use crate::registration::distance_map::{DistanceMap, DistanceMapParams};
 use crate::registration::lm::Robust;
 use crate::registration::{RegistrationParams, TRACKING_MIRROR_MAX_DEG};
@@ -84,10 +86,15 @@ impl PoseSpec {
 }
 
 /// Where the first frame's start poses come from: the config, pose files (`JT_EULER_312`,
-/// first row), or the source (pose files it names).
+/// first row), or the source (pose files it names, a recording's first tracked poses).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InitialPoses {
+    /// The source's start poses, where it has them, come before these: the built-in replay
+    /// config's poses are the synthetic chair rise's start, for a recording never tracked,
+    /// while a tracked recording replays from where its own tracking began.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub source_first: bool,
     /// Femoral start pose.
     pub femoral: Option<PoseSpec>,
     /// Tibial start pose.
@@ -212,7 +219,8 @@ impl Default for RecordingParams {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase", try_from = "DistortionSourceText")]
 pub enum DistortionSource {
-    /// Calibrate from the source's grid frame.
+    /// Calibrate from the source's grid frame; a tracked recording without one (`track`,
+    /// `run` and `replay` keep the correction, not the frame) is corrected as it was tracked.
     #[default]
     Grid,
     /// No correction.
@@ -491,6 +499,28 @@ pub fn prepare(
             DistortionCalibration::load(p).map_err(setup)?;
             Some(p.clone())
         }
+        DistortionSource::Grid
+            if ctx.distortion_grid.is_none() && ctx.recorded_correction.is_some() =>
+        {
+            // A tracked recording keeps the correction, not the grid frame it came from.
+            match &ctx.recorded_correction {
+                Some(RecordedCorrection::Corrected(calibration)) => {
+                    tracing::info!(
+                        "{describe}: no bead-grid frame; corrected as when it was tracked ({:.3} px RMS)",
+                        calibration.rms_residual_px
+                    );
+                    let p = dir.join("distortion.toml");
+                    calibration.save(&p).map_err(setup)?;
+                    Some(p)
+                }
+                _ => {
+                    tracing::info!(
+                        "{describe}: no bead-grid frame; not corrected, as when it was tracked"
+                    );
+                    None
+                }
+            }
+        }
         DistortionSource::Grid => {
             let grid = ctx.distortion_grid.as_ref().ok_or_else(|| {
                 setup(format!(
@@ -534,6 +564,7 @@ pub fn prepare(
     for ((c, (pose, from)), mesh) in Component::BOTH.iter().zip(&starts).zip(&meshes) {
         start_in_view(&scope, mesh, pose)
             .map_err(|why| setup(format!("{from}: the {} start pose {why}", c.name())))?;
+        tracing::info!("{describe}: the {} start pose from {from}", c.name());
     }
     let initial = [starts[0].0, starts[1].0];
     // The config describes the knee where it says so; a replay otherwise keeps the
@@ -663,6 +694,32 @@ fn initial_poses(
     let i = &config.initial;
     // Each start pose with where it came from, for the error that refuses it.
     let one = |spec: &Option<PoseSpec>, jts: &Option<PathBuf>, c: Component, src: Option<Pose>| {
+        let given = match (&config.capture, c) {
+            (
+                CaptureConfig::Images { init_femoral, .. }
+                | CaptureConfig::Watch { init_femoral, .. },
+                Component::Femoral,
+            ) => init_femoral.as_ref().map(|p| p.display().to_string()),
+            (
+                CaptureConfig::Images { init_tibial, .. }
+                | CaptureConfig::Watch { init_tibial, .. },
+                Component::Tibial,
+            ) => init_tibial.as_ref().map(|p| p.display().to_string()),
+            (CaptureConfig::Mcap { path, .. }, _) => {
+                Some(format!("{}: its first tracked pose", path.display()))
+            }
+            _ => None,
+        };
+        let from_source = || {
+            given
+                .clone()
+                .unwrap_or_else(|| "the source's start pose".to_owned())
+        };
+        if i.source_first
+            && let Some(pose) = src
+        {
+            return Ok((pose, from_source()));
+        }
         if let Some(s) = spec {
             return Ok((s.pose(), format!("[initial.{}]", c.name())));
         }
@@ -675,24 +732,7 @@ fn initial_poses(
                 .map(|pose| (*pose, p.display().to_string()))
                 .ok_or_else(|| setup(format!("{}: no pose rows", p.display())));
         }
-        let given = match (&config.capture, c) {
-            (
-                CaptureConfig::Images { init_femoral, .. }
-                | CaptureConfig::Watch { init_femoral, .. },
-                Component::Femoral,
-            ) => init_femoral.as_ref(),
-            (
-                CaptureConfig::Images { init_tibial, .. }
-                | CaptureConfig::Watch { init_tibial, .. },
-                Component::Tibial,
-            ) => init_tibial.as_ref(),
-            _ => None,
-        };
-        let from = given.map_or_else(
-            || "the source's start pose".to_owned(),
-            |p| p.display().to_string(),
-        );
-        src.map(|pose| (pose, from)).ok_or_else(|| {
+        src.map(|pose| (pose, from_source())).ok_or_else(|| {
             setup(format!(
                 "no start pose for the {} component: give [initial] {0} or {0}_jts in the config",
                 c.name()
@@ -868,9 +908,17 @@ impl SessionPlan {
             implant_frames: self.implant_frames,
             config_toml: &self.config_toml,
             source: &self.source,
-            metadata: [("session".to_owned(), self.id.clone())]
-                .into_iter()
-                .collect(),
+            // The response is the source's (a synthetic session's settings), not the
+            // config's: a replay of the recording needs it to detect the same contours.
+            metadata: [
+                ("session".to_owned(), self.id.clone()),
+                (
+                    RESPONSE_METADATA_KEY.to_owned(),
+                    response_metadata(self.detector.response_gamma, self.detector.offset_dn),
+                ),
+            ]
+            .into_iter()
+            .collect(),
             start_time_ns: 0,
             annotate_outlines: self.config.recording.outlines,
         };
@@ -1423,5 +1471,57 @@ mod tests {
                 Err(e) => assert!(e.contains(expected), "{e}"),
             }
         }
+    }
+
+    /// The config's start poses win unless it says `source_first`, and the source's fill in
+    /// where the config gives none; where each came from is named.
+    #[test]
+    fn the_start_poses_come_from_the_config_or_the_source_in_the_order_asked() {
+        let at = |z: f64| {
+            Pose::from_parts(
+                nalgebra::Translation3::new(0.0, 0.0, z),
+                nalgebra::UnitQuaternion::identity(),
+            )
+        };
+        let recorded = super::super::capture::FrameTruth {
+            camera_from_femoral: at(-800.0),
+            camera_from_tibial: at(-810.0),
+        };
+        let mcap = "[capture]\nadapter = \"mcap\"\npath = \"in.mcap\"\n";
+        let starts = "[initial.femoral]\ntranslation_mm = [0.0, 0.0, -840.0]\neuler312_deg = [0.0, 0.0, 0.0]\n\
+                      [initial.tibial]\ntranslation_mm = [0.0, 0.0, -850.0]\neuler312_deg = [0.0, 0.0, 0.0]\n";
+        let depths = |text: String, source: Option<super::super::capture::FrameTruth>| {
+            let config = PipelineConfig::parse(&text, Path::new("test.toml")).unwrap();
+            initial_poses(&config, &source)
+                .map(|[f, t]| ((f.0.translation.z, t.0.translation.z), f.1))
+                .map_err(|e| e.to_string())
+        };
+        let config_first = depths(format!("{mcap}{starts}"), Some(recorded));
+        assert_eq!(
+            config_first,
+            Ok(((-840.0, -850.0), "[initial.femoral]".to_owned()))
+        );
+        let source_first = format!("{mcap}[initial]\nsource_first = true\n{starts}");
+        assert_eq!(
+            depths(source_first.clone(), Some(recorded)),
+            Ok((
+                (-800.0, -810.0),
+                "in.mcap: its first tracked pose".to_owned()
+            ))
+        );
+        // A recording never tracked: the config's poses after all.
+        assert_eq!(
+            depths(source_first, None),
+            Ok(((-840.0, -850.0), "[initial.femoral]".to_owned()))
+        );
+        assert_eq!(
+            depths(mcap.to_owned(), Some(recorded)).map(|d| d.0),
+            Ok((-800.0, -810.0))
+        );
+        let none = depths(mcap.to_owned(), None).unwrap_err();
+        assert!(
+            none.contains("no start pose for the femoral component"),
+            "{none}"
+        );
     }
 }

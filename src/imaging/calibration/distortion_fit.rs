@@ -400,7 +400,13 @@ impl DistortionCalibration {
                 source,
             },
         )?;
-        let cal: Self = toml::from_str(&text).map_err(|e| CalibrationError::File {
+        Self::parse(&text, path)
+    }
+
+    /// Parses a calibration's `text`, checked as [`load`](Self::load) checks it; errors name
+    /// `path`, where the text came from.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, CalibrationError> {
+        let cal: Self = toml::from_str(text).map_err(|e| CalibrationError::File {
             path: path.to_path_buf(),
             why: format!("not a distortion calibration: {}", e.message()),
         })?;

@@ -171,7 +171,12 @@ pub struct SourceContext {
     pub implant_frames: Option<ImplantFrames>,
     /// Which knee, when the source records it (a tracked recording).
     pub side: Option<Side>,
-    /// Start poses for the first frame, only from pose files (never from ground truth).
+    /// How a tracked recording's frames were corrected when it was tracked (`None` for
+    /// other sources): a replay corrects them the same way when the recording has no
+    /// bead-grid frame to calibrate from.
+    pub recorded_correction: Option<crate::recording::track::RecordedCorrection>,
+    /// Start poses for the first frame: from the pose files an image adapter names or a
+    /// recording's first tracked poses, never from ground truth.
     pub initial_poses: Option<FrameTruth>,
     /// Nominal frame rate (frames/s), when the source has one.
     pub nominal_fps: Option<f64>,

@@ -1,6 +1,7 @@
 //! The `mcap` adapter: frames of a recording's topic in log-time order, paced at their
-//! recorded intervals or as fast as asked, with the recording's ground truth, calibration,
-//! bead-grid frame, camera response and implant models.
+//! recorded intervals or as fast as asked, with the recording's ground truth, first tracked
+//! poses (where a replay starts), calibration, bead-grid frame, camera response and implant
+//! models.
 //!
 //! The reader decodes lazily and borrows the open file, so a reader thread owns the session
 //! and hands frames over a two-slot channel: back-pressure reaches the file, and at most two
@@ -14,8 +15,8 @@ use crossbeam_channel::{Receiver, bounded};
 use crate::model::Component;
 use crate::pipeline::capture::images::{grid_pitch_mm, settings_response};
 use crate::pipeline::capture::{
-    CaptureError, CaptureItem, CapturedFrame, FrameSource, FrameTruth, GridShot, OpenOptions,
-    Pacing, ShapeCheck, SourceContext, sleep_until,
+    CaptureError, CaptureItem, CapturedFrame, DetectorResponse, FrameSource, FrameTruth, GridShot,
+    OpenOptions, Pacing, ShapeCheck, SourceContext, sleep_until,
 };
 use crate::recording::{
     RecordedSession, RecordingError, TimedFrame, TimedPose, names, poses_by_time, topics,
@@ -64,7 +65,15 @@ impl RecordingSource {
         let carried = crate::recording::track::carried_over(session.reader())?;
         let truth = ground_truth(carried.truth);
         let sources = carried.sources;
-        let context = recording_context(&session, count)?;
+        let mut context = recording_context(&session, count)?;
+        // A tracked recording starts its replay where its own tracking began (its first
+        // refined poses, not its ground truth: a replay is measured against that).
+        if let [Some(femoral), Some(tibial)] = carried.first_tracked {
+            context.initial_poses = Some(FrameTruth {
+                camera_from_femoral: femoral.pose,
+                camera_from_tibial: tibial.pose,
+            });
+        }
         let description = format!(
             "mcap: {}#{topic} ({count} frames, {})",
             path.display(),
@@ -247,6 +256,12 @@ fn recording_context(session: &RecordedSession, count: u64) -> Result<SourceCont
     // A recording of `track` keeps the knee its kinematics describe; a replay describes the same.
     context.side = crate::recording::track::recorded_side(reader)?;
     context.implant_frames = crate::recording::track::recorded_implant_frames(reader)?;
+    context.recorded_correction = crate::recording::track::recorded_correction(reader)?;
+    // A tracked recording keeps the response its detector used (a synthetic recording's
+    // settings, read below, say the same of their own frames).
+    if let Some((gamma, offset_dn)) = crate::recording::track::recorded_response(reader)? {
+        context.response = Some(DetectorResponse { gamma, offset_dn });
+    }
     if let Some(text) = reader.attachment(names::SETTINGS_ATTACHMENT)? {
         let where_ = path.join(names::SETTINGS_ATTACHMENT);
         let text = String::from_utf8_lossy(&text).into_owned();

@@ -106,6 +106,7 @@ impl SyntheticSource {
             // The built-in components are modelled in their anatomical frames.
             implant_frames: Some(ImplantFrames::default()),
             side: Some(Side::Right),
+            recorded_correction: None,
             initial_poses: None,
             nominal_fps: Some(fps),
             frame_count: Some(total),

@@ -59,8 +59,9 @@ pub mod schema;
 pub use export::{LabFiles, NOT_RECORDED};
 pub use outline::{OUTLINE_POINT_BUDGET, projected_outline};
 pub use read::{
-    CarriedOver, RecordedComponent, RecordedFrame, TrackedRecording, carried_over,
-    recorded_implant_frames, recorded_side,
+    CarriedOver, RESPONSE_METADATA_KEY, RecordedComponent, RecordedCorrection, RecordedFrame,
+    TrackedRecording, carried_over, recorded_correction, recorded_implant_frames,
+    recorded_response, recorded_side, response_metadata,
 };
 pub use salvage::ResumeReport;
 

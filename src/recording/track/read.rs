@@ -12,6 +12,7 @@ use super::schema::{
     KinematicsMessage,
 };
 use super::{FrameDiagnostics, side_name};
+use crate::imaging::calibration::{CalibrationError, DistortionCalibration};
 use crate::kinematics::{ImplantFrames, KneeJoint, KneeKinematics, Side};
 use crate::model::Component;
 use crate::pose::Pose;
@@ -349,6 +350,41 @@ pub fn recorded_side(reader: &SessionReader) -> Result<Option<Side>, RecordingEr
     })
 }
 
+/// How a tracked recording's frames were corrected for distortion before their contours were
+/// detected (from its attachments: `track`, `run` and `replay` recordings do not keep the
+/// bead-grid frame itself).
+#[derive(Debug, Clone, PartialEq)]
+pub enum RecordedCorrection {
+    /// Tracked as they are (`distortion = "none"`: frames corrected before the tracker).
+    Uncorrected,
+    /// Tracked through this calibration ([`names::DISTORTION_CALIBRATION_ATTACHMENT`]).
+    Corrected(Box<DistortionCalibration>),
+}
+
+/// The distortion correction a tracked recording (one with `fluorotrack.track` metadata) was
+/// tracked with; `None` for a recording never tracked (a `synth` recording).
+pub fn recorded_correction(
+    reader: &SessionReader,
+) -> Result<Option<RecordedCorrection>, RecordingError> {
+    if !reader.metadata()?.contains_key(names::TRACK_METADATA) {
+        return Ok(None);
+    }
+    let Some(bytes) = reader.attachment(names::DISTORTION_CALIBRATION_ATTACHMENT)? else {
+        return Ok(Some(RecordedCorrection::Uncorrected));
+    };
+    let path = reader.path().join(names::DISTORTION_CALIBRATION_ATTACHMENT);
+    let invalid = |detail: String| RecordingError::InvalidInput {
+        path: path.clone(),
+        detail,
+    };
+    let text = String::from_utf8(bytes).map_err(|_| invalid("not UTF-8 text".into()))?;
+    match DistortionCalibration::parse(&text, &path) {
+        Ok(c) => Ok(Some(RecordedCorrection::Corrected(Box::new(c)))),
+        Err(CalibrationError::File { why, .. }) => Err(invalid(why)),
+        Err(e) => Err(invalid(e.to_string())),
+    }
+}
+
 /// What a replay carries over from a recording besides its frames, read in one pass over the
 /// file (a pass decompresses every chunk, the frames' included: ~3 s per GB).
 #[derive(Debug, Default)]
@@ -358,15 +394,20 @@ pub struct CarriedOver {
     /// Each tracked frame's source by capture time ([`FrameDiagnostics::source`]), where the
     /// recording keeps one (none without `/diagnostics`: synthetic frames).
     pub sources: HashMap<u64, String>,
+    /// Each component's earliest refined pose (`/femoral/pose`, `/tibial/pose`), where the
+    /// recording was tracked: where a replay of it can start.
+    pub first_tracked: [Option<TimedPose>; 2],
 }
 
-/// See [`CarriedOver`]. Truth that cannot be decoded is an error; sources that cannot are
-/// left out with a warning (only names: the frames still replay).
+/// See [`CarriedOver`]. Truth that cannot be decoded is an error; sources and tracked poses
+/// that cannot are left out with a warning (the frames still replay; a start pose can be
+/// given instead).
 pub fn carried_over(reader: &SessionReader) -> Result<CarriedOver, RecordingError> {
     const TRUTH: [&str; 2] = [
         topics::GROUND_TRUTH_FEMORAL_POSE,
         topics::GROUND_TRUTH_TIBIAL_POSE,
     ];
+    const TRACKED: [&str; 2] = [topics::FEMORAL_POSE, topics::TIBIAL_POSE];
     let present: Vec<String> = reader
         .topics()
         .into_iter()
@@ -376,6 +417,7 @@ pub fn carried_over(reader: &SessionReader) -> Result<CarriedOver, RecordingErro
     let has = |topic: &str| present.iter().any(|t| t == topic);
     let wanted: Vec<&str> = TRUTH
         .into_iter()
+        .chain(TRACKED)
         .chain([topics::DIAGNOSTICS])
         .filter(|t| has(t))
         .collect();
@@ -387,6 +429,14 @@ pub fn carried_over(reader: &SessionReader) -> Result<CarriedOver, RecordingErro
     for (truth, topic) in out.truth.iter_mut().zip(TRUTH) {
         if has(topic) {
             *truth = reader.decode_batch(&batch, topic, POSE_SCHEMA, timed_pose)?;
+        }
+    }
+    for (first, topic) in out.first_tracked.iter_mut().zip(TRACKED) {
+        if has(topic) {
+            match reader.decode_batch(&batch, topic, POSE_SCHEMA, timed_pose) {
+                Ok(poses) => *first = poses.into_iter().min_by_key(|p| p.log_time_ns),
+                Err(e) => tracing::warn!("the recording's tracked poses are not a start: {e}"),
+            }
         }
     }
     if has(topics::DIAGNOSTICS) {
@@ -413,4 +463,30 @@ pub fn recorded_implant_frames(
     reader: &SessionReader,
 ) -> Result<Option<ImplantFrames>, RecordingError> {
     track_metadata(reader, "implant_frames", ImplantFrames::from_json)
+}
+
+/// Metadata key (`fluorotrack.track`) of the camera response the detector tracked with:
+/// `"GAMMA OFFSET_DN"`, e.g. `"0.5 40"`.
+pub const RESPONSE_METADATA_KEY: &str = "response";
+
+/// The camera response (exponent, dark level in counts) a tracked recording's detector
+/// used, from its metadata (`None` for recordings that do not record it).
+pub fn recorded_response(reader: &SessionReader) -> Result<Option<(f64, f64)>, RecordingError> {
+    track_metadata(reader, RESPONSE_METADATA_KEY, |text| {
+        let values: Vec<f64> = text
+            .split_whitespace()
+            .map(|v| v.parse::<f64>().map_err(|e| format!("{v:?}: {e}")))
+            .collect::<Result<_, _>>()?;
+        match values[..] {
+            [gamma, offset_dn] if gamma.is_finite() && gamma > 0.0 && offset_dn.is_finite() => {
+                Ok((gamma, offset_dn))
+            }
+            _ => Err("expected a positive exponent and a dark level".to_owned()),
+        }
+    })
+}
+
+/// [`recorded_response`]'s metadata value for a response.
+pub fn response_metadata(gamma: f64, offset_dn: f64) -> String {
+    format!("{gamma} {offset_dn}")
 }
