@@ -166,6 +166,19 @@ fn threads_and_processes_track_a_short_stream_into_a_valid_recording() {
     }
     // Same inputs, same stage code: threads and processes agree exactly.
     assert_eq!(poses(&threads), poses(&processes));
+    // A replay without --config re-tracks with the settings the run recorded (its detector's
+    // response, its distortion correction, its start poses): the run's poses again, exactly.
+    let replayed = dir.path().join("replayed.mcap");
+    run(
+        dir.path(),
+        &[
+            "replay",
+            threads.to_str().unwrap(),
+            "--out",
+            replayed.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(poses(&replayed), poses(&threads));
     // Nothing of the session is left in shared memory or the runtime directory.
     let runtime = dir.path().join("runtime");
     let left: Vec<_> = std::fs::read_dir(&runtime)
@@ -219,35 +232,58 @@ fn replaying_a_very_short_recording_loses_no_frame() {
 }
 
 #[test]
-fn replay_without_a_config_uses_the_built_in_default_outside_the_checkout() {
-    // Without --config, the built-in copy of configs/replay.toml, wherever it runs (here a
-    // directory without configs/).
+fn replay_without_a_config_uses_the_recorded_or_built_in_settings_outside_the_checkout() {
+    // Without --config, a recording never tracked replays with the built-in copy of
+    // configs/replay.toml, wherever it runs (here a directory without configs/), and a
+    // tracked one with the settings it records.
     let (dir, _) = setup();
     let input = two_frame_recording(dir.path());
     assert!(!dir.path().join("configs").exists());
-    let out = Command::new(bin())
-        .arg("replay")
-        .arg(&input)
-        .args(["--out", "replayed.mcap"])
-        .current_dir(dir.path())
-        .env("FLUOROTRACK_RUNTIME_DIR", dir.path().join("runtime"))
-        .env("FLUOROTRACK_CACHE_DIR", dir.path().join("cache"))
-        .output()
-        .unwrap();
+    let replay_default = |input: &Path, out: &str| {
+        let run = Command::new(bin())
+            .arg("replay")
+            .arg(input)
+            .args(["--out", out])
+            .current_dir(dir.path())
+            .env(
+                "RUST_LOG",
+                "warn,fluorotrack::pipeline::session=info,fluorotrack::cli::run=info",
+            )
+            .env("FLUOROTRACK_RUNTIME_DIR", dir.path().join("runtime"))
+            .env("FLUOROTRACK_CACHE_DIR", dir.path().join("cache"))
+            .output()
+            .unwrap();
+        let log = String::from_utf8_lossy(&run.stderr).into_owned();
+        assert!(run.status.success(), "{log}");
+        let rec = TrackedRecording::open(&dir.path().join(out)).expect("recording opens");
+        assert_eq!(rec.refined_poses(Component::Femoral).unwrap().len(), 2);
+        log
+    };
+    // A recording never tracked starts from the config's poses (the synthetic chair rise's
+    // start); a tracked one, this replay, from its own first tracked poses.
+    let log = replay_default(&input, "replayed.mcap");
     assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+        log.contains("the femoral start pose from [initial.femoral]"),
+        "{log}"
     );
-    let rec = TrackedRecording::open(&dir.path().join("replayed.mcap")).expect("recording opens");
-    assert_eq!(rec.refined_poses(Component::Femoral).unwrap().len(), 2);
+    let log = replay_default(&dir.path().join("replayed.mcap"), "again.mcap");
+    assert!(log.contains("replaying with the settings"), "{log}");
+    // A replay keeps the correction, not the bead-grid frame: corrected as it was tracked.
+    assert!(log.contains("corrected as when it was tracked"), "{log}");
+    for c in ["femoral", "tibial"] {
+        assert!(
+            log.contains(&format!("the {c} start pose from "))
+                && log.contains("replayed.mcap: its first tracked pose"),
+            "{log}"
+        );
+    }
     // A config named but missing is an error that names it, not the default.
     let missing = Command::new(bin())
         .args([
             "replay",
             "two.mcap",
             "--out",
-            "again.mcap",
+            "missing.mcap",
             "--config",
             "mine.toml",
         ])

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use fluorotrack::imaging::jointtrack::{read_euler312, read_euler312_rows};
+use fluorotrack::model::Component;
 use fluorotrack::pipeline::capture::CaptureConfig;
 use fluorotrack::pipeline::session::{DistortionSource, PipelineConfig};
 use fluorotrack::pose::Pose;
@@ -279,21 +280,9 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
         csv,
         "kinematics.csv: exported and tracked differ"
     );
-    // A replay of the recording keeps the frames' files too (tracked without the distortion
-    // correction, which needs the bead-grid frame the recording does not keep: the file
-    // column is what is compared).
-    let replay_config = f.path("replay.toml");
-    let synthetic = std::fs::read_to_string(f.path("synthetic.toml")).unwrap();
-    let starts = format!(
-        "\n[initial]\nfemoral_jts = {:?}\ntibial_jts = {:?}\n",
-        f.path("init_fem.jts"),
-        f.path("init_tib.jts")
-    );
-    std::fs::write(
-        &replay_config,
-        synthetic.replace("distortion = \"grid\"", "distortion = \"none\"") + &starts,
-    )
-    .unwrap();
+    // A replay of the recording with the built-in config keeps the frames' files too, corrects
+    // them as they were tracked (the recording keeps the correction, not the bead-grid frame)
+    // and starts from the recording's first tracked poses: it re-finds the tracked poses.
     let replayed = f.path("replayed.mcap");
     ok(
         fluorotrack(
@@ -303,13 +292,45 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
                 threads_mcap.to_str().unwrap(),
                 "--out",
                 replayed.to_str().unwrap(),
-                "--config",
-                replay_config.to_str().unwrap(),
                 "--in-process",
             ],
         ),
         "replay",
     );
+    let replay_rec = TrackedRecording::open(&replayed).expect("replay opens");
+    // With the settings the recording was tracked with, not the built-in replay config's.
+    let settings = replay_rec
+        .reader()
+        .attachment("config/run.toml")
+        .unwrap()
+        .expect("the replay records its settings");
+    let settings = PipelineConfig::parse(&String::from_utf8(settings).unwrap(), &replayed)
+        .expect("the recorded settings parse");
+    assert_eq!(
+        settings.tracking.recover_band_px, 15.0,
+        "the built-in has 30"
+    );
+    assert!(matches!(settings.capture, CaptureConfig::Mcap { .. }));
+    for c in [Component::Femoral, Component::Tibial] {
+        let (tracked, again) = (
+            rec.refined_poses(c).unwrap(),
+            replay_rec.refined_poses(c).unwrap(),
+        );
+        assert_eq!(tracked.len(), FRAMES, "{c:?}");
+        assert_eq!(again.len(), FRAMES, "{c:?}");
+        // The first frame is fitted again from another start (the tibial depth, the least
+        // observed, moves by ~0.5 mm); the rest follow the same contours.
+        for (k, (a, b)) in tracked.iter().zip(&again).enumerate() {
+            assert_eq!(a.log_time_ns, b.log_time_ns);
+            let d = a.pose.inverse() * b.pose;
+            let (mm, deg) = (d.translation.vector.norm(), d.rotation.angle().to_degrees());
+            let (max_mm, max_deg) = if k == 0 { (1.0, 0.5) } else { (0.2, 0.2) };
+            assert!(
+                mm < max_mm && deg < max_deg,
+                "{c:?} frame {k}: replayed {mm:.3} mm / {deg:.3}° from the tracked pose"
+            );
+        }
+    }
     ok(
         fluorotrack(
             f.dir.path(),

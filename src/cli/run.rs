@@ -13,13 +13,13 @@ use fluorotrack::evaluate::evaluate_recording;
 use fluorotrack::pipeline::capture::{CaptureConfig, Pacing};
 use fluorotrack::pipeline::messages::{ProgressHeader, StageId, monotonic_ns};
 use fluorotrack::pipeline::session::{
-    PipelineConfig, SessionPlan, prepare, run_in_process_with, run_stage_process,
+    DistortionSource, PipelineConfig, SessionPlan, prepare, run_in_process_with, run_stage_process,
 };
 use fluorotrack::pipeline::supervisor::{
     StageLogSink, SupervisorObserver, clean_stale_sessions, runtime_root, supervise_with,
 };
-use fluorotrack::recording::topics;
 use fluorotrack::recording::track::TrackedRecording;
+use fluorotrack::recording::{SessionReader, names, topics};
 
 /// A repository config built into the binary: what `run`, `soak`, `replay` and `track` take
 /// without `--config`, so they behave the same from any directory (an installed binary, a
@@ -98,7 +98,8 @@ pub struct ReplayArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Run config for the tracking settings (its capture section is replaced by the input)
-    /// [default: the built-in configs/replay.toml].
+    /// [default: the settings a tracked recording records, else the built-in
+    /// configs/replay.toml].
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Reproduce the recorded frame intervals instead of running as fast as possible.
@@ -379,7 +380,15 @@ pub fn run_cmd(args: RunArgs) -> Result<()> {
 
 /// `fluorotrack replay`.
 pub fn replay_cmd(args: ReplayArgs) -> Result<()> {
-    let (_, text, mut config) = load_config(args.config.as_deref(), &REPLAY_CONFIG)?;
+    let (_, mut text, mut config) = load_config(args.config.as_deref(), &REPLAY_CONFIG)?;
+    let recorded = match args.config {
+        Some(_) => None,
+        None => recorded_settings(&args.input, &config)?,
+    };
+    let replaying = recorded.is_some();
+    if let Some(recorded) = recorded {
+        config = recorded;
+    }
     config.capture = CaptureConfig::Mcap {
         path: args.input.clone(),
         topic: fluorotrack::recording::topics::RAW_FRAMES.to_owned(),
@@ -389,8 +398,48 @@ pub fn replay_cmd(args: ReplayArgs) -> Result<()> {
             Pacing::Asap
         },
     };
+    if replaying {
+        text = toml::to_string(&config).context("serialising the recorded settings")?;
+    }
     refuse_existing(&args.out, args.force)?;
     run_session(&config, &text, &args.out, args.in_process, args.json)
+}
+
+/// The settings a tracked recording was tracked with (its `config/run.toml`), for a replay
+/// without `--config` to re-track it as it ran rather than with the synthetic chair rise's
+/// detector settings (a lab's frames need their own). The distortion is corrected as
+/// recorded and the replay waits for every frame as `replay_defaults` does. `None` for a
+/// recording without one (a `synth` recording) or with one this version cannot read (said).
+fn recorded_settings(
+    input: &Path,
+    replay_defaults: &PipelineConfig,
+) -> Result<Option<PipelineConfig>> {
+    let reader = SessionReader::open(input)?;
+    let Some(bytes) = reader.attachment(names::CONFIG_ATTACHMENT)? else {
+        return Ok(None);
+    };
+    let source = input.join(names::CONFIG_ATTACHMENT);
+    let parsed = String::from_utf8(bytes)
+        .map_err(|_| "not UTF-8 text".to_owned())
+        .and_then(|text| PipelineConfig::parse(&text, &source).map_err(|e| e.to_string()));
+    let mut config = match parsed {
+        Ok(c) => c,
+        Err(e) => {
+            tracing::warn!(
+                "{e}: replaying with the built-in {} instead",
+                REPLAY_CONFIG.name
+            );
+            return Ok(None);
+        }
+    };
+    // Without a bead-grid frame (a tracked recording keeps none), "grid" is the recorded
+    // correction: a calibration file of the original session may be gone.
+    config.distortion = DistortionSource::Grid;
+    let waits = &replay_defaults.tracking;
+    config.tracking.result_timeout_ms = waits.result_timeout_ms;
+    config.tracking.stall_timeout_ms = waits.stall_timeout_ms;
+    tracing::info!("replaying with the settings {} records", source.display());
+    Ok(Some(config))
 }
 
 /// `fluorotrack stage`.
