@@ -920,7 +920,12 @@ fn detect_in(
     // Per point: passed the metal test only as a guided crossing.
     let mut relaxed: Vec<bool> = Vec::new();
     for (found, found_relaxed, counts) in on_own_threads(
-        &row_bands(1..roi_h.saturating_sub(2), roi_w, parallel_min_px),
+        &scan_bands(
+            1..roi_h.saturating_sub(2),
+            roi_w,
+            parallel_min_px,
+            in_band.as_deref(),
+        ),
         |rows| scan.rows(rows.clone()),
     ) {
         points.extend(found);
@@ -942,7 +947,10 @@ fn detect_in(
     // plate) have another edge of the same polarity a few pixels further out along their
     // normal; a silhouette edge has none. A guided point is the predicted boundary: what
     // lies beyond it is not metal, by the model.
-    let shadowed = shadowed(&points, params.shadow_px);
+    // The per-point tests below take a point and read the others: two halves on two cores
+    // for a region large enough to be filtered on both, their results in point order.
+    let parallel = roi_w * roi_h >= parallel_min_px;
+    let shadowed = shadowed(&points, params.shadow_px, parallel);
     let mut kept_points = Vec::with_capacity(points.len());
     for ((p, shadowed), relaxed) in points.into_iter().zip(shadowed).zip(relaxed) {
         let exempt = shadowed && is_guided(guide, &p, params);
@@ -963,7 +971,7 @@ fn detect_in(
     if prepared.is_empty() {
         set.unassigned = points;
     } else {
-        for p in points {
+        let verdicts = map_in_halves(&points, parallel, |p| {
             let mut dists: Vec<(&PreparedPrediction, f64)> = prepared
                 .iter()
                 .map(|c| (*c, c.boundary.nearest(&p.pixel)))
@@ -971,24 +979,27 @@ fn detect_in(
             dists.sort_by(|a, b| a.1.total_cmp(&b.1));
             let (best, d_best) = dists[0];
             if d_best > band {
-                stats.outside_band += 1;
-                continue;
+                return Verdict::OutsideBand;
             }
             if let Some(&(_, d_second)) = dists.get(1)
                 && d_second - d_best < params.overlap_margin_px
             {
-                stats.overlap += 1;
-                continue;
+                return Verdict::Overlap;
             }
             if params.normal_tolerance_deg < 180.0
-                && !best.faces_like(&p, d_best + NORMAL_SLACK_PX, normal_cos)
+                && !best.faces_like(p, d_best + NORMAL_SLACK_PX, normal_cos)
             {
-                stats.facing += 1;
-                continue;
+                return Verdict::Facing;
             }
-            match best.component {
-                Component::Femoral => set.femoral.push(p),
-                Component::Tibial => set.tibial.push(p),
+            Verdict::Of(best.component)
+        });
+        for (p, verdict) in points.into_iter().zip(verdicts) {
+            match verdict {
+                Verdict::OutsideBand => stats.outside_band += 1,
+                Verdict::Overlap => stats.overlap += 1,
+                Verdict::Facing => stats.facing += 1,
+                Verdict::Of(Component::Femoral) => set.femoral.push(p),
+                Verdict::Of(Component::Tibial) => set.tibial.push(p),
             }
         }
         // With the profile fit (~100 samples and ~7 fits of 21 per point) the two
@@ -1032,6 +1043,31 @@ fn detect_in(
         });
     }
     Ok(set)
+}
+
+/// Step 7's verdict on one point: which component it is assigned to, or why none.
+enum Verdict {
+    OutsideBand,
+    Overlap,
+    Facing,
+    Of(Component),
+}
+
+/// `f` of every item, in order; in two halves on two cores when `parallel`.
+fn map_in_halves<T: Sync, R: Send>(
+    items: &[T],
+    parallel: bool,
+    f: impl Fn(&T) -> R + Sync,
+) -> Vec<R> {
+    let mid = if parallel { items.len() / 2 } else { 0 };
+    let halves: Vec<&[T]> = [&items[..mid], &items[mid..]]
+        .into_iter()
+        .filter(|h| !h.is_empty())
+        .collect();
+    on_own_threads(&halves, |half| half.iter().map(&f).collect::<Vec<R>>())
+        .into_iter()
+        .flatten()
+        .collect()
 }
 
 /// What the crossing scan (steps 3–5) reads: the region's images and the frame's settings.
@@ -1257,6 +1293,40 @@ fn row_bands(
         return vec![rows];
     }
     let mid = rows.start + rows.len() / 2;
+    vec![rows.start..mid, mid..rows.end]
+}
+
+/// [`row_bands`] for the crossing scan: with a band mask (`in_band`, row-major, `width`
+/// wide), split where half of its cells lie above, since only band cells cost more than a
+/// glance (the femoral silhouette fills more of the region than the tibial one below it).
+fn scan_bands(
+    rows: std::ops::Range<usize>,
+    width: usize,
+    min_px: usize,
+    in_band: Option<&[bool]>,
+) -> Vec<std::ops::Range<usize>> {
+    let bands = row_bands(rows.clone(), width, min_px);
+    let Some(mask) = in_band.filter(|_| bands.len() == 2 && rows.len() >= 2) else {
+        return bands;
+    };
+    let per_row: Vec<usize> = rows
+        .clone()
+        .map(|j| {
+            mask[j * width..(j + 1) * width]
+                .iter()
+                .filter(|&&b| b)
+                .count()
+        })
+        .collect();
+    let half = per_row.iter().sum::<usize>() / 2;
+    let mut above = 0;
+    let Some(k) = per_row.iter().position(|&n| {
+        above += n;
+        above > half
+    }) else {
+        return bands;
+    };
+    let mid = (rows.start + k).clamp(rows.start + 1, rows.end - 1);
     vec![rows.start..mid, mid..rows.end]
 }
 
@@ -2048,42 +2118,39 @@ fn chains(points: &[ContourPoint], min_points: usize, strong: f64) -> Vec<bool> 
 }
 
 /// Which points have another point of about the same normal within 1 px of the ray from
-/// 1.5 px to `reach_px` along their outward normal.
-fn shadowed(points: &[ContourPoint], reach_px: f64) -> Vec<bool> {
+/// 1.5 px to `reach_px` along their outward normal (on two cores when `parallel`).
+fn shadowed(points: &[ContourPoint], reach_px: f64, parallel: bool) -> Vec<bool> {
     if reach_px < 1.5 {
         return vec![false; points.len()];
     }
     let bins = PointBins::new(points.iter().map(|p| p.pixel).collect(), 2.0);
-    points
-        .iter()
-        .map(|p| {
-            let n = p.normal_px;
-            let mut hit = false;
-            let mut s = 1.5;
-            while s <= reach_px && !hit {
-                let q = p.pixel + s * n;
-                let mut crossed_back = false;
-                bins.for_each_within_px(&q, 1.0, |k| {
-                    let o = &points[k];
-                    if (o.pixel - q).norm_squared() <= 1.0 {
-                        let d = o.normal_px.dot(&n);
-                        if d > 0.5 {
-                            hit = true;
-                        } else if d < -0.5 {
-                            crossed_back = true;
-                        }
+    map_in_halves(points, parallel, |p| {
+        let n = p.normal_px;
+        let mut hit = false;
+        let mut s = 1.5;
+        while s <= reach_px && !hit {
+            let q = p.pixel + s * n;
+            let mut crossed_back = false;
+            bins.for_each_within_px(&q, 1.0, |k| {
+                let o = &points[k];
+                if (o.pixel - q).norm_squared() <= 1.0 {
+                    let d = o.normal_px.dot(&n);
+                    if d > 0.5 {
+                        hit = true;
+                    } else if d < -0.5 {
+                        crossed_back = true;
                     }
-                });
-                // Past an edge of the opposite polarity the ray has left the metal: what lies
-                // beyond (another part, a screw) does not make this edge internal.
-                if crossed_back && !hit {
-                    break;
                 }
-                s += 1.0;
+            });
+            // Past an edge of the opposite polarity the ray has left the metal: what lies
+            // beyond (another part, a screw) does not make this edge internal.
+            if crossed_back && !hit {
+                break;
             }
-            hit
-        })
-        .collect()
+            s += 1.0;
+        }
+        hit
+    })
 }
 
 /// Points binned on a square grid for neighbour and nearest queries.
@@ -2409,6 +2476,30 @@ mod tests {
             };
             assert_eq!(key(&one), key(&two));
         }
+    }
+
+    /// The scan's two bands of rows split the band's cells, not the rows, in half; a single
+    /// row or no mask keeps the halves of the rows.
+    #[test]
+    fn the_scan_splits_the_band_cells_in_half() {
+        let (w, h) = (10, 100);
+        let mut mask = vec![false; w * h];
+        // Rows 10..30 hold 3 band cells each, rows 30..90 one each: 60 + 60.
+        for j in 10..90 {
+            for i in 0..if j < 30 { 3 } else { 1 } {
+                mask[j * w + i] = true;
+            }
+        }
+        assert_eq!(scan_bands(0..h, w, 0, Some(&mask)), vec![0..30, 30..h]);
+        assert_eq!(scan_bands(0..h, w, 0, None), vec![0..50, 50..h]);
+        assert_eq!(scan_bands(0..h, w, usize::MAX, Some(&mask)), vec![0..h]);
+        let one_row: Vec<usize> = scan_bands(5..6, w, 0, Some(&mask))
+            .into_iter()
+            .flatten()
+            .collect();
+        assert_eq!(one_row, vec![5]);
+        let empty = vec![false; w * h];
+        assert_eq!(scan_bands(0..h, w, 0, Some(&empty)), vec![0..50, 50..h]);
     }
 
     /// Wherever the metal test passes, for any direction of the normal, the coarse screen
