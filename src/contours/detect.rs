@@ -502,7 +502,7 @@ pub fn detect_contours_preparing<'f>(
     let frame: FrameRef<'f> = frame.into();
     check_frame(&frame, scope, params)?;
     if predictions.is_empty() {
-        return detect_banded(frame, scope, params, prepared, PARALLEL_MIN_PX);
+        return detect_banded(frame, scope, params, prepared, Cores::DETECTOR);
     }
     check_prepared(prepared, params)?;
     let outlines = on_own_threads(predictions, |p| Outline::render(p, scope, params))
@@ -521,12 +521,21 @@ pub fn detect_contours_preparing<'f>(
     let roi_box = region_of(&frame, params, &boxes)?;
     let jobs: Vec<(&Prediction, &Outline)> = predictions.iter().zip(&outlines).collect();
     let (pass, made) = std::thread::scope(|s| {
-        let pass = s.spawn(|| FramePass::filter(&frame, params, roi_box, true, PARALLEL_MIN_PX));
+        let pass = s.spawn(|| {
+            FramePass::filter(&frame, params, roi_box, true, Cores::DETECTOR.filter_min_px)
+        });
         let made = on_own_threads(&jobs, |(p, o)| o.prepare(p, scope, params));
         (joined(pass), made)
     });
     let all: Vec<&PreparedPrediction> = prepared.iter().copied().chain(&made).collect();
-    detect_in(pass, &frame, scope, params, &all, PARALLEL_MIN_PX)
+    detect_in(
+        pass,
+        &frame,
+        scope,
+        params,
+        &all,
+        Cores::DETECTOR.scan_min_px,
+    )
 }
 
 /// Refuses preparations made with other settings than the detection's.
@@ -623,17 +632,16 @@ pub fn detect_contours_prepared<'f>(
     params: &DetectorParams,
     prepared: &[&PreparedPrediction],
 ) -> Result<ContourSet, ContourError> {
-    detect_banded(frame.into(), scope, params, prepared, PARALLEL_MIN_PX)
+    detect_banded(frame.into(), scope, params, prepared, Cores::DETECTOR)
 }
 
-/// [`detect_contours_prepared`], with regions of at least `parallel_min_px` pixels filtered
-/// and scanned in two bands of rows on two cores.
+/// [`detect_contours_prepared`], on two cores where `cores` says.
 fn detect_banded(
     frame: FrameRef<'_>,
     scope: &Fluoroscope,
     params: &DetectorParams,
     prepared: &[&PreparedPrediction],
-    parallel_min_px: usize,
+    cores: Cores,
 ) -> Result<ContourSet, ContourError> {
     check_frame(&frame, scope, params)?;
     check_prepared(prepared, params)?;
@@ -645,9 +653,9 @@ fn detect_banded(
         params,
         roi_box,
         !prepared.is_empty(),
-        parallel_min_px,
+        cores.filter_min_px,
     );
-    detect_in(pass, &frame, scope, params, prepared, parallel_min_px)
+    detect_in(pass, &frame, scope, params, prepared, cores.scan_min_px)
 }
 
 /// The region a detection filters (`[x0, x1, y0, y1]`): the whole frame without
@@ -1349,11 +1357,35 @@ fn row_bands_mut(
     out
 }
 
-/// Regions of fewer pixels are filtered and scanned on one thread: a scoped thread costs
-/// ~50 µs, and the box around two predicted silhouettes (~0.2 Mpx on the rise) takes a few
-/// ms on one core. A full frame (1 Mpx) takes ~0.6 of its one-core time on two (16–22 ms
-/// against 26–37 ms, pinned to one core, on the 2-core development machine).
+/// Regions of fewer pixels are filtered on one thread: a scoped thread costs ~50 µs, and the
+/// box around two predicted silhouettes (~0.16 Mpx on the rise) took longer in two halves
+/// (0.7 against 1.0 ms for the Gaussian). A full frame (1 Mpx) takes ~0.6 of its one-core
+/// time on two (16–22 ms against 26–37 ms, pinned to one core, on the 2-core development
+/// machine).
 const PARALLEL_MIN_PX: usize = 250_000;
+
+/// Regions of fewer pixels are scanned, and their points tested, on one thread. The box
+/// around two predicted silhouettes is scanned on two: its crossing scan went from 3.0–3.1
+/// to 2.0–2.2 ms, the internal-edge test from 1.0–1.1 to 0.8–0.9 ms (15 frames of the rise
+/// at dose 1000, four interleaved rounds).
+const SCAN_PARALLEL_MIN_PX: usize = 50_000;
+
+/// Where a detection uses two cores: regions of at least so many pixels.
+#[derive(Debug, Clone, Copy)]
+struct Cores {
+    /// Linearising and smoothing ([`FramePass::filter`]).
+    filter_min_px: usize,
+    /// The crossing scan and the per-point tests ([`detect_in`]).
+    scan_min_px: usize,
+}
+
+impl Cores {
+    /// The detector's own choice.
+    const DETECTOR: Self = Self {
+        filter_min_px: PARALLEL_MIN_PX,
+        scan_min_px: SCAN_PARALLEL_MIN_PX,
+    };
+}
 
 /// The settings, and the frame against the calibration.
 fn check_frame(
@@ -2463,7 +2495,11 @@ mod tests {
         .unwrap();
         for predictions in [vec![], vec![&prepared]] {
             let [one, two] = [usize::MAX, 0].map(|min_px| {
-                detect_banded((&frame).into(), &scope(), &params(), &predictions, min_px).unwrap()
+                let cores = Cores {
+                    filter_min_px: min_px,
+                    scan_min_px: min_px,
+                };
+                detect_banded((&frame).into(), &scope(), &params(), &predictions, cores).unwrap()
             });
             assert!(one.stats.accepted > 100, "{:?}", one.stats);
             assert_eq!(one.stats, two.stats);
