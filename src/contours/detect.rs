@@ -862,7 +862,7 @@ fn detect_in(
     scope: &Fluoroscope,
     params: &DetectorParams,
     prepared: &[&PreparedPrediction],
-    parallel_min_px: usize,
+    scan_min_px: usize,
 ) -> Result<ContourSet, ContourError> {
     let (w, h) = (frame.width as usize, frame.height as usize);
     let FramePass {
@@ -931,7 +931,7 @@ fn detect_in(
         &scan_bands(
             1..roi_h.saturating_sub(2),
             roi_w,
-            parallel_min_px,
+            scan_min_px,
             in_band.as_deref(),
         ),
         |rows| scan.rows(rows.clone()),
@@ -956,8 +956,8 @@ fn detect_in(
     // normal; a silhouette edge has none. A guided point is the predicted boundary: what
     // lies beyond it is not metal, by the model.
     // The per-point tests below take a point and read the others: two halves on two cores
-    // for a region large enough to be filtered on both, their results in point order.
-    let parallel = roi_w * roi_h >= parallel_min_px;
+    // for a region large enough to be scanned on both, their results in point order.
+    let parallel = roi_w * roi_h >= scan_min_px;
     let shadowed = shadowed(&points, params.shadow_px, parallel);
     let mut kept_points = Vec::with_capacity(points.len());
     for ((p, shadowed), relaxed) in points.into_iter().zip(shadowed).zip(relaxed) {
@@ -1359,7 +1359,7 @@ fn row_bands_mut(
 
 /// Regions of fewer pixels are filtered on one thread: a scoped thread costs ~50 µs, and the
 /// box around two predicted silhouettes (~0.16 Mpx on the rise) took longer in two halves
-/// (0.7 against 1.0 ms for the Gaussian). A full frame (1 Mpx) takes ~0.6 of its one-core
+/// (its Gaussian 1.0 ms in halves against 0.7 on one thread). A full frame (1 Mpx) takes ~0.6 of its one-core
 /// time on two (16–22 ms against 26–37 ms, pinned to one core, on the 2-core development
 /// machine).
 const PARALLEL_MIN_PX: usize = 250_000;
