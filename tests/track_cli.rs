@@ -102,6 +102,19 @@ impl Fixture {
         self.dir.path().join(name)
     }
 
+    /// `export` of `recording` into the fixture's directory `dir`.
+    fn export(&self, recording: &Path, dir: &str) -> Output {
+        fluorotrack(
+            self.dir.path(),
+            &[
+                "export",
+                recording.to_str().unwrap(),
+                "--out-dir",
+                self.path(dir).to_str().unwrap(),
+            ],
+        )
+    }
+
     /// `track` on `images` with the fixture's files, writing `NAME.mcap` and `NAME/`; `extra`
     /// adds flags or replaces the fixture's.
     fn track(&self, images: &Path, name: &str, extra: &[&str]) -> Output {
@@ -255,18 +268,7 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
     assert_eq!(rec.frames().unwrap().len(), FRAMES);
     // `export` reads the same lab files back out of the recording, file names included.
     let threads_mcap = f.path("threads.mcap");
-    ok(
-        fluorotrack(
-            f.dir.path(),
-            &[
-                "export",
-                threads_mcap.to_str().unwrap(),
-                "--out-dir",
-                f.path("exported").to_str().unwrap(),
-            ],
-        ),
-        "export",
-    );
+    ok(f.export(&threads_mcap, "exported"), "export");
     for file in ["femoral.jts", "tibial.jts"] {
         assert_eq!(
             std::fs::read_to_string(f.path("exported").join(file)).unwrap(),
@@ -280,9 +282,10 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
         csv,
         "kinematics.csv: exported and tracked differ"
     );
-    // A replay of the recording with the built-in config keeps the frames' files too, corrects
-    // them as they were tracked (the recording keeps the correction, not the bead-grid frame)
-    // and starts from the recording's first tracked poses: it re-finds the tracked poses.
+    // A replay of the recording without --config (with the settings it records) keeps the
+    // frames' files too, corrects them as they were tracked (the recording keeps the
+    // correction, not the bead-grid frame) and starts from the recording's first tracked
+    // poses: it re-finds the tracked poses.
     let replayed = f.path("replayed.mcap");
     ok(
         fluorotrack(
@@ -332,15 +335,7 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
         }
     }
     ok(
-        fluorotrack(
-            f.dir.path(),
-            &[
-                "export",
-                replayed.to_str().unwrap(),
-                "--out-dir",
-                f.path("replay-exported").to_str().unwrap(),
-            ],
-        ),
+        f.export(&replayed, "replay-exported"),
         "export of the replay",
     );
     let file_column = |text: &str| -> Vec<String> {
