@@ -113,7 +113,10 @@ fn synthetic_unpaced_plays_the_trial_forwards_then_back_with_fresh_noise_and_car
     assert_eq!(context.scope.map(|s| s.width_px), Some(256));
     assert!(context.femoral_mesh.is_some() && context.tibial_mesh.is_some());
     assert!(context.response.is_some());
-    assert!(context.initial_poses.is_none(), "truth is not a start pose");
+    assert_eq!(
+        context.initial_poses, [None; 2],
+        "truth is not a start pose"
+    );
     assert_eq!(context.frame_count, Some(5));
 
     let items = drain(&mut *source)?;
@@ -755,9 +758,10 @@ fn watch_reads_the_models_and_start_poses_it_is_given() -> TestResult {
     let context = source.session_context();
     assert!(context.scope.is_some());
     assert!(context.femoral_mesh.is_some() && context.tibial_mesh.is_some());
-    let start = context.initial_poses.ok_or("start poses")?;
+    let start = context.initial_poses[0].ok_or("femoral start pose")?;
+    assert!(context.initial_poses[1].is_some(), "tibial start pose");
     let truth = world.truth()[0].camera_from_femoral.translation.vector;
-    assert!((start.camera_from_femoral.translation.vector - truth).norm() < 1e-3);
+    assert!((start.translation.vector - truth).norm() < 1e-3);
     // One start pose without the other is refused, naming both settings.
     let e = open_err(&watch_session(
         &grabbed,

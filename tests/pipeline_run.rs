@@ -270,10 +270,13 @@ fn replay_without_a_config_uses_the_recorded_or_built_in_settings_outside_the_ch
     assert!(log.contains("replaying with the settings"), "{log}");
     // A replay keeps the correction, not the bead-grid frame: corrected as it was tracked.
     assert!(log.contains("corrected as when it was tracked"), "{log}");
+    let first_tracked = format!(
+        "{}: its first tracked pose",
+        dir.path().join("replayed.mcap").display()
+    );
     for c in ["femoral", "tibial"] {
         assert!(
-            log.contains(&format!("the {c} start pose from "))
-                && log.contains("replayed.mcap: its first tracked pose"),
+            log.contains(&format!("the {c} start pose from {first_tracked}")),
             "{log}"
         );
     }

@@ -420,7 +420,7 @@ fn recorded_settings(
     };
     let source = input.join(names::CONFIG_ATTACHMENT);
     let parsed = String::from_utf8(bytes)
-        .map_err(|_| "not UTF-8 text".to_owned())
+        .map_err(|_| format!("{}: not UTF-8 text", source.display()))
         .and_then(|text| PipelineConfig::parse(&text, &source).map_err(|e| e.to_string()));
     let mut config = match parsed {
         Ok(c) => c,
@@ -435,6 +435,20 @@ fn recorded_settings(
     // Without a bead-grid frame (a tracked recording keeps none), "grid" is the recorded
     // correction: a calibration file of the original session may be gone.
     config.distortion = DistortionSource::Grid;
+    // Start-pose files named relative to the original session's directory may be gone or,
+    // from here, be other files: the recording's own first tracked poses stand in for them.
+    for (name, jts) in [
+        ("femoral_jts", &mut config.initial.femoral_jts),
+        ("tibial_jts", &mut config.initial.tibial_jts),
+    ] {
+        if let Some(p) = jts.take() {
+            tracing::warn!(
+                "{}: [initial] {name} = {} not used: the replay starts from the recording's own poses",
+                source.display(),
+                p.display()
+            );
+        }
+    }
     let waits = &replay_defaults.tracking;
     config.tracking.result_timeout_ms = waits.result_timeout_ms;
     config.tracking.stall_timeout_ms = waits.stall_timeout_ms;

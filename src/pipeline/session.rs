@@ -602,6 +602,13 @@ pub fn prepare(
         detector.offset_dn = r.offset_dn;
     }
     detector.band_px = config.tracking.band_px;
+    // The source's response (a recording's metadata, a session's settings) is checked here,
+    // once, rather than failing every frame.
+    detector.validate().map_err(|e| {
+        setup(format!(
+            "{describe}: with the source's camera response: {e}"
+        ))
+    })?;
     let id = format!(
         "{}-{}",
         std::process::id(),
@@ -689,7 +696,7 @@ fn start_in_view(scope: &Fluoroscope, mesh: &TriMesh, pose: &Pose) -> Result<(),
 
 fn initial_poses(
     config: &PipelineConfig,
-    from_source: &Option<super::capture::FrameTruth>,
+    from_source: &[Option<Pose>; 2],
 ) -> Result<[(Pose, String); 2], SessionError> {
     let i = &config.initial;
     // Each start pose with where it came from, for the error that refuses it.
@@ -733,8 +740,16 @@ fn initial_poses(
                 .ok_or_else(|| setup(format!("{}: no pose rows", p.display())));
         }
         src.map(|pose| (pose, from_source())).ok_or_else(|| {
+            let why = match &config.capture {
+                CaptureConfig::Mcap { path, .. } => format!(
+                    " ({} holds no tracked {} pose to start from; give --config)",
+                    path.display(),
+                    c.name()
+                ),
+                _ => String::new(),
+            };
             setup(format!(
-                "no start pose for the {} component: give [initial] {0} or {0}_jts in the config",
+                "no start pose for the {} component{why}: give [initial] {0} or {0}_jts in the config",
                 c.name()
             ))
         })
@@ -744,14 +759,9 @@ fn initial_poses(
             &i.femoral,
             &i.femoral_jts,
             Component::Femoral,
-            from_source.as_ref().map(|t| t.camera_from_femoral),
+            from_source[0],
         )?,
-        one(
-            &i.tibial,
-            &i.tibial_jts,
-            Component::Tibial,
-            from_source.as_ref().map(|t| t.camera_from_tibial),
-        )?,
+        one(&i.tibial, &i.tibial_jts, Component::Tibial, from_source[1])?,
     ])
 }
 
@@ -908,8 +918,8 @@ impl SessionPlan {
             implant_frames: self.implant_frames,
             config_toml: &self.config_toml,
             source: &self.source,
-            // The response is the source's (a synthetic session's settings), not the
-            // config's: a replay of the recording needs it to detect the same contours.
+            // The detector's response (the source's where it gives one, else the config's):
+            // a replay of the recording needs it to detect the same contours.
             metadata: [
                 ("session".to_owned(), self.id.clone()),
                 (
@@ -1483,44 +1493,48 @@ mod tests {
                 nalgebra::UnitQuaternion::identity(),
             )
         };
-        let recorded = super::super::capture::FrameTruth {
-            camera_from_femoral: at(-800.0),
-            camera_from_tibial: at(-810.0),
-        };
+        let recorded = [Some(at(-800.0)), Some(at(-810.0))];
         let mcap = "[capture]\nadapter = \"mcap\"\npath = \"in.mcap\"\n";
         let starts = "[initial.femoral]\ntranslation_mm = [0.0, 0.0, -840.0]\neuler312_deg = [0.0, 0.0, 0.0]\n\
                       [initial.tibial]\ntranslation_mm = [0.0, 0.0, -850.0]\neuler312_deg = [0.0, 0.0, 0.0]\n";
-        let depths = |text: String, source: Option<super::super::capture::FrameTruth>| {
+        let depths = |text: String, source: [Option<Pose>; 2]| {
             let config = PipelineConfig::parse(&text, Path::new("test.toml")).unwrap();
             initial_poses(&config, &source)
                 .map(|[f, t]| ((f.0.translation.z, t.0.translation.z), f.1))
                 .map_err(|e| e.to_string())
         };
-        let config_first = depths(format!("{mcap}{starts}"), Some(recorded));
+        let config_first = depths(format!("{mcap}{starts}"), recorded);
         assert_eq!(
             config_first,
             Ok(((-840.0, -850.0), "[initial.femoral]".to_owned()))
         );
         let source_first = format!("{mcap}[initial]\nsource_first = true\n{starts}");
         assert_eq!(
-            depths(source_first.clone(), Some(recorded)),
+            depths(source_first.clone(), recorded),
             Ok((
                 (-800.0, -810.0),
                 "in.mcap: its first tracked pose".to_owned()
             ))
         );
-        // A recording never tracked: the config's poses after all.
+        // A recording never tracked: the config's poses after all; one tracked only in part:
+        // each component where it has one.
         assert_eq!(
-            depths(source_first, None),
+            depths(source_first.clone(), [None; 2]),
             Ok(((-840.0, -850.0), "[initial.femoral]".to_owned()))
         );
         assert_eq!(
-            depths(mcap.to_owned(), Some(recorded)).map(|d| d.0),
+            depths(source_first, [Some(at(-800.0)), None]).map(|d| d.0),
+            Ok((-800.0, -850.0))
+        );
+        assert_eq!(
+            depths(mcap.to_owned(), recorded).map(|d| d.0),
             Ok((-800.0, -810.0))
         );
-        let none = depths(mcap.to_owned(), None).unwrap_err();
+        let none = depths(mcap.to_owned(), [Some(at(-800.0)), None]).unwrap_err();
         assert!(
-            none.contains("no start pose for the femoral component"),
+            none.contains(
+                "no start pose for the tibial component (in.mcap holds no tracked tibial pose"
+            ),
             "{none}"
         );
     }

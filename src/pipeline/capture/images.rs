@@ -17,8 +17,8 @@ use crate::imaging::jointtrack::read_euler312;
 use crate::model::TriMesh;
 use crate::model::stl::parse_stl;
 use crate::pipeline::capture::{
-    CaptureError, CaptureItem, CapturedFrame, DetectorResponse, FrameSource, FrameTruth, GridShot,
-    OpenOptions, ShapeCheck, SourceContext, is_frame_file_name, natural_cmp, read_scope,
+    CaptureError, CaptureItem, CapturedFrame, DetectorResponse, FrameSource, GridShot, OpenOptions,
+    ShapeCheck, SourceContext, is_frame_file_name, natural_cmp, read_scope,
 };
 use crate::pose::Pose;
 use crate::synthetic::phantoms::PhantomTruth;
@@ -458,12 +458,7 @@ pub(super) fn implants_context(
         context.tibial_mesh = Some(mesh(&read_bytes(path)?, path)?);
     }
     match (init_femoral, init_tibial) {
-        (Some(f), Some(t)) => {
-            context.initial_poses = Some(FrameTruth {
-                camera_from_femoral: first_pose(f)?,
-                camera_from_tibial: first_pose(t)?,
-            })
-        }
+        (Some(f), Some(t)) => context.initial_poses = [Some(first_pose(f)?), Some(first_pose(t)?)],
         (None, None) => {}
         (Some(_), None) | (None, Some(_)) => {
             return Err(CaptureError::Config {

@@ -177,7 +177,7 @@ pub struct SourceContext {
     pub recorded_correction: Option<crate::recording::track::RecordedCorrection>,
     /// Start poses for the first frame: from the pose files an image adapter names or a
     /// recording's first tracked poses, never from ground truth.
-    pub initial_poses: Option<FrameTruth>,
+    pub initial_poses: [Option<Pose>; 2],
     /// Nominal frame rate (frames/s), when the source has one.
     pub nominal_fps: Option<f64>,
     /// Number of frames the source will deliver, when known in advance (Bad items included).

@@ -68,12 +68,7 @@ impl RecordingSource {
         let mut context = recording_context(&session, count)?;
         // A tracked recording starts its replay where its own tracking began (its first
         // refined poses, not its ground truth: a replay is measured against that).
-        if let [Some(femoral), Some(tibial)] = carried.first_tracked {
-            context.initial_poses = Some(FrameTruth {
-                camera_from_femoral: femoral.pose,
-                camera_from_tibial: tibial.pose,
-            });
-        }
+        context.initial_poses = carried.first_tracked.map(|p| p.map(|p| p.pose));
         let description = format!(
             "mcap: {}#{topic} ({count} frames, {})",
             path.display(),

@@ -107,7 +107,7 @@ impl SyntheticSource {
             implant_frames: Some(ImplantFrames::default()),
             side: Some(Side::Right),
             recorded_correction: None,
-            initial_poses: None,
+            initial_poses: [None; 2],
             nominal_fps: Some(fps),
             frame_count: Some(total),
         };

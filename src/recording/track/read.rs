@@ -394,8 +394,8 @@ pub struct CarriedOver {
     /// Each tracked frame's source by capture time ([`FrameDiagnostics::source`]), where the
     /// recording keeps one (none without `/diagnostics`: synthetic frames).
     pub sources: HashMap<u64, String>,
-    /// Each component's earliest refined pose (`/femoral/pose`, `/tibial/pose`), where the
-    /// recording was tracked: where a replay of it can start.
+    /// Each component's refined pose (`/femoral/pose`, `/tibial/pose`) at the earliest
+    /// frame where both were tracked, else its own earliest: where a replay can start.
     pub first_tracked: [Option<TimedPose>; 2],
 }
 
@@ -431,14 +431,16 @@ pub fn carried_over(reader: &SessionReader) -> Result<CarriedOver, RecordingErro
             *truth = reader.decode_batch(&batch, topic, POSE_SCHEMA, timed_pose)?;
         }
     }
-    for (first, topic) in out.first_tracked.iter_mut().zip(TRACKED) {
+    let mut tracked: [Vec<TimedPose>; 2] = Default::default();
+    for (poses, topic) in tracked.iter_mut().zip(TRACKED) {
         if has(topic) {
             match reader.decode_batch(&batch, topic, POSE_SCHEMA, timed_pose) {
-                Ok(poses) => *first = poses.into_iter().min_by_key(|p| p.log_time_ns),
+                Ok(p) => *poses = p,
                 Err(e) => tracing::warn!("the recording's tracked poses are not a start: {e}"),
             }
         }
     }
+    out.first_tracked = first_tracked(tracked);
     if has(topics::DIAGNOSTICS) {
         match reader.decode_batch(
             &batch,
@@ -456,6 +458,21 @@ pub fn carried_over(reader: &SessionReader) -> Result<CarriedOver, RecordingErro
         }
     }
     Ok(out)
+}
+
+/// Each component's start for a replay: both at the earliest frame where both were tracked,
+/// else each at its own earliest (one tracked only in part, or never at the same frame).
+fn first_tracked([femoral, tibial]: [Vec<TimedPose>; 2]) -> [Option<TimedPose>; 2] {
+    let tibial_at: HashSet<u64> = tibial.iter().map(|p| p.log_time_ns).collect();
+    let common = femoral
+        .iter()
+        .map(|p| p.log_time_ns)
+        .filter(|t| tibial_at.contains(t))
+        .min();
+    [femoral, tibial].map(|poses| match common {
+        Some(t) => poses.into_iter().find(|p| p.log_time_ns == t),
+        None => poses.into_iter().min_by_key(|p| p.log_time_ns),
+    })
 }
 
 /// The implant frames in a recording's `fluorotrack.track` metadata, if it has them.
@@ -489,4 +506,39 @@ pub fn recorded_response(reader: &SessionReader) -> Result<Option<(f64, f64)>, R
 /// [`recorded_response`]'s metadata value for a response.
 pub fn response_metadata(gamma: f64, offset_dn: f64) -> String {
     format!("{gamma} {offset_dn}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(t: u64, x_mm: f64) -> TimedPose {
+        TimedPose {
+            log_time_ns: t,
+            sequence: 0,
+            timestamp_ns: Some(t),
+            frame_id: "camera".into(),
+            pose: Pose::translation(x_mm, 0.0, -800.0),
+        }
+    }
+
+    /// A replay starts both components at one frame where it can, else each where it was
+    /// first tracked.
+    #[test]
+    fn the_replay_starts_at_the_first_frame_both_were_tracked() {
+        let x =
+            |p: [Option<TimedPose>; 2]| p.map(|p| p.map(|p| (p.log_time_ns, p.pose.translation.x)));
+        // The femur from frame 1 on (its earliest pose last in the list), the tibia from 2.
+        let femoral = vec![at(3, 3.0), at(2, 2.0), at(1, 1.0)];
+        let tibial = vec![at(2, 20.0), at(3, 30.0)];
+        assert_eq!(
+            x(first_tracked([femoral.clone(), tibial])),
+            [Some((2, 2.0)), Some((2, 20.0))]
+        );
+        assert_eq!(
+            x(first_tracked([femoral, vec![at(7, 70.0)]])),
+            [Some((1, 1.0)), Some((7, 70.0))]
+        );
+        assert_eq!(x(first_tracked([vec![], vec![]])), [None, None]);
+    }
 }
