@@ -1359,9 +1359,9 @@ fn row_bands_mut(
 
 /// Regions of fewer pixels are filtered on one thread: a scoped thread costs ~50 µs, and the
 /// box around two predicted silhouettes (~0.16 Mpx on the rise) took longer in two halves
-/// (its Gaussian 1.0 ms in halves against 0.7 on one thread). A full frame (1 Mpx) takes ~0.6 of its one-core
-/// time on two (16–22 ms against 26–37 ms, pinned to one core, on the 2-core development
-/// machine).
+/// (its Gaussian 1.0 ms in halves against 0.7 on one thread). A full frame (1 Mpx) takes
+/// ~0.6 of its one-core time on two (16–22 ms against 26–37 ms, pinned to one core, on the
+/// 2-core development machine).
 const PARALLEL_MIN_PX: usize = 250_000;
 
 /// Regions of fewer pixels are scanned, and their points tested, on one thread. The box
