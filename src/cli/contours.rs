@@ -48,6 +48,11 @@ pub struct ContourCheckArgs {
     /// Time each detection this many times on its frame (all the times enter the medians).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub repeats: u32,
+    /// Sleep this many milliseconds before each timed detection, as the contour stage waits
+    /// between live frames (7.5 fps leaves ~100 ms idle): a detection after an idle spell is
+    /// slower than one in a tight loop, by how much depends on the machine.
+    #[arg(long, default_value_t = 0)]
+    pub idle_ms: u64,
     /// Also write every accepted point of the predicted bands (with its signed distance to
     /// the true boundary) and every true boundary point not found, one per row.
     #[arg(long)]
@@ -66,6 +71,7 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
         prediction_error: args.prediction_error,
         guided_px: args.guided_px,
         repeats: args.repeats as usize,
+        idle: std::time::Duration::from_millis(args.idle_ms),
     };
     let report = contour_check::contour_check(&options, points.as_mut(), || bar.inc(1))?;
     bar.finish_and_clear();
@@ -77,8 +83,13 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "contour detection on {} synthetic chair-rise frames (no distortion), against the exact silhouettes:",
-        report.frames
+        "contour detection on {} synthetic chair-rise frames (no distortion), against the exact silhouettes{}:",
+        report.frames,
+        if args.idle_ms > 0 {
+            format!(" (each timed detection after {} ms idle)", args.idle_ms)
+        } else {
+            String::new()
+        }
     );
     for c in &report.conditions {
         println!(

@@ -9,7 +9,7 @@
 //! of its component is *spurious*; a true boundary point with an accepted point of the same
 //! component within [`FOUND_PX`] is *found*. RMS is over the non-spurious points.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use nalgebra::{Point2, Point3, Translation3, UnitQuaternion};
 use serde::Serialize;
@@ -89,6 +89,8 @@ pub struct ContourCheckReport {
     pub frames: usize,
     /// Times each detection was timed on its frame ([`CheckOptions::repeats`]).
     pub repeats: usize,
+    /// The sleep before each timed detection ([`CheckOptions::idle`], ms).
+    pub idle_ms: f64,
     /// Detector settings used.
     pub params: DetectorParams,
     /// Results.
@@ -221,6 +223,10 @@ pub struct CheckOptions {
     /// Each timed detection runs this many times on its frame (at least once); every run's
     /// time enters the summaries, so that a busy or slow moment weighs less.
     pub repeats: usize,
+    /// Sleep this long before each timed detection, as the contour stage sleeps between live
+    /// frames (0: back to back). On this 2-core VM a detection after 100 ms idle takes
+    /// 2.5–3.5 ms longer than one in a tight loop (`docs/investigations.md`).
+    pub idle: Duration,
 }
 
 /// A fixed prediction error, to see the detector work from a pose that is not the truth, as a
@@ -232,13 +238,18 @@ pub fn prediction_error(camera_from_model: &Pose, centroid_in_camera: &Point3<f6
     Translation3::new(0.6, -0.4, 3.0) * about * camera_from_model
 }
 
-/// Runs `work` `repeats` times, its times (ms) appended to `ms`, and returns the last result.
+/// Runs `work` `repeats` times, each after sleeping `idle`, its times (ms) appended to `ms`,
+/// and returns the last result.
 fn timed<T, E>(
     repeats: usize,
+    idle: Duration,
     ms: &mut Vec<f64>,
     mut work: impl FnMut() -> Result<T, E>,
 ) -> Result<T, E> {
     let mut run = || {
+        if !idle.is_zero() {
+            std::thread::sleep(idle);
+        }
         let t0 = Instant::now();
         let result = work()?;
         ms.push(t0.elapsed().as_secs_f64() * 1e3);
@@ -318,17 +329,17 @@ pub fn contour_check(
                 let sil = Silhouette::render(p.mesh, &pose, &scope)?;
                 truth_points.push(sil.contour_points(&scope, ContourPrecision::Subpixel));
             }
-            let repeats = options.repeats;
-            let banded = timed(repeats, &mut band_ms, || {
+            let (repeats, idle) = (options.repeats, options.idle);
+            let banded = timed(repeats, idle, &mut band_ms, || {
                 detect_contours(&frame, &scope, &params, &predictions)
             })?;
-            let prepared = timed(repeats, &mut prepare_ms, || {
+            let prepared = timed(repeats, idle, &mut prepare_ms, || {
                 prepare_predictions(&predictions, &scope, &params)
                     .into_iter()
                     .collect::<Result<Vec<PreparedPrediction>, _>>()
             })?;
             let refs: Vec<&PreparedPrediction> = prepared.iter().collect();
-            let again = timed(repeats, &mut prepared_ms, || {
+            let again = timed(repeats, idle, &mut prepared_ms, || {
                 detect_contours_prepared(&frame, &scope, &params, &refs)
             })?;
             std::hint::black_box(again);
@@ -355,7 +366,7 @@ pub fn contour_check(
                     .map(|out| (out, &record as Recorder<'_>));
                 tally.add(banded.of(*c), truth, records);
             }
-            let whole = timed(repeats, &mut full_ms, || {
+            let whole = timed(repeats, idle, &mut full_ms, || {
                 detect_contours(&frame, &scope, &params, &[])
             })?;
             let both: Vec<ContourPoint> = truth_points.concat();
@@ -375,6 +386,7 @@ pub fn contour_check(
     Ok(ContourCheckReport {
         frames: frames.div_ceil(every.max(1)),
         repeats: options.repeats.max(1),
+        idle_ms: options.idle.as_secs_f64() * 1e3,
         params,
         conditions,
     })
