@@ -1,7 +1,8 @@
 //! `fluorotrack track --images …` on a short synthetic image sequence (written by
 //! `fluorotrack synth --images`): the JTS files hold one row per frame near the truth,
 //! threads and processes write the same rows, an unreadable frame keeps its row as
-//! `NOT_OPTIMIZED`, and bad inputs are refused with an error naming the file.
+//! `NOT_OPTIMIZED`, bad inputs are refused with an error naming the file, and a replay
+//! with another config corrects a camera response the tracked session's config gave.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -11,7 +12,8 @@ use fluorotrack::model::Component;
 use fluorotrack::pipeline::capture::CaptureConfig;
 use fluorotrack::pipeline::session::{DistortionSource, PipelineConfig};
 use fluorotrack::pose::Pose;
-use fluorotrack::recording::track::TrackedRecording;
+use fluorotrack::recording::track::{ResponseOrigin, TrackedRecording, recorded_response};
+use fluorotrack::synthetic::world::SynthSettings;
 
 const FRAMES: usize = 3;
 
@@ -266,6 +268,15 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
     );
     let rec = TrackedRecording::open(&f.path("threads.mcap")).expect("recording opens");
     assert_eq!(rec.frames().unwrap().len(), FRAMES);
+    // The folder's session.toml gives the camera's response, and the recording says so.
+    let response = recorded_response(rec.reader())
+        .unwrap()
+        .expect("a recorded response");
+    let camera = SynthSettings::default().xray;
+    assert_eq!(
+        (response.gamma, response.offset_dn, response.origin),
+        (camera.gamma, camera.offset_dn, ResponseOrigin::Source)
+    );
     // `export` reads the same lab files back out of the recording, file names included.
     let threads_mcap = f.path("threads.mcap");
     ok(f.export(&threads_mcap, "exported"), "export");
@@ -422,6 +433,76 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
             .map(|fr| fr.tibial.model_from_anatomical().translation.vector.z),
         Some(5.0)
     );
+}
+
+#[test]
+fn a_response_the_config_gave_is_corrected_by_a_replay_with_another_config() {
+    let f = Fixture::new();
+    // Without the folder's session.toml the camera response is the config's, and the
+    // synthetic config gives none: the detector's default, not the camera's square root.
+    std::fs::remove_file(f.images.join("session.toml")).unwrap();
+    ok(f.track(&f.images, "default", &["--in-process"]), "track");
+    let tracked_mcap = f.path("default.mcap");
+    let tracked = TrackedRecording::open(&tracked_mcap).expect("recording opens");
+    let response = recorded_response(tracked.reader())
+        .unwrap()
+        .expect("a recorded response");
+    let camera = SynthSettings::default().xray;
+    assert_eq!(response.origin, ResponseOrigin::Config);
+    assert_ne!(response.gamma, camera.gamma);
+
+    // A replay whose config gives the camera's response re-tracks with it.
+    let shipped =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/replay.toml"))
+            .unwrap();
+    let config = f.path("corrected.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "{shipped}\n[detector]\nresponse_gamma = {}\noffset_dn = {}\n",
+            camera.gamma, camera.offset_dn
+        ),
+    )
+    .unwrap();
+    let corrected = f.path("corrected.mcap");
+    ok(
+        fluorotrack(
+            f.dir.path(),
+            &[
+                "replay",
+                tracked_mcap.to_str().unwrap(),
+                "--out",
+                corrected.to_str().unwrap(),
+                "--config",
+                config.to_str().unwrap(),
+                "--in-process",
+            ],
+        ),
+        "replay --config",
+    );
+    let replayed = TrackedRecording::open(&corrected).expect("replay opens");
+    let again = recorded_response(replayed.reader())
+        .unwrap()
+        .expect("a recorded response");
+    assert_eq!(
+        (again.gamma, again.offset_dn, again.origin),
+        (camera.gamma, camera.offset_dn, ResponseOrigin::Config)
+    );
+    // With the right response the tibial depth, the DOF it skews most, is found again.
+    let truth = f.truth("tib.jts");
+    let (before, after) = (
+        tracked.refined_poses(Component::Tibial).unwrap(),
+        replayed.refined_poses(Component::Tibial).unwrap(),
+    );
+    assert_eq!(after.len(), FRAMES);
+    for (k, (b, a)) in before.iter().zip(&after).enumerate() {
+        let (in_plane, depth, rot) = errors(&a.pose, &truth[k]);
+        assert!(
+            in_plane < 0.3 && depth < 2.0 && rot < 1.0,
+            "frame {k}: replayed in-plane {in_plane:.3} mm, depth {depth:.3} mm, rotation {rot:.3}° (tracked: depth {:.3} mm)",
+            errors(&b.pose, &truth[k]).1
+        );
+    }
 }
 
 #[test]

@@ -38,7 +38,8 @@ use crate::kinematics::{ImplantFrames, KinematicsFilterParams, KneeJoint, Side};
 use crate::model::{Component, TriMesh, stl};
 use crate::pose::{Pose, pose_from_euler312};
 use crate::recording::track::{
-    RESPONSE_METADATA_KEY, RecordedCorrection, TrackSessionInfo, TrackWriter, response_metadata,
+    RESPONSE_METADATA_KEY, RESPONSE_ORIGIN_METADATA_KEY, RecordedCorrection, ResponseOrigin,
+    TrackSessionInfo, TrackWriter, response_metadata,
 };
 use crate::registration::distance_map::{DistanceMap, DistanceMapParams};
 use crate::registration::lm::Robust;
@@ -278,7 +279,8 @@ pub struct PipelineConfig {
     /// Distortion correction.
     #[serde(default)]
     pub distortion: DistortionSource,
-    /// Contour detector settings (the response is taken from the source when it knows it).
+    /// Contour detector settings (the response is taken from the source when it knows it: a
+    /// recording knows it where its own session's source gave it, `ResponseOrigin`).
     #[serde(default)]
     pub detector: DetectorParams,
     /// Tracking settings.
@@ -434,6 +436,10 @@ pub struct SessionPlan {
     pub initial: [[f64; 7]; 2],
     /// Detector settings with the source's response applied.
     pub detector: DetectorParams,
+    /// Whether that response is the source's or the config's (recorded: a replay keeps only
+    /// a source's).
+    #[serde(default)]
+    pub response_origin: ResponseOrigin,
     /// The recording.
     pub out: PathBuf,
     /// Distance-map cache directory.
@@ -597,10 +603,14 @@ pub fn prepare(
             .map_err(setup)?;
     }
     let mut detector = config.detector;
-    if let Some(r) = ctx.response {
-        detector.response_gamma = r.gamma;
-        detector.offset_dn = r.offset_dn;
-    }
+    let response_origin = match ctx.response {
+        Some(r) => {
+            detector.response_gamma = r.gamma;
+            detector.offset_dn = r.offset_dn;
+            ResponseOrigin::Source
+        }
+        None => ResponseOrigin::Config,
+    };
     detector.band_px = config.tracking.band_px;
     // The source's response (a recording's metadata, a session's settings) is checked here,
     // once, rather than failing every frame.
@@ -631,6 +641,7 @@ pub fn prepare(
         side,
         initial: [wire(&initial[0]), wire(&initial[1])],
         detector,
+        response_origin,
         out: out.to_path_buf(),
         cache_dir,
         source: describe,
@@ -918,13 +929,18 @@ impl SessionPlan {
             implant_frames: self.implant_frames,
             config_toml: &self.config_toml,
             source: &self.source,
-            // The detector's response (the source's where it gives one, else the config's):
-            // a replay of the recording needs it to detect the same contours.
+            // The detector's response (the source's where it gives one, else the config's)
+            // and which it was: a replay of the recording needs a source's to detect the
+            // same contours, and takes a config's from its own config.
             metadata: [
                 ("session".to_owned(), self.id.clone()),
                 (
                     RESPONSE_METADATA_KEY.to_owned(),
                     response_metadata(self.detector.response_gamma, self.detector.offset_dn),
+                ),
+                (
+                    RESPONSE_ORIGIN_METADATA_KEY.to_owned(),
+                    self.response_origin.name().to_owned(),
                 ),
             ]
             .into_iter()

@@ -18,6 +18,7 @@ use crate::pipeline::capture::{
     CaptureError, CaptureItem, CapturedFrame, DetectorResponse, FrameSource, FrameTruth, GridShot,
     OpenOptions, Pacing, ShapeCheck, SourceContext, sleep_until,
 };
+use crate::recording::track::ResponseOrigin;
 use crate::recording::{
     RecordedSession, RecordingError, TimedFrame, TimedPose, names, poses_by_time, topics,
 };
@@ -253,9 +254,22 @@ fn recording_context(session: &RecordedSession, count: u64) -> Result<SourceCont
     context.implant_frames = crate::recording::track::recorded_implant_frames(reader)?;
     context.recorded_correction = crate::recording::track::recorded_correction(reader)?;
     // A tracked recording keeps the response its detector used (a synthetic recording's
-    // settings, read below, say the same of their own frames).
-    if let Some((gamma, offset_dn)) = crate::recording::track::recorded_response(reader)? {
-        context.response = Some(DetectorResponse { gamma, offset_dn });
+    // settings, read below, say the same of their own frames). One its config gave is a
+    // setting: the replay's config gives it, so that a replay can correct it.
+    match crate::recording::track::recorded_response(reader)? {
+        Some(r) if r.origin == ResponseOrigin::Source => {
+            context.response = Some(DetectorResponse {
+                gamma: r.gamma,
+                offset_dn: r.offset_dn,
+            });
+        }
+        Some(r) => tracing::info!(
+            "{}: its camera response ({} {}) was its config's; the replay's config gives the response",
+            path.display(),
+            r.gamma,
+            r.offset_dn
+        ),
+        None => {}
     }
     if let Some(text) = reader.attachment(names::SETTINGS_ATTACHMENT)? {
         let where_ = path.join(names::SETTINGS_ATTACHMENT);

@@ -59,9 +59,10 @@ pub mod schema;
 pub use export::{LabFiles, NOT_RECORDED};
 pub use outline::{OUTLINE_POINT_BUDGET, projected_outline};
 pub use read::{
-    CarriedOver, RESPONSE_METADATA_KEY, RecordedComponent, RecordedCorrection, RecordedFrame,
-    TrackedRecording, carried_over, recorded_correction, recorded_implant_frames,
-    recorded_response, recorded_side, response_metadata,
+    CarriedOver, RESPONSE_METADATA_KEY, RESPONSE_ORIGIN_METADATA_KEY, RecordedComponent,
+    RecordedCorrection, RecordedFrame, RecordedResponse, ResponseOrigin, TrackedRecording,
+    carried_over, recorded_correction, recorded_implant_frames, recorded_response, recorded_side,
+    response_metadata,
 };
 pub use salvage::ResumeReport;
 

@@ -486,9 +486,60 @@ pub fn recorded_implant_frames(
 /// `"GAMMA OFFSET_DN"`, e.g. `"0.5 40"`.
 pub const RESPONSE_METADATA_KEY: &str = "response";
 
+/// Metadata key (`fluorotrack.track`) of where that response came from: `source` or
+/// `config` ([`ResponseOrigin`]). Recordings made before it was written have none and count
+/// as `source`.
+pub const RESPONSE_ORIGIN_METADATA_KEY: &str = "response_origin";
+
+/// Where a session's camera response came from, which decides what a replay of its
+/// recording keeps. A source's response (an image folder's `session.toml`, a synthetic
+/// recording's settings) describes the frames, and the recording carries it. A config's
+/// response is a detector setting like any other, and a replay with another config uses
+/// that config's, so that a replay can correct it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ResponseOrigin {
+    /// The source gave it.
+    #[default]
+    Source,
+    /// The config gave it (the source knew none).
+    Config,
+}
+
+impl ResponseOrigin {
+    /// The metadata value.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Source => "source",
+            Self::Config => "config",
+        }
+    }
+}
+
+/// A tracked recording's camera response ([`recorded_response`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RecordedResponse {
+    /// Response exponent.
+    pub gamma: f64,
+    /// Dark level (counts).
+    pub offset_dn: f64,
+    /// Where the tracked session took it from.
+    pub origin: ResponseOrigin,
+}
+
 /// The camera response (exponent, dark level in counts) a tracked recording's detector
-/// used, from its metadata (`None` for recordings that do not record it).
-pub fn recorded_response(reader: &SessionReader) -> Result<Option<(f64, f64)>, RecordingError> {
+/// used, and where it came from, from its metadata (`None` for recordings that do not record
+/// it).
+pub fn recorded_response(
+    reader: &SessionReader,
+) -> Result<Option<RecordedResponse>, RecordingError> {
+    let origin = track_metadata(reader, RESPONSE_ORIGIN_METADATA_KEY, |text| {
+        [ResponseOrigin::Source, ResponseOrigin::Config]
+            .into_iter()
+            .find(|o| o.name() == text)
+            .ok_or_else(|| "expected source or config".to_owned())
+    })?
+    .unwrap_or_default();
     track_metadata(reader, RESPONSE_METADATA_KEY, |text| {
         let values: Vec<f64> = text
             .split_whitespace()
@@ -496,7 +547,11 @@ pub fn recorded_response(reader: &SessionReader) -> Result<Option<(f64, f64)>, R
             .collect::<Result<_, _>>()?;
         match values[..] {
             [gamma, offset_dn] if gamma.is_finite() && gamma > 0.0 && offset_dn.is_finite() => {
-                Ok((gamma, offset_dn))
+                Ok(RecordedResponse {
+                    gamma,
+                    offset_dn,
+                    origin,
+                })
             }
             _ => Err("expected a positive exponent and a dark level".to_owned()),
         }
