@@ -53,6 +53,10 @@ pub struct ContourCheckArgs {
     /// slower than one in a tight loop, by how much depends on the machine.
     #[arg(long, default_value_t = 0)]
     pub idle_ms: u64,
+    /// Render the tibia cut flat under the tray, as a knee replacement's resection leaves
+    /// it (`resected_tibia` of the synthetic settings).
+    #[arg(long)]
+    pub resected_tibia: bool,
     /// Also write every accepted point of the predicted bands (with its signed distance to
     /// the true boundary) and every true boundary point not found, one per row.
     #[arg(long)]
@@ -72,6 +76,7 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
         guided_px: args.guided_px,
         repeats: args.repeats as usize,
         idle: std::time::Duration::from_millis(args.idle_ms),
+        resected_tibia: args.resected_tibia,
     };
     let report = contour_check::contour_check(&options, points.as_mut(), || bar.inc(1))?;
     bar.finish_and_clear();

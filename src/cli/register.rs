@@ -206,6 +206,14 @@ pub struct FramesCheckArgs {
     /// Locate contour points by the profile fit.
     #[arg(long)]
     pub profile_fit: bool,
+    /// Guide the detection by the predictions within this distance (pixels;
+    /// `DetectorParams::guided_px`, off by default).
+    #[arg(long, default_value_t = 0.0)]
+    pub guided_px: f64,
+    /// Render the tibia cut flat under the tray, as a knee replacement's resection leaves
+    /// it (`resected_tibia` of the synthetic settings).
+    #[arg(long)]
+    pub resected_tibia: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -220,6 +228,8 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
         robust: args.robust,
         rim_correction: !args.no_rim_correction,
         profile_fit: args.profile_fit,
+        guided_px: args.guided_px,
+        resected_tibia: args.resected_tibia,
     };
     let report = fluorotrack::experiment::frames_check::frames_check(&options, || bar.inc(1))
         .context("frames-check")?;

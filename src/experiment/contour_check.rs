@@ -227,6 +227,8 @@ pub struct CheckOptions {
     /// frames (0: back to back). On this 2-core VM a detection after 100 ms idle takes
     /// 2.5–3.5 ms longer than one in a tight loop (`docs/investigations.md`).
     pub idle: Duration,
+    /// Render the tibia cut flat under the tray ([`SynthSettings::resected_tibia`]).
+    pub resected_tibia: bool,
 }
 
 /// A fixed prediction error, to see the detector work from a pose that is not the truth, as a
@@ -273,6 +275,7 @@ pub fn contour_check(
     let base = SynthSettings {
         frames,
         distortion: false,
+        resected_tibia: options.resected_tibia,
         ..SynthSettings::default()
     };
     let params = DetectorParams {

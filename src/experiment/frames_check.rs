@@ -97,6 +97,10 @@ pub struct FramesCheckOptions {
     pub rim_correction: bool,
     /// Locate contour points by the profile fit ([`DetectorParams::profile_fit`]).
     pub profile_fit: bool,
+    /// [`DetectorParams::guided_px`].
+    pub guided_px: f64,
+    /// Render the tibia cut flat under the tray ([`SynthSettings::resected_tibia`]).
+    pub resected_tibia: bool,
 }
 
 /// What `experiment frames-check` prints.
@@ -137,6 +141,7 @@ pub fn frames_check(
     let frames = options.frames;
     let settings = SynthSettings {
         frames,
+        resected_tibia: options.resected_tibia,
         ..SynthSettings::default()
     };
     let mut world = SyntheticWorld::new(settings.clone())?;
@@ -155,6 +160,7 @@ pub fn frames_check(
         offset_dn: settings.xray.offset_dn,
         rim_correction: options.rim_correction,
         profile_fit: options.profile_fit,
+        guided_px: options.guided_px,
         ..DetectorParams::default()
     };
     let map_params = DistanceMapParams::default();

@@ -10,6 +10,7 @@
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
+use crate::model::parametric::TIBIAL_PLATE_BOTTOM_Z_MM;
 use crate::pose::Pose;
 use crate::synthetic::xray::{Quadric, mu_per_mm};
 
@@ -50,7 +51,13 @@ fn shaft(bones: &mut Vec<Quadric>, axes: &Pose, outer_mm: [f64; 2], wall_mm: f64
 impl Anatomy {
     /// The anatomy of a right knee whose components are at these poses, flexed by
     /// `flexion_rad` (which places the patella on the trochlea).
-    pub fn knee(camera_from_femoral: &Pose, camera_from_tibial: &Pose, flexion_rad: f64) -> Self {
+    /// With `resected_tibia`, the tibial metaphysis ends flat at the tray's bottom face.
+    pub fn knee(
+        camera_from_femoral: &Pose,
+        camera_from_tibial: &Pose,
+        flexion_rad: f64,
+        resected_tibia: bool,
+    ) -> Self {
         let none = UnitQuaternion::identity();
         // Tibial shafts point distally: local z = −Z.
         let down = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
@@ -86,11 +93,18 @@ impl Anatomy {
 
         // Tibia: proximal metaphysis around the stem, the shaft, the fibula and its head.
         let t = camera_from_tibial;
-        bones.push(Quadric::ellipsoid(
-            &at(t, 0.0, -3.0, -28.0, none),
-            Vector3::new(36.0, 27.0, 32.0),
-            mu_per_mm::CANCELLOUS_BONE,
-        ));
+        let metaphysis = at(t, 0.0, -3.0, -28.0, none);
+        let metaphysis_mm = Vector3::new(36.0, 27.0, 32.0);
+        bones.push(if resected_tibia {
+            Quadric::ellipsoid_below(
+                &metaphysis,
+                metaphysis_mm,
+                TIBIAL_PLATE_BOTTOM_Z_MM + 28.0,
+                mu_per_mm::CANCELLOUS_BONE,
+            )
+        } else {
+            Quadric::ellipsoid(&metaphysis, metaphysis_mm, mu_per_mm::CANCELLOUS_BONE)
+        });
         shaft(
             &mut bones,
             &at(t, 0.0, 2.0, -42.0, down),

@@ -50,6 +50,9 @@ pub struct SynthSettings {
     pub distortion_strength: f64,
     /// Render bone and soft tissue around the implants.
     pub anatomy: bool,
+    /// Cut the tibia flat under the tibial tray, as the resection for a knee replacement
+    /// leaves it, instead of letting its metaphysis reach 4 mm above the tray's platform.
+    pub resected_tibia: bool,
     /// Capture time of the first calibration frame (ns since the Unix epoch); the trial's
     /// first frame follows [`PHANTOM_LEAD_NS`] later.
     pub start_time_ns: u64,
@@ -70,6 +73,7 @@ impl Default for SynthSettings {
             distortion: true,
             distortion_strength: 1.0,
             anatomy: true,
+            resected_tibia: false,
             start_time_ns: DEFAULT_START_TIME_NS,
             fluoroscope: Fluoroscope::paper_simulation(),
             xray: XraySettings::default(),
@@ -259,7 +263,7 @@ impl SyntheticWorld {
     /// Frame `k`'s whole scene: implants and, if enabled, the anatomy around them.
     pub fn scene(&self, k: usize) -> XrayScene<'_> {
         let t = &self.truth[k.min(self.truth.len() - 1)];
-        scene(&self.femoral, &self.tibial, t, self.settings.anatomy)
+        scene(&self.femoral, &self.tibial, t, &self.settings)
     }
 
     /// Renders trial frame `k` (noise from the `(seed, k)` stream).
@@ -272,7 +276,7 @@ impl SyntheticWorld {
             });
         };
         let mut rng = self.noise_stream(k as u64);
-        let scene = scene(&self.femoral, &self.tibial, t, self.settings.anatomy);
+        let scene = scene(&self.femoral, &self.tibial, t, &self.settings);
         self.renderer
             .render(&scene, &mut rng)
             .map_err(|source| WorldError::Frame { frame: k, source })
@@ -298,7 +302,7 @@ impl SyntheticWorld {
         let i = self.trial_index(k);
         let t = &self.truth[i];
         let mut rng = self.noise_stream(k);
-        let scene = scene(&self.femoral, &self.tibial, t, self.settings.anatomy);
+        let scene = scene(&self.femoral, &self.tibial, t, &self.settings);
         self.renderer
             .render(&scene, &mut rng)
             .map_err(|source| WorldError::Frame { frame: i, source })
@@ -361,17 +365,18 @@ fn scene<'a>(
     femoral: &'a TriMesh,
     tibial: &'a TriMesh,
     t: &TruthFrame,
-    anatomy: bool,
+    settings: &SynthSettings,
 ) -> XrayScene<'a> {
     let mut scene = XrayScene {
         meshes: implants(femoral, tibial, t),
         ..XrayScene::default()
     };
-    if anatomy {
+    if settings.anatomy {
         let a = Anatomy::knee(
             &t.camera_from_femoral,
             &t.camera_from_tibial,
             t.kinematics.flexion_rad,
+            settings.resected_tibia,
         );
         scene.bones = a.bones;
         scene.soft_tissue = a.soft_tissue;

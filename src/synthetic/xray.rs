@@ -274,10 +274,15 @@ pub struct SceneMesh<'a> {
 }
 
 /// The shape of a quadric primitive in its local frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum QuadricShape {
     /// The unit ball `|p| ≤ 1`.
     Ball,
+    /// The unit ball cut flat: `|p| ≤ 1, z ≤ top` (a resected bone end).
+    BallBelow {
+        /// The cut plane's local `z`.
+        top: f64,
+    },
     /// The unit cylinder `x² + y² ≤ 1, 0 ≤ z ≤ 1`.
     Cylinder,
 }
@@ -303,6 +308,24 @@ impl Quadric {
     pub fn ellipsoid(camera_from_axes: &Pose, semi_axes_mm: Vector3<f64>, mu_per_mm: f64) -> Self {
         Self::from_scaled(
             QuadricShape::Ball,
+            camera_from_axes,
+            semi_axes_mm,
+            mu_per_mm,
+        )
+    }
+
+    /// The part of [`ellipsoid`](Self::ellipsoid) at or below `top_mm` along its z axis (mm
+    /// from its centre): a bone end cut flat, as the tibia is under a tibial tray.
+    pub fn ellipsoid_below(
+        camera_from_axes: &Pose,
+        semi_axes_mm: Vector3<f64>,
+        top_mm: f64,
+        mu_per_mm: f64,
+    ) -> Self {
+        Self::from_scaled(
+            QuadricShape::BallBelow {
+                top: top_mm / semi_axes_mm.z,
+            },
             camera_from_axes,
             semi_axes_mm,
             mu_per_mm,
@@ -359,6 +382,25 @@ impl Quadric {
                     2.0 * disc.sqrt() / a
                 }
             }
+            QuadricShape::BallBelow { top } => {
+                let a = d.norm_squared();
+                let b = o.dot(d);
+                let c = o.norm_squared() - 1.0;
+                let disc = b * b - a * c;
+                if disc <= 0.0 {
+                    return 0.0;
+                }
+                let root = disc.sqrt();
+                let (mut lo, mut hi) = ((-b - root) / a, (-b + root) / a);
+                if d.z > 0.0 {
+                    hi = hi.min((top - o.z) / d.z);
+                } else if d.z < 0.0 {
+                    lo = lo.max((top - o.z) / d.z);
+                } else if o.z > top {
+                    return 0.0;
+                }
+                (hi - lo).max(0.0)
+            }
             QuadricShape::Cylinder => {
                 let a = d.x * d.x + d.y * d.y;
                 let b = o.x * d.x + o.y * d.y;
@@ -391,16 +433,17 @@ impl Quadric {
     /// Camera-frame corners of the local bounding box, for culling.
     fn corners_in_camera(&self) -> Option<[Point3<f64>; 8]> {
         let inv = self.local_from_camera_linear.try_inverse()?;
-        let z0 = match self.shape {
-            QuadricShape::Ball => -1.0,
-            QuadricShape::Cylinder => 0.0,
+        let (z0, z1) = match self.shape {
+            QuadricShape::Ball => (-1.0, 1.0),
+            QuadricShape::BallBelow { top } => (-1.0, top.clamp(-1.0, 1.0)),
+            QuadricShape::Cylinder => (0.0, 1.0),
         };
         let mut out = [Point3::origin(); 8];
         for (k, c) in out.iter_mut().enumerate() {
             let local = Vector3::new(
                 if k & 1 == 0 { -1.0 } else { 1.0 },
                 if k & 2 == 0 { -1.0 } else { 1.0 },
-                if k & 4 == 0 { z0 } else { 1.0 },
+                if k & 4 == 0 { z0 } else { z1 },
             );
             *c = Point3::from(inv * (local - self.focus_in_local));
         }
@@ -1430,6 +1473,33 @@ mod tests {
         // Straight down the axis: the full length.
         let d = Vector3::new(0.0, 0.0, -1.0);
         assert!((cyl.chord(&(cyl.local_from_camera_linear * d)) * 1.0 - 50.0).abs() < 1e-9);
+        // A ball of radius 10 cut 4 mm above its centre, seen along its axis: from its
+        // bottom to the cut, 14 mm; across, below the cut, its full width; above, nothing.
+        let down = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+        let along = Pose::from_parts(Translation3::new(0.0, 0.0, -700.0), down);
+        let cut = Quadric::ellipsoid_below(&along, Vector3::new(10.0, 10.0, 10.0), 4.0, 1.0);
+        let d = Vector3::new(0.0, 0.0, -1.0);
+        assert!((cut.chord(&(cut.local_from_camera_linear * d)) - 14.0).abs() < 1e-9);
+        let side = Pose::from_parts(
+            Translation3::new(0.0, 0.0, -700.0),
+            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2),
+        );
+        let across = Quadric::ellipsoid_below(&side, Vector3::new(10.0, 10.0, 10.0), 4.0, 1.0);
+        // Local z is the camera's −y here: rays that pass the centre 2 mm below the cut and
+        // 6 mm on the other side cross the ball's full chord, one 2 mm above the cut none.
+        let ball_chord_mm = |y_mm: f64| {
+            let miss_mm = 700.0 * y_mm.abs() / (700.0f64.powi(2) + y_mm * y_mm).sqrt();
+            2.0 * (100.0 - miss_mm * miss_mm).sqrt()
+        };
+        for (y_mm, expected_mm) in [
+            (-2.0, ball_chord_mm(-2.0)),
+            (6.0, ball_chord_mm(6.0)),
+            (-6.0, 0.0),
+        ] {
+            let d = Vector3::new(0.0, y_mm, -700.0);
+            let len_mm = across.chord(&(across.local_from_camera_linear * d)) * d.norm();
+            assert!((len_mm - expected_mm).abs() < 1e-6, "{y_mm}: {len_mm}");
+        }
     }
 
     #[test]

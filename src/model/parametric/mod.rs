@@ -766,6 +766,8 @@ const TRAY_OUTLINE_EXPONENT: f64 = 2.6;
 const PCL_NOTCH_DEPTH_MM: f64 = 7.0;
 const PCL_NOTCH_HALF_ANGLE_RAD: f64 = 0.3;
 const PLATE_THICKNESS_MM: f64 = 4.5;
+/// The tibial tray's bottom face (model z, mm): where the resected tibia ends.
+pub const TIBIAL_PLATE_BOTTOM_Z_MM: f64 = -PLATE_THICKNESS_MM;
 const RIM_WIDTH_MM: f64 = 2.0;
 const RIM_HEIGHT_MM: f64 = 2.0;
 /// Stem radius under the plate and at the start of the tip; length of the tapered part.
