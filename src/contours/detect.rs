@@ -954,15 +954,23 @@ fn detect_in(
     // Internal edges (one metal thickness against another, e.g. a tray's rim inside its
     // plate) have another edge of the same polarity a few pixels further out along their
     // normal; a silhouette edge has none. A guided point is the predicted boundary: what
-    // lies beyond it is not metal, by the model.
+    // lies beyond it is not metal, by the model, unless the edge beyond is guided too. A
+    // prediction a pixel or two off can lie between a silhouette edge and the internal edge
+    // just inside it (a tray's rim seen edge-on lets 0.3–0.5 of the open level through, so
+    // its outer edge is 3 px beyond the platform's), and guide both: the outer one is then
+    // the boundary. Exempting both put the internal edge into the fit (the tracker on the
+    // resected-tibia phantom with `guided_px` 2: tibial depth RMSE 0.83 → 0.71 mm over ten
+    // realisations).
     // The per-point tests below take a point and read the others: two halves on two cores
     // for a region large enough to be scanned on both, their results in point order.
     let parallel = roi_w * roi_h >= scan_min_px;
-    let shadowed = shadowed(&points, params.shadow_px, parallel);
+    let shadows = shadowed(&points, params.shadow_px, parallel);
     let mut kept_points = Vec::with_capacity(points.len());
-    for ((p, shadowed), relaxed) in points.into_iter().zip(shadowed).zip(relaxed) {
-        let exempt = shadowed && is_guided(guide, &p, params);
-        if shadowed && !exempt {
+    for (k, (shadow, relaxed)) in shadows.iter().zip(relaxed).enumerate() {
+        let p = points[k];
+        let exempt = shadow
+            .is_some_and(|o| is_guided(guide, &p, params) && !is_guided(guide, &points[o], params));
+        if shadow.is_some() && !exempt {
             stats.internal += 1;
             continue;
         }
@@ -2149,18 +2157,19 @@ fn chains(points: &[ContourPoint], min_points: usize, strong: f64) -> Vec<bool> 
         .collect()
 }
 
-/// Which points have another point of about the same normal within 1 px of the ray from
-/// 1.5 px to `reach_px` along their outward normal (on two cores when `parallel`).
-fn shadowed(points: &[ContourPoint], reach_px: f64, parallel: bool) -> Vec<bool> {
+/// For each point, another point of about the same normal within 1 px of the ray from
+/// 1.5 px to `reach_px` along its outward normal, the nearest step along the ray first (on
+/// two cores when `parallel`).
+fn shadowed(points: &[ContourPoint], reach_px: f64, parallel: bool) -> Vec<Option<usize>> {
     if reach_px < 1.5 {
-        return vec![false; points.len()];
+        return vec![None; points.len()];
     }
     let bins = PointBins::new(points.iter().map(|p| p.pixel).collect(), 2.0);
     map_in_halves(points, parallel, |p| {
         let n = p.normal_px;
-        let mut hit = false;
+        let mut hit = None;
         let mut s = 1.5;
-        while s <= reach_px && !hit {
+        while s <= reach_px && hit.is_none() {
             let q = p.pixel + s * n;
             let mut crossed_back = false;
             bins.for_each_within_px(&q, 1.0, |k| {
@@ -2168,7 +2177,7 @@ fn shadowed(points: &[ContourPoint], reach_px: f64, parallel: bool) -> Vec<bool>
                 if (o.pixel - q).norm_squared() <= 1.0 {
                     let d = o.normal_px.dot(&n);
                     if d > 0.5 {
-                        hit = true;
+                        hit = hit.or(Some(k));
                     } else if d < -0.5 {
                         crossed_back = true;
                     }
@@ -2176,7 +2185,7 @@ fn shadowed(points: &[ContourPoint], reach_px: f64, parallel: bool) -> Vec<bool>
             });
             // Past an edge of the opposite polarity the ray has left the metal: what lies
             // beyond (another part, a screw) does not make this edge internal.
-            if crossed_back && !hit {
+            if crossed_back && hit.is_none() {
                 break;
             }
             s += 1.0;
@@ -2974,63 +2983,91 @@ mod tests {
         assert_eq!(near(&on, 160.0), 0);
     }
 
-    /// A faint edge on the predicted boundary is kept by the model's word, and only there.
-    #[test]
-    fn a_faint_thin_part_on_the_predicted_boundary_is_kept_by_the_guidance() {
-        // Linear frame over the predicted silhouette of a plate seen face on: a thick part
-        // (0.15), then an 8 px fin of thin metal (0.88: too faint for the metal test at
-        // 0.8) on its right, tissue (1.0) beyond it and, 6 px further out, a brighter band
-        // (1.35) whose edge shadows the fin's. A little noise scales the threshold.
-        let scope = Fluoroscope {
-            width_px: 320,
-            height_px: 320,
-            ..scope()
-        };
-        let mesh = cuboid(Vector3::new(21.4, 38.9, 0.5));
-        let pose = Pose::from_parts(
-            Translation3::new(-17.5, 0.0, -850.0),
-            UnitQuaternion::identity(),
-        );
-        let sil = Silhouette::render(&mesh, &pose, &scope).unwrap();
-        let (w, h) = (320usize, 320usize);
-        let right_edge: Vec<Option<usize>> = (0..h)
-            .map(|j| (0..w).rev().find(|&i| sil.is_inside(i, j)))
-            .collect();
-        let Some(fin_col) = right_edge[h / 2] else {
-            panic!("the plate is not in view")
-        };
-        let mut rng = Rng::seed_from_u64(11);
-        let frame = linear_frame(w, h, 3000.0, &mut rng, |i, j| match right_edge[j] {
-            Some(e) if sil.is_inside(i, j) && i + 8 <= e => 0.15,
-            Some(_) if sil.is_inside(i, j) => 0.88,
-            Some(e) if i >= e + 7 => 1.35,
-            _ => 1.0,
-        });
-        let x_fin = fin_col as f64 + 1.0;
-        let near = |points: &[ContourPoint], x: f64| {
+    /// A plate seen face on whose right side ends in a strip of thinner metal, and its
+    /// detection around a prediction moved sideways: the frame's columns are the thick part,
+    /// then `strip_px` of the strip at `strip_level`, tissue (1.0) and, from 7 px beyond the
+    /// strip, `beyond` (linear units). A little noise scales the threshold.
+    struct StripPlate {
+        scope: Fluoroscope,
+        mesh: TriMesh,
+        frame: GrayFrame,
+        /// The strip's outer edge (column, pixels).
+        x_strip: f64,
+    }
+
+    impl StripPlate {
+        fn new(strip_px: usize, strip_level: f64, beyond: f64) -> Self {
+            let scope = Fluoroscope {
+                width_px: 320,
+                height_px: 320,
+                ..scope()
+            };
+            let mesh = cuboid(Vector3::new(21.4, 38.9, 0.5));
+            let sil = Silhouette::render(&mesh, &Self::pose(0.0), &scope).unwrap();
+            let (w, h) = (320usize, 320usize);
+            let right_edge: Vec<Option<usize>> = (0..h)
+                .map(|j| (0..w).rev().find(|&i| sil.is_inside(i, j)))
+                .collect();
+            let Some(edge_col) = right_edge[h / 2] else {
+                panic!("the plate is not in view")
+            };
+            let mut rng = Rng::seed_from_u64(11);
+            let frame = linear_frame(w, h, 3000.0, &mut rng, |i, j| match right_edge[j] {
+                Some(e) if sil.is_inside(i, j) && i + strip_px <= e => 0.15,
+                Some(_) if sil.is_inside(i, j) => strip_level,
+                Some(e) if i >= e + 7 => beyond,
+                _ => 1.0,
+            });
+            Self {
+                scope,
+                mesh,
+                frame,
+                x_strip: edge_col as f64 + 1.0,
+            }
+        }
+
+        /// The plate's pose moved sideways by `shift_px` (0.6 mm pixels, 1050/850 magnified).
+        fn pose(shift_px: f64) -> Pose {
+            let dx_mm = shift_px * 0.6 * 850.0 / 1050.0;
+            Pose::from_parts(
+                Translation3::new(-17.5 + dx_mm, 0.0, -850.0),
+                UnitQuaternion::identity(),
+            )
+        }
+
+        fn detect(&self, params: &DetectorParams, shift_px: f64) -> ContourSet {
+            let prediction = Prediction {
+                component: Component::Tibial,
+                mesh: &self.mesh,
+                camera_from_model: Self::pose(shift_px),
+            };
+            detect_contours(&self.frame, &self.scope, params, &[prediction]).unwrap()
+        }
+
+        /// Points within 1.5 px of column `x` along the plate's middle rows.
+        fn near(points: &[ContourPoint], x: f64) -> usize {
             points
                 .iter()
                 .filter(|p| (p.pixel.x - x).abs() < 1.5 && (110.0..210.0).contains(&p.pixel.y))
                 .count()
-        };
+        }
+    }
+
+    /// A faint edge on the predicted boundary is kept by the model's word, and only there.
+    #[test]
+    fn a_faint_thin_part_on_the_predicted_boundary_is_kept_by_the_guidance() {
+        // An 8 px fin of thin metal (0.88: too faint for the metal test at 0.8) and, beyond
+        // it, a brighter band (1.35) whose edge shadows the fin's.
+        let plate = StripPlate::new(8, 0.88, 1.35);
+        let x_fin = plate.x_strip;
+        let near = StripPlate::near;
         let detect = |guided_px: f64, shift_px: f64| {
             let p = DetectorParams {
                 metal_ratio: 0.8,
                 guided_px,
                 ..DetectorParams::default()
             };
-            // The prediction moved sideways by `shift_px` (0.6 mm pixels, 1050/850 magnified).
-            let dx_mm = shift_px * 0.6 * 850.0 / 1050.0;
-            let predicted = Pose::from_parts(
-                Translation3::new(-17.5 + dx_mm, 0.0, -850.0),
-                UnitQuaternion::identity(),
-            );
-            let prediction = Prediction {
-                component: Component::Tibial,
-                mesh: &mesh,
-                camera_from_model: predicted,
-            };
-            detect_contours(&frame, &scope, &p, &[prediction]).unwrap()
+            plate.detect(&p, shift_px)
         };
         let off = detect(0.0, 0.0);
         let on = detect(2.0, 0.0);
@@ -3046,6 +3083,30 @@ mod tests {
         // A prediction 4 px off does not vouch for the edge.
         let shifted = detect(2.0, 4.0);
         assert_eq!(near(&shifted.tibial, x_fin), 0, "{:?}", shifted.stats);
+    }
+
+    /// A prediction between a silhouette edge and the internal edge just inside it (a tray's
+    /// rim seen edge-on) guides both; the outer one is the boundary, the inner one stays
+    /// internal.
+    #[test]
+    fn an_internal_edge_stays_internal_where_the_edge_beyond_it_is_guided_too() {
+        // A 4 px strip at half the open level: its outer edge is the silhouette, the edge
+        // where the thick part meets it is internal.
+        let plate = StripPlate::new(4, 0.5, 1.0);
+        let x_rim = plate.x_strip;
+        let near = StripPlate::near;
+        let detect = |guided_px: f64| {
+            let p = DetectorParams {
+                guided_px,
+                ..DetectorParams::default()
+            };
+            // Predicted 1.5 px inside the strip's edge: within 2 px of both edges.
+            plate.detect(&p, -1.5)
+        };
+        for set in [detect(0.0), detect(2.0)] {
+            assert!(near(&set.tibial, x_rim) > 60, "{:?}", set.stats);
+            assert_eq!(near(&set.tibial, x_rim - 3.5), 0, "{:?}", set.stats);
+        }
     }
 
     /// A 2 mm plate turned 45° about the image's vertical axis.
