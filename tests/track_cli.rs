@@ -117,6 +117,19 @@ impl Fixture {
         )
     }
 
+    /// `replay --in-process` of `recording` into `out`, with `extra` flags.
+    fn replay(&self, recording: &Path, out: &Path, extra: &[&str]) -> Output {
+        let mut args = vec![
+            "replay",
+            recording.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--in-process",
+        ];
+        args.extend_from_slice(extra);
+        fluorotrack(self.dir.path(), &args)
+    }
+
     /// `track` on `images` with the fixture's files, writing `NAME.mcap` and `NAME/`; `extra`
     /// adds flags or replaces the fixture's.
     fn track(&self, images: &Path, name: &str, extra: &[&str]) -> Output {
@@ -298,19 +311,7 @@ fn track_writes_one_row_per_frame_near_the_truth_with_threads_and_processes() {
     // correction, not the bead-grid frame) and starts from the recording's first tracked
     // poses: it re-finds the tracked poses.
     let replayed = f.path("replayed.mcap");
-    ok(
-        fluorotrack(
-            f.dir.path(),
-            &[
-                "replay",
-                threads_mcap.to_str().unwrap(),
-                "--out",
-                replayed.to_str().unwrap(),
-                "--in-process",
-            ],
-        ),
-        "replay",
-    );
+    ok(f.replay(&threads_mcap, &replayed, &[]), "replay");
     let replay_rec = TrackedRecording::open(&replayed).expect("replay opens");
     // With the settings the recording was tracked with, not the built-in replay config's.
     let settings = replay_rec
@@ -466,17 +467,10 @@ fn a_response_the_config_gave_is_corrected_by_a_replay_with_another_config() {
     .unwrap();
     let corrected = f.path("corrected.mcap");
     ok(
-        fluorotrack(
-            f.dir.path(),
-            &[
-                "replay",
-                tracked_mcap.to_str().unwrap(),
-                "--out",
-                corrected.to_str().unwrap(),
-                "--config",
-                config.to_str().unwrap(),
-                "--in-process",
-            ],
+        f.replay(
+            &tracked_mcap,
+            &corrected,
+            &["--config", config.to_str().unwrap()],
         ),
         "replay --config",
     );
