@@ -128,7 +128,8 @@ pub struct DetectorParams {
     /// boundary by the model's word: it passes the metal test at
     /// [`guided_metal_ratio`](Self::guided_metal_ratio) instead of `metal_ratio`, and another
     /// edge further out does not make it internal by the shadow test (the model puts no metal
-    /// there; the `internal_rise` test still applies). Where an
+    /// there), unless the same prediction guides that edge too (it is then the boundary; the
+    /// `internal_rise` test still applies). Where an
     /// outline borders tissue with little contrast, or a bone or tissue edge a few pixels
     /// beyond shadows it (on the real JTML tray: where the outline meets the plate's top, the
     /// keel's lower step), the image's tests alone drop true boundary. A guided
@@ -954,11 +955,12 @@ fn detect_in(
     // Internal edges (one metal thickness against another, e.g. a tray's rim inside its
     // plate) have another edge of the same polarity a few pixels further out along their
     // normal; a silhouette edge has none. A guided point is the predicted boundary: what
-    // lies beyond it is not metal, by the model, unless the edge beyond is guided too. A
+    // lies beyond it is not metal, by the model, unless the same prediction guides the edge
+    // beyond too (another component's boundary beyond it says nothing of this one's). A
     // prediction a pixel or two off can lie between a silhouette edge and the internal edge
-    // just inside it (a tray's rim seen edge-on lets 0.3–0.5 of the open level through, so
-    // its outer edge is 3 px beyond the platform's), and guide both: the outer one is then
-    // the boundary. Exempting both put the internal edge into the fit (the tracker on the
+    // just inside it (a tray's rim seen edge-on lets about half the open level through, and
+    // its outer edge lies 3–4 px beyond the platform's), and guide both: the outer one is
+    // then the boundary. Exempting both put the internal edge into the fit (the tracker on the
     // resected-tibia phantom with `guided_px` 2: tibial depth RMSE 0.83 → 0.71 mm over ten
     // realisations).
     // The per-point tests below take a point and read the others: two halves on two cores
@@ -968,8 +970,10 @@ fn detect_in(
     let mut kept_points = Vec::with_capacity(points.len());
     for (k, (shadow, relaxed)) in shadows.iter().zip(relaxed).enumerate() {
         let p = points[k];
-        let exempt = shadow
-            .is_some_and(|o| is_guided(guide, &p, params) && !is_guided(guide, &points[o], params));
+        let exempt = shadow.is_some_and(|o| {
+            let own = point_guided_by(guide, &p, params);
+            own.is_some() && point_guided_by(guide, &points[o], params) != own
+        });
         if shadow.is_some() && !exempt {
             stats.internal += 1;
             continue;
@@ -1279,23 +1283,40 @@ struct Found {
 /// `normal_tolerance_deg`, since the model's word replaces a test of the image.
 pub const GUIDED_NORMAL_DEG: f64 = 30.0;
 
-/// Whether a crossing at `pixel` with unit normal `n` lies on a predicted boundary of
-/// `guide` ([`DetectorParams::guided_px`]).
+/// The first prediction of `guide` on whose predicted boundary a crossing at `pixel` with
+/// unit normal `n` lies ([`DetectorParams::guided_px`]).
+fn guided_by(
+    guide: &[&PreparedPrediction],
+    pixel: &Point2<f64>,
+    n: &Vector2<f64>,
+    params: &DetectorParams,
+) -> Option<usize> {
+    let min_cos = GUIDED_NORMAL_DEG.to_radians().cos();
+    guide
+        .iter()
+        .position(|p| p.faces(pixel, n, params.guided_px, min_cos))
+}
+
+/// Whether a crossing lies on a predicted boundary of `guide` ([`guided_by`]).
 fn is_guided_at(
     guide: &[&PreparedPrediction],
     pixel: &Point2<f64>,
     n: &Vector2<f64>,
     params: &DetectorParams,
 ) -> bool {
-    let min_cos = GUIDED_NORMAL_DEG.to_radians().cos();
-    guide
-        .iter()
-        .any(|p| p.faces(pixel, n, params.guided_px, min_cos))
+    guided_by(guide, pixel, n, params).is_some()
 }
 
-/// [`is_guided_at`] for a point.
-fn is_guided(guide: &[&PreparedPrediction], p: &ContourPoint, params: &DetectorParams) -> bool {
-    !guide.is_empty() && is_guided_at(guide, &p.pixel, &p.normal_px, params)
+/// [`guided_by`] for a point.
+fn point_guided_by(
+    guide: &[&PreparedPrediction],
+    p: &ContourPoint,
+    params: &DetectorParams,
+) -> Option<usize> {
+    if guide.is_empty() {
+        return None;
+    }
+    guided_by(guide, &p.pixel, &p.normal_px, params)
 }
 
 /// Row bands of a region of `width` pixels: two halves (one per core) when it holds at
@@ -2158,8 +2179,8 @@ fn chains(points: &[ContourPoint], min_points: usize, strong: f64) -> Vec<bool> 
 }
 
 /// For each point, another point of about the same normal within 1 px of the ray from
-/// 1.5 px to `reach_px` along its outward normal, the nearest step along the ray first (on
-/// two cores when `parallel`).
+/// 1.5 px to `reach_px` along its outward normal: one at the nearest 1-px step along the ray
+/// that has any (the first there in bin order), on two cores when `parallel`.
 fn shadowed(points: &[ContourPoint], reach_px: f64, parallel: bool) -> Vec<Option<usize>> {
     if reach_px < 1.5 {
         return vec![None; points.len()];
@@ -2992,7 +3013,7 @@ mod tests {
         mesh: TriMesh,
         frame: GrayFrame,
         /// The strip's outer edge (column, pixels).
-        x_strip: f64,
+        x_strip_px: f64,
     }
 
     impl StripPlate {
@@ -3022,7 +3043,7 @@ mod tests {
                 scope,
                 mesh,
                 frame,
-                x_strip: edge_col as f64 + 1.0,
+                x_strip_px: edge_col as f64 + 1.0,
             }
         }
 
@@ -3059,7 +3080,7 @@ mod tests {
         // An 8 px fin of thin metal (0.88: too faint for the metal test at 0.8) and, beyond
         // it, a brighter band (1.35) whose edge shadows the fin's.
         let plate = StripPlate::new(8, 0.88, 1.35);
-        let x_fin = plate.x_strip;
+        let x_fin_px = plate.x_strip_px;
         let near = StripPlate::near;
         let detect = |guided_px: f64, shift_px: f64| {
             let p = DetectorParams {
@@ -3073,16 +3094,16 @@ mod tests {
         let on = detect(2.0, 0.0);
         // Without the guidance the fin's edge is lost (not metal at 0.8), and the edge where
         // the thick part meets the fin passes the metal test: the outline ends 8 px inside.
-        assert_eq!(near(&off.tibial, x_fin), 0, "{:?}", off.stats);
-        assert!(near(&off.tibial, x_fin - 8.0) > 60, "{:?}", off.stats);
+        assert_eq!(near(&off.tibial, x_fin_px), 0, "{:?}", off.stats);
+        assert!(near(&off.tibial, x_fin_px - 8.0) > 60, "{:?}", off.stats);
         // With it the fin's edge is kept along its length, and the thick part's edge inside
         // it is internal (the fin's edge shadows it).
-        assert!(near(&on.tibial, x_fin) > 60, "{:?}", on.stats);
-        assert_eq!(near(&on.tibial, x_fin - 8.0), 0, "{:?}", on.stats);
+        assert!(near(&on.tibial, x_fin_px) > 60, "{:?}", on.stats);
+        assert_eq!(near(&on.tibial, x_fin_px - 8.0), 0, "{:?}", on.stats);
         assert!(on.stats.guided > 60, "{:?}", on.stats);
         // A prediction 4 px off does not vouch for the edge.
         let shifted = detect(2.0, 4.0);
-        assert_eq!(near(&shifted.tibial, x_fin), 0, "{:?}", shifted.stats);
+        assert_eq!(near(&shifted.tibial, x_fin_px), 0, "{:?}", shifted.stats);
     }
 
     /// A prediction between a silhouette edge and the internal edge just inside it (a tray's
@@ -3093,7 +3114,7 @@ mod tests {
         // A 4 px strip at half the open level: its outer edge is the silhouette, the edge
         // where the thick part meets it is internal.
         let plate = StripPlate::new(4, 0.5, 1.0);
-        let x_rim = plate.x_strip;
+        let x_rim_px = plate.x_strip_px;
         let near = StripPlate::near;
         let detect = |guided_px: f64| {
             let p = DetectorParams {
@@ -3104,8 +3125,8 @@ mod tests {
             plate.detect(&p, -1.5)
         };
         for set in [detect(0.0), detect(2.0)] {
-            assert!(near(&set.tibial, x_rim) > 60, "{:?}", set.stats);
-            assert_eq!(near(&set.tibial, x_rim - 3.5), 0, "{:?}", set.stats);
+            assert!(near(&set.tibial, x_rim_px) > 60, "{:?}", set.stats);
+            assert_eq!(near(&set.tibial, x_rim_px - 3.5), 0, "{:?}", set.stats);
         }
     }
 
