@@ -466,13 +466,19 @@ fn a_response_the_config_gave_is_corrected_by_a_replay_with_another_config() {
     )
     .unwrap();
     let corrected = f.path("corrected.mcap");
-    ok(
+    let out = ok(
         f.replay(
             &tracked_mcap,
             &corrected,
             &["--config", config.to_str().unwrap()],
         ),
         "replay --config",
+    );
+    // And says that it replaces the response the recorded config gave.
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        log.contains("replaces the one the recorded session's config gave"),
+        "{log}"
     );
     let replayed = TrackedRecording::open(&corrected).expect("replay opens");
     let again = recorded_response(replayed.reader())

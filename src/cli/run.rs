@@ -18,7 +18,7 @@ use fluorotrack::pipeline::session::{
 use fluorotrack::pipeline::supervisor::{
     StageLogSink, SupervisorObserver, clean_stale_sessions, runtime_root, supervise_with,
 };
-use fluorotrack::recording::track::TrackedRecording;
+use fluorotrack::recording::track::{ResponseOrigin, TrackedRecording};
 use fluorotrack::recording::{SessionReader, names, topics};
 
 /// A repository config built into the binary: what `run`, `soak`, `replay` and `track` take
@@ -409,28 +409,47 @@ pub fn replay_cmd(args: ReplayArgs) -> Result<()> {
 /// without `--config` to re-track it as it ran rather than with the synthetic chair rise's
 /// detector settings (a lab's frames need their own). The distortion is corrected as
 /// recorded and the replay waits for every frame as `replay_defaults` does. `None` for a
-/// recording without one (a `synth` recording) or with one this version cannot read (said).
+/// recording without one (a `synth` recording) or with one this version cannot read (said),
+/// unless its config gave the camera response: the built-in settings with that response
+/// then, since nothing else knows the camera.
 fn recorded_settings(
     input: &Path,
     replay_defaults: &PipelineConfig,
 ) -> Result<Option<PipelineConfig>> {
     let reader = SessionReader::open(input)?;
-    let Some(bytes) = reader.attachment(names::CONFIG_ATTACHMENT)? else {
-        return Ok(None);
-    };
     let source = input.join(names::CONFIG_ATTACHMENT);
-    let parsed = String::from_utf8(bytes)
-        .map_err(|_| format!("{}: not UTF-8 text", source.display()))
-        .and_then(|text| PipelineConfig::parse(&text, &source).map_err(|e| e.to_string()));
-    let mut config = match parsed {
-        Ok(c) => c,
-        Err(e) => {
-            tracing::warn!(
-                "{e}: replaying with the built-in {} instead",
-                REPLAY_CONFIG.name
-            );
+    let parsed = match reader.attachment(names::CONFIG_ATTACHMENT)? {
+        None => None,
+        Some(bytes) => match String::from_utf8(bytes)
+            .map_err(|_| format!("{}: not UTF-8 text", source.display()))
+            .and_then(|text| PipelineConfig::parse(&text, &source).map_err(|e| e.to_string()))
+        {
+            Ok(c) => Some(c),
+            Err(e) => {
+                tracing::warn!(
+                    "{e}: replaying with the built-in {} instead",
+                    REPLAY_CONFIG.name
+                );
+                None
+            }
+        },
+    };
+    let Some(mut config) = parsed else {
+        let recorded = fluorotrack::recording::track::recorded_response(&reader)?;
+        let Some(r) = recorded.filter(|r| r.origin == ResponseOrigin::Config) else {
             return Ok(None);
-        }
+        };
+        tracing::info!(
+            "{}: replaying with the built-in {} and the camera response ({} {}) the recording's config gave",
+            input.display(),
+            REPLAY_CONFIG.name,
+            r.gamma,
+            r.offset_dn
+        );
+        let mut config = replay_defaults.clone();
+        config.detector.response_gamma = r.gamma;
+        config.detector.offset_dn = r.offset_dn;
+        return Ok(Some(config));
     };
     // Without a bead-grid frame (a tracked recording keeps none), "grid" is the recorded
     // correction: a calibration file of the original session may be gone.

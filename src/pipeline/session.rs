@@ -609,7 +609,20 @@ pub fn prepare(
             detector.offset_dn = r.offset_dn;
             ResponseOrigin::Source
         }
-        None => ResponseOrigin::Config,
+        None => {
+            if let Some(r) = ctx.config_response
+                && (r.gamma, r.offset_dn) != (detector.response_gamma, detector.offset_dn)
+            {
+                tracing::warn!(
+                    "{describe}: the config's camera response ({} {}) replaces the one the recorded session's config gave ({} {})",
+                    detector.response_gamma,
+                    detector.offset_dn,
+                    r.gamma,
+                    r.offset_dn
+                );
+            }
+            ResponseOrigin::Config
+        }
     };
     detector.band_px = config.tracking.band_px;
     // The source's response (a recording's metadata, a session's settings) is checked here,

@@ -163,6 +163,9 @@ pub struct SourceContext {
     pub distortion_grid: Option<GridShot>,
     /// The camera response.
     pub response: Option<DetectorResponse>,
+    /// A tracked recording's camera response that its config gave, not its source: the
+    /// session takes the response from its own config and says where that one differs.
+    pub config_response: Option<DetectorResponse>,
     /// Femoral component model (mm, outward-wound, validated).
     pub femoral_mesh: Option<TriMesh>,
     /// Tibial component model.

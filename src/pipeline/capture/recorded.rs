@@ -256,20 +256,15 @@ fn recording_context(session: &RecordedSession, count: u64) -> Result<SourceCont
     // A tracked recording keeps the response its detector used (a synthetic recording's
     // settings, read below, say the same of their own frames). One its config gave is a
     // setting: the replay's config gives it, so that a replay can correct it.
-    match crate::recording::track::recorded_response(reader)? {
-        Some(r) if r.origin == ResponseOrigin::Source => {
-            context.response = Some(DetectorResponse {
-                gamma: r.gamma,
-                offset_dn: r.offset_dn,
-            });
+    if let Some(r) = crate::recording::track::recorded_response(reader)? {
+        let response = Some(DetectorResponse {
+            gamma: r.gamma,
+            offset_dn: r.offset_dn,
+        });
+        match r.origin {
+            ResponseOrigin::Source => context.response = response,
+            ResponseOrigin::Config => context.config_response = response,
         }
-        Some(r) => tracing::info!(
-            "{}: its camera response ({} {}) was its config's; the replay's config gives the response",
-            path.display(),
-            r.gamma,
-            r.offset_dn
-        ),
-        None => {}
     }
     if let Some(text) = reader.attachment(names::SETTINGS_ATTACHMENT)? {
         let where_ = path.join(names::SETTINGS_ATTACHMENT);

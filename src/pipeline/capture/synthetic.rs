@@ -101,6 +101,7 @@ impl SyntheticSource {
                 gamma: settings.xray.gamma,
                 offset_dn: settings.xray.offset_dn,
             }),
+            config_response: None,
             femoral_mesh: Some(world.femoral_mesh().clone()),
             tibial_mesh: Some(world.tibial_mesh().clone()),
             // The built-in components are modelled in their anatomical frames.
