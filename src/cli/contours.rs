@@ -88,8 +88,13 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "contour detection on {} synthetic chair-rise frames (no distortion), against the exact silhouettes{}:",
+        "contour detection on {} synthetic chair-rise frames (no distortion{}), against the exact silhouettes{}:",
         report.frames,
+        if report.resected_tibia {
+            ", the tibia cut flat under the tray"
+        } else {
+            ""
+        },
         if args.idle_ms > 0 {
             format!(" (each timed detection after {} ms idle)", args.idle_ms)
         } else {

@@ -239,12 +239,22 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "end to end on {} synthetic frames (distortion calibrated from the grid frame: fit {:.3} px RMS), \
-         start = previous frame's truth + 2 mm / 2° per axis, {} registration settings ({:?} weights); {:.0} ms per frame (median, both components):",
+        "end to end on {} synthetic frames{} (distortion calibrated from the grid frame: fit {:.3} px RMS), \
+         start = previous frame's truth + 2 mm / 2° per axis, {} registration settings ({:?} weights){}; {:.0} ms per frame (median, both components):",
         report.frames,
+        if report.resected_tibia {
+            " with the tibia cut flat under the tray"
+        } else {
+            ""
+        },
         report.distortion_fit_rms_px,
         report.registration,
         report.robust,
+        if report.guided_px > 0.0 {
+            format!(", contours guided within {} px", report.guided_px)
+        } else {
+            String::new()
+        },
         report.frame_ms.median
     );
     if args.per_frame {

@@ -91,6 +91,9 @@ pub struct ContourCheckReport {
     pub repeats: usize,
     /// The sleep before each timed detection ([`CheckOptions::idle`], ms).
     pub idle_ms: f64,
+    /// Whether the phantom's tibia was cut flat under the tray
+    /// ([`SynthSettings::resected_tibia`]).
+    pub resected_tibia: bool,
     /// Detector settings used.
     pub params: DetectorParams,
     /// Results.
@@ -224,8 +227,9 @@ pub struct CheckOptions {
     /// time enters the summaries, so that a busy or slow moment weighs less.
     pub repeats: usize,
     /// Sleep this long before each timed detection, as the contour stage sleeps between live
-    /// frames (0: back to back). On this 2-core VM a detection after 100 ms idle takes
-    /// 2.5–3.5 ms longer than one in a tight loop (`docs/investigations.md`).
+    /// frames (0: back to back). On this 2-core VM a detection after 100 ms idle is slower
+    /// than one in a tight loop: the frame's own part by 25–35 %, the full frame by 33–52 %
+    /// (`docs/investigations.md`).
     pub idle: Duration,
     /// Render the tibia cut flat under the tray ([`SynthSettings::resected_tibia`]).
     pub resected_tibia: bool,
@@ -390,6 +394,7 @@ pub fn contour_check(
         frames: frames.div_ceil(every.max(1)),
         repeats: options.repeats.max(1),
         idle_ms: options.idle.as_secs_f64() * 1e3,
+        resected_tibia: options.resected_tibia,
         params,
         conditions,
     })

@@ -114,6 +114,11 @@ pub struct FramesCheckReport {
     pub registration: String,
     /// Robust weights used.
     pub robust: crate::registration::lm::Robust,
+    /// [`DetectorParams::guided_px`] of the detection.
+    pub guided_px: f64,
+    /// Whether the phantom's tibia was cut flat under the tray
+    /// ([`SynthSettings::resected_tibia`]).
+    pub resected_tibia: bool,
     /// Per component.
     pub components: Vec<ComponentResult>,
     /// Per frame and component.
@@ -274,6 +279,8 @@ pub fn frames_check(
         }
         .to_string(),
         robust: options.robust,
+        guided_px: options.guided_px,
+        resected_tibia: options.resected_tibia,
         components,
         rows,
         frame_ms: Summary::of(&frame_ms),

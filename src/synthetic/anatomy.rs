@@ -93,13 +93,14 @@ impl Anatomy {
 
         // Tibia: proximal metaphysis around the stem, the shaft, the fibula and its head.
         let t = camera_from_tibial;
-        let metaphysis = at(t, 0.0, -3.0, -28.0, none);
+        let metaphysis_z_mm = -28.0;
+        let metaphysis = at(t, 0.0, -3.0, metaphysis_z_mm, none);
         let metaphysis_mm = Vector3::new(36.0, 27.0, 32.0);
         bones.push(if resected_tibia {
             Quadric::ellipsoid_below(
                 &metaphysis,
                 metaphysis_mm,
-                TIBIAL_PLATE_BOTTOM_Z_MM + 28.0,
+                TIBIAL_PLATE_BOTTOM_Z_MM - metaphysis_z_mm,
                 mu_per_mm::CANCELLOUS_BONE,
             )
         } else {

@@ -1480,6 +1480,14 @@ mod tests {
         let cut = Quadric::ellipsoid_below(&along, Vector3::new(10.0, 10.0, 10.0), 4.0, 1.0);
         let d = Vector3::new(0.0, 0.0, -1.0);
         assert!((cut.chord(&(cut.local_from_camera_linear * d)) - 14.0).abs() < 1e-9);
+        // Its axis towards the focus: the ray enters above the cut, which then starts the chord.
+        let facing = Quadric::ellipsoid_below(
+            &Pose::translation(0.0, 0.0, -700.0),
+            Vector3::new(10.0, 10.0, 10.0),
+            4.0,
+            1.0,
+        );
+        assert!((facing.chord(&(facing.local_from_camera_linear * d)) - 14.0).abs() < 1e-9);
         let side = Pose::from_parts(
             Translation3::new(0.0, 0.0, -700.0),
             UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2),
