@@ -488,10 +488,19 @@ fn dead_pid() -> u32 {
     pid
 }
 
-/// A writer of `path` that crashes after flushing frames 0–4 (the failed tibial fit among
-/// them) and writing frame 5 unflushed; with `in_another_process`, its temporary file is
-/// renamed as a dead process's. Returns `world` after frame 5.
-fn crash_after_flush(path: &Path, in_another_process: bool) -> SyntheticWorld {
+/// How a writer ends without finishing.
+#[derive(Clone, Copy)]
+enum Ending {
+    /// A crash: no finish, no Drop.
+    Crash,
+    /// A failure: the writer is dropped unfinished (a write error, a stage that gives up).
+    Failure,
+}
+
+/// A writer of `path` that ends (`ending`) after flushing frames 0–4 (the failed tibial fit
+/// among them) and writing frame 5 unflushed; with `in_another_process`, its temporary file
+/// is renamed as a dead process's. Returns `world` after frame 5.
+fn crash_after_flush(path: &Path, in_another_process: bool, ending: Ending) -> SyntheticWorld {
     let mut world = new_world();
     let world_info = new_world();
     let mut w = ok(TrackWriter::create(path, &info(&world_info, false)));
@@ -500,8 +509,11 @@ fn crash_after_flush(path: &Path, in_another_process: bool) -> SyntheticWorld {
     // Frame 5 is written but not flushed: the crash loses it.
     write_frames(&mut w, &mut world, 5..6, false);
     let temp = w.temp_path().to_path_buf();
-    // A crash: no finish, no Drop (which would delete the temporary file).
-    std::mem::forget(w);
+    match ending {
+        Ending::Crash => std::mem::forget(w),
+        // A session's writer keeps its temporary file when dropped unfinished.
+        Ending::Failure => drop(w),
+    }
     assert!(
         !path.exists(),
         "an unfinished session must not look finished"
@@ -517,10 +529,10 @@ fn crash_after_flush(path: &Path, in_another_process: bool) -> SyntheticWorld {
     world
 }
 
-fn crash_after_flush_then_resume(dead_writer_is_another_process: bool) {
+fn crash_after_flush_then_resume(dead_writer_is_another_process: bool, ending: Ending) {
     let dir = tmp();
     let path = dir.path().join("crashed.mcap");
-    let mut world = crash_after_flush(&path, dead_writer_is_another_process);
+    let mut world = crash_after_flush(&path, dead_writer_is_another_process, ending);
     let world_info = new_world();
     // The torn file is refused by the reader with a clear error.
     let torn = temporaries(dir.path(), "crashed.mcap");
@@ -564,12 +576,19 @@ fn crash_after_flush_then_resume(dead_writer_is_another_process: bool) {
 
 #[test]
 fn a_recorder_killed_after_a_flush_is_salvaged_by_the_next_writer_of_the_path() {
-    crash_after_flush_then_resume(true);
+    crash_after_flush_then_resume(true, Ending::Crash);
 }
 
 #[test]
 fn a_writer_abandoned_in_this_process_is_salvaged_too() {
-    crash_after_flush_then_resume(false);
+    crash_after_flush_then_resume(false, Ending::Crash);
+}
+
+/// A recorder whose write fails (a full disk) exits with an error and drops its writer: the
+/// frames it recorded stay for the restarted recorder to salvage.
+#[test]
+fn a_recorder_that_fails_keeps_its_file_for_the_next_writer() {
+    crash_after_flush_then_resume(true, Ending::Failure);
 }
 
 #[test]
@@ -1056,7 +1075,7 @@ fn recover_finishes_a_session_whose_writer_died_and_refuses_what_it_cannot() {
     );
 
     // A live session whose process died after flushing frames 0–4 (frame 5 unflushed).
-    crash_after_flush(&path, true);
+    crash_after_flush(&path, true, Ending::Crash);
 
     let out = recover(&path);
     assert!(

@@ -58,6 +58,8 @@ pub struct SessionWriter {
     /// Reused encode buffer (one encoded message at a time).
     message_buf: Vec<u8>,
     finished: bool,
+    /// Keep the temporary file if dropped unfinished ([`keep_when_unfinished`](Self::keep_when_unfinished)).
+    keep_unfinished: bool,
 }
 
 impl SessionWriter {
@@ -120,6 +122,7 @@ impl SessionWriter {
             attachment_names: BTreeSet::new(),
             message_buf: Vec::new(),
             finished: false,
+            keep_unfinished: false,
         };
         let options = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
@@ -261,6 +264,13 @@ impl SessionWriter {
     /// The temporary file being written (renamed to [`path`](Self::path) by `finish`).
     pub fn temp_path(&self) -> &Path {
         &self.temp_path
+    }
+
+    /// Keeps the temporary file, with what was written up to the last flush, if the writer
+    /// is dropped unfinished (a write that failed, a stage that gave up), instead of deleting
+    /// it: for a recording whose data must outlive its writer, to be salvaged or recovered.
+    pub fn keep_when_unfinished(&mut self) {
+        self.keep_unfinished = true;
     }
 
     /// Whether a metadata record of this name was written already.
@@ -475,15 +485,24 @@ impl SessionWriter {
 
 impl Drop for SessionWriter {
     /// An unfinished recording is discarded: the temporary file is deleted, so nothing that
-    /// looks like a recording is left behind.
+    /// looks like a recording is left behind; unless it is to be kept
+    /// ([`keep_when_unfinished`](SessionWriter::keep_when_unfinished)).
     fn drop(&mut self) {
         if self.finished {
             return;
         }
         if let Some(writer) = self.writer.take() {
             // into_inner() skips the summary that mcap's own Drop would write; the buffered
-            // bytes still go to the temporary file, which is deleted next.
+            // bytes still go to the temporary file, which is deleted next unless it is kept.
             drop(writer.into_inner());
+        }
+        if self.keep_unfinished {
+            tracing::warn!(
+                "the unfinished recording is kept as {}: a restarted recorder salvages it, `fluorotrack recover {}` finishes it",
+                self.temp_path.display(),
+                self.path.display()
+            );
+            return;
         }
         match std::fs::remove_file(&self.temp_path) {
             Ok(()) => tracing::debug!(

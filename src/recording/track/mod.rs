@@ -420,6 +420,10 @@ impl TrackWriter {
             ],
         };
         inner.write_message(topics::IMPLANTS, t0, &scene)?;
+        // From here on the file holds a session: a writer that fails (a full disk) must not
+        // delete it, or the frames recorded so far are lost with it; the restarted recorder
+        // salvages it (`create_resuming`), `fluorotrack recover` finishes it.
+        inner.keep_when_unfinished();
         Ok(Self {
             inner,
             scope: *info.scope,
