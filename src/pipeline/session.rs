@@ -660,9 +660,49 @@ pub fn prepare(
         source: describe,
         frame_count: ctx.frame_count,
     };
+    if let Some(frames) = ctx.frame_count
+        && let Some(free) = free_bytes(out)
+        && let Some(why) = short_of_room(free, frames, config.recording.corrected)
+    {
+        tracing::warn!("{}: {why}", out.display());
+    }
     let json = serde_json::to_string_pretty(&plan).map_err(setup)?;
     jointtrack::write_atomically(&dir.join("session.json"), &json).map_err(setup)?;
     Ok(plan)
+}
+
+/// What a tracked frame takes in the recording with its raw frame (a 10-minute synthetic soak:
+/// 6.7 GB for 4490 frames); the corrected frame, when recorded too, about as much again.
+const RECORDED_BYTES_PER_FRAME: u64 = 1_500_000;
+
+/// The free bytes of the file system that `out`'s directory is on, if it can be asked.
+fn free_bytes(out: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = match out.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let path = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
+    // SAFETY: `path` is NUL-terminated and `stats` a valid place for statvfs to fill.
+    let mut stats: libc::statvfs = unsafe { std::mem::zeroed() };
+    let r = unsafe { libc::statvfs(path.as_ptr(), &mut stats) };
+    (r == 0).then(|| (stats.f_bavail as u64).saturating_mul(stats.f_frsize as u64))
+}
+
+/// Why `free` bytes are short of a recording of `frames` (with the corrected frames too if
+/// `corrected`), or `None`. A full disk stops the recorder: what it recorded is kept, but the
+/// session ends, so the user is told before it starts.
+fn short_of_room(free: u64, frames: u64, corrected: bool) -> Option<String> {
+    let per_frame = RECORDED_BYTES_PER_FRAME * if corrected { 2 } else { 1 };
+    let needed = frames.saturating_mul(per_frame);
+    (free < needed).then(|| {
+        format!(
+            "{:.1} GB free beside it, about {:.1} GB needed for {frames} frames (≈ {:.1} MB each): a full disk stops the recording (what it holds is kept; `fluorotrack recover` finishes it)",
+            free as f64 / 1e9,
+            needed as f64 / 1e9,
+            per_frame as f64 / 1e6
+        )
+    })
 }
 
 /// Whether a start pose puts the model where the fluoroscope sees it: its centre between the
@@ -1336,6 +1376,22 @@ pub fn ended_file(dir: &Path, stage: StageId) -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_recording_that_will_not_fit_is_said_before_the_session_starts() {
+        // The soak that filled this machine's disk: 4.9 GB free for 4500 frames.
+        let short = short_of_room(4_900_000_000, 4500, false).expect("short");
+        assert!(
+            short.contains("4.9 GB free") && short.contains("6.8 GB needed"),
+            "{short}"
+        );
+        assert!(short_of_room(35_000_000_000, 4500, false).is_none());
+        // The corrected frames double it.
+        assert!(short_of_room(8_000_000_000, 4500, true).is_some());
+        let dir = tempfile::tempdir().expect("temp dir");
+        let free = free_bytes(&dir.path().join("x.mcap")).expect("statvfs answers");
+        assert!(free > 0);
+    }
 
     /// A minimal config with `text` added: top-level keys before the first table, tables
     /// after `[capture]`.
