@@ -13,6 +13,14 @@ pub const MAX_TEXT_BYTES: u64 = 64 << 20;
 /// Largest mesh file: 1 GiB, a binary STL of 20 million triangles.
 pub const MAX_MESH_BYTES: u64 = 1 << 30;
 
+/// The directory `path` names a file in: its parent, or `.` for a bare file name.
+pub fn directory_of(path: &Path) -> &Path {
+    match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    }
+}
+
 /// The bytes of `path`, refused (`InvalidData`) if it is a device or holds more than
 /// `max_bytes`.
 pub fn read_bounded(path: &Path, max_bytes: u64) -> io::Result<Vec<u8>> {

@@ -678,10 +678,7 @@ const RECORDED_BYTES_PER_FRAME: u64 = 1_500_000;
 /// The free bytes of the file system that `out`'s directory is on, if it can be asked.
 fn free_bytes(out: &Path) -> Option<u64> {
     use std::os::unix::ffi::OsStrExt;
-    let dir = match out.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
+    let dir = crate::files::directory_of(out);
     let path = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
     // SAFETY: `path` is NUL-terminated and `stats` a valid place for statvfs to fill.
     let mut stats: libc::statvfs = unsafe { std::mem::zeroed() };

@@ -82,10 +82,7 @@ impl SessionWriter {
                     .to_owned(),
             });
         }
-        let dir = match path.parent() {
-            Some(d) if !d.as_os_str().is_empty() => d,
-            _ => Path::new("."),
-        };
+        let dir = crate::files::directory_of(path);
         // The pid keeps two writers aimed at one path from sharing a temporary file.
         let temp_path = dir.join(format!(
             ".{}.partial-{}",

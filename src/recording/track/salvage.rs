@@ -65,10 +65,7 @@ pub(super) fn claim_leftovers(path: &Path) -> Result<Vec<Leftover>, RecordingErr
             detail: "the recording path has no file name".to_owned(),
         });
     };
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
+    let dir = crate::files::directory_of(path);
     let entries = match std::fs::read_dir(dir) {
         Ok(e) => e,
         // A missing directory: create() reports it.
