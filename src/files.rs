@@ -21,6 +21,18 @@ pub fn directory_of(path: &Path) -> &Path {
     }
 }
 
+/// The free bytes (for an unprivileged writer) of the file system that `path`'s directory
+/// is on, if it can be asked.
+pub fn free_bytes(path: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = directory_of(path);
+    let c_path = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
+    // SAFETY: `c_path` is NUL-terminated and `stats` a valid place for statvfs to fill.
+    let mut stats: libc::statvfs = unsafe { std::mem::zeroed() };
+    let r = unsafe { libc::statvfs(c_path.as_ptr(), &mut stats) };
+    (r == 0).then(|| (stats.f_bavail as u64).saturating_mul(stats.f_frsize as u64))
+}
+
 /// The bytes of `path`, refused (`InvalidData`) if it is a device or holds more than
 /// `max_bytes`.
 pub fn read_bounded(path: &Path, max_bytes: u64) -> io::Result<Vec<u8>> {

@@ -202,6 +202,12 @@ pub struct RecordingParams {
     pub corrected: bool,
     /// Draw the projected model outlines in the annotations.
     pub outlines: bool,
+    /// Free space (MB) to keep beside the recording: below it the recorder stops recording
+    /// the frames' images (raw and corrected, ~1.5 MB a frame) and goes on recording
+    /// everything else (~0.1 MB a frame, nearly all of it the two annotation topics), until
+    /// twice as much is free again. A full disk would stop the recording, and the session
+    /// with it; 1 GB keeps ~20 minutes of 7.5-fps results. 0 turns it off.
+    pub keep_free_mb: u64,
 }
 
 impl Default for RecordingParams {
@@ -210,6 +216,7 @@ impl Default for RecordingParams {
             out: None,
             corrected: false,
             outlines: true,
+            keep_free_mb: 1024,
         }
     }
 }
@@ -661,8 +668,13 @@ pub fn prepare(
         frame_count: ctx.frame_count,
     };
     if let Some(frames) = ctx.frame_count
-        && let Some(free) = free_bytes(out)
-        && let Some(why) = short_of_room(free, frames, config.recording.corrected)
+        && let Some(free) = crate::files::free_bytes(out)
+        && let Some(why) = short_of_room(
+            free,
+            frames,
+            config.recording.corrected,
+            config.recording.keep_free_mb.saturating_mul(1_000_000),
+        )
     {
         tracing::warn!("{}: {why}", out.display());
     }
@@ -675,29 +687,19 @@ pub fn prepare(
 /// 6.7 GB for 4490 frames); the corrected frame, when recorded too, about as much again.
 const RECORDED_BYTES_PER_FRAME: u64 = 1_500_000;
 
-/// The free bytes of the file system that `out`'s directory is on, if it can be asked.
-fn free_bytes(out: &Path) -> Option<u64> {
-    use std::os::unix::ffi::OsStrExt;
-    let dir = crate::files::directory_of(out);
-    let path = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
-    // SAFETY: `path` is NUL-terminated and `stats` a valid place for statvfs to fill.
-    let mut stats: libc::statvfs = unsafe { std::mem::zeroed() };
-    let r = unsafe { libc::statvfs(path.as_ptr(), &mut stats) };
-    (r == 0).then(|| (stats.f_bavail as u64).saturating_mul(stats.f_frsize as u64))
-}
-
 /// Why `free` bytes are short of a recording of `frames` (with the corrected frames too if
-/// `corrected`), or `None`. A full disk stops the recorder: what it recorded is kept, but the
-/// session ends, so the user is told before it starts.
-fn short_of_room(free: u64, frames: u64, corrected: bool) -> Option<String> {
+/// `corrected`) that keeps `keep_free` bytes free, or `None`. Past that the recorder leaves the
+/// images out, so the user is told before the session starts.
+fn short_of_room(free: u64, frames: u64, corrected: bool, keep_free: u64) -> Option<String> {
     let per_frame = RECORDED_BYTES_PER_FRAME * if corrected { 2 } else { 1 };
     let needed = frames.saturating_mul(per_frame);
-    (free < needed).then(|| {
+    (free < needed.saturating_add(keep_free)).then(|| {
         format!(
-            "{:.1} GB free beside it, about {:.1} GB needed for {frames} frames (≈ {:.1} MB each): a full disk stops the recording (what it holds is kept; `fluorotrack recover` finishes it)",
+            "{:.1} GB free beside it, about {:.1} GB needed for {frames} frames (≈ {:.1} MB each) and {:.1} GB to keep free: once only that is left, frames are recorded without their images (`[recording] keep_free_mb`)",
             free as f64 / 1e9,
             needed as f64 / 1e9,
-            per_frame as f64 / 1e6
+            per_frame as f64 / 1e6,
+            keep_free as f64 / 1e9
         )
     })
 }
@@ -998,7 +1000,7 @@ impl SessionPlan {
             start_time_ns: 0,
             annotate_outlines: self.config.recording.outlines,
         };
-        if resume {
+        let recorder = if resume {
             let (w, report) = TrackWriter::create_resuming(&self.out, &info).map_err(setup)?;
             if !report.salvaged_files.is_empty() {
                 tracing::warn!(
@@ -1008,13 +1010,18 @@ impl SessionPlan {
                     report.salvaged_files
                 );
             }
-            Ok(RecorderStage::resuming(w, self.knee_joint(), &report)
-                .with_kinematics_filter(&self.config.kinematics_filter))
+            RecorderStage::resuming(w, self.knee_joint(), &report)
         } else {
             let writer = TrackWriter::create(&self.out, &info).map_err(setup)?;
-            Ok(RecorderStage::new(writer, self.knee_joint(), None)
-                .with_kinematics_filter(&self.config.kinematics_filter))
-        }
+            RecorderStage::new(writer, self.knee_joint(), None)
+        };
+        let out = self.out.clone();
+        Ok(recorder
+            .with_kinematics_filter(&self.config.kinematics_filter)
+            .with_disk_reserve(
+                self.config.recording.keep_free_mb.saturating_mul(1_000_000),
+                Box::new(move || crate::files::free_bytes(&out)),
+            ))
     }
 
     /// Opens the capture source.
@@ -1377,16 +1384,19 @@ mod tests {
     #[test]
     fn a_recording_that_will_not_fit_is_said_before_the_session_starts() {
         // The soak that filled this machine's disk: 4.9 GB free for 4500 frames.
-        let short = short_of_room(4_900_000_000, 4500, false).expect("short");
+        const GB: u64 = 1_000_000_000;
+        let short = short_of_room(4_900_000_000, 4500, false, GB).expect("short");
         assert!(
             short.contains("4.9 GB free") && short.contains("6.8 GB needed"),
             "{short}"
         );
-        assert!(short_of_room(35_000_000_000, 4500, false).is_none());
-        // The corrected frames double it.
-        assert!(short_of_room(8_000_000_000, 4500, true).is_some());
+        assert!(short_of_room(35 * GB, 4500, false, GB).is_none());
+        // The corrected frames double it; the room to keep free counts too.
+        assert!(short_of_room(8 * GB, 4500, true, GB).is_some());
+        assert!(short_of_room(7 * GB, 4500, false, 0).is_none());
+        assert!(short_of_room(7 * GB, 4500, false, GB).is_some());
         let dir = tempfile::tempdir().expect("temp dir");
-        let free = free_bytes(&dir.path().join("x.mcap")).expect("statvfs answers");
+        let free = crate::files::free_bytes(&dir.path().join("x.mcap")).expect("statvfs answers");
         assert!(free > 0);
     }
 

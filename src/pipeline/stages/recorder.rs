@@ -81,6 +81,22 @@ pub struct RecorderTotals {
     pub frames_lost: u64,
     /// Frames the capture adapter dropped.
     pub frames_dropped: u64,
+    /// Frames whose results were recorded without their image, the disk being short of room.
+    pub frames_without_image: u64,
+}
+
+/// Asks how many bytes are free beside the recording (`None`: it cannot be told).
+pub type FreeSpaceProbe = Box<dyn FnMut() -> Option<u64> + Send>;
+
+/// Keeps a recording's disk from filling (`[recording] keep_free_mb`). The frames' images
+/// (raw and corrected) are ~94 % of a recording's bytes: while less than `keep_free_bytes` is
+/// free they are left out, and the poses, contours and diagnostics go on being recorded. A
+/// full disk would instead stop the recording, and with it the session.
+struct DiskReserve {
+    keep_free_bytes: u64,
+    probe: FreeSpaceProbe,
+    /// The frame from which images are left out, while they are.
+    paused_from: Option<u64>,
 }
 
 /// The recorder stage.
@@ -99,6 +115,8 @@ pub struct RecorderStage {
     resumed_after: Option<u64>,
     /// The filter of `/kinematics/filtered`; `None` writes none.
     kinematics_filter: Option<KinematicsFilter>,
+    /// `None` records every frame's image whatever the free space.
+    reserve: Option<DiskReserve>,
 }
 
 impl RecorderStage {
@@ -116,7 +134,69 @@ impl RecorderStage {
             latencies_ns: Vec::new(),
             resumed_after: None,
             kinematics_filter: None,
+            reserve: None,
         }
+    }
+
+    /// Leaves the frames' images out while `probe` says less than `keep_free_bytes` is free
+    /// beside the recording, and records them again once twice that is (a margin, so that
+    /// the images do not come and go with every frame). Checked at every frame: a statvfs
+    /// costs microseconds, and the disk of a live session fills at ~11 MB/s.
+    pub fn with_disk_reserve(mut self, keep_free_bytes: u64, probe: FreeSpaceProbe) -> Self {
+        self.reserve = (keep_free_bytes > 0).then_some(DiskReserve {
+            keep_free_bytes,
+            probe,
+            paused_from: None,
+        });
+        self
+    }
+
+    /// Whether frame `k`'s image may be recorded; says so in `/log` (at `time_ns`) when
+    /// that changes.
+    fn image_allowed(&mut self, k: u64, time_ns: u64) -> Result<bool, RecordingError> {
+        let Some(r) = self.reserve.as_mut() else {
+            return Ok(true);
+        };
+        let Some(free) = (r.probe)() else {
+            return Ok(r.paused_from.is_none());
+        };
+        let mb = |bytes: u64| bytes as f64 / 1e6;
+        let change = match r.paused_from {
+            None if free < r.keep_free_bytes => {
+                r.paused_from = Some(k);
+                Some((
+                    LogLevel::Warning,
+                    format!(
+                        "frame {k}: {:.0} MB free beside the recording, under the {:.0} MB kept free: frames are no longer recorded (their poses, contours and diagnostics still are)",
+                        mb(free),
+                        mb(r.keep_free_bytes)
+                    ),
+                ))
+            }
+            Some(from) if free >= r.keep_free_bytes.saturating_mul(2) => {
+                r.paused_from = None;
+                Some((
+                    LogLevel::Info,
+                    format!(
+                        "frame {k}: {:.0} MB free beside the recording: frames are recorded again (frames {from}–{} were not)",
+                        mb(free),
+                        k.saturating_sub(1)
+                    ),
+                ))
+            }
+            _ => None,
+        };
+        let allowed = r.paused_from.is_none();
+        if let Some((level, line)) = change {
+            if level == LogLevel::Warning {
+                tracing::warn!("recorder: {line}");
+            } else {
+                tracing::info!("recorder: {line}");
+            }
+            self.writer()?
+                .write_log(time_ns, level, "recorder", &line)?;
+        }
+        Ok(allowed)
     }
 
     /// Also writes `/kinematics/filtered`, through a filter with `params` (none if they
@@ -214,7 +294,11 @@ impl RecorderStage {
         h: &FrameHeader,
         pixels: &[u16],
     ) -> Result<(), RecordingError> {
-        if h.status() != Status::Ok || pixels.is_empty() || !self.is_new(h.frame_index) {
+        if h.status() != Status::Ok
+            || pixels.is_empty()
+            || !self.is_new(h.frame_index)
+            || !self.image_allowed(h.frame_index, h.capture_time_ns)?
+        {
             return Ok(());
         }
         let frame = FrameRef {
@@ -464,6 +548,12 @@ impl RecorderStage {
                 recovering.join("; ")
             ));
         }
+        let has_image = p.raw.as_ref().is_some_and(|r| !r.pixels.is_empty());
+        let image_allowed = !has_image || self.image_allowed(k, p.capture_time_ns)?;
+        if !image_allowed {
+            self.totals.frames_without_image += 1;
+            notes.push("its frame not recorded: the disk is short of room".to_owned());
+        }
         let note = (!notes.is_empty()).then(|| notes.join("; "));
         if tracing::enabled!(tracing::Level::DEBUG) {
             let timeline: Vec<String> = StageId::ALL
@@ -511,7 +601,7 @@ impl RecorderStage {
         w.write_frame_result(&result)?;
         // The frame after its results: the poses are recorded first (the latency's end).
         if let Some(raw) = p.raw.take() {
-            if !raw.pixels.is_empty() {
+            if !raw.pixels.is_empty() && image_allowed {
                 let frame = FrameRef {
                     width: raw.width,
                     height: raw.height,
@@ -713,6 +803,103 @@ mod tests {
         r.refined(&refined(&world, 6, 1));
         assert_eq!(totals_of(&r.write_completed()?), vec![(6, 7, 4, 3)]);
         r.finish_pending()?;
+        Ok(())
+    }
+
+    /// Under the reserve the frames' images are left out and everything else is recorded;
+    /// each frame without its image says so, and `/log` says when the images stop and when
+    /// (with twice the reserve free) they come back.
+    #[test]
+    fn a_disk_short_of_room_keeps_the_results_and_drops_the_images()
+    -> Result<(), Box<dyn std::error::Error>> {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicU64, Ordering};
+
+        use prost::Message;
+
+        use crate::recording::topics;
+
+        const RESERVE: u64 = 100_000_000;
+        let world = SyntheticWorld::new(SynthSettings {
+            frames: 6,
+            anatomy: false,
+            ..SynthSettings::default()
+        })?;
+        let dir = tempfile::tempdir()?;
+        let path = dir.path().join("short-of-room.mcap");
+        let info = session_info(&world);
+        let free = Arc::new(AtomicU64::new(10 * RESERVE));
+        let probe = {
+            let free = Arc::clone(&free);
+            Box::new(move || Some(free.load(Ordering::Relaxed)))
+        };
+        let knee = KneeJoint::in_model_frames(Side::Right);
+        let mut r = RecorderStage::new(TrackWriter::create(&path, &info)?, knee, None)
+            .with_disk_reserve(RESERVE, probe);
+        let pixels = vec![100u16; 64 * 64];
+        // Free space as each frame is written: under the reserve from frame 2, over it (but
+        // not twice it) at 4, twice it at 5.
+        let free_at = [
+            10 * RESERVE,
+            10 * RESERVE,
+            RESERVE - 1,
+            0,
+            RESERVE + 1,
+            2 * RESERVE,
+        ];
+        for (k, &bytes) in free_at.iter().enumerate() {
+            let k = k as u64;
+            free.store(bytes, Ordering::Relaxed);
+            let h = FrameHeader {
+                frame_index: k,
+                capture_time_ns: world.capture_time_ns(k as usize),
+                width: 64,
+                height: 64,
+                bits: 12,
+                status: Status::Ok as u32,
+                ..Default::default()
+            };
+            r.raw_frame(&h, &pixels)?;
+            r.refined(&refined(&world, k, 0));
+            r.refined(&refined(&world, k, 1));
+            r.write_completed()?;
+        }
+        r.finish_pending()?;
+        assert_eq!(r.totals().frames_without_image, 3);
+        assert_eq!(r.totals().frames_tracked, 6);
+
+        let recording = crate::recording::track::TrackedRecording::open(&path)?;
+        assert_eq!(recording.message_count(topics::RAW_FRAMES), 3);
+        assert_eq!(recording.message_count(topics::FEMORAL_POSE), 6);
+        let frames = recording.frames()?;
+        let without: Vec<u64> = frames
+            .iter()
+            .filter(|f| {
+                f.diagnostics
+                    .note
+                    .as_deref()
+                    .is_some_and(|n| n.contains("frame not recorded"))
+            })
+            .map(|f| f.frame_index)
+            .collect();
+        assert_eq!(without, vec![2, 3, 4]);
+        let log: Vec<String> =
+            recording
+                .reader()
+                .decode_all(topics::LOG, "foxglove.Log", |_, _, data| {
+                    foxglove::schemas::Log::decode(data)
+                        .map(|l| l.message)
+                        .map_err(|e| e.to_string())
+                })?;
+        assert_eq!(log.len(), 2, "{log:?}");
+        assert!(
+            log[0].starts_with("frame 2:") && log[0].contains("no longer recorded"),
+            "{log:?}"
+        );
+        assert!(
+            log[1].starts_with("frame 5:") && log[1].contains("frames 2–4 were not"),
+            "{log:?}"
+        );
         Ok(())
     }
 }
