@@ -83,7 +83,11 @@ pub struct DetectorParams {
     /// metal, a thinner part of it (a tray's plate seen obliquely, 8 px wide on the synthetic
     /// rise), whose own outer edge is too faint to be found and shadow the point. Silhouette
     /// points stay below 1.8 (tissue beyond a silhouette brightens by < 1.4 in 99 % of them);
-    /// those internal edges reach 1.9–2.6. 0 turns the test off.
+    /// those internal edges reach 1.9–2.6, and the platform's edge inside a resected tray's
+    /// rim (whose edge-on walls pass half the tissue level) 1.9. 1.7 (was 2.0) catches the
+    /// latter: the tracked tibial depth on the resected-tibia phantom went 1.04 → 0.76 mm
+    /// unguided and 0.71 → 0.61 mm guided, 0.60 → 0.585 mm on the default phantom (1.6 and
+    /// 1.8 were no better; ten noise realisations, README). 0 turns the test off.
     pub internal_rise: f64,
     /// Shortest chain kept (points).
     pub min_chain_points: usize,
@@ -157,7 +161,7 @@ impl Default for DetectorParams {
             metal_ratio: 0.45,
             side_px: 3.0,
             bright_fraction: 0.0,
-            internal_rise: 2.0,
+            internal_rise: 1.7,
             min_chain_points: 12,
             shadow_px: 10.0,
             border_margin_px: 6.0,
