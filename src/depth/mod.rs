@@ -526,11 +526,15 @@ pub struct Restart {
     pub better: Option<Replacement>,
 }
 
-/// The fit `prior` would take instead of `pose` ([`MirrorChoice::Prior`] only: what the image
-/// alone decides, [`refine_depth`] finds itself), from the mirror restart of
+/// The fit `prior` would take instead of `pose`, from the mirror restart of
 /// [`DepthParams::mirror_max_deg`] on the curve's rays with the prior's own starts added
-/// (`mirror_restart`). `lambdas` are the ray minimisers at `pose`; `first`, the mirror fits
-/// [`refine_depth`] made from `pose` ([`DepthOutcome::mirror_fits`]), made again if `None`.
+/// (`mirror_restart`): one the prior prefers ([`MirrorChoice::Prior`]), or one of the prior's
+/// starts that beats `pose` on the image ([`MirrorChoice::Image`]). What the near mirror fits
+/// alone decide on the image, [`refine_depth`] finds itself. (A prior start that the image
+/// preferred used to be dropped as if it were such a fit: on the resected-tibia phantom
+/// standing, one at 0.090 mm beside a start at 0.103 mm 3.7 mm off in depth.) `lambdas` are
+/// the ray minimisers at `pose`; `first`, the mirror fits [`refine_depth`] made from `pose`
+/// ([`DepthOutcome::mirror_fits`]), made again if `None`.
 /// Refine around the result with [`refine_depth_from`].
 pub fn prior_choice(
     cost: &mut RayCost<'_>,
@@ -558,17 +562,28 @@ pub fn prior_choice(
         }
     };
     let found = mirror_restart(c, pose, &hints, params, lm, Some(prior), first);
+    // Undecided by the near mirror fits, an image choice is one of the prior's starts.
+    let decided = first.replace_start(params);
     Restart {
         evaluations: made_evaluations + found.evaluations,
-        better: found.better.filter(|b| b.2 == MirrorChoice::Prior),
+        better: found
+            .better
+            .filter(|b| b.2 == MirrorChoice::Prior || !decided),
     }
 }
 
 /// Which of the converged mirror fits `fits` (RMSD, penalty) replaces a start of RMSD
-/// `start_rmsd` and penalty `start_penalty`: the lowest one that beats it by `margin`
-/// (the image decides); otherwise, among those within `margin` above it, the one with the
-/// lowest penalty if that is lower than the start's by `min_gain` (the prior decides). A fit
-/// worse by more than `margin`, or an unknown penalty, never wins on the prior.
+/// `start_rmsd` and penalty `start_penalty`: the lowest one that beats it by `margin` (the
+/// image decides), unless another that beats it too lies within `margin` of that one and has
+/// a penalty lower by `min_gain` (the image cannot tell those two apart: the prior decides);
+/// otherwise, among those within `margin` above the start, the one with the lowest penalty if
+/// that is lower than the start's by `min_gain` (the prior decides). A fit worse by more than
+/// `margin`, or an unknown penalty, never wins on the prior.
+///
+/// A start whose ray minimisers were left in a wrong minimum beats itself once they are
+/// searched afresh: on the resected-tibia phantom standing, a restart in the start's own
+/// basin (0.1052 mm, against the start's 0.1229) beat the mirror across the knee (0.1058 mm,
+/// 3.3 mm nearer the prior) by 0.6 %, and the track stayed in the wrong minimum.
 pub fn choose_mirror(
     start_rmsd: f64,
     start_penalty: Option<f64>,
@@ -576,13 +591,24 @@ pub fn choose_mirror(
     margin: f64,
     min_gain: f64,
 ) -> Option<(usize, MirrorChoice)> {
-    let by_image = fits
+    let clear: Vec<(usize, &(f64, Option<f64>))> = fits
         .iter()
         .enumerate()
         .filter(|(_, f)| f.0 < start_rmsd * (1.0 - margin))
-        .min_by(|a, b| a.1.0.total_cmp(&b.1.0));
-    if let Some((i, _)) = by_image {
-        return Some((i, MirrorChoice::Image));
+        .collect();
+    if let Some(&(best, b)) = clear.iter().min_by(|a, b| a.1.0.total_cmp(&b.1.0)) {
+        let plausible = b.1.and_then(|best_penalty| {
+            clear
+                .iter()
+                .filter(|(_, f)| f.0 <= b.0 * (1.0 + margin))
+                .filter_map(|&(i, f)| f.1.map(|p| (i, p)))
+                .filter(|(_, p)| *p <= best_penalty - min_gain)
+                .min_by(|x, y| x.1.total_cmp(&y.1))
+        });
+        return Some(match plausible {
+            Some((i, _)) => (i, MirrorChoice::Prior),
+            None => (best, MirrorChoice::Image),
+        });
     }
     let start_penalty = start_penalty?;
     fits.iter()
@@ -604,9 +630,10 @@ fn near_mirrors(cost: &RayCost<'_>, pose: &Pose, max_rad: f64) -> Vec<Pose> {
         .collect()
 }
 
-/// LM (`params.mirror_iterations`) from each of `starts`, a pose and the shift of the start's
-/// ray minimisers `hints` that goes with it: the converged fits (RMSD, pose, minimisers) no
-/// worse than `start_rmsd` by more than the margin — no other can matter.
+/// LM (`iterations`) from each of `starts`, a pose and the shift of the start's ray
+/// minimisers `hints` that goes with it: the converged fits (RMSD, pose, minimisers) no worse
+/// than `start_rmsd` by more than the margin — no other can matter.
+#[allow(clippy::too_many_arguments)]
 fn restart_fits(
     cost: &mut RayCost<'_>,
     starts: &[(Pose, Vector3<f64>)],
@@ -614,9 +641,10 @@ fn restart_fits(
     start_rmsd: f64,
     params: &DepthParams,
     lm: &LmParams,
+    iterations: usize,
     evaluations: &mut usize,
 ) -> Vec<Fit> {
-    let restart_lm = restart_lm(params, lm);
+    let restart_lm = restart_lm(iterations, lm);
     let run = |cost: &mut RayCost<'_>, starts: &[(Pose, Vector3<f64>)]| -> Vec<LmOutcome> {
         starts
             .iter()
@@ -648,10 +676,10 @@ fn restart_fits(
     fits
 }
 
-/// The LM of a restart: `params.mirror_iterations`, all six DOF, no coarse stage.
-fn restart_lm(params: &DepthParams, lm: &LmParams) -> LmParams {
+/// The LM of a restart: `iterations`, all six DOF, no coarse stage.
+fn restart_lm(iterations: usize, lm: &LmParams) -> LmParams {
     LmParams {
-        max_iterations: params.mirror_iterations.max(1),
+        max_iterations: iterations.max(1),
         lock_depth_first: false,
         lock_depth_always: false,
         silhouette_aid: false,
@@ -663,6 +691,13 @@ fn restart_lm(params: &DepthParams, lm: &LmParams) -> LmParams {
 /// Largest depth move (mm) of a start the prior suggests: the mirror poses of the synthetic
 /// tray lie 3–6 mm apart; a suggestion beyond this comes from a prior that is itself off.
 const PRIOR_MAX_MOVE_MM: f64 = 10.0;
+
+/// LM iterations of a start the prior suggests, as a multiple of
+/// [`DepthParams::mirror_iterations`]: it lies farther from a minimum (a few mm in depth, a
+/// degree in tilt) than a near mirror pose of the start. On the resected-tibia phantom
+/// standing (frame 419 of the ten cycles), none of them ended in the other minimum within 20
+/// iterations, one did within 40. Such starts are made on a few frames in a hundred.
+const PRIOR_ITERATIONS_FACTOR: usize = 2;
 
 /// Tilt (about the camera's x and y axes through the centroid, either way) of the starts at
 /// the prior's depth: the two minima of the synthetic tray near standing lie 0.8° apart.
@@ -695,6 +730,7 @@ fn near_mirror_fits(
         start_rmsd,
         params,
         lm,
+        params.mirror_iterations,
         &mut evaluations,
     );
     if fits
@@ -715,7 +751,7 @@ fn near_mirror_fits(
             cost,
             pose,
             Hints::Sparse(Some(hints)),
-            &restart_lm(params, lm),
+            &restart_lm(params.mirror_iterations, lm),
         );
         evaluations += own.evaluations;
         tracing::debug!(
@@ -783,6 +819,7 @@ fn mirror_restart(
             start_rmsd,
             params,
             lm,
+            params.mirror_iterations * PRIOR_ITERATIONS_FACTOR,
             &mut evaluations,
         );
         fits.extend(more);
@@ -894,6 +931,28 @@ mod tests {
         assert_eq!(
             choose_mirror(1.0, Some(4.0), &two, m, gain),
             Some((1, MirrorChoice::Prior))
+        );
+        // Of two fits that both beat the start clearly and lie within the margin of each
+        // other, the prior takes the more plausible one, by at least the gain; one beyond the
+        // margin of the best is not a candidate.
+        let both = [(0.856, Some(4.4)), (0.861, Some(1.1)), (0.87, Some(4.4))];
+        assert_eq!(
+            choose_mirror(1.0, Some(4.6), &both, m, gain),
+            Some((1, MirrorChoice::Prior))
+        );
+        let near = [(0.856, Some(2.0)), (0.861, Some(1.1))];
+        assert_eq!(
+            choose_mirror(1.0, Some(4.6), &near, m, gain),
+            Some((0, MirrorChoice::Image))
+        );
+        let beyond = [(0.75, Some(4.4)), (0.861, Some(0.0))];
+        assert_eq!(
+            choose_mirror(1.0, Some(4.6), &beyond, m, gain),
+            Some((0, MirrorChoice::Image))
+        );
+        assert_eq!(
+            choose_mirror(1.0, None, &[(0.856, None), (0.861, None)], m, gain),
+            Some((0, MirrorChoice::Image))
         );
     }
 
