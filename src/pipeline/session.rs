@@ -134,16 +134,18 @@ pub struct TrackingParams {
     /// frames-check-style fits of the mid-rise tibia 5.9 → 1.3 mm). The first frame's cold
     /// fit stays plain least squares: with the cold schedule on synthetic frames it is the
     /// more accurate (`fluorotrack experiment frames-check [--robust huber-then-tukey]`:
-    /// tibial depth RMSE 0.98 against 1.64 mm).
+    /// tibial depth RMSE 0.98 against 1.64 mm, build 3134769).
     pub robust: Robust,
     /// Before its depth curve, the depth stage restarts LM from a mirror pose within this
     /// many degrees of the fit and keeps it if it fits 10 % better
     /// ([`crate::depth::DepthParams::mirror_max_deg`]); 0 turns the restart off.
     pub mirror_restart_deg: f64,
     /// When the tibial fit's knee lateral shift strays from the median of the last frames' by
-    /// more than this (mm), the depth stage looks for another minimum, and one that fits the
-    /// contours about as well (within 10 % either way) with its shift at least this much
-    /// nearer replaces the fit ([`super::stages::depth::LateralShiftPrior`]); 0 turns this off.
+    /// more than this (mm), the depth stage looks for another minimum: one that fits the
+    /// contours clearly better (by 10 %) replaces the fit, and of fits the image cannot tell
+    /// apart (within 10 % of the start's RMSD, or of the best fit's where several beat it) the
+    /// one whose shift is at least this much nearer ([`super::stages::depth::LateralShiftPrior`],
+    /// [`crate::depth::choose_mirror`]); 0 turns this off.
     pub mirror_prior_gain_mm: f64,
     /// Fewest contour points to register a component.
     pub min_points: usize,
@@ -206,7 +208,7 @@ pub struct RecordingParams {
     /// the frames' images (raw and corrected, ~1.5 MB a frame) and goes on recording
     /// everything else (~0.1 MB a frame, nearly all of it the two annotation topics), until
     /// twice as much is free again. A full disk would stop the recording, and the session
-    /// with it; 1 GB keeps ~20 minutes of 7.5-fps results. 0 turns it off.
+    /// with it; 1000 MB keeps ~20 minutes of 7.5-fps results. 0 turns it off.
     pub keep_free_mb: u64,
 }
 
@@ -216,7 +218,7 @@ impl Default for RecordingParams {
             out: None,
             corrected: false,
             outlines: true,
-            keep_free_mb: 1024,
+            keep_free_mb: 1000,
         }
     }
 }
@@ -687,19 +689,33 @@ pub fn prepare(
 /// 6.7 GB for 4490 frames); the corrected frame, when recorded too, about as much again.
 const RECORDED_BYTES_PER_FRAME: u64 = 1_500_000;
 
-/// Why `free` bytes are short of a recording of `frames` (with the corrected frames too if
-/// `corrected`) that keeps `keep_free` bytes free, or `None`. Past that the recorder leaves the
-/// images out, so the user is told before the session starts.
-fn short_of_room(free: u64, frames: u64, corrected: bool, keep_free: u64) -> Option<String> {
+/// Why `free_bytes` are short of a recording of `frames` (with the corrected frames too if
+/// `corrected`) that keeps `keep_free_bytes` free, or `None`. Past that the recorder leaves the
+/// images out (with no reserve, a full disk stops the recording), so the user is told before
+/// the session starts.
+fn short_of_room(
+    free_bytes: u64,
+    frames: u64,
+    corrected: bool,
+    keep_free_bytes: u64,
+) -> Option<String> {
     let per_frame = RECORDED_BYTES_PER_FRAME * if corrected { 2 } else { 1 };
     let needed = frames.saturating_mul(per_frame);
-    (free < needed.saturating_add(keep_free)).then(|| {
+    let gb = |bytes: u64| bytes as f64 / 1e9;
+    let then = if keep_free_bytes > 0 {
         format!(
-            "{:.1} GB free beside it, about {:.1} GB needed for {frames} frames (≈ {:.1} MB each) and {:.1} GB to keep free: once only that is left, frames are recorded without their images (`[recording] keep_free_mb`)",
-            free as f64 / 1e9,
-            needed as f64 / 1e9,
+            "and {:.1} GB to keep free: once only that is left, the frames' images are no longer recorded (`[recording] keep_free_mb`)",
+            gb(keep_free_bytes)
+        )
+    } else {
+        "(no room is kept free, `[recording] keep_free_mb = 0`): a full disk stops the recording (what it holds is kept; `fluorotrack recover` finishes it)".to_owned()
+    };
+    (free_bytes < needed.saturating_add(keep_free_bytes)).then(|| {
+        format!(
+            "{:.1} GB free beside it, about {:.1} GB needed for {frames} frames (≈ {:.1} MB each) {then}",
+            gb(free_bytes),
+            gb(needed),
             per_frame as f64 / 1e6,
-            keep_free as f64 / 1e9
         )
     })
 }
@@ -1395,6 +1411,8 @@ mod tests {
         assert!(short_of_room(8 * GB, 4500, true, GB).is_some());
         assert!(short_of_room(7 * GB, 4500, false, 0).is_none());
         assert!(short_of_room(7 * GB, 4500, false, GB).is_some());
+        let no_reserve = short_of_room(GB, 4500, false, 0).expect("short");
+        assert!(no_reserve.contains("a full disk stops"), "{no_reserve}");
         let dir = tempfile::tempdir().expect("temp dir");
         let free = crate::files::free_bytes(&dir.path().join("x.mcap")).expect("statvfs answers");
         assert!(free > 0);

@@ -44,6 +44,9 @@ struct Pending {
     contour_header: Option<ContourHeader>,
     /// The raw frame and its ground truth, until the frame is written.
     raw: Option<RawFrame>,
+    /// Whether the frame's images (raw and corrected) are recorded, decided once, when the
+    /// first of them arrives ([`RecorderStage::with_disk_reserve`]).
+    images: Option<bool>,
 }
 
 /// A raw frame held by the recorder (a copy: the sample goes back to the capture's pool).
@@ -81,8 +84,10 @@ pub struct RecorderTotals {
     pub frames_lost: u64,
     /// Frames the capture adapter dropped.
     pub frames_dropped: u64,
-    /// Frames whose results were recorded without their image, the disk being short of room.
-    pub frames_without_image: u64,
+    /// Frames whose results were recorded without their images, the disk being short of room
+    /// (this recorder's: a restarted one counts afresh; each such frame's diagnostics note
+    /// says so, which is the record).
+    pub frames_without_images: u64,
 }
 
 /// Asks how many bytes are free beside the recording (`None`: it cannot be told).
@@ -151,9 +156,21 @@ impl RecorderStage {
         self
     }
 
-    /// Whether frame `k`'s image may be recorded; says so in `/log` (at `time_ns`) when
-    /// that changes.
-    fn image_allowed(&mut self, k: u64, time_ns: u64) -> Result<bool, RecordingError> {
+    /// Whether frame `k`'s images are recorded: decided once per frame, when the first of
+    /// them arrives (the raw frame, in frame order; the corrected one only after it, while the
+    /// frame's results come frames later), and said in `/log` (at `time_ns`) when it changes.
+    fn images_of(&mut self, k: u64, time_ns: u64) -> Result<bool, RecordingError> {
+        if let Some(decided) = self.pending.get(&k).and_then(|p| p.images) {
+            return Ok(decided);
+        }
+        let allowed = self.images_allowed(k, time_ns)?;
+        self.pending.entry(k).or_default().images = Some(allowed);
+        Ok(allowed)
+    }
+
+    /// Whether images may be recorded from frame `k` on, by the free space now; says so in
+    /// `/log` (at `time_ns`) when that changes.
+    fn images_allowed(&mut self, k: u64, time_ns: u64) -> Result<bool, RecordingError> {
         let Some(r) = self.reserve.as_mut() else {
             return Ok(true);
         };
@@ -167,7 +184,7 @@ impl RecorderStage {
                 Some((
                     LogLevel::Warning,
                     format!(
-                        "frame {k}: {:.0} MB free beside the recording, under the {:.0} MB kept free: frames are no longer recorded (their poses, contours and diagnostics still are)",
+                        "frame {k}: {:.0} MB free beside the recording, under the {:.0} MB kept free: the frames' images are no longer recorded (their poses, contours and diagnostics still are)",
                         mb(free),
                         mb(r.keep_free_bytes)
                     ),
@@ -178,7 +195,7 @@ impl RecorderStage {
                 Some((
                     LogLevel::Info,
                     format!(
-                        "frame {k}: {:.0} MB free beside the recording: frames are recorded again (frames {from}–{} were not)",
+                        "frame {k}: {:.0} MB free beside the recording: the frames' images are recorded again (those of frames {from}–{} were not)",
                         mb(free),
                         k.saturating_sub(1)
                     ),
@@ -248,10 +265,13 @@ impl RecorderStage {
             return Ok(());
         }
         // Results that came first (a restarted recorder's) leave the rest to the raw frame.
-        let p = self.pending.entry(h.frame_index).or_default();
-        if p.raw_seen {
+        if self.pending.get(&h.frame_index).is_some_and(|p| p.raw_seen) {
             return Ok(());
         }
+        if h.status() == Status::Ok && !pixels.is_empty() {
+            self.images_of(h.frame_index, h.capture_time_ns)?;
+        }
+        let p = self.pending.entry(h.frame_index).or_default();
         p.raw_seen = true;
         let truth = match (
             h.has_truth,
@@ -297,7 +317,7 @@ impl RecorderStage {
         if h.status() != Status::Ok
             || pixels.is_empty()
             || !self.is_new(h.frame_index)
-            || !self.image_allowed(h.frame_index, h.capture_time_ns)?
+            || !self.images_of(h.frame_index, h.capture_time_ns)?
         {
             return Ok(());
         }
@@ -548,11 +568,10 @@ impl RecorderStage {
                 recovering.join("; ")
             ));
         }
-        let has_image = p.raw.as_ref().is_some_and(|r| !r.pixels.is_empty());
-        let image_allowed = !has_image || self.image_allowed(k, p.capture_time_ns)?;
-        if !image_allowed {
-            self.totals.frames_without_image += 1;
-            notes.push("its frame not recorded: the disk is short of room".to_owned());
+        let images_recorded = p.images != Some(false);
+        if !images_recorded {
+            self.totals.frames_without_images += 1;
+            notes.push("its images not recorded: the disk is short of room".to_owned());
         }
         let note = (!notes.is_empty()).then(|| notes.join("; "));
         if tracing::enabled!(tracing::Level::DEBUG) {
@@ -601,7 +620,7 @@ impl RecorderStage {
         w.write_frame_result(&result)?;
         // The frame after its results: the poses are recorded first (the latency's end).
         if let Some(raw) = p.raw.take() {
-            if !raw.pixels.is_empty() && image_allowed {
+            if !raw.pixels.is_empty() && images_recorded {
                 let frame = FrameRef {
                     width: raw.width,
                     height: raw.height,
@@ -806,9 +825,10 @@ mod tests {
         Ok(())
     }
 
-    /// Under the reserve the frames' images are left out and everything else is recorded;
-    /// each frame without its image says so, and `/log` says when the images stop and when
-    /// (with twice the reserve free) they come back.
+    /// Under the reserve the frames' images (raw and corrected) are left out and everything
+    /// else is recorded; each frame without its images says so, and `/log` says when they
+    /// stop and when (with twice the reserve free) they come back. The decision is the free
+    /// space's when the frame's raw frame arrives, not when its results do, frames later.
     #[test]
     fn a_disk_short_of_room_keeps_the_results_and_drops_the_images()
     -> Result<(), Box<dyn std::error::Error>> {
@@ -819,7 +839,7 @@ mod tests {
 
         use crate::recording::topics;
 
-        const RESERVE: u64 = 100_000_000;
+        const RESERVE_BYTES: u64 = 100_000_000;
         let world = SyntheticWorld::new(SynthSettings {
             frames: 6,
             anatomy: false,
@@ -828,24 +848,25 @@ mod tests {
         let dir = tempfile::tempdir()?;
         let path = dir.path().join("short-of-room.mcap");
         let info = session_info(&world);
-        let free = Arc::new(AtomicU64::new(10 * RESERVE));
+        let free = Arc::new(AtomicU64::new(10 * RESERVE_BYTES));
         let probe = {
             let free = Arc::clone(&free);
             Box::new(move || Some(free.load(Ordering::Relaxed)))
         };
         let knee = KneeJoint::in_model_frames(Side::Right);
         let mut r = RecorderStage::new(TrackWriter::create(&path, &info)?, knee, None)
-            .with_disk_reserve(RESERVE, probe);
+            .with_disk_reserve(RESERVE_BYTES, probe);
         let pixels = vec![100u16; 64 * 64];
-        // Free space as each frame is written: under the reserve from frame 2, over it (but
-        // not twice it) at 4, twice it at 5.
+        // Free space as each frame's raw and corrected frames arrive: under the reserve from
+        // frame 2, over it (but not twice it) at 4, twice it at 5. The results come after
+        // all of them, with the disk empty again.
         let free_at = [
-            10 * RESERVE,
-            10 * RESERVE,
-            RESERVE - 1,
+            10 * RESERVE_BYTES,
+            10 * RESERVE_BYTES,
+            RESERVE_BYTES - 1,
             0,
-            RESERVE + 1,
-            2 * RESERVE,
+            RESERVE_BYTES + 1,
+            2 * RESERVE_BYTES,
         ];
         for (k, &bytes) in free_at.iter().enumerate() {
             let k = k as u64;
@@ -860,16 +881,21 @@ mod tests {
                 ..Default::default()
             };
             r.raw_frame(&h, &pixels)?;
+            r.corrected_frame(&h, &pixels)?;
+        }
+        free.store(10 * RESERVE_BYTES, Ordering::Relaxed);
+        for k in 0..free_at.len() as u64 {
             r.refined(&refined(&world, k, 0));
             r.refined(&refined(&world, k, 1));
             r.write_completed()?;
         }
         r.finish_pending()?;
-        assert_eq!(r.totals().frames_without_image, 3);
+        assert_eq!(r.totals().frames_without_images, 3);
         assert_eq!(r.totals().frames_tracked, 6);
 
         let recording = crate::recording::track::TrackedRecording::open(&path)?;
         assert_eq!(recording.message_count(topics::RAW_FRAMES), 3);
+        assert_eq!(recording.message_count(topics::CORRECTED_FRAMES), 3);
         assert_eq!(recording.message_count(topics::FEMORAL_POSE), 6);
         let frames = recording.frames()?;
         let without: Vec<u64> = frames
@@ -878,7 +904,7 @@ mod tests {
                 f.diagnostics
                     .note
                     .as_deref()
-                    .is_some_and(|n| n.contains("frame not recorded"))
+                    .is_some_and(|n| n.contains("images not recorded"))
             })
             .map(|f| f.frame_index)
             .collect();
