@@ -131,7 +131,8 @@ pub struct MirrorPrior<'a> {
 pub enum MirrorChoice {
     /// It fits the contours better by [`DepthParams::mirror_margin`].
     Image,
-    /// It fits about as well, and the [`MirrorPrior`] prefers it.
+    /// It fits about as well as the start, or as the best of several fits that beat the
+    /// start, and the [`MirrorPrior`] prefers it ([`choose_mirror`]).
     Prior,
 }
 
@@ -561,14 +562,18 @@ pub fn prior_choice(
             (&made, made.evaluations)
         }
     };
+    // Decided by the near mirror fits on the image, the refinement has its choice already;
+    // undecided, an image choice here is one of the prior's starts.
+    if first.replace_start(params) {
+        return Restart {
+            evaluations: made_evaluations,
+            better: None,
+        };
+    }
     let found = mirror_restart(c, pose, &hints, params, lm, Some(prior), first);
-    // Undecided by the near mirror fits, an image choice is one of the prior's starts.
-    let decided = first.replace_start(params);
     Restart {
         evaluations: made_evaluations + found.evaluations,
-        better: found
-            .better
-            .filter(|b| b.2 == MirrorChoice::Prior || !decided),
+        better: found.better,
     }
 }
 
@@ -773,9 +778,10 @@ fn near_mirror_fits(
 }
 
 /// The fit [`choose_mirror`] takes instead of `pose` among the near mirror fits `first`
-/// ([`near_mirror_fits`]): the lowest if its RMSD beats the start's by `params.mirror_margin`,
-/// else, with a `prior`, one about as good that the prior prefers. The evaluations counted
-/// are this call's, not `first`'s.
+/// ([`near_mirror_fits`]) and, with a `prior`, the prior's own starts (below): the lowest if
+/// its RMSD beats the start's by `params.mirror_margin`, unless the prior prefers another
+/// within that margin of it; else one about as good as the start that the prior prefers. The
+/// evaluations counted are this call's, not `first`'s.
 ///
 /// A prior that finds the start implausible (by more than its gain) also gets LM started from
 /// where it would have the pose: `pose` moved along F→G until the prior's deviation vanishes,
@@ -899,9 +905,9 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_image_decides_a_clear_mirror_and_the_prior_only_a_close_one() {
+    fn the_image_decides_a_clear_mirror_and_the_prior_only_between_close_ones() {
         let (m, gain) = (0.1, 1.5);
-        // 15 % better: taken on the image, whatever the penalties say.
+        // 15 % better, and alone: taken on the image, whatever the penalties say.
         let clear = [(0.85, Some(9.0))];
         assert_eq!(
             choose_mirror(1.0, Some(0.0), &clear, m, gain),
