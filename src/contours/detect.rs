@@ -83,11 +83,12 @@ pub struct DetectorParams {
     /// metal, a thinner part of it (a tray's plate seen obliquely, 8 px wide on the synthetic
     /// rise), whose own outer edge is too faint to be found and shadow the point. Silhouette
     /// points stay below 1.8 (tissue beyond a silhouette brightens by < 1.4 in 99 % of them);
-    /// those internal edges reach 1.9–2.6, and the platform's edge inside a resected tray's
-    /// rim (whose edge-on walls pass half the tissue level) 1.9. 1.7 (was 2.0) catches the
-    /// latter: the tracked tibial depth on the resected-tibia phantom went 1.04 → 0.76 mm
-    /// unguided and 0.71 → 0.61 mm guided, 0.60 → 0.585 mm on the default phantom (1.6 and
-    /// 1.8 were no better; ten noise realisations, README). 0 turns the test off.
+    /// those internal edges reach 1.9–2.6, and so does the platform's edge inside a resected
+    /// tray's rim (whose edge-on walls pass half the tissue level: 1.9). 1.7 lies between:
+    /// it drops the few silhouette points above it (boundary found at dose on the default
+    /// phantom 92.2 → 91.6 % against 2.0) and catches the rim's platform edge, which a
+    /// prediction a few pixels off let into the tibial fit. 1.6–1.8 track alike
+    /// (`docs/investigations.md`). 0 turns the test off.
     pub internal_rise: f64,
     /// Shortest chain kept (points).
     pub min_chain_points: usize,
@@ -3006,6 +3007,44 @@ mod tests {
         // test finds it internal.
         assert!(near(&off, 160.0) > 100, "{}", near(&off, 160.0));
         assert_eq!(near(&on, 160.0), 0);
+    }
+
+    /// A resected tray's top edge: the platform (0.10) meets metal that passes about half the
+    /// tissue level (0.52, the tray's rim seen edge-on; 8 px wide here, so that without a
+    /// system blur its two edges give separate crossings), whose own edge onto the tissue
+    /// fails the metal test. Beyond the platform's edge the image rises ~1.9×: internal at
+    /// the default `internal_rise` (1.7), not at the 2.0 it was.
+    #[test]
+    fn the_platform_edge_inside_a_rim_seen_edge_on_is_internal() {
+        let (w, h) = (320usize, 320usize);
+        let mut rng = Rng::seed_from_u64(11);
+        let frame = linear_frame(w, h, 4000.0, &mut rng, |i, j| {
+            let inside = (80..240).contains(&j);
+            match i {
+                80..160 if inside => 0.10,
+                160..168 if inside => 0.52,
+                _ => 1.0,
+            }
+        });
+        let scope = Fluoroscope {
+            width_px: w as u32,
+            height_px: h as u32,
+            ..scope()
+        };
+        let at_platform_edge = |internal_rise: f64| {
+            let p = DetectorParams {
+                internal_rise,
+                ..DetectorParams::default()
+            };
+            detect_contours(&frame, &scope, &p, &[])
+                .unwrap()
+                .unassigned
+                .iter()
+                .filter(|p| (p.pixel.x - 160.0).abs() < 2.0 && (100.0..220.0).contains(&p.pixel.y))
+                .count()
+        };
+        assert!(at_platform_edge(2.0) > 100, "{}", at_platform_edge(2.0));
+        assert_eq!(at_platform_edge(DetectorParams::default().internal_rise), 0);
     }
 
     /// A plate seen face on whose right side ends in a strip of thinner metal, and its
