@@ -2966,47 +2966,68 @@ mod tests {
         assert!(corrected.abs() < 0.02, "corrected bias {corrected:+.4} px");
     }
 
-    #[test]
-    fn an_edge_onto_thinner_metal_is_internal_even_when_the_thin_part_has_no_edge() {
-        // Linear frame: tissue 1.0; a thick block (0.15) with an 8 px strip of thin metal
-        // (0.47) on its right, whose own edge onto tissue is too weak for the metal test. A
-        // little noise gives the gradient threshold a noise level to scale from.
-        let (w, h) = (320usize, 320usize);
-        let mut rng = Rng::seed_from_u64(7);
-        let frame = linear_frame(w, h, 4000.0, &mut rng, |i, j| {
-            let inside = (80..240).contains(&j);
-            match i {
-                80..160 if inside => 0.15,
-                160..168 if inside => 0.47,
-                _ => 1.0,
-            }
-        });
-        let scope = Fluoroscope {
-            width_px: w as u32,
-            height_px: h as u32,
-            ..scope()
-        };
-        let near = |points: &[ContourPoint], x: f64| {
-            points
-                .iter()
-                .filter(|p| (p.pixel.x - x).abs() < 2.0 && (100.0..220.0).contains(&p.pixel.y))
-                .count()
-        };
-        let detect = |internal_rise: f64| {
+    /// A block of metal at `block` (columns 80–160, rows 80–240 of a 320² linear frame; tissue
+    /// 1.0) with an 8-px strip at `strip` on its right, and the unassigned points each
+    /// `internal_rise` finds there: a little noise gives the gradient threshold a noise level
+    /// to scale from.
+    struct BlockWithStrip {
+        frame: GrayFrame,
+        scope: Fluoroscope,
+    }
+
+    impl BlockWithStrip {
+        fn new(seed: u64, block: f64, strip: f64) -> Self {
+            let (w, h) = (320usize, 320usize);
+            let mut rng = Rng::seed_from_u64(seed);
+            let frame = linear_frame(w, h, 4000.0, &mut rng, |i, j| {
+                let inside = (80..240).contains(&j);
+                match i {
+                    80..160 if inside => block,
+                    160..168 if inside => strip,
+                    _ => 1.0,
+                }
+            });
+            let scope = Fluoroscope {
+                width_px: w as u32,
+                height_px: h as u32,
+                ..scope()
+            };
+            Self { frame, scope }
+        }
+
+        /// The points within 2 px of column `x` (away from the block's ends) found with
+        /// `internal_rise`.
+        fn points_at(&self, internal_rise: f64, x: f64) -> usize {
             let p = DetectorParams {
                 internal_rise,
                 ..DetectorParams::default()
             };
-            detect_contours(&frame, &scope, &p, &[]).unwrap().unassigned
-        };
-        let off = detect(0.0);
-        let on = detect(DetectorParams::default().internal_rise);
+            detect_contours(&self.frame, &self.scope, &p, &[])
+                .unwrap()
+                .unassigned
+                .iter()
+                .filter(|p| (p.pixel.x - x).abs() < 2.0 && (100.0..220.0).contains(&p.pixel.y))
+                .count()
+        }
+    }
+
+    #[test]
+    fn an_edge_onto_thinner_metal_is_internal_even_when_the_thin_part_has_no_edge() {
+        // A thick block (0.15) with a strip of thin metal (0.47) whose own edge onto tissue is
+        // too weak for the metal test.
+        let plate = BlockWithStrip::new(7, 0.15, 0.47);
+        let on = DetectorParams::default().internal_rise;
         // The block's left side (onto tissue) is kept either way.
-        assert!(near(&off, 80.0) > 100 && near(&on, 80.0) == near(&off, 80.0));
+        let left = plate.points_at(0.0, 80.0);
+        assert!(left > 100 && plate.points_at(on, 80.0) == left);
         // Its right side (onto the thin strip) passes the metal test, and only the rise
         // test finds it internal.
-        assert!(near(&off, 160.0) > 100, "{}", near(&off, 160.0));
-        assert_eq!(near(&on, 160.0), 0);
+        assert!(
+            plate.points_at(0.0, 160.0) > 100,
+            "{}",
+            plate.points_at(0.0, 160.0)
+        );
+        assert_eq!(plate.points_at(on, 160.0), 0);
     }
 
     /// A resected tray's top edge: the platform (0.10) meets metal that passes about half the
@@ -3016,35 +3037,16 @@ mod tests {
     /// the default `internal_rise` (1.7), not at the 2.0 it was.
     #[test]
     fn the_platform_edge_inside_a_rim_seen_edge_on_is_internal() {
-        let (w, h) = (320usize, 320usize);
-        let mut rng = Rng::seed_from_u64(11);
-        let frame = linear_frame(w, h, 4000.0, &mut rng, |i, j| {
-            let inside = (80..240).contains(&j);
-            match i {
-                80..160 if inside => 0.10,
-                160..168 if inside => 0.52,
-                _ => 1.0,
-            }
-        });
-        let scope = Fluoroscope {
-            width_px: w as u32,
-            height_px: h as u32,
-            ..scope()
-        };
-        let at_platform_edge = |internal_rise: f64| {
-            let p = DetectorParams {
-                internal_rise,
-                ..DetectorParams::default()
-            };
-            detect_contours(&frame, &scope, &p, &[])
-                .unwrap()
-                .unassigned
-                .iter()
-                .filter(|p| (p.pixel.x - 160.0).abs() < 2.0 && (100.0..220.0).contains(&p.pixel.y))
-                .count()
-        };
-        assert!(at_platform_edge(2.0) > 100, "{}", at_platform_edge(2.0));
-        assert_eq!(at_platform_edge(DetectorParams::default().internal_rise), 0);
+        let rim = BlockWithStrip::new(11, 0.10, 0.52);
+        assert!(
+            rim.points_at(2.0, 160.0) > 100,
+            "{}",
+            rim.points_at(2.0, 160.0)
+        );
+        assert_eq!(
+            rim.points_at(DetectorParams::default().internal_rise, 160.0),
+            0
+        );
     }
 
     /// A plate seen face on whose right side ends in a strip of thinner metal, and its

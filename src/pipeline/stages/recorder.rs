@@ -145,8 +145,9 @@ impl RecorderStage {
 
     /// Leaves the frames' images out while `probe` says less than `keep_free_bytes` is free
     /// beside the recording, and records them again once twice that is (a margin, so that
-    /// the images do not come and go with every frame). Checked at every frame: a statvfs
-    /// costs microseconds, and the disk of a live session fills at ~11 MB/s.
+    /// the images do not come and go with every frame). Checked once a frame, as its raw
+    /// frame arrives: a statvfs costs microseconds, and the disk of a live session fills at
+    /// ~11 MB/s.
     pub fn with_disk_reserve(mut self, keep_free_bytes: u64, probe: FreeSpaceProbe) -> Self {
         self.reserve = (keep_free_bytes > 0).then_some(DiskReserve {
             keep_free_bytes,
@@ -859,7 +860,7 @@ mod tests {
         let pixels = vec![100u16; 64 * 64];
         // Free space as each frame's raw and corrected frames arrive: under the reserve from
         // frame 2, over it (but not twice it) at 4, twice it at 5. The results come after
-        // all of them, with the disk empty again.
+        // all of them, with room on the disk again.
         let free_at = [
             10 * RESERVE_BYTES,
             10 * RESERVE_BYTES,
