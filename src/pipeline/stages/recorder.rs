@@ -102,6 +102,9 @@ struct DiskReserve {
     probe: FreeSpaceProbe,
     /// The frame from which images are left out, while they are.
     paused_from: Option<u64>,
+    /// Whether `/log` has said that the free space cannot be told (once: it then says
+    /// nothing until it can be told again).
+    unknown_said: bool,
 }
 
 /// The recorder stage.
@@ -153,6 +156,7 @@ impl RecorderStage {
             keep_free_bytes,
             probe,
             paused_from: None,
+            unknown_said: false,
         });
         self
     }
@@ -175,12 +179,28 @@ impl RecorderStage {
         let Some(r) = self.reserve.as_mut() else {
             return Ok(true);
         };
-        let Some(free) = (r.probe)() else {
-            return Ok(r.paused_from.is_none());
-        };
         let mb = |bytes: u64| bytes as f64 / 1e6;
-        let change = match r.paused_from {
-            None if free < r.keep_free_bytes => {
+        let free = (r.probe)();
+        if free.is_some() {
+            r.unknown_said = false;
+        }
+        let change = match (free, r.paused_from) {
+            // The state stays as it was, images kept or left out, until the space is known.
+            (None, paused) if !r.unknown_said => {
+                r.unknown_said = true;
+                let now = if paused.is_some() {
+                    "still left out"
+                } else {
+                    "recorded"
+                };
+                Some((
+                    LogLevel::Warning,
+                    format!(
+                        "frame {k}: the free space beside the recording cannot be told: the frames' images are {now} until it can"
+                    ),
+                ))
+            }
+            (Some(free), None) if free < r.keep_free_bytes => {
                 r.paused_from = Some(k);
                 Some((
                     LogLevel::Warning,
@@ -191,7 +211,7 @@ impl RecorderStage {
                     ),
                 ))
             }
-            Some(from) if free >= r.keep_free_bytes.saturating_mul(2) => {
+            (Some(free), Some(from)) if free >= r.keep_free_bytes.saturating_mul(2) => {
                 r.paused_from = None;
                 Some((
                     LogLevel::Info,
@@ -828,8 +848,9 @@ mod tests {
 
     /// Under the reserve the frames' images (raw and corrected) are left out and everything
     /// else is recorded; each frame without its images says so, and `/log` says when they
-    /// stop and when (with twice the reserve free) they come back. The decision is the free
-    /// space's when the frame's raw frame arrives, not when its results do, frames later.
+    /// stop, when the free space cannot be told (the images stay as they were), and when (with
+    /// twice the reserve free) they come back. The decision is the free space's when the
+    /// frame's raw frame arrives, not when its results do, frames later.
     #[test]
     fn a_disk_short_of_room_keeps_the_results_and_drops_the_images()
     -> Result<(), Box<dyn std::error::Error>> {
@@ -852,20 +873,22 @@ mod tests {
         let free = Arc::new(AtomicU64::new(10 * RESERVE_BYTES));
         let probe = {
             let free = Arc::clone(&free);
-            Box::new(move || Some(free.load(Ordering::Relaxed)))
+            // u64::MAX: the free space cannot be told.
+            Box::new(move || Some(free.load(Ordering::Relaxed)).filter(|&b| b != u64::MAX))
         };
         let knee = KneeJoint::in_model_frames(Side::Right);
         let mut r = RecorderStage::new(TrackWriter::create(&path, &info)?, knee, None)
             .with_disk_reserve(RESERVE_BYTES, probe);
         let pixels = vec![100u16; 64 * 64];
         // Free space as each frame's raw and corrected frames arrive: under the reserve from
-        // frame 2, over it (but not twice it) at 4, twice it at 5. The results come after
-        // all of them, with room on the disk again.
+        // frame 2, unknown at 3 (the images stay left out), over the reserve (but not twice
+        // it) at 4, twice it at 5. The results come after all of them, with room on the disk
+        // again.
         let free_at = [
             10 * RESERVE_BYTES,
             10 * RESERVE_BYTES,
             RESERVE_BYTES - 1,
-            0,
+            u64::MAX,
             RESERVE_BYTES + 1,
             2 * RESERVE_BYTES,
         ];
@@ -918,13 +941,17 @@ mod tests {
                         .map(|l| l.message)
                         .map_err(|e| e.to_string())
                 })?;
-        assert_eq!(log.len(), 2, "{log:?}");
+        assert_eq!(log.len(), 3, "{log:?}");
         assert!(
             log[0].starts_with("frame 2:") && log[0].contains("no longer recorded"),
             "{log:?}"
         );
         assert!(
-            log[1].starts_with("frame 5:") && log[1].contains("frames 2–4 were not"),
+            log[1].starts_with("frame 3:") && log[1].contains("still left out"),
+            "{log:?}"
+        );
+        assert!(
+            log[2].starts_with("frame 5:") && log[2].contains("frames 2–4 were not"),
             "{log:?}"
         );
         Ok(())
