@@ -212,6 +212,13 @@ pub struct RecordingParams {
     pub keep_free_mb: u64,
 }
 
+impl RecordingParams {
+    /// [`keep_free_mb`](Self::keep_free_mb) in bytes.
+    pub fn keep_free_bytes(&self) -> u64 {
+        self.keep_free_mb.saturating_mul(1_000_000)
+    }
+}
+
 impl Default for RecordingParams {
     fn default() -> Self {
         Self {
@@ -675,7 +682,7 @@ pub fn prepare(
             free,
             frames,
             config.recording.corrected,
-            config.recording.keep_free_mb.saturating_mul(1_000_000),
+            config.recording.keep_free_bytes(),
         )
     {
         tracing::warn!("{}: {why}", out.display());
@@ -1035,7 +1042,7 @@ impl SessionPlan {
         Ok(recorder
             .with_kinematics_filter(&self.config.kinematics_filter)
             .with_disk_reserve(
-                self.config.recording.keep_free_mb.saturating_mul(1_000_000),
+                self.config.recording.keep_free_bytes(),
                 Box::new(move || crate::files::free_bytes(&out)),
             ))
     }
