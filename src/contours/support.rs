@@ -52,6 +52,16 @@ pub const COVERED_CONTRAST: f64 = 0.1;
 /// 9–14 px on frames 29–31 and 86 of the repeating rise).
 pub const COVERAGE_MARGIN: f64 = 1.1;
 
+/// A runner-up peak with this fraction of the best's support or more, covered by
+/// [`COVERAGE_MARGIN`] times more of the outline's length, makes the shift unclear too. On the
+/// resected-tibia phantom the tray's plate slid by its thickness lies with its upper rim on the
+/// metal's lower edge and its lower rim on the flat bone cut: 0.81–0.89 of the true place's
+/// support from 1.25 times less coverage. Measured on every third frame of the repeating rise,
+/// starts 6 and 11 px off in 8 directions: tray best shifts more than 4 px from the truth and
+/// taken (clear, or the better covered) 148 of 320 → 75 (resected), 83 → 36 (the bone
+/// reaching above the tray); the femoral outline stays clear and right on all 320.
+pub const COVERED_RUNNER_FRACTION: f64 = 0.75;
+
 /// One place an outline fits ([`OutlineEdges::best_shift`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ShiftPeak {
@@ -77,10 +87,14 @@ pub struct ShiftFit {
 
 impl ShiftFit {
     /// Whether the outline fits here clearly better than anywhere else searched
-    /// ([`AMBIGUOUS_SHIFT_FRACTION`]).
+    /// ([`AMBIGUOUS_SHIFT_FRACTION`]), and no runner-up nearly as well supported
+    /// ([`COVERED_RUNNER_FRACTION`]) is covered by clearly more of its length.
     pub fn is_clear(&self) -> bool {
-        self.runner_up
-            .is_none_or(|r| r.support < AMBIGUOUS_SHIFT_FRACTION * self.best.support)
+        self.runner_up.is_none_or(|r| {
+            r.support < AMBIGUOUS_SHIFT_FRACTION * self.best.support
+                && !(r.support >= COVERED_RUNNER_FRACTION * self.best.support
+                    && r.coverage >= COVERAGE_MARGIN * self.best.coverage)
+        })
     }
 
     /// Of the best peak and the runner-up, the one covered by [`COVERAGE_MARGIN`] times more
