@@ -465,6 +465,48 @@ fn aligned_in_plane(
     Some((shifted_in_plane(&moved, &centroid, &shift_px, scope), s))
 }
 
+/// The edges farther than `reach_px` from the outline of `mesh` at `pose`: what is left for
+/// another component's search once this one is placed. The tibial recovery search needs it:
+/// after a gap its outline, drawn at the last pose, matches the frame's edges poorly everywhere
+/// (mean truncated distance ~8 px of 12 at the truth, ten degrees and 230 px away on the
+/// synthetic rise), and the femoral component's edges, a long clean outline, can then match it
+/// better than the tray's own (the resected-tibia phantom's frame 15 after twelve lost
+/// frames). `edges` unchanged when the outline cannot be drawn.
+pub fn edges_off_outline(
+    edges: &[ContourPoint],
+    mesh: &TriMesh,
+    pose: &Pose,
+    scope: &Fluoroscope,
+    reach_px: f64,
+) -> Vec<ContourPoint> {
+    let Ok(sil) = Silhouette::render(mesh, pose, scope) else {
+        return edges.to_vec();
+    };
+    let outline = sil.contour_points(scope, ContourPrecision::Pixel);
+    let (w, h) = (scope.width_px as i64, scope.height_px as i64);
+    let r = reach_px.max(0.0).ceil() as i64;
+    let mut near = vec![false; (w * h) as usize];
+    for p in &outline {
+        let (ci, cj) = (p.pixel.x.floor() as i64, p.pixel.y.floor() as i64);
+        for j in (cj - r).max(0)..=(cj + r).min(h - 1) {
+            for i in (ci - r).max(0)..=(ci + r).min(w - 1) {
+                let (dx, dy) = (i as f64 + 0.5 - p.pixel.x, j as f64 + 0.5 - p.pixel.y);
+                if dx * dx + dy * dy <= reach_px * reach_px {
+                    near[(j * w + i) as usize] = true;
+                }
+            }
+        }
+    }
+    edges
+        .iter()
+        .filter(|e| {
+            let (i, j) = (e.pixel.x.floor() as i64, e.pixel.y.floor() as i64);
+            !(0..w).contains(&i) || !(0..h).contains(&j) || !near[(j * w + i) as usize]
+        })
+        .copied()
+        .collect()
+}
+
 /// `pose` moved parallel to the image plane so that the image of `point_in_camera` (and of
 /// everything at its depth) moves by `shift_px` (columns right, rows down): at that depth a
 /// pixel is pitch·|z|/PD, and camera y is up.
@@ -607,6 +649,43 @@ mod tests {
         assert!((px(&kept) - px(&truth)).norm() < 1.0);
         // No edges: the start is returned unchanged.
         assert_eq!(align_in_plane(&[], &mesh, &start, &s), start);
+    }
+
+    /// The edges of a placed outline are left out, to its reach; another outline's edges
+    /// beyond it stay, in order.
+    #[test]
+    fn the_edges_of_a_placed_outline_are_left_out_and_the_others_kept() {
+        let s = scope();
+        let mesh = cuboid(Vector3::new(12.0, 7.0, 5.0));
+        let rotation = UnitQuaternion::from_euler_angles(0.3, 0.2, 0.5);
+        // ~130 px long each, ~90 px apart.
+        let placed = Pose::from_parts(Translation3::new(-25.0, 0.0, -800.0), rotation);
+        let other = Pose::from_parts(Translation3::new(25.0, 0.0, -800.0), rotation);
+        let edges_of = |p: &Pose| {
+            Silhouette::render(&mesh, p, &s)
+                .expect("renders")
+                .contour_points(&s, ContourPrecision::Subpixel)
+        };
+        let (mine, theirs) = (edges_of(&placed), edges_of(&other));
+        let all: Vec<ContourPoint> = mine.iter().chain(&theirs).copied().collect();
+        let left = edges_off_outline(&all, &mesh, &placed, &s, 4.0);
+        assert_eq!(left.len(), theirs.len());
+        assert!(left.iter().zip(&theirs).all(|(a, b)| a.pixel == b.pixel));
+        // Moved by 6 px, the placed outline's own edges lie beyond a 4-px reach in places.
+        let moved = shifted_in_plane(
+            &placed,
+            &(placed * mesh.volume_centroid()),
+            &Vector2::new(6.0, 0.0),
+            &s,
+        );
+        let off = edges_off_outline(&mine, &mesh, &moved, &s, 4.0);
+        assert!(!off.is_empty() && off.len() < mine.len());
+        // An outline that cannot be drawn takes nothing out.
+        let behind = Pose::from_parts(Translation3::new(0.0, 0.0, 800.0), rotation);
+        assert_eq!(
+            edges_off_outline(&all, &mesh, &behind, &s, 4.0).len(),
+            all.len()
+        );
     }
 
     #[test]

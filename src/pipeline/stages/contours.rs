@@ -19,7 +19,8 @@ use crate::pipeline::messages::{
 };
 use crate::pose::Pose;
 use crate::registration::frame::{
-    ALIGN_BAND_PX, AlignSearch, align_in_plane, align_in_plane_rotating, shifted_in_plane,
+    ALIGN_BAND_PX, AlignSearch, align_in_plane, align_in_plane_rotating, edges_off_outline,
+    shifted_in_plane,
 };
 
 /// The contour stage.
@@ -95,6 +96,12 @@ const RECOVER_SEARCH: [AlignSearch; 2] = [
         turn_step_deg: 5.0,
     },
 ];
+
+/// Edges within this distance (pixels) of the placed femoral outline are left out of a lost
+/// tray's search ([`edges_off_outline`]): the femoral search places its outline to a pixel,
+/// but drawn at the last pose turned in the image plane, its silhouette differs from the
+/// frame's by a few pixels where the thigh turned out of plane.
+const PLACED_OUTLINE_REACH_PX: f64 = 4.0;
 
 /// The components touch at the knee, so where the rise starts or stops, faster than a
 /// motion model predicts, both move by nearly the same image shift since their last poses:
@@ -538,28 +545,51 @@ impl ContourStage {
             .chain(&set.unassigned)
             .copied()
             .collect();
-        let align = |i: usize| {
+        let align = |i: usize, edges: &[ContourPoint]| {
             if lost(&predictions[i]) {
                 let from = self.in_view(i, &starts[i]);
                 align_in_plane_rotating(
-                    &edges,
+                    edges,
                     &self.meshes[i],
                     &from,
                     &self.scope,
                     &RECOVER_SEARCH[i],
                 )
             } else {
-                align_in_plane(&edges, &self.meshes[i], &starts[i], &self.scope)
+                align_in_plane(edges, &self.meshes[i], &starts[i], &self.scope)
             }
         };
-        // Both components on their own cores (~3.5 ms each).
-        let moved: Vec<Pose> = match which {
-            [first, second] => std::thread::scope(|s| {
-                let other = s.spawn(|| align(*second));
-                let mine = align(*first);
-                vec![mine, joined(other)]
-            }),
-            _ => which.iter().map(|&i| align(i)).collect(),
+        const TIBIAL: usize = 1;
+        let moved: Vec<Pose> = if which.contains(&TIBIAL) && lost(&predictions[TIBIAL]) {
+            // A lost tray is searched for once the femoral component is placed, among the
+            // edges its outline leaves ([`edges_off_outline`]).
+            let femoral = if which.contains(&0) {
+                align(0, &edges)
+            } else {
+                starts[0]
+            };
+            let rest = edges_off_outline(
+                &edges,
+                &self.meshes[0],
+                &femoral,
+                &self.scope,
+                PLACED_OUTLINE_REACH_PX,
+            );
+            let tibial = align(TIBIAL, &rest);
+            which
+                .iter()
+                .map(|&i| if i == TIBIAL { tibial } else { femoral })
+                .collect()
+        } else {
+            match which {
+                // Both components on their own cores (~3.5 ms each).
+                [first, second] => std::thread::scope(|s| {
+                    let other = s.spawn(|| align(*second, &edges));
+                    let mine = align(*first, &edges);
+                    vec![mine, joined(other)]
+                }),
+                _ => which.iter().map(|&i| align(i, &edges)).collect(),
+            }
         };
         for (&i, moved) in which.iter().zip(moved) {
             if moved != starts[i] {
