@@ -88,14 +88,11 @@ impl Fixture {
         .unwrap();
         let synthetic = shipped
             .replace("metal_ratio = 0.8", "")
-            .replace("guided_px = 2.0", "")
             .replace("distortion = \"none\"", "distortion = \"grid\"");
         assert_ne!(synthetic, shipped);
-        // The synthetic frames are tracked as the synthetic configs track them: unguided.
-        assert!(
-            !synthetic.contains("guided_px") && !synthetic.contains("metal_ratio = 0.8"),
-            "{synthetic}"
-        );
+        // The synthetic frames are tracked as the synthetic configs track them: at the
+        // default metal ratio (they carry no display curve).
+        assert!(!synthetic.contains("metal_ratio = 0.8"), "{synthetic}");
         std::fs::write(dir.path().join("synthetic.toml"), synthetic).unwrap();
         Self { dir, images }
     }
@@ -626,10 +623,10 @@ fn the_image_sequence_config_loads_as_the_lab_case() {
     assert!(config.tracking.result_timeout_ms >= 60_000);
     assert!(config.tracking.stall_timeout_ms >= 60_000);
     assert!((config.detector.metal_ratio - 0.8).abs() < 1e-12);
-    // Real frames are guided by the predictions; the synthetic default is not.
+    // Real frames are guided by the predictions, as by default.
     assert!((config.detector.guided_px - 2.0).abs() < 1e-12);
     assert_eq!(
         fluorotrack::contours::detect::DetectorParams::default().guided_px,
-        0.0
+        config.detector.guided_px
     );
 }

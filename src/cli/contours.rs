@@ -42,8 +42,8 @@ pub struct ContourCheckArgs {
     #[arg(long)]
     pub prediction_error: bool,
     /// Guide the detection by the predictions within this distance (pixels;
-    /// `DetectorParams::guided_px`, off by default).
-    #[arg(long, default_value_t = 0.0)]
+    /// `DetectorParams::guided_px`; 0 = off).
+    #[arg(long, default_value_t = fluorotrack::contours::detect::DetectorParams::default().guided_px)]
     pub guided_px: f64,
     /// Time each detection this many times on its frame (all the times enter the medians).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
@@ -53,10 +53,11 @@ pub struct ContourCheckArgs {
     /// slower than one in a tight loop, by how much depends on the machine.
     #[arg(long, default_value_t = 0)]
     pub idle_ms: u64,
-    /// Render the tibia cut flat under the tray, as a knee replacement's resection leaves
-    /// it (`resected_tibia` of the synthetic settings).
+    /// Let the tibia's metaphysis reach 4 mm above the tray's platform, instead of cutting
+    /// it flat under the tray as a knee replacement's resection leaves it (`resected_tibia =
+    /// false` of the synthetic settings; pair it with `--guided-px 0`).
     #[arg(long)]
-    pub resected_tibia: bool,
+    pub bone_above_tray: bool,
     /// Also write every accepted point of the predicted bands (with its signed distance to
     /// the true boundary) and every true boundary point not found, one per row.
     #[arg(long)]
@@ -76,7 +77,7 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
         guided_px: args.guided_px,
         repeats: args.repeats as usize,
         idle: std::time::Duration::from_millis(args.idle_ms),
-        resected_tibia: args.resected_tibia,
+        resected_tibia: !args.bone_above_tray,
     };
     let report = contour_check::contour_check(&options, points.as_mut(), || bar.inc(1))?;
     bar.finish_and_clear();
@@ -91,9 +92,9 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
         "contour detection on {} synthetic chair-rise frames (no distortion{}), against the exact silhouettes{}:",
         report.frames,
         if report.resected_tibia {
-            ", the tibia cut flat under the tray"
-        } else {
             ""
+        } else {
+            ", the tibia's bone reaching above the tray"
         },
         if args.idle_ms > 0 {
             format!(" (each timed detection after {} ms idle)", args.idle_ms)

@@ -207,13 +207,14 @@ pub struct FramesCheckArgs {
     #[arg(long)]
     pub profile_fit: bool,
     /// Guide the detection by the predictions within this distance (pixels;
-    /// `DetectorParams::guided_px`, off by default).
-    #[arg(long, default_value_t = 0.0)]
+    /// `DetectorParams::guided_px`; 0 = off).
+    #[arg(long, default_value_t = fluorotrack::contours::detect::DetectorParams::default().guided_px)]
     pub guided_px: f64,
-    /// Render the tibia cut flat under the tray, as a knee replacement's resection leaves
-    /// it (`resected_tibia` of the synthetic settings).
+    /// Let the tibia's metaphysis reach 4 mm above the tray's platform, instead of cutting
+    /// it flat under the tray as a knee replacement's resection leaves it (`resected_tibia =
+    /// false` of the synthetic settings; pair it with `--guided-px 0`).
     #[arg(long)]
-    pub resected_tibia: bool,
+    pub bone_above_tray: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -229,7 +230,7 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
         rim_correction: !args.no_rim_correction,
         profile_fit: args.profile_fit,
         guided_px: args.guided_px,
-        resected_tibia: args.resected_tibia,
+        resected_tibia: !args.bone_above_tray,
     };
     let report = fluorotrack::experiment::frames_check::frames_check(&options, || bar.inc(1))
         .context("frames-check")?;
@@ -243,9 +244,9 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
          start = previous frame's truth + 2 mm / 2° per axis, {} registration settings ({:?} weights){}; {:.0} ms per frame (median, both components):",
         report.frames,
         if report.resected_tibia {
-            " with the tibia cut flat under the tray"
-        } else {
             ""
+        } else {
+            " with the tibia's bone reaching above the tray"
         },
         report.distortion_fit_rms_px,
         report.registration,
@@ -310,9 +311,9 @@ pub struct JtmlFramesArgs {
     /// more than the default).
     #[arg(long, default_value_t = 0.8)]
     pub metal_ratio: f64,
-    /// Guide the detection by the predictions within this distance (pixels; as
+    /// Guide the detection by the predictions within this distance (pixels; the default, as
     /// `configs/image_sequence.toml`, which these frames' lab case uses; 0 = off).
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = fluorotrack::contours::detect::DetectorParams::default().guided_px)]
     pub guided_px: f64,
     /// σ of the LoG (pixels; the detector's default when omitted).
     #[arg(long)]

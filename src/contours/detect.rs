@@ -139,11 +139,11 @@ pub struct DetectorParams {
     /// beyond shadows it (on the real JTML tray: where the outline meets the plate's top, the
     /// keel's lower step), the image's tests alone drop true boundary. A guided
     /// point still shadows the points inside it (the edge where a thick part meets the thin
-    /// one is internal). 0 (the default) turns the guidance off; the lab frames' config
-    /// (`configs/image_sequence.toml`) and `experiment jtml-frames` use 2 px. Off, because
-    /// on the synthetic rise it brings back the tray's top-edge points that the phantom's
-    /// bone above the plate pulls outwards (the shadow test drops them), and the tracked
-    /// tibial depth is worse with it (README, contour detection).
+    /// one is internal). 2 px by default; 0 turns the guidance off. Off suits only a tibia
+    /// whose bone reaches above the tray's plate (the synthetic world with `resected_tibia =
+    /// false`): guidance there brings back the tray's top-edge points that the bone pulls
+    /// outwards (the shadow test drops them), and the tracked tibial depth is worse with it
+    /// (README, contour detection).
     pub guided_px: f64,
     /// The metal test's ratio for guided crossings (see [`guided_px`](Self::guided_px));
     /// below `metal_ratio` it is `metal_ratio`.
@@ -174,7 +174,7 @@ impl Default for DetectorParams {
             femoral_mu_per_mm: crate::synthetic::xray::mu_per_mm::COBALT_CHROMIUM,
             tibial_mu_per_mm: crate::synthetic::xray::mu_per_mm::TITANIUM,
             system_blur_px: 0.75,
-            guided_px: 0.0,
+            guided_px: 2.0,
             guided_metal_ratio: 0.95,
         }
     }

@@ -73,7 +73,7 @@ impl Default for SynthSettings {
             distortion: true,
             distortion_strength: 1.0,
             anatomy: true,
-            resected_tibia: false,
+            resected_tibia: true,
             start_time_ns: DEFAULT_START_TIME_NS,
             fluoroscope: Fluoroscope::paper_simulation(),
             xray: XraySettings::default(),
