@@ -175,14 +175,20 @@ impl ContourStage {
 
     /// The detector settings of a frame with these predictions: a wider band while a track
     /// is recovering.
-    fn frame_params(&self, predictions: &[PredictionWire; 2]) -> DetectorParams {
+    fn frame_params(&self, predictions: &[PredictionWire; 2], frame_index: u64) -> DetectorParams {
         let recovering = predictions.iter().any(|p| p.recovering != 0);
+        // The guidance takes faint edges near a prediction as its boundary by the model's
+        // word, which a start that was searched for (the configured first pose, a gap, a lost
+        // track) has not earned: from rough first-frame starts (`experiment acquisition`, 45
+        // starts) guided detection left 2 trays wrong at the end, unguided none.
+        let searched = predictions.iter().any(|p| uncertain(p, frame_index));
         DetectorParams {
             band_px: if recovering {
                 self.params.band_px.max(self.recover_band_px)
             } else {
                 self.params.band_px
             },
+            guided_px: if searched { 0.0 } else { self.params.guided_px },
             ..self.params
         }
     }
@@ -206,7 +212,7 @@ impl ContourStage {
         predictions: &[PredictionWire; 2],
         alternatives: &[Vec<Pose>; 2],
     ) {
-        let params = self.frame_params(predictions);
+        let params = self.frame_params(predictions, frame_index);
         let mut wanted: Vec<Prediction<'_>> = Vec::new();
         for i in 0..2 {
             if uncertain(&predictions[i], frame_index) {
@@ -642,14 +648,14 @@ impl ContourStage {
             };
             starts.push(pose);
         }
-        let params = self.frame_params(&predictions);
+        let k = frame.frame_index;
+        let params = self.frame_params(&predictions, k);
         let view = FrameRef {
             width: frame.width,
             height: frame.height,
             bits: frame.bits as u8,
             pixels,
         };
-        let k = frame.frame_index;
         // Uncertain predictions are searched for; tracked ones take the best-supported start
         // and are searched for only when even that misses.
         let mut which = Vec::new();
