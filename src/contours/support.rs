@@ -54,9 +54,9 @@ pub const COVERAGE_MARGIN: f64 = 1.1;
 
 /// A runner-up peak with this fraction of the best's support or more, covered by
 /// [`COVERAGE_MARGIN`] times more of the outline's length, makes the shift unclear too. On the
-/// resected-tibia phantom the tray's plate slid by its thickness lies with its upper rim on the
-/// metal's lower edge and its lower rim on the flat bone cut: 0.81–0.89 of the true place's
-/// support from 1.25 times less coverage. Measured on every third frame of the repeating rise,
+/// resected-tibia phantom the tray's plate slid by its thickness, its upper rim on the metal's
+/// lower edge and its lower rim on the flat bone cut, has the most support: the true place has
+/// 0.81–0.89 of it, from 1.25 times more coverage. Measured on every third frame of the repeating rise,
 /// starts 6 and 11 px off in 8 directions: tray best shifts more than 4 px from the truth and
 /// taken (clear, or the better covered) 148 of 320 → 75 (resected), 83 → 36 (the bone
 /// reaching above the tray); the femoral outline stays clear and right on all 320.
