@@ -238,6 +238,15 @@ fn after_twelve_lost_frames_the_thigh_turned_by_60_degrees_is_found_again_at_onc
 }
 
 #[test]
+fn after_the_standing_up_frames_lost_both_components_are_found_again_at_once() {
+    // Standing up, the tray's stem over the dark bone: the whole-frame edges miss half of its
+    // outline, and before the femoral outline's edges were left out of its search it settled
+    // elsewhere and was found again two frames late.
+    let rows = track_without(10..=16);
+    check(&rows, 17);
+}
+
+#[test]
 fn after_most_of_the_rise_lost_the_components_are_found_again_at_once() {
     let rows = track_without(1..=20);
     check(&rows, 21);
