@@ -295,6 +295,20 @@ pub fn align_in_plane_rotating(
     scope: &Fluoroscope,
     search: &AlignSearch,
 ) -> Pose {
+    align_in_plane_rotating_scored(edges, mesh, start, scope, search)
+        .map_or(*start, |(pose, _)| pose)
+}
+
+/// [`align_in_plane_rotating`] with the kept pose's mean truncated chamfer score (pixels, up
+/// to the search's `cap_px`; lower is better), or `None` where the start's silhouette cannot
+/// be drawn or there are no edges: how well the place it found explains the edges.
+pub fn align_in_plane_rotating_scored(
+    edges: &[ContourPoint],
+    mesh: &TriMesh,
+    start: &Pose,
+    scope: &Fluoroscope,
+    search: &AlignSearch,
+) -> Option<(Pose, f32)> {
     let steps = if search.turn_step_deg > 0.0 && search.max_turn_deg.is_finite() {
         (search.max_turn_deg / search.turn_step_deg)
             .floor()
@@ -305,7 +319,7 @@ pub fn align_in_plane_rotating(
     let angles: Vec<f64> = (-steps..=steps)
         .map(|k| (k as f64 * search.turn_step_deg).to_radians())
         .collect();
-    aligned_in_plane(edges, mesh, start, scope, &angles, search).map_or(*start, |(pose, _)| pose)
+    aligned_in_plane(edges, mesh, start, scope, &angles, search)
 }
 
 /// The best of the start turned by each of `angles_rad` (image plane, about the centroid's
@@ -484,7 +498,16 @@ pub fn edges_off_outline(
     };
     let outline = sil.contour_points(scope, ContourPrecision::Pixel);
     let (w, h) = (scope.width_px as i64, scope.height_px as i64);
-    let r = reach_px.max(0.0).ceil() as i64;
+    // A reach beyond the frame's size covers it all; a reach that is not a number, none.
+    let reach_px = if reach_px.is_finite() {
+        reach_px.clamp(0.0, w.max(h) as f64)
+    } else {
+        0.0
+    };
+    if reach_px <= 0.0 {
+        return edges.to_vec();
+    }
+    let r = reach_px.ceil() as i64;
     let mut near = vec![false; (w * h) as usize];
     for p in &outline {
         let (ci, cj) = (p.pixel.x.floor() as i64, p.pixel.y.floor() as i64);

@@ -19,7 +19,7 @@ use crate::pipeline::messages::{
 };
 use crate::pose::Pose;
 use crate::registration::frame::{
-    ALIGN_BAND_PX, AlignSearch, align_in_plane, align_in_plane_rotating, edges_off_outline,
+    ALIGN_BAND_PX, AlignSearch, align_in_plane, align_in_plane_rotating_scored, edges_off_outline,
     shifted_in_plane,
 };
 
@@ -103,6 +103,18 @@ const RECOVER_SEARCH: [AlignSearch; 2] = [
 /// frame's by a few pixels where the thigh turned out of plane.
 const PLACED_OUTLINE_REACH_PX: f64 = 4.0;
 
+/// The femoral and tibial components' indices in [`COMPONENTS`] and the per-component arrays.
+const FEMORAL: usize = 0;
+const TIBIAL: usize = 1;
+
+/// A femoral recovery search placed its outline well enough to take its edges out of a lost
+/// tray's search when its mean truncated distance to the edges is at most this (pixels, of the
+/// search's 12-px cap): the femoral searches of the gap tests (`tests/tracking_gap`) found the
+/// right places at 3.5–6.2 px (6.2 with the thigh turned 45° since its last pose), while the
+/// tray's outline drawn at its last pose after a long gap scored 7.9–8.9 px, at the right
+/// place or not: an outline that explains the edges no better than that takes none away.
+const PLACED_MAX_SCORE_PX: f32 = 7.0;
+
 /// The components touch at the knee, so where the rise starts or stops, faster than a
 /// motion model predicts, both move by nearly the same image shift since their last poses:
 /// a component's move this close (pixels) to its partner's agrees with it.
@@ -174,7 +186,10 @@ impl ContourStage {
     }
 
     /// The detector settings of a frame with these predictions: a wider band while a track
-    /// is recovering.
+    /// is recovering, and no guidance where a prediction is [`uncertain`]. They depend on the
+    /// predictions alone, so that [`prepare`](Self::prepare) prepares with the settings the
+    /// frame is detected with; a start moved on the frame itself (shifted onto its edges or
+    /// re-centred after its contour shrank) keeps the frame's guidance.
     fn frame_params(&self, predictions: &[PredictionWire; 2], frame_index: u64) -> DetectorParams {
         let recovering = predictions.iter().any(|p| p.recovering != 0);
         // The guidance takes faint edges near a prediction as its boundary by the model's
@@ -551,37 +566,51 @@ impl ContourStage {
             .chain(&set.unassigned)
             .copied()
             .collect();
-        let align = |i: usize, edges: &[ContourPoint]| {
+        // Each moved start, with whether it is placed well enough to explain its edges: the
+        // recovery search's score ([`align_in_plane_rotating_scored`]) within
+        // [`PLACED_MAX_SCORE_PX`]; a tracked start or a shift-only re-centring is taken as
+        // placed.
+        let align = |i: usize, edges: &[ContourPoint]| -> (Pose, bool) {
             if lost(&predictions[i]) {
                 let from = self.in_view(i, &starts[i]);
-                align_in_plane_rotating(
+                align_in_plane_rotating_scored(
                     edges,
                     &self.meshes[i],
                     &from,
                     &self.scope,
                     &RECOVER_SEARCH[i],
                 )
+                .map_or((from, false), |(pose, score_px)| {
+                    (pose, score_px <= PLACED_MAX_SCORE_PX)
+                })
             } else {
-                align_in_plane(edges, &self.meshes[i], &starts[i], &self.scope)
+                (
+                    align_in_plane(edges, &self.meshes[i], &starts[i], &self.scope),
+                    true,
+                )
             }
         };
-        const TIBIAL: usize = 1;
         let moved: Vec<Pose> = if which.contains(&TIBIAL) && lost(&predictions[TIBIAL]) {
             // A lost tray is searched for once the femoral component is placed, among the
-            // edges its outline leaves ([`edges_off_outline`]).
-            let femoral = if which.contains(&0) {
-                align(0, &edges)
+            // edges its outline leaves ([`edges_off_outline`]); a femoral search that found
+            // no good place takes nothing away.
+            let (femoral, placed) = if which.contains(&FEMORAL) {
+                align(FEMORAL, &edges)
             } else {
-                starts[0]
+                (starts[FEMORAL], true)
             };
-            let rest = edges_off_outline(
-                &edges,
-                &self.meshes[0],
-                &femoral,
-                &self.scope,
-                PLACED_OUTLINE_REACH_PX,
-            );
-            let tibial = align(TIBIAL, &rest);
+            let rest = if placed {
+                edges_off_outline(
+                    &edges,
+                    &self.meshes[FEMORAL],
+                    &femoral,
+                    &self.scope,
+                    PLACED_OUTLINE_REACH_PX,
+                )
+            } else {
+                edges.clone()
+            };
+            let (tibial, _) = align(TIBIAL, &rest);
             which
                 .iter()
                 .map(|&i| if i == TIBIAL { tibial } else { femoral })
@@ -590,11 +619,11 @@ impl ContourStage {
             match which {
                 // Both components on their own cores (~3.5 ms each).
                 [first, second] => std::thread::scope(|s| {
-                    let other = s.spawn(|| align(*second, &edges));
-                    let mine = align(*first, &edges);
+                    let other = s.spawn(|| align(*second, &edges).0);
+                    let mine = align(*first, &edges).0;
                     vec![mine, joined(other)]
                 }),
-                _ => which.iter().map(|&i| align(i, &edges)).collect(),
+                _ => which.iter().map(|&i| align(i, &edges).0).collect(),
             }
         };
         for (&i, moved) in which.iter().zip(moved) {
