@@ -35,7 +35,8 @@ const SHIFT_PEAK_APART_PX: i32 = 3;
 
 /// A shift whose runner-up peak ([`ShiftFit::runner_up`]) has this fraction of its support
 /// or more is not clear: near standing the tray's outline also fits ~9 px above its
-/// silhouette, with up to 10 % more support than at it (synthetic rise, default dose).
+/// silhouette, with up to 10 % more support than at it (synthetic rise, default dose, the
+/// phantom with bone above the tray; on the resected one see [`COVERED_RUNNER_FRACTION`]).
 pub const AMBIGUOUS_SHIFT_FRACTION: f64 = 0.9;
 
 /// An outline edge whose contrast ([`OutlineEdges::support`]) reaches this lies on an edge
@@ -49,7 +50,8 @@ pub const COVERED_CONTRAST: f64 = 0.1;
 /// more support than at it; there its plate's upper rim lies on the metal's lower edge, which
 /// doubles the contrast there, and its lower rim on bone, which has none: 0.51–0.54 of the
 /// outline covered against 0.63–0.66 near the truth (1.18–1.28 times more; 32 starts off by
-/// 9–14 px on frames 29–31 and 86 of the repeating rise).
+/// 9–14 px on frames 29–31 and 86 of the repeating rise; the phantom with bone above the
+/// tray, and 1.25 on the resected one).
 pub const COVERAGE_MARGIN: f64 = 1.1;
 
 /// A runner-up peak with this fraction of the best's support or more, covered by
@@ -558,6 +560,45 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A runner-up within [`AMBIGUOUS_SHIFT_FRACTION`] of the best's support makes a shift
+    /// unclear; one with less, only if it is nearly as well supported
+    /// ([`COVERED_RUNNER_FRACTION`]) and clearly better covered ([`COVERAGE_MARGIN`]), and
+    /// then it is the better covered.
+    #[test]
+    fn a_nearly_as_supported_and_better_covered_runner_up_makes_a_shift_unclear() {
+        let peak = |support: f64, coverage: f64| ShiftPeak {
+            shift_px: Vector2::new(support, coverage),
+            support,
+            coverage,
+        };
+        let fit = |runner: ShiftPeak| ShiftFit {
+            best: peak(1.0, 0.5),
+            runner_up: Some(runner),
+        };
+        assert!(!fit(peak(0.92, 0.4)).is_clear(), "close in support");
+        let covered = peak(0.8, 0.6);
+        assert!(
+            !fit(covered).is_clear(),
+            "nearly as supported, better covered"
+        );
+        assert_eq!(fit(covered).better_covered(), Some(covered));
+        assert!(
+            fit(peak(0.8, 0.52)).is_clear(),
+            "not clearly better covered"
+        );
+        assert!(
+            fit(peak(0.7, 0.9)).is_clear(),
+            "better covered, but far less supported"
+        );
+        assert!(
+            ShiftFit {
+                best: peak(1.0, 0.5),
+                runner_up: None
+            }
+            .is_clear()
+        );
     }
 
     /// A pose whose mesh lies behind the focus, or whose outline falls off the frame, gives
