@@ -363,8 +363,10 @@ impl PipelineConfig {
                 band_px,
                 ..self.detector
             };
-            detector.validate().map_err(|_| {
-                format!("{name} = {band_px} must lie in 1..=200 (pixels around the prediction)")
+            detector.validate().map_err(|e| {
+                format!(
+                    "{name} = {band_px}: {e} (the band is the detector's `band_px` on those frames)"
+                )
             })?;
         }
         let threads = self.tracking.tibial_depth_threads;
