@@ -222,7 +222,7 @@ pub struct FrameSourceArgs {
     #[arg(long)]
     pub metal_ratio: Option<f64>,
     /// Take a faint edge within this distance (pixels) of a predicted boundary, facing its
-    /// way, as that boundary (`DetectorParams::guided_px`; 2 for lab frames, 0 = off).
+    /// way, as that boundary (`DetectorParams::guided_px`; default 2, 0 = off).
     #[arg(long)]
     pub guided_px: Option<f64>,
     /// The metal test's ratio for such guided edges (`DetectorParams::guided_metal_ratio`).

@@ -85,8 +85,8 @@ pub struct DetectorParams {
     /// points stay below 1.8 (tissue beyond a silhouette brightens by < 1.4 in 99 % of them);
     /// those internal edges reach 1.9–2.6, and so does the platform's edge inside a resected
     /// tray's rim (whose edge-on walls pass half the tissue level: 1.9). 1.7 lies between:
-    /// it drops the few silhouette points above it (boundary found at dose on the default
-    /// phantom 92.2 → 91.6 % against 2.0) and catches the rim's platform edge, which a
+    /// it drops the few silhouette points above it (boundary found at dose on the phantom
+    /// with bone above the tray, unguided, 92.2 → 91.6 % against 2.0) and catches the rim's platform edge, which a
     /// prediction a few pixels off let into the tibial fit. 1.6–1.8 track alike
     /// (`docs/investigations.md`). 0 turns the test off.
     pub internal_rise: f64,
@@ -139,7 +139,8 @@ pub struct DetectorParams {
     /// beyond shadows it (on the real JTML tray: where the outline meets the plate's top, the
     /// keel's lower step), the image's tests alone drop true boundary. A guided
     /// point still shadows the points inside it (the edge where a thick part meets the thin
-    /// one is internal). 2 px by default; 0 turns the guidance off. Off suits only a tibia
+    /// one is internal). 2 px by default; 0 turns the guidance off (the contour stage does
+    /// on a frame where a start was searched for). Off suits only a tibia
     /// whose bone reaches above the tray's plate (the synthetic world with `resected_tibia =
     /// false`): guidance there brings back the tray's top-edge points that the bone pulls
     /// outwards (the shadow test drops them), and the tracked tibial depth is worse with it
