@@ -1684,10 +1684,14 @@ impl PreparedPrediction {
 
 /// Which cells near a predicted boundary lie within `band_px` of it, with a margin of two
 /// pixels (a crossing's cell and its sub-pixel position differ by up to a pixel; the exact
-/// distance is tested later): a chamfer distance transform from the boundary points' cells,
-/// over the boundary's box grown by the reach (the cells beyond are all farther). Returns
-/// the region `[x0, y0, w, h]` and its cells. The transform is exact for 8-neighbour paths,
-/// so the union of two components' bands is the band of both boundaries together.
+/// distance is tested later): the cells within chamfer distance (steps 1 and √2) `band_px + 2`
+/// of a boundary point's cell, over the boundary's box grown by the reach (the cells beyond
+/// are all farther). Returns the region `[x0, y0, w, h]` and its cells. The union of two
+/// components' bands is the band of both boundaries together.
+///
+/// The set is the chamfer transform's thresholded at the reach, dilated row span by row span
+/// from each boundary cell instead: the transform's two sweeps over the whole box were an
+/// eighth of a preparation, and a band is ~30 spans for each of ~1000 cells.
 fn band_mask(
     boundary: &[ContourPoint],
     bbox_px: [f64; 4],
@@ -1701,24 +1705,70 @@ fn band_mask(
     let (x0, y0) = (x0.clamp(0, fw), y0.clamp(0, fh));
     let (x0, y0, x1, y1) = (x0 as usize, y0 as usize, x1 as usize, y1 as usize);
     let (w, h) = (x1.saturating_sub(x0), y1.saturating_sub(y0));
-    let cap = reach + 2.0;
-    let mut d = vec![cap; w * h];
-    for p in boundary {
-        let (i, j) = (p.pixel.x.floor() - x0 as f64, p.pixel.y.floor() - y0 as f64);
-        if i >= 0.0 && j >= 0.0 && (i as usize) < w && (j as usize) < h {
-            d[j as usize * w + i as usize] = 0.0;
+    let mut cells: Vec<(usize, usize)> = boundary
+        .iter()
+        .filter_map(|p| {
+            let (i, j) = (p.pixel.x.floor() - x0 as f64, p.pixel.y.floor() - y0 as f64);
+            (i >= 0.0 && j >= 0.0 && (i as usize) < w && (j as usize) < h)
+                .then_some((j as usize, i as usize))
+        })
+        .collect();
+    cells.sort_unstable();
+    cells.dedup();
+    let spans = chamfer_ball_half_widths(reach);
+    let r = spans.len() as i64 - 1;
+    // Per row, +1 where a span starts and −1 after it ends; a running sum over the row then
+    // counts the spans covering each cell.
+    let mut marks = vec![0i32; (w + 1) * h];
+    for &(j, i) in &cells {
+        for dy in -r..=r {
+            let row = j as i64 + dy;
+            let half = spans[dy.unsigned_abs() as usize];
+            if row < 0 || row >= h as i64 || half < 0 {
+                continue;
+            }
+            let lo = (i as i64 - half).max(0) as usize;
+            let hi = ((i as i64 + half) as usize).min(w - 1);
+            let at = row as usize * (w + 1);
+            marks[at + lo] += 1;
+            marks[at + hi + 1] -= 1;
         }
     }
-    crate::imaging::chamfer::chamfer(&mut d, w, h, |v, n, diagonal| {
-        *v = v.min(
-            n + if diagonal {
-                std::f32::consts::SQRT_2
-            } else {
-                1.0
-            },
-        );
-    });
-    ([x0, y0, w, h], d.into_iter().map(|v| v <= reach).collect())
+    let mut band = vec![false; w * h];
+    for (row_marks, row) in marks
+        .chunks_exact(w + 1)
+        .zip(band.chunks_exact_mut(w.max(1)))
+    {
+        let mut covering = 0;
+        for (m, cell) in row_marks.iter().zip(row.iter_mut()) {
+            covering += m;
+            *cell = covering > 0;
+        }
+    }
+    ([x0, y0, w, h], band)
+}
+
+/// For each row offset `dy` from 0 to the reach, the largest column offset `dx` whose cell
+/// lies within chamfer distance `reach` of the centre (`−1` if none): `|dx| − |dy|` straight
+/// steps and `|dy|` diagonal ones, or the other way round. Such a length `a + b√2` (whole `a`,
+/// `b`) lies ≥ 0.005 px from any whole-pixel reach up to 100 px, far beyond the rounding of
+/// the sweeps' f32 sums, so the ball is the transform's exactly; with a fractional band a
+/// cell might differ where its length is within ~1e-4 px of the reach, inside the 2-px margin.
+fn chamfer_ball_half_widths(reach: f32) -> Vec<i64> {
+    let reach = f64::from(reach);
+    let r = reach.max(0.0).floor() as i64;
+    let length = |dx: i64, dy: i64| {
+        let (long, short) = (dx.max(dy), dx.min(dy));
+        (long - short) as f64 + short as f64 * std::f64::consts::SQRT_2
+    };
+    (0..=r)
+        .map(|dy| {
+            (0..=r)
+                .rev()
+                .find(|&dx| length(dx, dy) <= reach)
+                .unwrap_or(-1)
+        })
+        .collect()
 }
 
 /// The region `[x0, y0, w, h]` (pixels) a band of `band_px` around a boundary with this
@@ -2653,6 +2703,71 @@ mod tests {
         bins.for_each_within_px(&Point2::new(f64::NAN, 3.0), 1.0, |_| none = false);
         bins.for_each_within_px(&Point2::new(500.0, 3.0), 1.0, |_| none = false);
         assert!(none);
+    }
+
+    /// The band, dilated span by span, is the chamfer transform's thresholded at the reach,
+    /// cell for cell: scattered and clustered boundary cells, a box the frame's border cuts,
+    /// whole and fractional band widths.
+    #[test]
+    fn band_mask_is_the_thresholded_chamfer_transform() {
+        let scope = scope();
+        let mut rng = crate::rng::Rng::seed_from_u64(7);
+        for (case, band_px) in [10.0, 15.0, 3.0, 7.5, 0.0].into_iter().enumerate() {
+            let centre = if case == 2 {
+                (5.0, 12.0)
+            } else {
+                (120.0, 90.0)
+            };
+            let boundary: Vec<ContourPoint> = (0..300)
+                .map(|k| {
+                    let spread = if k % 3 == 0 { 60.0 } else { 8.0 };
+                    let pixel = Point2::new(
+                        centre.0 + spread * (rng.uniform() - 0.5),
+                        centre.1 + spread * (rng.uniform() - 0.5),
+                    );
+                    ContourPoint::from_pixel(&scope, pixel, Vector2::new(1.0, 0.0), 1.0)
+                })
+                .collect();
+            let bbox = boundary.iter().fold(
+                [
+                    f64::INFINITY,
+                    f64::NEG_INFINITY,
+                    f64::INFINITY,
+                    f64::NEG_INFINITY,
+                ],
+                |b, p| {
+                    [
+                        b[0].min(p.pixel.x),
+                        b[1].max(p.pixel.x),
+                        b[2].min(p.pixel.y),
+                        b[3].max(p.pixel.y),
+                    ]
+                },
+            );
+            let ([x0, y0, w, h], band) = band_mask(&boundary, bbox, &scope, band_px);
+            let reach = (band_px + 2.0) as f32;
+            let mut d = vec![reach + 2.0; w * h];
+            for p in &boundary {
+                let (i, j) = (p.pixel.x.floor() - x0 as f64, p.pixel.y.floor() - y0 as f64);
+                if i >= 0.0 && j >= 0.0 && (i as usize) < w && (j as usize) < h {
+                    d[j as usize * w + i as usize] = 0.0;
+                }
+            }
+            crate::imaging::chamfer::chamfer(&mut d, w, h, |v, n, diagonal| {
+                *v = v.min(
+                    n + if diagonal {
+                        std::f32::consts::SQRT_2
+                    } else {
+                        1.0
+                    },
+                );
+            });
+            let swept: Vec<bool> = d.iter().map(|&v| v <= reach).collect();
+            assert_eq!(band.len(), swept.len());
+            let differ = band.iter().zip(&swept).filter(|(a, b)| a != b).count();
+            assert_eq!(differ, 0, "band {band_px} px: {differ} cells differ");
+            assert!(band.iter().any(|&b| b) && band.iter().any(|&b| !b));
+        }
     }
 
     /// The band of two predictions, each prepared on its own and marked into one mask, is
