@@ -30,4 +30,5 @@ pub mod pose;
 pub mod recording;
 pub mod registration;
 pub mod rng;
+pub mod rounding;
 pub mod synthetic;

@@ -186,7 +186,7 @@ pub fn check_silhouettes(data_dir: &Path) -> Result<JtmlSilhouetteReport, JtmlEr
             );
             let elapsed_ms = start.elapsed().as_secs_f64() * 1e3;
 
-            let check = compare(sil.mask(), &label, w as usize, h as usize);
+            let check = compare(&sil.full_mask(), &label, w as usize, h as usize);
             tracing::info!(
                 frame,
                 component,
@@ -505,11 +505,11 @@ mod tests {
             .unwrap();
             let iou = |scope: &Fluoroscope, pose: &crate::pose::Pose, flip_rows: bool| {
                 let sil = Silhouette::render(&mesh, pose, scope).unwrap();
-                let mut m = sil.mask().to_vec();
+                let mut m = sil.full_mask();
                 if flip_rows {
                     m = (0..1024)
                         .rev()
-                        .flat_map(|j| sil.mask()[j * 1024..(j + 1) * 1024].to_vec())
+                        .flat_map(|j| m[j * 1024..(j + 1) * 1024].to_vec())
                         .collect();
                 }
                 compare(&m, &label, 1024, 1024).iou

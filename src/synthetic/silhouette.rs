@@ -13,6 +13,7 @@
 //! The projected triangles are kept, binned into square tiles, so that later queries (contour
 //! points, [`Silhouette::covers`]) only look at the few triangles near a point.
 
+use crate::rounding::{ceil, floor};
 use nalgebra::{Point2, Point3, Vector2};
 use serde::{Deserialize, Serialize};
 
@@ -110,6 +111,12 @@ pub enum SilhouetteError {
         extent_v_px: f64,
     },
 }
+
+/// How far (pixels) from the ends of a triangle's row span, solved from its edge functions,
+/// the rasteriser tests pixel centres with the edge functions themselves. The two differ by
+/// rounding alone: ~1e-13 px·(|a| + |b|)/|a| for coordinates of ~1000 px, and `row_span`
+/// refuses edges with |a| below 1e-9·(|a| + |b|), so by under 1e-3 px.
+const SPAN_SLACK_PX: f64 = 0.01;
 
 /// One projected, counter-clockwise normalised triangle in pixel coordinates.
 #[derive(Debug, Clone, Copy)]
@@ -242,8 +249,11 @@ impl ProjectedTriangle {
 pub struct Silhouette {
     width_px: usize,
     height_px: usize,
-    /// One byte per pixel, row-major, 1 inside.
+    /// One byte per pixel of `mask_region`, row-major, 1 inside.
     mask: Vec<u8>,
+    /// `[col0, row0, width, height]` of the box the mask covers (the projected vertices'):
+    /// every pixel beyond it is outside.
+    mask_region: [usize; 4],
     /// Inclusive bounding box of the inside pixels `[col_min, col_max, row_min, row_max]`.
     mask_bbox: [usize; 4],
     area_px: usize,
@@ -319,60 +329,19 @@ impl Silhouette {
         // the focus ([`TriMesh::validate`] holds every model to that): those triangles alone
         // cover the silhouette, the pixels on their shared and rim edges included (the test
         // is inclusive), so the mask and the tiles of the boundary tracing hold only them,
-        // half the work. (Same points to the bit on the synthetic rise's frames.)
+        // half the work; only they are kept. (Same points to the bit on the synthetic rise's
+        // frames.)
         let triangles: Vec<ProjectedTriangle> = mesh
             .triangles
             .iter()
-            .filter_map(|t| {
-                ProjectedTriangle::new([
-                    projected[t[0] as usize],
-                    projected[t[1] as usize],
-                    projected[t[2] as usize],
-                ])
-            })
+            .map(|t| t.map(|k| projected[k as usize]))
+            .filter(|p| (p[1] - p[0]).perp(&(p[2] - p[0])) < 0.0)
+            .filter_map(ProjectedTriangle::new)
             .collect();
 
-        let mut mask = vec![0u8; w * h];
-        for tri in triangles.iter().filter(|t| t.faces_focus) {
-            let [tu0, tu1, tv0, tv1] = tri.bbox_px;
-            // Pixel centres i + 0.5 within [tu0, tu1]; the border check keeps these in range.
-            let (i0, i1) = (
-                (tu0 - 0.5).ceil() as usize,
-                ((tu1 - 0.5).floor() as usize).min(w - 1),
-            );
-            let (j0, j1) = (
-                (tv0 - 0.5).ceil() as usize,
-                ((tv1 - 0.5).floor() as usize).min(h - 1),
-            );
-            if i0 > i1 {
-                continue;
-            }
-            for j in j0..=j1 {
-                let v = j as f64 + 0.5;
-                let row = &mut mask[j * w..(j + 1) * w];
-                // Sliver triangles have boxes far larger than themselves: only the row's span
-                // (from the edge functions) is visited, and pixels within a pixel of its ends
-                // are decided by `contains` itself, so the mask is exactly the per-pixel test's.
-                let Some((lo, hi)) = tri.row_span(v) else {
-                    for (i, m) in row.iter_mut().enumerate().take(i1 + 1).skip(i0) {
-                        if *m == 0 && tri.contains(i as f64 + 0.5, v) {
-                            *m = 1;
-                        }
-                    }
-                    continue;
-                };
-                let first = ((lo - 1.5).ceil().max(i0 as f64) as usize).max(i0);
-                let last = ((hi + 0.5).floor().min(i1 as f64).max(0.0) as usize).min(i1);
-                for (i, m) in row.iter_mut().enumerate().take(last + 1).skip(first) {
-                    let u = i as f64 + 0.5;
-                    if *m == 0 && ((u >= lo + 1.0 && u <= hi - 1.0) || tri.contains(u, v)) {
-                        *m = 1;
-                    }
-                }
-            }
-        }
-
-        // Only the projected vertices' box can hold inside pixels.
+        // Only the projected vertices' box can hold inside pixels: the mask covers it alone
+        // (a whole frame's mask, freshly allocated, cost a prediction's preparation a
+        // megabyte of page faults).
         let (c0, c1) = (
             ((u_min - 0.5).floor().max(0.0) as usize).min(w - 1),
             ((u_max + 0.5).ceil().max(0.0) as usize).min(w - 1),
@@ -381,10 +350,70 @@ impl Silhouette {
             ((v_min - 0.5).floor().max(0.0) as usize).min(h - 1),
             ((v_max + 0.5).ceil().max(0.0) as usize).min(h - 1),
         );
+        let (mask_w, mask_h) = (c1 + 1 - c0, r1 + 1 - r0);
+        let mut mask = vec![0u8; mask_w * mask_h];
+        for tri in triangles.iter().filter(|t| t.faces_focus) {
+            let [tu0, tu1, tv0, tv1] = tri.bbox_px;
+            // Pixel centres i + 0.5 within [tu0, tu1]; they lie in the mask's box.
+            let (i0, i1) = (
+                (ceil(tu0 - 0.5) as usize).max(c0),
+                (floor(tu1 - 0.5) as usize).min(c1),
+            );
+            let (j0, j1) = (
+                (ceil(tv0 - 0.5) as usize).max(r0),
+                (floor(tv1 - 0.5) as usize).min(r1),
+            );
+            if i0 > i1 {
+                continue;
+            }
+            for j in j0..=j1 {
+                let v = j as f64 + 0.5;
+                let row = &mut mask[(j - r0) * mask_w..(j - r0 + 1) * mask_w];
+                // Sliver triangles have boxes far larger than themselves: only the row's span
+                // (from the edge functions) is visited.
+                let Some((lo, hi)) = tri.row_span(v) else {
+                    for i in i0..=i1 {
+                        let m = &mut row[i - c0];
+                        if *m == 0 && tri.contains(i as f64 + 0.5, v) {
+                            *m = 1;
+                        }
+                    }
+                    continue;
+                };
+                // Centres within SPAN_SLACK_PX of an end are decided by `contains` itself,
+                // those between by the span alone, so the mask is exactly the per-pixel test's.
+                let (lo_in, hi_in) = (lo + SPAN_SLACK_PX, hi - SPAN_SLACK_PX);
+                let (lo_out, hi_out) = (lo - SPAN_SLACK_PX, hi + SPAN_SLACK_PX);
+                // Column ranges of the centres i + 0.5 in [x, y], clamped to the box's.
+                let columns = |x: f64, y: f64| {
+                    let from = ceil((x - 0.5).max(i0 as f64)) as usize;
+                    let to = floor((y - 0.5).min(i1 as f64)).max(0.0) as usize;
+                    (from.max(i0), to.min(i1))
+                };
+                let (first, last) = columns(lo_out, hi_out);
+                if first > last {
+                    continue;
+                }
+                let (fill_from, fill_to) = columns(lo_in, hi_in);
+                let mut test = |i: usize| {
+                    let m = &mut row[i - c0];
+                    if *m == 0 && tri.contains(i as f64 + 0.5, v) {
+                        *m = 1;
+                    }
+                };
+                if fill_from > fill_to {
+                    (first..=last).for_each(&mut test);
+                    continue;
+                }
+                (first..fill_from).for_each(&mut test);
+                (fill_to + 1..=last).for_each(&mut test);
+                row[fill_from - c0..=fill_to - c0].fill(1);
+            }
+        }
+
         let mut area_px = 0usize;
         let mut bbox = [usize::MAX, 0, usize::MAX, 0];
-        for j in r0..=r1 {
-            let row = &mask[j * w + c0..=j * w + c1];
+        for (j, row) in mask.chunks_exact(mask_w).enumerate() {
             let mut any = false;
             for (i, &m) in row.iter().enumerate() {
                 if m != 0 {
@@ -395,8 +424,8 @@ impl Silhouette {
                 }
             }
             if any {
-                bbox[2] = bbox[2].min(j);
-                bbox[3] = bbox[3].max(j);
+                bbox[2] = bbox[2].min(r0 + j);
+                bbox[3] = bbox[3].max(r0 + j);
             }
         }
         if area_px == 0 {
@@ -449,6 +478,7 @@ impl Silhouette {
             width_px: w,
             height_px: h,
             mask,
+            mask_region: [c0, r0, mask_w, mask_h],
             mask_bbox: bbox,
             area_px,
             triangles,
@@ -468,9 +498,15 @@ impl Silhouette {
         self.height_px
     }
 
-    /// The mask, one byte per pixel, row-major, 1 inside and 0 outside.
-    pub fn mask(&self) -> &[u8] {
-        &self.mask
+    /// The whole frame's mask, one byte per pixel, row-major, 1 inside and 0 outside.
+    pub fn full_mask(&self) -> Vec<u8> {
+        let [c0, r0, mw, _] = self.mask_region;
+        let mut full = vec![0u8; self.width_px * self.height_px];
+        for (j, row) in self.mask.chunks_exact(mw).enumerate() {
+            let at = (r0 + j) * self.width_px + c0;
+            full[at..at + mw].copy_from_slice(row);
+        }
+        full
     }
 
     /// Inclusive bounding box of the inside pixels: `[col_min, col_max, row_min, row_max]`.
@@ -480,17 +516,14 @@ impl Silhouette {
 
     /// Whether pixel `(col, row)` is inside; `false` off the image.
     pub fn is_inside(&self, col: usize, row: usize) -> bool {
-        col < self.width_px && row < self.height_px && self.mask[row * self.width_px + col] != 0
+        let [c0, r0, mw, mh] = self.mask_region;
+        let (i, j) = (col.wrapping_sub(c0), row.wrapping_sub(r0));
+        i < mw && j < mh && self.mask[j * mw + i] != 0
     }
 
     /// Number of inside pixels.
     pub fn area_px(&self) -> usize {
         self.area_px
-    }
-
-    /// Number of non-degenerate projected triangles kept for queries.
-    pub fn triangle_count(&self) -> usize {
-        self.triangles.len()
     }
 
     /// Whether a continuous pixel position lies in the projected mesh (same rule as the mask:

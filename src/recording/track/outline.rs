@@ -45,8 +45,7 @@ pub fn projected_outline(
 /// Boundary loops of the silhouette's mask by marching squares on the pixel-centre lattice.
 fn trace_loops(s: &Silhouette) -> Vec<Vec<Point2<f64>>> {
     let (w, h) = (s.width_px(), s.height_px());
-    let mask = s.mask();
-    let inside = |i: usize, j: usize| i < w && j < h && mask[j * w + i] != 0;
+    let inside = |i: usize, j: usize| s.is_inside(i, j);
     let [c0, c1, r0, r1] = s.bbox_px();
     // Edge ids: the crossing between centre (i, j) and its right neighbour is 2·(j·w + i),
     // with its lower neighbour 2·(j·w + i) + 1. Every crossing is interior to the image
