@@ -33,6 +33,7 @@ use crate::contours::ContourPoint;
 use crate::imaging::Fluoroscope;
 use crate::model::TriMesh;
 use crate::pose::Pose;
+use crate::rounding::floor;
 
 /// Side of the image tiles the projected triangles are binned into (pixels).
 const TILE_PX: f64 = 4.0;
@@ -92,28 +93,29 @@ impl PathLengths {
         let tiles_x = (((hi.x - lo.x) / TILE_PX).floor() as usize + 1).min(4096);
         let tiles_y = (((hi.y - lo.y) / TILE_PX).floor() as usize + 1).min(4096);
         let tile_range = |a: f64, b: f64, origin: f64, n: usize| {
-            let t0 = (((a - origin) / TILE_PX).floor().max(0.0) as usize).min(n - 1);
-            let t1 = (((b - origin) / TILE_PX).floor().max(0.0) as usize).min(n - 1);
-            t0..=t1
+            let t0 = ((floor((a - origin) / TILE_PX).max(0.0) as usize).min(n - 1)) as u32;
+            let t1 = ((floor((b - origin) / TILE_PX).max(0.0) as usize).min(n - 1)) as u32;
+            [t0, t1]
         };
-        let mut count = vec![0u32; tiles_x * tiles_y + 1];
-        let boxes: Vec<[f64; 4]> = mesh
+        // Per triangle, the tiles its box covers: columns, then rows (inclusive).
+        let ranges: Vec<[u32; 4]> = mesh
             .triangles
             .iter()
             .map(|t| {
                 let [a, b, c] = t.map(|k| px[k as usize]);
-                [
-                    a.x.min(b.x).min(c.x),
-                    a.x.max(b.x).max(c.x),
-                    a.y.min(b.y).min(c.y),
-                    a.y.max(b.y).max(c.y),
-                ]
+                let [x0, x1] =
+                    tile_range(a.x.min(b.x).min(c.x), a.x.max(b.x).max(c.x), lo.x, tiles_x);
+                let [y0, y1] =
+                    tile_range(a.y.min(b.y).min(c.y), a.y.max(b.y).max(c.y), lo.y, tiles_y);
+                [x0, x1, y0, y1]
             })
             .collect();
-        for b in &boxes {
-            for ty in tile_range(b[2], b[3], lo.y, tiles_y) {
-                for tx in tile_range(b[0], b[1], lo.x, tiles_x) {
-                    count[ty * tiles_x + tx + 1] += 1;
+        let mut count = vec![0u32; tiles_x * tiles_y + 1];
+        for &[x0, x1, y0, y1] in &ranges {
+            for ty in y0 as usize..=y1 as usize {
+                let row = ty * tiles_x + 1;
+                for c in &mut count[row + x0 as usize..=row + x1 as usize] {
+                    *c += 1;
                 }
             }
         }
@@ -122,10 +124,9 @@ impl PathLengths {
         }
         let mut fill = count.clone();
         let mut index = vec![0u32; count[count.len() - 1] as usize];
-        for (t, b) in boxes.iter().enumerate() {
-            for ty in tile_range(b[2], b[3], lo.y, tiles_y) {
-                for tx in tile_range(b[0], b[1], lo.x, tiles_x) {
-                    let c = ty * tiles_x + tx;
+        for (t, &[x0, x1, y0, y1]) in ranges.iter().enumerate() {
+            for ty in y0 as usize..=y1 as usize {
+                for c in ty * tiles_x + x0 as usize..=ty * tiles_x + x1 as usize {
                     index[fill[c] as usize] = t as u32;
                     fill[c] += 1;
                 }
@@ -228,8 +229,8 @@ impl PathLengths {
 
     /// The tile `pixel` lies in, `None` outside the tiles (no triangle there).
     fn tile_of(&self, pixel: &Point2<f64>) -> Option<usize> {
-        let tx = ((pixel.x - self.origin.x) / TILE_PX).floor();
-        let ty = ((pixel.y - self.origin.y) / TILE_PX).floor();
+        let tx = floor((pixel.x - self.origin.x) / TILE_PX);
+        let ty = floor((pixel.y - self.origin.y) / TILE_PX);
         if tx < 0.0 || ty < 0.0 || tx >= self.tiles_x as f64 || ty >= self.tiles_y as f64 {
             return None;
         }

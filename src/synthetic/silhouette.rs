@@ -626,9 +626,18 @@ impl Silhouette {
         } else {
             &[t_in, t_out]
         };
+        // A triangle whose box lies clear of the segment's cannot clip it: its box test is
+        // four comparisons, the clipping six edge functions.
+        let (x0, x1) = (p0.x.min(p1.x) - SPAN_SLACK_PX, p0.x.max(p1.x) + SPAN_SLACK_PX);
+        let (y0, y1) = (p0.y.min(p1.y) - SPAN_SLACK_PX, p0.y.max(p1.y) + SPAN_SLACK_PX);
         for &t in tiles {
             for &n in self.tile(t) {
-                if let Some((lo, hi, edge)) = self.triangles[n as usize].clip_segment(p0, p1) {
+                let tri = &self.triangles[n as usize];
+                let [u0, u1, v0, v1] = tri.bbox_px;
+                if u1 < x0 || u0 > x1 || v1 < y0 || v0 > y1 {
+                    continue;
+                }
+                if let Some((lo, hi, edge)) = tri.clip_segment(p0, p1) {
                     intervals.push((lo, hi, n as usize, edge));
                 }
             }
