@@ -1854,6 +1854,7 @@ impl RimTable {
         } else {
             None
         };
+        let tracer = rim::EdgeTracer::new(&model);
         let sigma_px = rim::crossing_sigma_px(model.log_sigma_px, model.blur_px);
         let reach_px = rim::curvature_reach_px(sigma_px);
         let boundary_bins = PointBins::new(boundary.iter().map(|b| b.pixel).collect(), reach_px);
@@ -1861,17 +1862,15 @@ impl RimTable {
         let entry_at = |b: &ContourPoint| -> Entry {
             let (rim_px, profile) = match &lengths {
                 Some(lengths) if params.profile_fit => {
-                    match rim::edge_offset_and_profile(lengths, &b.pixel, &b.normal_px, &model) {
+                    match tracer.edge_offset_and_profile(lengths, &b.pixel, &b.normal_px) {
                         Some((offset, profile)) => (offset, Some(profile)),
                         None => return (None, None),
                     }
                 }
-                Some(lengths) => {
-                    match rim::edge_offset_px(lengths, &b.pixel, &b.normal_px, &model) {
-                        Some(offset) => (offset, None),
-                        None => return (None, None),
-                    }
-                }
+                Some(lengths) => match tracer.edge_offset_px(lengths, &b.pixel, &b.normal_px) {
+                    Some(offset) => (offset, None),
+                    None => return (None, None),
+                },
                 None => (0.0, None),
             };
             let mut near = Vec::new();

@@ -377,74 +377,148 @@ fn transmission_along(
             *value = l0 + (l1 - l0) * (k - k0) as f64 / (k1 - k0) as f64;
         }
     }
-    path.iter().map(|l| (-mu_per_mm * l).exp()).collect()
-}
-
-/// `profile` blurred with a Gaussian of `sigma_px`, held at its end values beyond them, so
-/// that every output is a plain dot product (four running sums: the convolution was half of
-/// the rim offsets' time).
-fn blurred(profile: &[f64], sigma_px: f64) -> Vec<f64> {
-    let count = profile.len();
-    let sigma = (sigma_px / STEP_PX).max(1e-3);
-    let reach = (3.0 * sigma).ceil() as usize;
-    let kernel: Vec<f64> = (-(reach as i64)..=reach as i64)
-        .map(|i| (-0.5 * (i as f64 / sigma).powi(2)).exp())
-        .collect();
-    let ksum: f64 = kernel.iter().sum();
-    let padded: Vec<f64> = (0..count + 2 * reach)
-        .map(|k| profile[k.saturating_sub(reach).min(count - 1)])
-        .collect();
-    (0..count)
-        .map(|k| dot4(&kernel, &padded[k..k + kernel.len()]) / ksum)
+    // Beyond the rim the path is empty and the transmission exactly 1: half the samples,
+    // without their `exp`.
+    path.iter()
+        .map(|&l| {
+            if l == 0.0 {
+                1.0
+            } else {
+                (-mu_per_mm * l).exp()
+            }
+        })
         .collect()
 }
 
-/// Expected position (pixels along `normal_px`, + outward) of the detected edge relative to
-/// the silhouette point `pixel`, or `None` when the profile has no edge near it.
+/// A Gaussian over the profile's samples, normalised by its sum.
+#[derive(Debug, Clone)]
+struct SampleKernel {
+    taps: Vec<f64>,
+    sum: f64,
+    reach: usize,
+}
+
+impl SampleKernel {
+    fn new(sigma_px: f64) -> Self {
+        let sigma = (sigma_px / STEP_PX).max(1e-3);
+        let reach = (3.0 * sigma).ceil() as usize;
+        let taps: Vec<f64> = (-(reach as i64)..=reach as i64)
+            .map(|i| (-0.5 * (i as f64 / sigma).powi(2)).exp())
+            .collect();
+        let sum = taps.iter().sum();
+        Self { taps, sum, reach }
+    }
+
+    /// `profile` blurred, held at its end values beyond them, so that every output is a
+    /// plain dot product (four running sums: the convolution was half of the rim offsets'
+    /// time); only the samples `within` (the others 0), each its own dot product.
+    fn blurred_within(&self, profile: &[f64], within: std::ops::Range<usize>) -> Vec<f64> {
+        let (count, reach) = (profile.len(), self.reach);
+        let padded: Vec<f64> = (0..count + 2 * reach)
+            .map(|k| profile[k.saturating_sub(reach).min(count - 1)])
+            .collect();
+        (0..count)
+            .map(|k| {
+                if within.contains(&k) {
+                    dot4(&self.taps, &padded[k..k + self.taps.len()]) / self.sum
+                } else {
+                    0.0
+                }
+            })
+            .collect()
+    }
+}
+
+/// The rim offsets and edge profiles of one [`EdgeModel`], its Gaussians made once: a
+/// prediction's preparation traces ~200 profiles with the same model (making its kernels
+/// for each profile was 4 % of the offsets' instructions).
+#[derive(Debug, Clone)]
+pub struct EdgeTracer {
+    model: EdgeModel,
+    /// The system blur and the LoG's Gaussian together ([`zero_crossing_offset_px`]).
+    crossing: SampleKernel,
+    /// The system blur and the sampling with each of [`ADDED_BLUR_PX2`] added.
+    levels: [SampleKernel; 3],
+}
+
+impl EdgeTracer {
+    /// The tracer of `model`.
+    pub fn new(model: &EdgeModel) -> Self {
+        let variance_px2 = model.blur_px * model.blur_px + SAMPLING_VARIANCE_PX2;
+        Self {
+            model: *model,
+            crossing: SampleKernel::new(model.blur_px.hypot(model.log_sigma_px)),
+            levels: ADDED_BLUR_PX2.map(|added| SampleKernel::new((variance_px2 + added).sqrt())),
+        }
+    }
+
+    /// Expected position (pixels along `normal_px`, + outward) of the detected edge relative
+    /// to the silhouette point `pixel`, or `None` when the profile has no edge near it.
+    pub fn edge_offset_px(
+        &self,
+        lengths: &PathLengths,
+        pixel: &Point2<f64>,
+        normal_px: &Vector2<f64>,
+    ) -> Option<f64> {
+        let n = normal_px.try_normalize(1e-12)?;
+        let transmission = transmission_along(lengths, pixel, &n, self.model.mu_per_mm);
+        zero_crossing_offset_px(&transmission, &self.crossing)
+    }
+
+    /// Like [`edge_offset_px`](Self::edge_offset_px), and also the profile the frame should
+    /// show across the edge there ([`EdgeProfile`]), from one trace of the path lengths.
+    pub fn edge_offset_and_profile(
+        &self,
+        lengths: &PathLengths,
+        pixel: &Point2<f64>,
+        normal_px: &Vector2<f64>,
+    ) -> Option<(f64, EdgeProfile)> {
+        let n = normal_px.try_normalize(1e-12)?;
+        let transmission = transmission_along(lengths, pixel, &n, self.model.mu_per_mm);
+        let offset = zero_crossing_offset_px(&transmission, &self.crossing)?;
+        let levels = self.levels.each_ref().map(|kernel| {
+            kernel
+                .blurred_within(&transmission, 0..transmission.len())
+                .into_iter()
+                .map(|v| v as f32)
+                .collect()
+        });
+        Some((offset, EdgeProfile { levels }))
+    }
+}
+
+/// [`EdgeTracer::edge_offset_px`] of `model`, for one profile.
 pub fn edge_offset_px(
     lengths: &PathLengths,
     pixel: &Point2<f64>,
     normal_px: &Vector2<f64>,
     model: &EdgeModel,
 ) -> Option<f64> {
-    let n = normal_px.try_normalize(1e-12)?;
-    let transmission = transmission_along(lengths, pixel, &n, model.mu_per_mm);
-    zero_crossing_offset_px(&transmission, model)
+    EdgeTracer::new(model).edge_offset_px(lengths, pixel, normal_px)
 }
 
-/// Like [`edge_offset_px`], and also the profile the frame should show across the edge
-/// there ([`EdgeProfile`]), from one trace of the path lengths.
+/// [`EdgeTracer::edge_offset_and_profile`] of `model`, for one profile.
 pub fn edge_offset_and_profile(
     lengths: &PathLengths,
     pixel: &Point2<f64>,
     normal_px: &Vector2<f64>,
     model: &EdgeModel,
 ) -> Option<(f64, EdgeProfile)> {
-    let n = normal_px.try_normalize(1e-12)?;
-    let transmission = transmission_along(lengths, pixel, &n, model.mu_per_mm);
-    let offset = zero_crossing_offset_px(&transmission, model)?;
-    let variance_px2 = model.blur_px * model.blur_px + SAMPLING_VARIANCE_PX2;
-    let levels = ADDED_BLUR_PX2.map(|added| {
-        blurred(&transmission, (variance_px2 + added).sqrt())
-            .into_iter()
-            .map(|v| v as f32)
-            .collect()
-    });
-    Some((offset, EdgeProfile { levels }))
+    EdgeTracer::new(model).edge_offset_and_profile(lengths, pixel, normal_px)
 }
 
 /// Where the LoG's zero crossing falls on a traced `transmission` (see [`edge_offset_px`]).
-fn zero_crossing_offset_px(transmission: &[f64], model: &EdgeModel) -> Option<f64> {
+fn zero_crossing_offset_px(transmission: &[f64], kernel: &SampleKernel) -> Option<f64> {
     let count = transmission.len();
-    let sigma_px = model.blur_px.hypot(model.log_sigma_px);
-    let reach = (3.0 * sigma_px / STEP_PX).ceil() as usize;
-    let smooth = blurred(transmission, sigma_px);
-    // Gradient (outward = brighter) away from the clamped ends.
+    let reach = kernel.reach;
+    // Gradient (outward = brighter) away from the clamped ends: the search below reads it
+    // from `lo − 1` to `hi`, so only the blurred samples from `lo − 2` to `hi + 1` enter.
     let lo = reach + 1;
     let hi = count.saturating_sub(reach + 1);
     if hi <= lo + 2 {
         return None;
     }
+    let smooth = kernel.blurred_within(transmission, lo - 2..hi + 2);
     let grad: Vec<f64> = (0..count)
         .map(|k| {
             if k == 0 || k + 1 >= count {
