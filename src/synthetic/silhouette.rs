@@ -342,13 +342,15 @@ impl Silhouette {
         // Only the projected vertices' box can hold inside pixels: the mask covers it alone
         // (a whole frame's mask, freshly allocated, cost a prediction's preparation a
         // megabyte of page faults).
+        // It is grown by a pixel, so that the boundary scan finds every inside pixel's
+        // neighbours in it.
         let (c0, c1) = (
-            ((u_min - 0.5).floor().max(0.0) as usize).min(w - 1),
-            ((u_max + 0.5).ceil().max(0.0) as usize).min(w - 1),
+            ((u_min - 1.5).floor().max(0.0) as usize).min(w - 1),
+            ((u_max + 1.5).ceil().max(0.0) as usize).min(w - 1),
         );
         let (r0, r1) = (
-            ((v_min - 0.5).floor().max(0.0) as usize).min(h - 1),
-            ((v_max + 0.5).ceil().max(0.0) as usize).min(h - 1),
+            ((v_min - 1.5).floor().max(0.0) as usize).min(h - 1),
+            ((v_max + 1.5).ceil().max(0.0) as usize).min(h - 1),
         );
         let (mask_w, mask_h) = (c1 + 1 - c0, r1 + 1 - r0);
         let mut mask = vec![0u8; mask_w * mask_h];
@@ -441,7 +443,7 @@ impl Silhouette {
             // lies in the area of one of its two end pixels, so querying their tiles finds every
             // triangle that can contain it.
             let [tu0, tu1, tv0, tv1] = tri.bbox_px;
-            let tile = |x: f64, n: usize| ((x.floor() as usize) / TILE_PX).min(n - 1);
+            let tile = |x: f64, n: usize| ((floor(x) as usize) / TILE_PX).min(n - 1);
             (
                 tile(tu0, tiles_x),
                 tile(tu1, tiles_x),
@@ -583,25 +585,45 @@ impl Silhouette {
             };
             out.push(ContourPoint::from_pixel(scope, pixel, normal_px, 1.0));
         };
-        // Inside pixels never touch the border (render() guarantees it), so the neighbours
-        // (c0 - 1, ...) and (c1 + 1, ...) exist; the bounds below still guard it.
-        for j in r0.saturating_sub(1)..=r1.min(self.height_px - 1) {
-            for i in c0.saturating_sub(1)..=c1.min(self.width_px - 1) {
-                let here = self.is_inside(i, j);
-                if i + 1 < self.width_px && here != self.is_inside(i + 1, j) {
+        // Inside pixels never touch the border (render() guarantees it), and the mask's box
+        // has a pixel of outside around them, so the neighbours (c0 - 1, ...) and (c1 + 1,
+        // ...) lie in it.
+        let [x0, y0, mw, _] = self.mask_region;
+        let row = |j: usize| &self.mask[(j - y0) * mw..(j - y0 + 1) * mw];
+        let word = |cells: &[u8], at: usize| {
+            let mut bytes = [0u8; 8];
+            bytes.copy_from_slice(&cells[at..at + 8]);
+            u64::from_ne_bytes(bytes)
+        };
+        for j in r0 - 1..=r1 {
+            let (this, below) = (row(j), row(j + 1));
+            let mut i = c0 - 1;
+            while i <= c1 {
+                let k = i - x0;
+                // Eight pixels at a time where each equals its right and lower neighbours.
+                if k + 9 <= mw && {
+                    let here = word(this, k);
+                    here == word(this, k + 1) && here == word(below, k)
+                } {
+                    i += 8;
+                    continue;
+                }
+                let here = this[k] != 0;
+                if here != (this[k + 1] != 0) {
                     if here {
                         emit((i, j), (i + 1, j));
                     } else {
                         emit((i + 1, j), (i, j));
                     }
                 }
-                if j + 1 < self.height_px && here != self.is_inside(i, j + 1) {
+                if here != (below[k] != 0) {
                     if here {
                         emit((i, j), (i, j + 1));
                     } else {
                         emit((i, j + 1), (i, j));
                     }
                 }
+                i += 1;
             }
         }
         out
@@ -628,8 +650,14 @@ impl Silhouette {
         };
         // A triangle whose box lies clear of the segment's cannot clip it: its box test is
         // four comparisons, the clipping six edge functions.
-        let (x0, x1) = (p0.x.min(p1.x) - SPAN_SLACK_PX, p0.x.max(p1.x) + SPAN_SLACK_PX);
-        let (y0, y1) = (p0.y.min(p1.y) - SPAN_SLACK_PX, p0.y.max(p1.y) + SPAN_SLACK_PX);
+        let (x0, x1) = (
+            p0.x.min(p1.x) - SPAN_SLACK_PX,
+            p0.x.max(p1.x) + SPAN_SLACK_PX,
+        );
+        let (y0, y1) = (
+            p0.y.min(p1.y) - SPAN_SLACK_PX,
+            p0.y.max(p1.y) + SPAN_SLACK_PX,
+        );
         for &t in tiles {
             for &n in self.tile(t) {
                 let tri = &self.triangles[n as usize];
