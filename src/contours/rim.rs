@@ -41,6 +41,9 @@ const TILE_PX: f64 = 4.0;
 const STEP_PX: f64 = 0.25;
 /// Half-length of the profile (pixels): the blur's reach plus the largest offset expected.
 const HALF_LENGTH_PX: f64 = 12.0;
+/// How far (pixels) a triangle's box must lie from a run of points for the tracer to skip
+/// the triangle: the exact test's rounding is ~1e-12 px² in edge-function units.
+const BOX_SLACK_PX: f64 = 1e-3;
 
 /// A triangle as the path-length tracer uses it: the ray through a pixel hits it exactly when
 /// the pixel lies in its projection (a pinhole maps the triangle onto the image), and then at
@@ -53,6 +56,8 @@ struct ProjectedTriangle {
     /// Outward (unnormalised) normal in the camera frame and `n·vertex`.
     n: Vector3<f64>,
     k: f64,
+    /// The projection's box `[x_min, x_max, y_min, y_max]` (pixels).
+    bbox_px: [f64; 4],
 }
 
 /// Exact metal path lengths along the rays through image points, for one mesh at one pose.
@@ -138,12 +143,19 @@ impl PathLengths {
             .map(|t| {
                 let [ia, ib, ic] = t.map(|k| k as usize);
                 let n = (cam[ib] - cam[ia]).cross(&(cam[ic] - cam[ia]));
+                let (a, b, c) = (px[ia], px[ib], px[ic]);
                 ProjectedTriangle {
-                    a: px[ia],
-                    b: px[ib],
-                    c: px[ic],
+                    a,
+                    b,
+                    c,
                     n,
                     k: n.dot(&cam[ia].coords),
+                    bbox_px: [
+                        a.x.min(b.x).min(c.x),
+                        a.x.max(b.x).max(c.x),
+                        a.y.min(b.y).min(c.y),
+                        a.y.max(b.y).max(c.y),
+                    ],
                 }
             })
             .collect();
@@ -194,8 +206,29 @@ impl PathLengths {
             if let Some(c) = tiles[first] {
                 let run = first..end;
                 let mut sums = vec![(0.0f64, 0i32); run.len()];
+                // A triangle whose box lies clear of the run's cannot hold any of its points
+                // (by far more than the exact test's rounding).
+                let (x0, x1, y0, y1) = points[run.clone()].iter().fold(
+                    (
+                        f64::INFINITY,
+                        f64::NEG_INFINITY,
+                        f64::INFINITY,
+                        f64::NEG_INFINITY,
+                    ),
+                    |(x0, x1, y0, y1), p| (x0.min(p.x), x1.max(p.x), y0.min(p.y), y1.max(p.y)),
+                );
+                let (x0, x1, y0, y1) = (
+                    x0 - BOX_SLACK_PX,
+                    x1 + BOX_SLACK_PX,
+                    y0 - BOX_SLACK_PX,
+                    y1 + BOX_SLACK_PX,
+                );
                 for &t in &self.index[self.start[c] as usize..self.start[c + 1] as usize] {
                     let tri = &self.triangles[t as usize];
+                    let [u0, u1, v0, v1] = tri.bbox_px;
+                    if u1 < x0 || u0 > x1 || v1 < y0 || v0 > y1 {
+                        continue;
+                    }
                     let within = if run.len() > 2 {
                         let Some((lo, hi)) = covered_offsets(tri, pixel, n) else {
                             continue;
@@ -348,6 +381,31 @@ fn profile_len() -> usize {
     (2.0 * HALF_LENGTH_PX / STEP_PX).round() as usize
 }
 
+/// The profile samples whose path lengths are traced ([`transmission_along`]): finely (every
+/// sample) from 4 px inside to 1 px outside, where the rim's square-root profile lives, and
+/// every eighth sample (2 px) beyond, where the path changes slowly; linear in between. A
+/// quarter of the rays of a uniform trace; every fourth sample beyond gave the same offsets to
+/// 0.001 px on the synthetic rise.
+#[derive(Debug, Clone)]
+struct TracedSamples {
+    /// Their indices, ascending.
+    at: Vec<usize>,
+    /// Their offsets ([`s_of`]).
+    s_px: Vec<f64>,
+}
+
+impl TracedSamples {
+    fn new() -> Self {
+        let count = profile_len();
+        let fine = |k: usize| (-4.0..=1.0).contains(&s_of(k));
+        let at: Vec<usize> = (0..count)
+            .filter(|&k| fine(k) || k % 8 == 0 || k + 1 == count)
+            .collect();
+        let s_px = at.iter().map(|&k| s_of(k)).collect();
+        Self { at, s_px }
+    }
+}
+
 /// The metal's transmission `exp(−μ·L(s))` along the normal `n` (unit) of silhouette point
 /// `pixel`, at the offsets [`s_of`].
 fn transmission_along(
@@ -355,20 +413,14 @@ fn transmission_along(
     pixel: &Point2<f64>,
     n: &Vector2<f64>,
     mu_per_mm: f64,
+    traced_at: &TracedSamples,
 ) -> Vec<f64> {
     let count = profile_len();
-    // Path lengths traced finely (every sample) from 4 px inside to 1 px outside, where the
-    // rim's square-root profile lives, and every eighth sample (2 px) beyond, where the path
-    // changes slowly; linear in between. A quarter of the rays of a uniform trace; every
-    // fourth sample beyond gave the same offsets to 0.001 px on the synthetic rise.
-    let fine = |k: usize| (-4.0..=1.0).contains(&s_of(k));
-    let at: Vec<usize> = (0..count)
-        .filter(|&k| fine(k) || k % 8 == 0 || k + 1 == count)
-        .collect();
-    let s_px: Vec<f64> = at.iter().map(|&k| s_of(k)).collect();
-    let traced: Vec<(usize, f64)> = at
-        .into_iter()
-        .zip(lengths.lengths_along(pixel, n, &s_px))
+    let traced: Vec<(usize, f64)> = traced_at
+        .at
+        .iter()
+        .copied()
+        .zip(lengths.lengths_along(pixel, n, &traced_at.s_px))
         .collect();
     let mut path = vec![0.0; count];
     for pair in traced.windows(2) {
@@ -439,6 +491,7 @@ pub struct EdgeTracer {
     crossing: SampleKernel,
     /// The system blur and the sampling with each of [`ADDED_BLUR_PX2`] added.
     levels: [SampleKernel; 3],
+    traced: TracedSamples,
 }
 
 impl EdgeTracer {
@@ -449,6 +502,7 @@ impl EdgeTracer {
             model: *model,
             crossing: SampleKernel::new(model.blur_px.hypot(model.log_sigma_px)),
             levels: ADDED_BLUR_PX2.map(|added| SampleKernel::new((variance_px2 + added).sqrt())),
+            traced: TracedSamples::new(),
         }
     }
 
@@ -461,7 +515,8 @@ impl EdgeTracer {
         normal_px: &Vector2<f64>,
     ) -> Option<f64> {
         let n = normal_px.try_normalize(1e-12)?;
-        let transmission = transmission_along(lengths, pixel, &n, self.model.mu_per_mm);
+        let transmission =
+            transmission_along(lengths, pixel, &n, self.model.mu_per_mm, &self.traced);
         zero_crossing_offset_px(&transmission, &self.crossing)
     }
 
@@ -474,7 +529,8 @@ impl EdgeTracer {
         normal_px: &Vector2<f64>,
     ) -> Option<(f64, EdgeProfile)> {
         let n = normal_px.try_normalize(1e-12)?;
-        let transmission = transmission_along(lengths, pixel, &n, self.model.mu_per_mm);
+        let transmission =
+            transmission_along(lengths, pixel, &n, self.model.mu_per_mm, &self.traced);
         let offset = zero_crossing_offset_px(&transmission, &self.crossing)?;
         let levels = self.levels.each_ref().map(|kernel| {
             kernel

@@ -384,19 +384,20 @@ impl Silhouette {
                 };
                 // Centres within SPAN_SLACK_PX of an end are decided by `contains` itself,
                 // those between by the span alone, so the mask is exactly the per-pixel test's.
-                let (lo_in, hi_in) = (lo + SPAN_SLACK_PX, hi - SPAN_SLACK_PX);
-                let (lo_out, hi_out) = (lo - SPAN_SLACK_PX, hi + SPAN_SLACK_PX);
-                // Column ranges of the centres i + 0.5 in [x, y], clamped to the box's.
-                let columns = |x: f64, y: f64| {
-                    let from = ceil((x - 0.5).max(i0 as f64)) as usize;
-                    let to = floor((y - 0.5).min(i1 as f64)).max(0.0) as usize;
-                    (from.max(i0), to.min(i1))
-                };
-                let (first, last) = columns(lo_out, hi_out);
+                // Column i's centre is i + 0.5: the first at or after x is ⌈x − 0.5⌉, the last
+                // at or before y is ⌊y − 0.5⌋ (clamped to the box's columns).
+                let (i0f, i1f) = (i0 as f64, i1 as f64);
+                let first_at = |x: f64| ceil(x - 0.5).max(i0f);
+                let last_at = |y: f64| floor(y - 0.5).min(i1f);
+                let (first, last) = (first_at(lo - SPAN_SLACK_PX), last_at(hi + SPAN_SLACK_PX));
                 if first > last {
                     continue;
                 }
-                let (fill_from, fill_to) = columns(lo_in, hi_in);
+                let (fill_from, fill_to) = (
+                    first_at(lo + SPAN_SLACK_PX) as usize,
+                    last_at(hi - SPAN_SLACK_PX).max(0.0) as usize,
+                );
+                let (first, last) = (first as usize, last as usize);
                 let mut test = |i: usize| {
                     let m = &mut row[i - c0];
                     if *m == 0 && tri.contains(i as f64 + 0.5, v) {
