@@ -395,10 +395,10 @@ fn aligned_in_plane(
         grid.mark(i as usize, j as usize, sector(&e.normal_px));
     }
     grid.chamfer();
-    // (mean score, angle index, du, dv)
-    let mut best: Option<(f32, usize, i32, i32)> = None;
-    let mut zero_score = None;
-    for (ai, points) in turned.iter().enumerate() {
+    // Each turn is searched on its own (half of them on another core: a lost femoral
+    // component's 37 turns took ~60 ms on one); the best is then taken in turn order, as one
+    // loop would.
+    let searched = crate::parallel::map_on_two_threads(&turned, |ai, points| {
         let keyed: Vec<(i64, i64, usize)> = points
             .iter()
             .map(|(p, n)| {
@@ -417,9 +417,7 @@ fn aligned_in_plane(
             grid.to_px(total) / points.len().max(1) as f32
         };
         let score = |du, dv| score_of(&keyed, du, dv);
-        if angles_rad[ai] == 0.0 {
-            zero_score = Some(score(0, 0));
-        }
+        let zero_score = (angles_rad[ai] == 0.0).then(|| score(0, 0));
         // The coarse grid only has to find the basins: every few points do (a whole-frame
         // search tries ~6500 shifts per turn), and the best few basins are refined with all.
         let sparse: Vec<(i64, i64, usize)> = keyed
@@ -450,6 +448,13 @@ fn aligned_in_plane(
                 }
             }
         }
+        (local, zero_score)
+    });
+    // (mean score, angle index, du, dv)
+    let mut best: Option<(f32, usize, i32, i32)> = None;
+    let mut zero_score = None;
+    for (ai, (local, zero)) in searched.into_iter().enumerate() {
+        zero_score = zero_score.or(zero);
         if best.is_none_or(|b| local.0 < b.0) {
             best = Some((local.0, ai, local.1, local.2));
         }
