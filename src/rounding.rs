@@ -37,7 +37,7 @@ mod tests {
             2.0_f64.powi(62),
             f64::EPSILON,
             -f64::MIN_POSITIVE,
-            1023.999_999_999_9,
+            1_023.999_999_999_9,
         ];
         let random = (0..100_000).map(|k| {
             let scale = 10f64.powi(k % 12 - 3);
