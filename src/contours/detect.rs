@@ -1518,22 +1518,7 @@ impl Outline {
                 component: prediction.component.name(),
                 why: e.to_string(),
             })?;
-        let bbox_px = boundary.iter().fold(
-            [
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-            ],
-            |b, q| {
-                [
-                    b[0].min(q.pixel.x),
-                    b[1].max(q.pixel.x),
-                    b[2].min(q.pixel.y),
-                    b[3].max(q.pixel.y),
-                ]
-            },
-        );
+        let bbox_px = box_of(&boundary);
         Ok(Self { boundary, bbox_px })
     }
 
@@ -1769,6 +1754,26 @@ fn chamfer_ball_half_widths(reach: f32) -> Vec<i64> {
                 .unwrap_or(-1)
         })
         .collect()
+}
+
+/// The box `[x_min, x_max, y_min, y_max]` (pixels) of `points` (infinite, inside out, for none).
+fn box_of(points: &[ContourPoint]) -> [f64; 4] {
+    points.iter().fold(
+        [
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ],
+        |b, q| {
+            [
+                b[0].min(q.pixel.x),
+                b[1].max(q.pixel.x),
+                b[2].min(q.pixel.y),
+                b[3].max(q.pixel.y),
+            ]
+        },
+    )
 }
 
 /// The region `[x0, y0, w, h]` (pixels) a band of `band_px` around a boundary with this
@@ -2727,22 +2732,7 @@ mod tests {
                     ContourPoint::from_pixel(&scope, pixel, Vector2::new(1.0, 0.0), 1.0)
                 })
                 .collect();
-            let bbox = boundary.iter().fold(
-                [
-                    f64::INFINITY,
-                    f64::NEG_INFINITY,
-                    f64::INFINITY,
-                    f64::NEG_INFINITY,
-                ],
-                |b, p| {
-                    [
-                        b[0].min(p.pixel.x),
-                        b[1].max(p.pixel.x),
-                        b[2].min(p.pixel.y),
-                        b[3].max(p.pixel.y),
-                    ]
-                },
-            );
+            let bbox = box_of(&boundary);
             let ([x0, y0, w, h], band) = band_mask(&boundary, bbox, &scope, band_px);
             let reach = (band_px + 2.0) as f32;
             let mut d = vec![reach + 2.0; w * h];
