@@ -1736,7 +1736,7 @@ fn band_mask(
 /// For each row offset `dy` from 0 to the reach, the largest column offset `dx` whose cell
 /// lies within chamfer distance `reach` of the centre (`−1` if none): `|dx| − |dy|` straight
 /// steps and `|dy|` diagonal ones, or the other way round. Such a length `a + b√2` (whole `a`,
-/// `b`) lies ≥ 0.005 px from any whole-pixel reach up to 100 px, far beyond the rounding of
+/// `b`) lies ≥ 0.005 px from any whole-pixel reach up to 200 px, far beyond the rounding of
 /// the sweeps' f32 sums, so the ball is the transform's exactly; with a fractional band a
 /// cell might differ where its length is within ~1e-4 px of the reach, inside the 2-px margin.
 fn chamfer_ball_half_widths(reach: f32) -> Vec<i64> {

@@ -42,7 +42,9 @@ const STEP_PX: f64 = 0.25;
 /// Half-length of the profile (pixels): the blur's reach plus the largest offset expected.
 const HALF_LENGTH_PX: f64 = 12.0;
 /// How far (pixels) a triangle's box must lie from a run of points for the tracer to skip
-/// the triangle: the exact test's rounding is ~1e-12 px² in edge-function units.
+/// the triangle: the exact test's rounding is ~1e-12 px² in edge-function units, i.e. under
+/// 1e-9 px from the triangle for an edge of ≥ 1e-3 px (an edge function is distance × edge
+/// length), so a point this far outside its box is outside it by the exact test too.
 const BOX_SLACK_PX: f64 = 1e-3;
 
 /// A triangle as the path-length tracer uses it: the ray through a pixel hits it exactly when
@@ -887,12 +889,13 @@ pub fn predicted_offsets(
     model: &EdgeModel,
     stride: usize,
 ) -> Vec<Option<f64>> {
+    let tracer = EdgeTracer::new(model);
     predicted
         .iter()
         .enumerate()
         .map(|(k, p)| {
             if k % stride.max(1) == 0 {
-                edge_offset_px(lengths, &p.pixel, &p.normal_px, model)
+                tracer.edge_offset_px(lengths, &p.pixel, &p.normal_px)
             } else {
                 None
             }

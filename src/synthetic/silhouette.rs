@@ -3,7 +3,8 @@
 //! A pixel is inside the silhouette when the ray through its *centre* `(i + 0.5, j + 0.5)` hits
 //! the mesh, i.e. when the centre lies in at least one projected triangle. For a closed mesh the
 //! union of all projected triangles is the silhouette, so no visibility or depth test is needed:
-//! every triangle is projected and rasterised, and the mask is their union.
+//! the mask is the union of the triangles facing the focus (a ray enters a closed mesh through
+//! one of them), each rasterised.
 //!
 //! Inside tests use `f64` edge functions `e(u, v) = a·u + b·v + c` of counter-clockwise
 //! normalised triangles with the rule "inside ⇔ all three `e ≥ 0`". The same stored coefficients
@@ -115,7 +116,8 @@ pub enum SilhouetteError {
 /// How far (pixels) from the ends of a triangle's row span, solved from its edge functions,
 /// the rasteriser tests pixel centres with the edge functions themselves. The two differ by
 /// rounding alone: ~1e-13 px·(|a| + |b|)/|a| for coordinates of ~1000 px, and `row_span`
-/// refuses edges with |a| below 1e-9·(|a| + |b|), so by under 1e-3 px.
+/// refuses edges with |a| below 1e-9·(|a| + |b|), so by under 1e-3 px. The boundary tracer
+/// also skips a triangle whose box lies this far clear of a crossing's segment.
 const SPAN_SLACK_PX: f64 = 0.01;
 
 /// One projected, counter-clockwise normalised triangle in pixel coordinates.
@@ -187,8 +189,8 @@ impl ProjectedTriangle {
     /// The interval `[lo, hi]` of `u` where row `v` is inside, solved from the edge
     /// functions (empty when `lo > hi`); `None` when an edge runs (nearly) along the row, where
     /// solving for `u` would lose precision: the caller then tests every pixel. Rounding moves
-    /// the ends by far less than a pixel, so a pixel centre a pixel or more inside both ends is
-    /// inside by the exact test too.
+    /// the ends by under 1e-3 px, so a pixel centre [`SPAN_SLACK_PX`] or more inside both ends
+    /// is inside by the exact test too.
     #[inline]
     fn row_span(&self, v: f64) -> Option<(f64, f64)> {
         let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
@@ -251,8 +253,8 @@ pub struct Silhouette {
     height_px: usize,
     /// One byte per pixel of `mask_region`, row-major, 1 inside.
     mask: Vec<u8>,
-    /// `[col0, row0, width, height]` of the box the mask covers (the projected vertices'):
-    /// every pixel beyond it is outside.
+    /// `[col0, row0, width, height]` of the box the mask covers (the projected vertices', grown
+    /// by a pixel, clamped to the frame): every pixel beyond it is outside.
     mask_region: [usize; 4],
     /// Inclusive bounding box of the inside pixels `[col_min, col_max, row_min, row_max]`.
     mask_bbox: [usize; 4],
@@ -354,7 +356,8 @@ impl Silhouette {
         );
         let (mask_w, mask_h) = (c1 + 1 - c0, r1 + 1 - r0);
         let mut mask = vec![0u8; mask_w * mask_h];
-        for tri in triangles.iter().filter(|t| t.faces_focus) {
+        for tri in &triangles {
+            debug_assert!(tri.faces_focus);
             let [tu0, tu1, tv0, tv1] = tri.bbox_px;
             // Pixel centres i + 0.5 within [tu0, tu1]; they lie in the mask's box.
             let (i0, i1) = (
@@ -453,7 +456,7 @@ impl Silhouette {
             )
         };
         let mut tile_start = vec![0u32; tiles_x * tiles_y + 1];
-        for tri in triangles.iter().filter(|t| t.faces_focus) {
+        for tri in &triangles {
             let (x0, x1, y0, y1) = tile_range(tri);
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
@@ -466,7 +469,7 @@ impl Silhouette {
         }
         let mut fill = tile_start.clone();
         let mut tile_triangles = vec![0u32; tile_start[tile_start.len() - 1] as usize];
-        for (n, tri) in triangles.iter().enumerate().filter(|(_, t)| t.faces_focus) {
+        for (n, tri) in triangles.iter().enumerate() {
             let (x0, x1, y0, y1) = tile_range(tri);
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
