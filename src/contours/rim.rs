@@ -104,16 +104,35 @@ impl PathLengths {
             let t1 = ((floor((b - origin) / TILE_PX).max(0.0) as usize).min(n - 1)) as u32;
             [t0, t1]
         };
-        // Per triangle, the tiles its box covers: columns, then rows (inclusive).
-        let ranges: Vec<[u32; 4]> = mesh
+        let triangles: Vec<ProjectedTriangle> = mesh
             .triangles
             .iter()
             .map(|t| {
-                let [a, b, c] = t.map(|k| px[k as usize]);
-                let [x0, x1] =
-                    tile_range(a.x.min(b.x).min(c.x), a.x.max(b.x).max(c.x), lo.x, tiles_x);
-                let [y0, y1] =
-                    tile_range(a.y.min(b.y).min(c.y), a.y.max(b.y).max(c.y), lo.y, tiles_y);
+                let [ia, ib, ic] = t.map(|k| k as usize);
+                let n = (cam[ib] - cam[ia]).cross(&(cam[ic] - cam[ia]));
+                let (a, b, c) = (px[ia], px[ib], px[ic]);
+                ProjectedTriangle {
+                    a,
+                    b,
+                    c,
+                    n,
+                    k: n.dot(&cam[ia].coords),
+                    bbox_px: [
+                        a.x.min(b.x).min(c.x),
+                        a.x.max(b.x).max(c.x),
+                        a.y.min(b.y).min(c.y),
+                        a.y.max(b.y).max(c.y),
+                    ],
+                }
+            })
+            .collect();
+        // Per triangle, the tiles its box covers: columns, then rows (inclusive).
+        let ranges: Vec<[u32; 4]> = triangles
+            .iter()
+            .map(|t| {
+                let [u0, u1, v0, v1] = t.bbox_px;
+                let [x0, x1] = tile_range(u0, u1, lo.x, tiles_x);
+                let [y0, y1] = tile_range(v0, v1, lo.y, tiles_y);
                 [x0, x1, y0, y1]
             })
             .collect();
@@ -139,28 +158,6 @@ impl PathLengths {
                 }
             }
         }
-        let triangles = mesh
-            .triangles
-            .iter()
-            .map(|t| {
-                let [ia, ib, ic] = t.map(|k| k as usize);
-                let n = (cam[ib] - cam[ia]).cross(&(cam[ic] - cam[ia]));
-                let (a, b, c) = (px[ia], px[ib], px[ic]);
-                ProjectedTriangle {
-                    a,
-                    b,
-                    c,
-                    n,
-                    k: n.dot(&cam[ia].coords),
-                    bbox_px: [
-                        a.x.min(b.x).min(c.x),
-                        a.x.max(b.x).max(c.x),
-                        a.y.min(b.y).min(c.y),
-                        a.y.max(b.y).max(c.y),
-                    ],
-                }
-            })
-            .collect();
         Some(Self {
             triangles,
             origin: lo,
@@ -516,10 +513,25 @@ impl EdgeTracer {
         pixel: &Point2<f64>,
         normal_px: &Vector2<f64>,
     ) -> Option<f64> {
-        let n = normal_px.try_normalize(1e-12)?;
-        let transmission =
-            transmission_along(lengths, pixel, &n, self.model.mu_per_mm, &self.traced);
+        let transmission = self.transmission(lengths, pixel, normal_px)?;
         zero_crossing_offset_px(&transmission, &self.crossing)
+    }
+
+    /// [`transmission_along`] the unit `normal_px`; `None` if it has no direction.
+    fn transmission(
+        &self,
+        lengths: &PathLengths,
+        pixel: &Point2<f64>,
+        normal_px: &Vector2<f64>,
+    ) -> Option<Vec<f64>> {
+        let n = normal_px.try_normalize(1e-12)?;
+        Some(transmission_along(
+            lengths,
+            pixel,
+            &n,
+            self.model.mu_per_mm,
+            &self.traced,
+        ))
     }
 
     /// Like [`edge_offset_px`](Self::edge_offset_px), and also the profile the frame should
@@ -530,9 +542,7 @@ impl EdgeTracer {
         pixel: &Point2<f64>,
         normal_px: &Vector2<f64>,
     ) -> Option<(f64, EdgeProfile)> {
-        let n = normal_px.try_normalize(1e-12)?;
-        let transmission =
-            transmission_along(lengths, pixel, &n, self.model.mu_per_mm, &self.traced);
+        let transmission = self.transmission(lengths, pixel, normal_px)?;
         let offset = zero_crossing_offset_px(&transmission, &self.crossing)?;
         let levels = self.levels.each_ref().map(|kernel| {
             kernel
@@ -965,11 +975,7 @@ mod tests {
     fn lengths_along_a_line_are_the_point_lengths_to_the_bit() {
         let (l, side) = tilted_plate_side(1.0);
         // The offsets of a profile (`transmission_along`).
-        let count = profile_len();
-        let s_px: Vec<f64> = (0..count)
-            .filter(|&k| (-4.0..=1.0).contains(&s_of(k)) || k % 8 == 0 || k + 1 == count)
-            .map(s_of)
-            .collect();
+        let s_px = TracedSamples::new().s_px;
         let centre = side.pixel;
         let mut lines = 0;
         for (dx, dy) in [(0.0, 0.0), (0.37, -2.1), (-30.0, 5.0), (300.0, 0.0)] {
