@@ -2361,12 +2361,14 @@ impl PointBins {
         };
         let ys = cell_range(p.y - radius_px, p.y + radius_px, self.origin.y, self.rows);
         let xs = cell_range(p.x - radius_px, p.x + radius_px, self.origin.x, self.cols);
+        if xs.is_empty() {
+            return;
+        }
+        // A row's cells are consecutive in `order`: one slice a row.
         for y in ys {
-            for x in xs.clone() {
-                let c = y * self.cols + x;
-                for &k in &self.order[self.start[c]..self.start[c + 1]] {
-                    f(k);
-                }
+            let row = y * self.cols;
+            for &k in &self.order[self.start[row + xs.start]..self.start[row + xs.end]] {
+                f(k);
             }
         }
     }
