@@ -45,6 +45,10 @@ pub struct ContourCheckArgs {
     /// `DetectorParams::guided_px`; 0 = off).
     #[arg(long, default_value_t = fluorotrack::contours::detect::DetectorParams::default().guided_px)]
     pub guided_px: f64,
+    /// Refit each assigned point to its neighbours within this distance along the edge
+    /// (pixels; `DetectorParams::along_edge_px`; 0 = off).
+    #[arg(long, default_value_t = fluorotrack::contours::detect::DetectorParams::default().along_edge_px)]
+    pub along_edge_px: f64,
     /// Time each detection this many times on its frame (all the times enter the medians).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub repeats: u32,
@@ -75,6 +79,7 @@ pub fn contour_check_cmd(args: ContourCheckArgs) -> Result<()> {
         profile_fit: args.profile_fit,
         prediction_error: args.prediction_error,
         guided_px: args.guided_px,
+        along_edge_px: args.along_edge_px,
         repeats: args.repeats as usize,
         idle: std::time::Duration::from_millis(args.idle_ms),
         resected_tibia: !args.bone_above_tray,
@@ -228,6 +233,10 @@ pub struct FrameSourceArgs {
     /// The metal test's ratio for such guided edges (`DetectorParams::guided_metal_ratio`).
     #[arg(long)]
     pub guided_metal_ratio: Option<f64>,
+    /// Refit each assigned point to its neighbours within this distance along the edge
+    /// (pixels; `DetectorParams::along_edge_px`; default 6, 0 = off).
+    #[arg(long)]
+    pub along_edge_px: Option<f64>,
     /// Turn off the model-based rim correction (e.g. for frames whose grey levels are not
     /// linear in transmission after `--response-gamma`).
     #[arg(long)]
@@ -266,6 +275,7 @@ impl FrameSourceArgs {
             (&mut p.metal_ratio, self.metal_ratio),
             (&mut p.guided_px, self.guided_px),
             (&mut p.guided_metal_ratio, self.guided_metal_ratio),
+            (&mut p.along_edge_px, self.along_edge_px),
             (&mut p.femoral_mu_per_mm, self.femoral_mu_per_mm),
             (&mut p.tibial_mu_per_mm, self.tibial_mu_per_mm),
             (&mut p.system_blur_px, self.system_blur_px),

@@ -210,6 +210,10 @@ pub struct FramesCheckArgs {
     /// `DetectorParams::guided_px`; 0 = off).
     #[arg(long, default_value_t = fluorotrack::contours::detect::DetectorParams::default().guided_px)]
     pub guided_px: f64,
+    /// Refit each assigned point to its neighbours within this distance along the edge
+    /// (pixels; `DetectorParams::along_edge_px`; 0 = off).
+    #[arg(long, default_value_t = fluorotrack::contours::detect::DetectorParams::default().along_edge_px)]
+    pub along_edge_px: f64,
     /// Let the tibia's metaphysis reach 4 mm above the tray's platform, instead of cutting
     /// it flat under the tray as a knee replacement's resection leaves it (`resected_tibia =
     /// false` of the synthetic settings; pair it with `--guided-px 0`).
@@ -230,6 +234,7 @@ pub fn frames_check_cmd(args: FramesCheckArgs) -> Result<()> {
         rim_correction: !args.no_rim_correction,
         profile_fit: args.profile_fit,
         guided_px: args.guided_px,
+        along_edge_px: args.along_edge_px,
         resected_tibia: !args.bone_above_tray,
     };
     let report = fluorotrack::experiment::frames_check::frames_check(&options, || bar.inc(1))

@@ -37,6 +37,9 @@
 //!    sloping background is moved by `σ²·∂ₙ ln T`, read from the image beyond each point; with
 //!    predictions, assigned points are also moved back by the rim offset of the predicted
 //!    metal profile and by the curvature shift `σ²κ/2` of the predicted silhouette.
+//! 9. **Along the edge** (`along_edge_px`, [`refit_along_edge`]): each assigned point is moved
+//!    onto the parabola its neighbours on the same edge fit, which averages the frame's noise
+//!    over a longer stretch of the edge than the LoG's σ.
 //!
 //! What depends on the predictions only (their silhouettes, bands and rim offsets, about half
 //! the work of a band detection) is a [`PreparedPrediction`], which can be made before the
@@ -149,6 +152,16 @@ pub struct DetectorParams {
     /// The metal test's ratio for guided crossings (see [`guided_px`](Self::guided_px));
     /// below `metal_ratio` it is `metal_ratio`.
     pub guided_metal_ratio: f64,
+    /// With predictions, each assigned point is finally moved along its normal onto the
+    /// parabola that its component's points beside it on the same edge fit, within this
+    /// distance along the edge (pixels; 0 = off; [`refit_along_edge`]). A LoG zero crossing
+    /// averages the frame's noise only over its Gaussian's σ along the edge; the edge itself
+    /// is smooth over longer stretches. 6 px by default: on the synthetic rise the tibial
+    /// points' RMS falls from 0.155 / 0.321 px to 0.146 / 0.249 (noise-free / dose 1000)
+    /// and the femoral from 0.120 / 0.187 to 0.116 / 0.156; at 8 px the dose figures fall
+    /// further but the femoral noise-free one rises again and the tracked lateral shift
+    /// grows (README, contour detection).
+    pub along_edge_px: f64,
 }
 
 impl Default for DetectorParams {
@@ -177,6 +190,7 @@ impl Default for DetectorParams {
             system_blur_px: 0.75,
             guided_px: 2.0,
             guided_metal_ratio: 0.95,
+            along_edge_px: 6.0,
         }
     }
 }
@@ -440,6 +454,12 @@ impl DetectorParams {
             self.guided_metal_ratio,
             self.guided_metal_ratio > 0.0 && self.guided_metal_ratio < 1.0,
             "must lie in (0, 1)",
+        )?;
+        check(
+            "along_edge_px",
+            self.along_edge_px,
+            (0.0..=MAX_ALONG_EDGE_PX).contains(&self.along_edge_px),
+            "must be 0 (off) to 20 px",
         )
     }
 }
@@ -1028,29 +1048,34 @@ fn detect_in(
                 Verdict::Of(Component::Tibial) => set.tibial.push(p),
             }
         }
-        // With the profile fit (~100 samples and ~7 fits of 21 per point) the two
-        // components' corrections run on two threads; without it they take ~0.1 ms, less than
-        // starting a thread.
-        let mut jobs: Vec<(&RimTable, &mut Vec<ContourPoint>)> = Vec::new();
-        let (mut femoral, mut tibial) = (Some(&mut set.femoral), Some(&mut set.tibial));
-        for p in prepared {
-            let points = match p.component {
-                Component::Femoral => femoral.take(),
-                Component::Tibial => tibial.take(),
-            };
-            if let (Some(rim), Some(points)) = (&p.rim, points) {
-                jobs.push((rim, points));
-            }
-        }
-        let correct = |(rim, points): &mut (&RimTable, &mut Vec<ContourPoint>)| {
-            rim.correct(points, &linear, scope)
+        // 8. Edge corrections, then 9. the refit along the edge, per component. With the
+        // profile fit (~100 samples and ~7 fits of 21 per point) or the refit (~25
+        // neighbours a point, ~0.5 ms for a femoral outline) the two components run on two
+        // threads; the corrections alone take ~0.1 ms, less than starting a thread.
+        let rim_of = |component| {
+            prepared
+                .iter()
+                .find(|p| p.component == component)
+                .and_then(|p| p.rim.as_ref())
         };
-        stats.faint_rim += if params.profile_fit {
-            on_own_threads_mut(&mut jobs, correct)
+        let mut jobs: Vec<(Option<&RimTable>, &mut Vec<ContourPoint>)> = [
+            (rim_of(Component::Femoral), &mut set.femoral),
+            (rim_of(Component::Tibial), &mut set.tibial),
+        ]
+        .into_iter()
+        .filter(|(_, points)| !points.is_empty())
+        .collect();
+        let finish = |(rim, points): &mut (Option<&RimTable>, &mut Vec<ContourPoint>)| {
+            let dropped = rim.map_or(0, |rim| rim.correct(points, &linear, scope));
+            refit_along_edge(points, params.along_edge_px, scope);
+            dropped
+        };
+        stats.faint_rim += if params.profile_fit || params.along_edge_px > 0.0 {
+            on_own_threads_mut(&mut jobs, finish)
                 .into_iter()
                 .sum::<usize>()
         } else {
-            jobs.iter_mut().map(correct).sum::<usize>()
+            jobs.iter_mut().map(finish).sum::<usize>()
         };
     }
     stats.accepted = set.femoral.len() + set.tibial.len() + set.unassigned.len();
@@ -1069,6 +1094,97 @@ fn detect_in(
         });
     }
     Ok(set)
+}
+
+/// Largest [`DetectorParams::along_edge_px`] (pixels): beyond it the parabola no longer
+/// follows a knee implant's outline.
+const MAX_ALONG_EDGE_PX: f64 = 20.0;
+/// A neighbour is on the same edge as a point if their normals agree within ~26°: a corner's
+/// other side, or the far side of a thin part, is not.
+const ALONG_EDGE_MIN_COS: f64 = 0.9;
+/// …and it lies within this distance of the point's tangent (pixels): 6 px along an outline
+/// of radius 15 px it lies 1.2 px off the tangent; tighter turns are corners, whose other
+/// side the normals leave out.
+const ALONG_EDGE_MAX_OFF_PX: f64 = 1.5;
+/// A point is refitted only with at least this many neighbours more than half a pixel to
+/// either side along the edge: at a chain's end the parabola would be extrapolated.
+const ALONG_EDGE_MIN_SIDE: usize = 2;
+/// A refit that would move a point further than this (pixels) is not made: its neighbours do
+/// not describe one smooth edge through it.
+const ALONG_EDGE_MAX_MOVE_PX: f64 = 1.0;
+
+/// Moves each point along its edge's normal onto the parabola `h = a + b·u + c·u²` that the
+/// points within `half_px` of it along the same edge fit by least squares (`u` along the
+/// tangent, `h` along the normal, both from the point; the normal is the mean of theirs).
+/// The parabola keeps the outline's curvature, which a mean of the neighbours would flatten.
+/// The LoG's zero crossings carry the frame's noise, correlated only over its Gaussian's σ
+/// along the edge (at dose 1000 their errors' correlation falls from 0.31 at 1.5–3 px to
+/// 0.03 at 3–5 px); the rim, curvature and background corrections have already put each
+/// crossing where the edge lies, so what the fit removes is that noise. A point without
+/// enough neighbours on both sides (a chain's end, a corner) keeps its place; so do its
+/// normal and strength. Every fit reads the points as they were.
+pub fn refit_along_edge(points: &mut [ContourPoint], half_px: f64, scope: &Fluoroscope) {
+    if points.is_empty() || half_px <= 0.0 {
+        return;
+    }
+    let bins = PointBins::new(points.iter().map(|p| p.pixel).collect(), 0.5 * half_px);
+    let original = points.to_vec();
+    let mut near = Vec::new();
+    for (p, o) in points.iter_mut().zip(&original) {
+        near.clear();
+        let mut normal_sum = Vector2::zeros();
+        bins.for_each_within_px(&o.pixel, half_px, |k| {
+            let q = &original[k];
+            if (q.pixel - o.pixel).norm_squared() <= half_px * half_px
+                && q.normal_px.dot(&o.normal_px) >= ALONG_EDGE_MIN_COS
+            {
+                normal_sum += q.normal_px;
+                near.push(k);
+            }
+        });
+        let Some(n) = normal_sum.try_normalize(1e-9) else {
+            continue;
+        };
+        let t = Vector2::new(-n.y, n.x);
+        // The normal equations' sums: Σuᵏ (k = 0…4) and Σuᵏh (k = 0…2).
+        let (mut su, mut suh) = ([0.0f64; 5], [0.0f64; 3]);
+        let (mut before, mut after) = (0, 0);
+        for &k in &near {
+            let d = original[k].pixel - o.pixel;
+            let (u, h) = (d.dot(&t), d.dot(&n));
+            if h.abs() > ALONG_EDGE_MAX_OFF_PX {
+                continue;
+            }
+            before += usize::from(u < -0.5);
+            after += usize::from(u > 0.5);
+            let u2 = u * u;
+            su[0] += 1.0;
+            su[1] += u;
+            su[2] += u2;
+            su[3] += u2 * u;
+            su[4] += u2 * u2;
+            suh[0] += h;
+            suh[1] += u * h;
+            suh[2] += u2 * h;
+        }
+        if before < ALONG_EDGE_MIN_SIDE || after < ALONG_EDGE_MIN_SIDE {
+            continue;
+        }
+        // Cramer's rule for the parabola's value at the point, `a`.
+        let det3 = |c0: [f64; 3], c1: [f64; 3], c2: [f64; 3]| {
+            c0[0] * (c1[1] * c2[2] - c1[2] * c2[1]) - c1[0] * (c0[1] * c2[2] - c0[2] * c2[1])
+                + c2[0] * (c0[1] * c1[2] - c0[2] * c1[1])
+        };
+        let (c1, c2) = ([su[1], su[2], su[3]], [su[2], su[3], su[4]]);
+        let det = det3([su[0], su[1], su[2]], c1, c2);
+        if det.abs() < 1e-9 {
+            continue;
+        }
+        let a = det3(suh, c1, c2) / det;
+        if a.is_finite() && a.abs() <= ALONG_EDGE_MAX_MOVE_PX {
+            *p = ContourPoint::from_pixel(scope, o.pixel + a * n, o.normal_px, o.strength);
+        }
+    }
 }
 
 /// Step 7's verdict on one point: which component it is assigned to, or why none.
@@ -2668,6 +2784,133 @@ mod tests {
         assert!(passed > 1000 && screened > w * h / 4, "{passed} {screened}");
     }
 
+    /// Points one pixel apart on a circle of radius 20 px, each moved along its normal by
+    /// `noise(k)`; with their radial errors after the refit.
+    fn refitted_circle(half_px: f64, mut noise: impl FnMut(usize) -> f64) -> (Vec<f64>, Vec<f64>) {
+        let (centre, radius_px) = (Point2::new(256.0, 256.0), 20.0);
+        let count = (2.0 * std::f64::consts::PI * radius_px).round() as usize;
+        let mut points: Vec<ContourPoint> = (0..count)
+            .map(|k| {
+                let angle = k as f64 / count as f64 * std::f64::consts::TAU;
+                let n = Vector2::new(angle.cos(), angle.sin());
+                let pixel = centre + (radius_px + noise(k)) * n;
+                ContourPoint::from_pixel(&scope(), pixel, n, 1.0)
+            })
+            .collect();
+        let radial = |points: &[ContourPoint]| -> Vec<f64> {
+            points
+                .iter()
+                .map(|p| (p.pixel - centre).norm() - radius_px)
+                .collect()
+        };
+        let before = radial(&points);
+        refit_along_edge(&mut points, half_px, &scope());
+        (before, radial(&points))
+    }
+
+    fn rms(values: &[f64]) -> f64 {
+        (values.iter().map(|v| v * v).sum::<f64>() / values.len() as f64).sqrt()
+    }
+
+    /// The refit averages independent errors along the edge and keeps a round outline round:
+    /// a mean of the neighbours (no parabola) would pull a 20-px circle in by 0.3 px.
+    #[test]
+    fn refitting_along_the_edge_averages_noise_and_keeps_a_circle_round() {
+        let (_, exact) = refitted_circle(6.0, |_| 0.0);
+        assert!(exact.iter().all(|e| e.abs() < 0.01), "{exact:?}");
+        let mut rng = Rng::seed_from_u64(7);
+        let (before, after) = refitted_circle(6.0, |_| 0.3 * rng.normal());
+        assert!(
+            rms(&after) < 0.5 * rms(&before),
+            "{} → {}",
+            rms(&before),
+            rms(&after)
+        );
+        let bias = after.iter().sum::<f64>() / after.len() as f64;
+        let bias_before = before.iter().sum::<f64>() / before.len() as f64;
+        assert!((bias - bias_before).abs() < 0.02, "{bias_before} → {bias}");
+        let (_, off) = refitted_circle(0.0, |k| if k % 2 == 0 { 0.2 } else { -0.2 });
+        assert!(
+            off.iter().all(|e| (e.abs() - 0.2).abs() < 1e-9),
+            "0 px is off"
+        );
+    }
+
+    /// On a detected frame, the metal box at the default dose: the refit takes the points
+    /// nearer the box's exact outline (measured 0.136 → 0.113 px RMS), and moves none off it.
+    #[test]
+    fn refitting_along_the_edge_brings_a_noisy_box_nearer_its_outline() {
+        let (frame, mesh, pose) = box_frame(true);
+        let prediction = [Prediction {
+            component: Component::Femoral,
+            mesh: &mesh,
+            camera_from_model: pose,
+        }];
+        let detect = |along_edge_px| {
+            let p = DetectorParams {
+                along_edge_px,
+                ..params()
+            };
+            let set = detect_contours(&frame, &scope(), &p, &prediction).unwrap();
+            distances(&set.femoral, &mesh, &pose)
+        };
+        let (raw, refitted) = (detect(0.0), detect(DetectorParams::default().along_edge_px));
+        assert_eq!(
+            raw.len(),
+            refitted.len(),
+            "the refit moves points, never drops them"
+        );
+        assert!(
+            rms(&refitted) < 0.9 * rms(&raw),
+            "{} → {}",
+            rms(&raw),
+            rms(&refitted)
+        );
+        let worst = |d: &[f64]| d.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        assert!(
+            worst(&refitted) <= worst(&raw),
+            "{} → {}",
+            worst(&raw),
+            worst(&refitted)
+        );
+    }
+
+    /// A corner's two sides are separate edges, and a chain's ends are not extrapolated: on
+    /// an L of exact points only the stretches inside each side move, and none by more than
+    /// rounding; with a step of 0.4 px in one side, its far end keeps its place.
+    #[test]
+    fn refitting_along_the_edge_keeps_corners_and_chain_ends() {
+        let up = Vector2::new(0.0, -1.0);
+        let right = Vector2::new(1.0, 0.0);
+        let mut points: Vec<ContourPoint> = (0..30)
+            .map(|k| {
+                ContourPoint::from_pixel(&scope(), Point2::new(100.0 + k as f64, 100.0), up, 1.0)
+            })
+            .chain((1..30).map(|k| {
+                ContourPoint::from_pixel(&scope(), Point2::new(129.5, 100.5 + k as f64), right, 1.0)
+            }))
+            .collect();
+        let exact = points.clone();
+        refit_along_edge(&mut points, 6.0, &scope());
+        for (p, e) in points.iter().zip(&exact) {
+            assert!(
+                (p.pixel - e.pixel).norm() < 1e-9,
+                "{:?} moved to {:?}",
+                e.pixel,
+                p.pixel
+            );
+        }
+        // A chain end sees its neighbours on one side only.
+        let mut stepped = exact.clone();
+        stepped[0].pixel.y += 0.4;
+        refit_along_edge(&mut stepped, 6.0, &scope());
+        assert_eq!(stepped[0].pixel.y, 100.4);
+        assert!(
+            stepped[3].pixel.y > 100.0,
+            "the step is shared by its neighbours"
+        );
+    }
+
     #[test]
     fn straight_metal_edges_are_found_without_bias() {
         let (frame, mesh, pose) = box_frame(false);
@@ -3336,9 +3579,11 @@ mod tests {
         let rms = |d: &[f64]| (d.iter().map(|x| x * x).sum::<f64>() / d.len() as f64).sqrt();
         // The thin tilted titanium plate, noise-free: the rim the zero crossing's correction
         // models only through its offset.
+        // The two locators alone, without the refit along the edge that follows either.
         let plate = |profile_fit: bool| {
             tilted_plate_distances(DetectorParams {
                 profile_fit,
+                along_edge_px: 0.0,
                 ..params()
             })
         };
@@ -3373,6 +3618,7 @@ mod tests {
         let boxed = |profile_fit: bool| {
             let p = DetectorParams {
                 profile_fit,
+                along_edge_px: 0.0,
                 ..params()
             };
             let set = detect_contours(&frame, &scope(), &p, &prediction).unwrap();

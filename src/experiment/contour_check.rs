@@ -223,6 +223,8 @@ pub struct CheckOptions {
     pub prediction_error: bool,
     /// [`DetectorParams::guided_px`].
     pub guided_px: f64,
+    /// [`DetectorParams::along_edge_px`].
+    pub along_edge_px: f64,
     /// Each timed detection runs this many times on its frame (at least once); every run's
     /// time enters the summaries, so that a busy or slow moment weighs less.
     pub repeats: usize,
@@ -287,6 +289,7 @@ pub fn contour_check(
         offset_dn: base.xray.offset_dn,
         profile_fit: options.profile_fit,
         guided_px: options.guided_px,
+        along_edge_px: options.along_edge_px,
         ..DetectorParams::default()
     };
     let mut conditions = Vec::new();

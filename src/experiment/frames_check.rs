@@ -99,6 +99,8 @@ pub struct FramesCheckOptions {
     pub profile_fit: bool,
     /// [`DetectorParams::guided_px`].
     pub guided_px: f64,
+    /// [`DetectorParams::along_edge_px`].
+    pub along_edge_px: f64,
     /// Render the tibia cut flat under the tray ([`SynthSettings::resected_tibia`]).
     pub resected_tibia: bool,
 }
@@ -166,6 +168,7 @@ pub fn frames_check(
         rim_correction: options.rim_correction,
         profile_fit: options.profile_fit,
         guided_px: options.guided_px,
+        along_edge_px: options.along_edge_px,
         ..DetectorParams::default()
     };
     let map_params = DistanceMapParams::default();

@@ -110,10 +110,12 @@ pub fn register_frame(
     };
     let starts: Vec<Pose> = components.iter().map(|c| c.start).collect();
     // Re-centre the starts on the edges of a very wide band (see `align_in_plane`).
-    // Not guided: a start off by tens of pixels would vouch for faint edges beside it.
+    // Not guided: a start off by tens of pixels would vouch for faint edges beside it. Not
+    // refitted along the edge: the edges only place the starts, to a pixel.
     let search = DetectorParams {
         band_px: detector.band_px.max(ALIGN_BAND_PX),
         guided_px: 0.0,
+        along_edge_px: 0.0,
         ..*detector
     };
     let frame: FrameRef<'_> = frame.into();

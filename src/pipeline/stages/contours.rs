@@ -197,6 +197,9 @@ impl ContourStage {
         // track) has not earned: from rough first-frame starts (`experiment acquisition`, 45
         // starts) guided detection left 2 trays wrong at the end, unguided none.
         let searched = predictions.iter().any(|p| uncertain(p, frame_index));
+        // The refit along the edge, likewise, only for tracked starts: on searched-for frames
+        // it put both components right from frame 0 on 26 of the same 45 starts (31
+        // without) and left one tray wrong at the end (none without).
         DetectorParams {
             band_px: if recovering {
                 self.params.band_px.max(self.recover_band_px)
@@ -204,6 +207,11 @@ impl ContourStage {
                 self.params.band_px
             },
             guided_px: if searched { 0.0 } else { self.params.guided_px },
+            along_edge_px: if searched {
+                0.0
+            } else {
+                self.params.along_edge_px
+            },
             ..self.params
         }
     }
@@ -538,12 +546,15 @@ impl ContourStage {
         }
         let lost = |p: &PredictionWire| p.needs_search(frame_index);
         let any_lost = which.iter().any(|&i| lost(&predictions[i]));
-        // The wide detection only places the starts (to a pixel): no rim correction, and no
-        // guidance (an uncertain start would vouch for faint edges beside it).
+        // The wide detection only places the starts (to a pixel): no rim correction, no
+        // refit along the edge (with it, 3 femurs of `experiment acquisition`'s 45 rough
+        // starts ended wrong, 2 without), and no guidance (an uncertain start would vouch for
+        // faint edges beside it).
         let search = DetectorParams {
             band_px: self.params.band_px.max(ALIGN_BAND_PX),
             rim_correction: false,
             guided_px: 0.0,
+            along_edge_px: 0.0,
             ..self.params
         };
         // A lost component may be anywhere: the whole frame's edges (no predictions).
