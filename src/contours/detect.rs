@@ -152,15 +152,17 @@ pub struct DetectorParams {
     /// The metal test's ratio for guided crossings (see [`guided_px`](Self::guided_px));
     /// below `metal_ratio` it is `metal_ratio`.
     pub guided_metal_ratio: f64,
-    /// With predictions, each assigned point is finally moved along its normal onto the
-    /// parabola that its component's points beside it on the same edge fit, within this
-    /// distance along the edge (pixels; 0 = off; [`refit_along_edge`]). A LoG zero crossing
-    /// averages the frame's noise only over its Gaussian's σ along the edge; the edge itself
-    /// is smooth over longer stretches. 6 px by default: on the synthetic rise the tibial
-    /// points' RMS falls from 0.155 / 0.321 px to 0.146 / 0.249 (noise-free / dose 1000)
-    /// and the femoral from 0.120 / 0.187 to 0.116 / 0.156; at 8 px the dose figures fall
-    /// further but the femoral noise-free one rises again and the tracked lateral shift
-    /// grows (README, contour detection).
+    /// With predictions, each assigned point is finally moved onto the parabola that its
+    /// component's points beside it on the same edge fit, within this distance along the
+    /// edge (pixels; 0 = off, else 1 to 20; [`refit_along_edge`]), with or without the rim
+    /// correction. A LoG zero crossing averages the frame's noise only over its Gaussian's σ
+    /// along the edge; the edge itself is smooth over longer stretches. 6 px by default: on
+    /// the synthetic rise the tibial points' RMS falls from 0.155 / 0.321 px to 0.146 /
+    /// 0.249 (noise-free / dose 1000) and the femoral from 0.120 / 0.187 to 0.116 / 0.156.
+    /// The tracker gains less: over ten realisations the femoral depth RMSE 0.210 → 0.194 mm,
+    /// the tibial 0.568 → 0.577 mm. At 8 px the dose figures fall further, but the femoral
+    /// noise-free one rises again and the tracked lateral shift grows more
+    /// (`docs/investigations.md`, contour detection).
     pub along_edge_px: f64,
 }
 
@@ -458,8 +460,9 @@ impl DetectorParams {
         check(
             "along_edge_px",
             self.along_edge_px,
-            (0.0..=MAX_ALONG_EDGE_PX).contains(&self.along_edge_px),
-            "must be 0 (off) to 20 px",
+            self.along_edge_px == 0.0
+                || (MIN_ALONG_EDGE_PX..=MAX_ALONG_EDGE_PX).contains(&self.along_edge_px),
+            "must be 0 (off) or 1 to 20 px",
         )
     }
 }
@@ -881,8 +884,8 @@ impl FramePass {
     }
 }
 
-/// Steps 3–7 of a detection on its filtered frame: crossings, tests, chains, the bands of
-/// `prepared` and the assignment.
+/// Steps 3–9 of a detection on its filtered frame: crossings, tests, chains, the bands of
+/// `prepared`, the assignment, the corrections and the refit along the edge.
 fn detect_in(
     pass: FramePass,
     frame: &FrameRef<'_>,
@@ -1096,15 +1099,20 @@ fn detect_in(
     Ok(set)
 }
 
-/// Largest [`DetectorParams::along_edge_px`] (pixels): beyond it the parabola no longer
-/// follows a knee implant's outline.
+/// Smallest [`DetectorParams::along_edge_px`] other than 0 (pixels): a refit needs two
+/// neighbours more than half a pixel to either side, and the neighbour grid's cells are half
+/// the width (a tiny width would ask for billions of them).
+const MIN_ALONG_EDGE_PX: f64 = 1.0;
+/// Largest [`DetectorParams::along_edge_px`] (pixels): widths up to 8 px were measured; one
+/// parabola over 40 px of an implant's outline would cut its corners.
 const MAX_ALONG_EDGE_PX: f64 = 20.0;
 /// A neighbour is on the same edge as a point if their normals agree within ~26°: a corner's
 /// other side, or the far side of a thin part, is not.
 const ALONG_EDGE_MIN_COS: f64 = 0.9;
-/// …and it lies within this distance of the point's tangent (pixels): 6 px along an outline
-/// of radius 15 px it lies 1.2 px off the tangent; tighter turns are corners, whose other
-/// side the normals leave out.
+/// …and it lies within this distance of the point's tangent (pixels), which leaves out a
+/// second edge of the same polarity alongside (a thin part's inner edge) and stray points:
+/// 6 px along an outline of radius 15 px, the edge itself lies 1.2 px off the tangent, and
+/// tighter turns are corners, whose other side the normals leave out.
 const ALONG_EDGE_MAX_OFF_PX: f64 = 1.5;
 /// A point is refitted only with at least this many neighbours more than half a pixel to
 /// either side along the edge: at a chain's end the parabola would be extrapolated.
@@ -1113,16 +1121,17 @@ const ALONG_EDGE_MIN_SIDE: usize = 2;
 /// not describe one smooth edge through it.
 const ALONG_EDGE_MAX_MOVE_PX: f64 = 1.0;
 
-/// Moves each point along its edge's normal onto the parabola `h = a + b·u + c·u²` that the
-/// points within `half_px` of it along the same edge fit by least squares (`u` along the
-/// tangent, `h` along the normal, both from the point; the normal is the mean of theirs).
-/// The parabola keeps the outline's curvature, which a mean of the neighbours would flatten.
-/// The LoG's zero crossings carry the frame's noise, correlated only over its Gaussian's σ
-/// along the edge (at dose 1000 their errors' correlation falls from 0.31 at 1.5–3 px to
-/// 0.03 at 3–5 px); the rim, curvature and background corrections have already put each
-/// crossing where the edge lies, so what the fit removes is that noise. A point without
-/// enough neighbours on both sides (a chain's end, a corner) keeps its place; so do its
-/// normal and strength. Every fit reads the points as they were.
+/// Moves each point onto the parabola `h = a + b·u + c·u²` that the points within `half_px`
+/// of it along the same edge fit by least squares (`u` along the tangent, `h` along the
+/// normal, both from the point; the normal is the mean of the neighbours' normals, and the
+/// point moves along it). The parabola keeps the outline's curvature, which a mean of the
+/// neighbours would flatten. The LoG's zero crossings carry the frame's noise, correlated
+/// only over its Gaussian's σ along the edge (at dose 1000 their errors' correlation falls
+/// from 0.31 at 1.5–3 px to 0.03 at 3–5 px): that is what the fit averages. An error shared
+/// by a stretch of edge (a bias the corrections leave, such as the tray's underside against
+/// the cut bone) stays. A point without enough neighbours on both sides (a chain's end, a
+/// corner) keeps its place; every point keeps its own normal and strength. Every fit reads
+/// the points as they were.
 pub fn refit_along_edge(points: &mut [ContourPoint], half_px: f64, scope: &Fluoroscope) {
     if points.is_empty() || half_px <= 0.0 {
         return;
@@ -2837,7 +2846,8 @@ mod tests {
     }
 
     /// On a detected frame, the metal box at the default dose: the refit takes the points
-    /// nearer the box's exact outline (measured 0.136 → 0.113 px RMS), and moves none off it.
+    /// nearer the box's exact outline (measured 0.136 → 0.113 px RMS) without moving their
+    /// mean.
     #[test]
     fn refitting_along_the_edge_brings_a_noisy_box_nearer_its_outline() {
         let (frame, mesh, pose) = box_frame(true);
@@ -2866,18 +2876,45 @@ mod tests {
             rms(&raw),
             rms(&refitted)
         );
-        let worst = |d: &[f64]| d.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        let mean = |d: &[f64]| d.iter().sum::<f64>() / d.len() as f64;
         assert!(
-            worst(&refitted) <= worst(&raw),
+            (mean(&refitted) - mean(&raw)).abs() < 0.02,
             "{} → {}",
-            worst(&raw),
-            worst(&refitted)
+            mean(&raw),
+            mean(&refitted)
         );
     }
 
+    /// A refit half-width is off (0) or at least a pixel: a tiny one would ask the neighbour
+    /// grid for billions of cells.
+    #[test]
+    fn a_tiny_refit_width_is_refused_by_name() {
+        for (along_edge_px, ok) in [
+            (0.0, true),
+            (1.0, true),
+            (6.0, true),
+            (0.01, false),
+            (25.0, false),
+            (f64::NAN, false),
+        ] {
+            let p = DetectorParams {
+                along_edge_px,
+                ..DetectorParams::default()
+            };
+            match p.validate() {
+                Ok(()) => assert!(ok, "{along_edge_px} accepted"),
+                Err(e) => {
+                    assert!(!ok, "{along_edge_px} refused: {e}");
+                    assert!(e.to_string().contains("along_edge_px"), "{e}");
+                }
+            }
+        }
+    }
+
     /// A corner's two sides are separate edges, and a chain's ends are not extrapolated: on
-    /// an L of exact points only the stretches inside each side move, and none by more than
-    /// rounding; with a step of 0.4 px in one side, its far end keeps its place.
+    /// an L of exact points no point moves by more than rounding (a point near the corner
+    /// fitted with the other side's points would); with a step of 0.4 px at one end, that end
+    /// keeps its place and its neighbours share the step.
     #[test]
     fn refitting_along_the_edge_keeps_corners_and_chain_ends() {
         let up = Vector2::new(0.0, -1.0);
@@ -2906,7 +2943,7 @@ mod tests {
         refit_along_edge(&mut stepped, 6.0, &scope());
         assert_eq!(stepped[0].pixel.y, 100.4);
         assert!(
-            stepped[3].pixel.y > 100.0,
+            stepped[3].pixel.y > 100.01,
             "the step is shared by its neighbours"
         );
     }

@@ -186,7 +186,8 @@ impl ContourStage {
     }
 
     /// The detector settings of a frame with these predictions: a wider band while a track
-    /// is recovering, and no guidance where a prediction is [`uncertain`]. They depend on the
+    /// is recovering, and no guidance and no refit along the edge where a prediction is
+    /// [`uncertain`]. They depend on the
     /// predictions alone, so that [`prepare`](Self::prepare) prepares with the settings the
     /// frame is detected with; a start moved on the frame itself (shifted onto its edges or
     /// re-centred after its contour shrank) keeps the frame's guidance.
