@@ -1185,11 +1185,9 @@ pub fn refit_along_edge(points: &mut [ContourPoint], half_px: f64, scope: &Fluor
                 + c2[0] * (c0[1] * c1[2] - c0[2] * c1[1])
         };
         let (c1, c2) = ([su[1], su[2], su[3]], [su[2], su[3], su[4]]);
-        let det = det3([su[0], su[1], su[2]], c1, c2);
-        if det.abs() < 1e-9 {
-            continue;
-        }
-        let a = det3(suh, c1, c2) / det;
+        // The point itself and two neighbours on either side keep the determinant ≥ 1/16; a
+        // non-finite `a` (from non-finite input) is no move.
+        let a = det3(suh, c1, c2) / det3([su[0], su[1], su[2]], c1, c2);
         if a.is_finite() && a.abs() <= ALONG_EDGE_MAX_MOVE_PX {
             *p = ContourPoint::from_pixel(scope, o.pixel + a * n, o.normal_px, o.strength);
         }
@@ -2793,6 +2791,19 @@ mod tests {
         assert!(passed > 1000 && screened > w * h / 4, "{passed} {screened}");
     }
 
+    /// The signed distances to the exact outline of the points `params` detect on the metal
+    /// box at the default dose, predicted at its pose.
+    fn noisy_box_distances(params: DetectorParams) -> Vec<f64> {
+        let (frame, mesh, pose) = box_frame(true);
+        let prediction = [Prediction {
+            component: Component::Femoral,
+            mesh: &mesh,
+            camera_from_model: pose,
+        }];
+        let set = detect_contours(&frame, &scope(), &params, &prediction).unwrap();
+        distances(&set.femoral, &mesh, &pose)
+    }
+
     /// Points one pixel apart on a circle of radius 20 px, each moved along its normal by
     /// `noise(k)`; with their radial errors after the refit.
     fn refitted_circle(half_px: f64, mut noise: impl FnMut(usize) -> f64) -> (Vec<f64>, Vec<f64>) {
@@ -2850,19 +2861,11 @@ mod tests {
     /// mean.
     #[test]
     fn refitting_along_the_edge_brings_a_noisy_box_nearer_its_outline() {
-        let (frame, mesh, pose) = box_frame(true);
-        let prediction = [Prediction {
-            component: Component::Femoral,
-            mesh: &mesh,
-            camera_from_model: pose,
-        }];
         let detect = |along_edge_px| {
-            let p = DetectorParams {
+            noisy_box_distances(DetectorParams {
                 along_edge_px,
                 ..params()
-            };
-            let set = detect_contours(&frame, &scope(), &p, &prediction).unwrap();
-            distances(&set.femoral, &mesh, &pose)
+            })
         };
         let (raw, refitted) = (detect(0.0), detect(DetectorParams::default().along_edge_px));
         assert_eq!(
@@ -3613,7 +3616,6 @@ mod tests {
 
     #[test]
     fn the_profile_fit_locates_a_tilted_plate_better_and_a_noisy_box_as_well() {
-        let rms = |d: &[f64]| (d.iter().map(|x| x * x).sum::<f64>() / d.len() as f64).sqrt();
         // The thin tilted titanium plate, noise-free: the rim the zero crossing's correction
         // models only through its offset.
         // The two locators alone, without the refit along the edge that follows either.
@@ -3646,20 +3648,12 @@ mod tests {
         assert!(rms(&fitted) < rms(&zero_crossing));
         // The metal box at the default dose: a sharp step, which the zero crossing already
         // locates without bias; the fit's noise is no smaller (measured 0.140 against 0.136 px).
-        let (frame, mesh, pose) = box_frame(true);
-        let prediction = [Prediction {
-            component: Component::Femoral,
-            mesh: &mesh,
-            camera_from_model: pose,
-        }];
         let boxed = |profile_fit: bool| {
-            let p = DetectorParams {
+            noisy_box_distances(DetectorParams {
                 profile_fit,
                 along_edge_px: 0.0,
                 ..params()
-            };
-            let set = detect_contours(&frame, &scope(), &p, &prediction).unwrap();
-            distances(&set.femoral, &mesh, &pose)
+            })
         };
         let (zero_crossing, fitted) = (boxed(false), boxed(true));
         eprintln!(
