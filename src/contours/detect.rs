@@ -1138,17 +1138,19 @@ pub fn refit_along_edge(points: &mut [ContourPoint], half_px: f64, scope: &Fluor
     }
     let bins = PointBins::new(points.iter().map(|p| p.pixel).collect(), 0.5 * half_px);
     let original = points.to_vec();
-    let mut near = Vec::new();
+    // Each neighbour's offset from the point.
+    let mut near: Vec<Vector2<f64>> = Vec::new();
     for (p, o) in points.iter_mut().zip(&original) {
         near.clear();
         let mut normal_sum = Vector2::zeros();
         bins.for_each_within_px(&o.pixel, half_px, |k| {
             let q = &original[k];
-            if (q.pixel - o.pixel).norm_squared() <= half_px * half_px
+            let d = q.pixel - o.pixel;
+            if d.norm_squared() <= half_px * half_px
                 && q.normal_px.dot(&o.normal_px) >= ALONG_EDGE_MIN_COS
             {
                 normal_sum += q.normal_px;
-                near.push(k);
+                near.push(d);
             }
         });
         let Some(n) = normal_sum.try_normalize(1e-9) else {
@@ -1158,8 +1160,7 @@ pub fn refit_along_edge(points: &mut [ContourPoint], half_px: f64, scope: &Fluor
         // The normal equations' sums: Σuᵏ (k = 0…4) and Σuᵏh (k = 0…2).
         let (mut su, mut suh) = ([0.0f64; 5], [0.0f64; 3]);
         let (mut before, mut after) = (0, 0);
-        for &k in &near {
-            let d = original[k].pixel - o.pixel;
+        for d in &near {
             let (u, h) = (d.dot(&t), d.dot(&n));
             if h.abs() > ALONG_EDGE_MAX_OFF_PX {
                 continue;
